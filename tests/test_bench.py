@@ -1,0 +1,73 @@
+"""``esaf2c-study bench``: the JSON figures, the --only filter, the suite registry, the pyit2fls cross-check."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+
+import pytest
+
+from esaf2c_offboard.fuzzy import N_PARAMS, RuleBase, it2_evaluate
+from sim_bridge import bench
+
+CORE_KEYS = {"esaf2c_axis_update_us", "type_reduce_eiasc_us", "type_reduce_km_us", "batch_axis_update_ns_per_system",
+             "it2_eval_us", "pyit2fls_eiasc_us", "pyit2fls_it2_eval_us", "eiasc_speedup_vs_pyit2fls",
+             "it2_eval_speedup_vs_pyit2fls", "eiasc_core_us", "eiasc_core_speedup_vs_pyit2fls"}
+
+
+@pytest.fixture(autouse=True)
+def only_core_suites(monkeypatch):
+    """Keep the other engineers' suites (seconds of simulation) out of these smoke tests."""
+    monkeypatch.setattr(bench, "SUITES", [])
+
+
+def run_cli(*argv: str) -> int:
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    return bench.main(parser.parse_args(list(argv)))
+
+
+def test_quick_bench_writes_positive_finite_core_figures(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert run_cli("--quick", "--only", "core", "--json", str(out)) == 0
+    figures = json.loads(out.read_text())
+    assert CORE_KEYS <= set(figures)
+    for key, value in figures.items():
+        assert isinstance(value, float) and math.isfinite(value) and value > 0.0, key
+    table = capsys.readouterr().out
+    assert "esaf2c_axis_update_us" in table and "<= 25" in table
+
+
+def test_only_prefix_selects_figures(tmp_path):
+    out = tmp_path / "b.json"
+    assert run_cli("--quick", "--only", "type_reduce", "--json", str(out)) == 0
+    assert set(json.loads(out.read_text())) == {"type_reduce_eiasc_us", "type_reduce_km_us"}
+    assert run_cli("--quick", "--only", "no_such_figure") == 2
+
+
+def test_registered_suites_run_and_bad_values_are_rejected():
+    name = "test_suite_for_registry"
+    bench.register(name, lambda quick: {"test_registry_us": 1.5 if quick else 2.5}, ("test_registry_us",))
+    try:
+        assert bench.run(quick=True, only="test_registry") == {"test_registry_us": 1.5}
+        with pytest.raises(ValueError, match="already registered"):
+            bench.register(name, lambda quick: {})
+        bench._REGISTRY[name] = lambda quick: {"test_registry_us": math.nan}
+        with pytest.raises(ValueError, match="test_registry_us is not a finite number"):
+            bench.run(quick=True, only="test_registry")
+    finally:
+        bench._REGISTRY.pop(name)
+        bench._FIGURES.pop(name)
+
+
+def test_pyit2fls_pipeline_computes_the_same_evaluation_as_ours():
+    pytest.importorskip("pyit2fls")
+    rng = random.Random(5)
+    rb = RuleBase()
+    for _ in range(50):
+        params = [rng.uniform(-1.0, 1.0) for _ in range(N_PARAMS)]
+        e, edot = rng.uniform(-6.0, 6.0), rng.uniform(-6.0, 6.0)
+        assert bench.pyit2fls_it2_evaluate(rb, params, e, edot) == pytest.approx(it2_evaluate(rb, params, e, edot),
+                                                                                  abs=1e-9)

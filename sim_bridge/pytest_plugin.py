@@ -1,0 +1,148 @@
+"""pytest plugin (entry point ``pytest11``): fixtures that start a SITL vehicle on a free port.
+
+``sitl_vehicle`` is a factory: ``sitl = sitl_vehicle(autopilot="px4", speed=10.0)`` starts a
+vehicle in its own thread, bound to a free port on 127.0.0.1 and streaming to another free
+port that the client listens on (``sitl.url``, e.g. ``udpin://127.0.0.1:PORT``), and returns a
+:class:`~sim_bridge.sitl.SitlHandle`. Every vehicle the test started is stopped at teardown.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
+
+import pytest
+
+if TYPE_CHECKING:
+    from sim_bridge.plant import EnvironmentConfig, VehicleParams
+    from sim_bridge.sitl import LinkFaults, SitlConfig, SitlHandle
+
+# sim_bridge.sitl (plant, numpy, scipy, pymavlink dialects) is imported when a fixture is first
+# used, not when pytest loads the plugin, so test sessions that never fly pay nothing.
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port on ``host`` that nothing is bound to right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def make_sitl_config(autopilot: str = "px4", speed: float = 10.0, lockstep: bool = False, seed: int = 0,
+                     env: str | EnvironmentConfig = "", vehicle: str | VehicleParams = "",
+                     faults: LinkFaults | None = None,
+                     signing_key: bytes | None = None, rules: dict[str, Any] | None = None,
+                     **overrides: Any) -> SitlConfig:
+    """A SITL config on free 127.0.0.1 ports; ``env``/``vehicle`` are TOML paths or config objects,
+    ``rules`` overrides autopilot timings (e.g. prearm_delay_s)."""
+    from sim_bridge.sitl import LinkFaults, SitlConfig
+    from sim_bridge.vehicle import VehicleRules
+
+    cfg = SitlConfig(autopilot=autopilot, bind_host="127.0.0.1", local_port=0, remote_host="127.0.0.1",
+                     remote_port=free_udp_port(), gcs_local_port=0, gcs_remote_port=free_udp_port(),
+                     speed=speed, lockstep=lockstep, seed=seed, environment=env, vehicle=vehicle,
+                     faults=faults or LinkFaults(), signing_key=signing_key,
+                     rules=VehicleRules.for_autopilot(autopilot, **(rules or {})))
+    return replace(cfg, **overrides)
+
+
+@pytest.fixture
+def sitl_vehicle() -> Iterator[Callable[..., SitlHandle]]:
+    """Factory fixture: ``sitl_vehicle(autopilot=, speed=, lockstep=, seed=, env=, faults=, rules=, ...)`` -> handle."""
+    handles: list[SitlHandle] = []
+
+    from sim_bridge.sitl import SitlHandle
+
+    def start(**kwargs: Any) -> SitlHandle:
+        handle = SitlHandle(make_sitl_config(**kwargs)).start()
+        handles.append(handle)
+        return handle
+
+    yield start
+    for handle in handles:
+        handle.stop()
+
+
+class MavlinkClient:
+    """A plain pymavlink client on a UDP socket where a SITL sends (system 255, component 190).
+
+    ``gcs=True`` uses the SITL's ground-station link instead of the offboard link.
+
+    Each datagram is parsed on its own. With a lockstep SITL, :meth:`wait` steps the sim while it
+    waits, so tests never sleep to let sim time pass.
+    """
+
+    def __init__(self, handle: SitlHandle, source_system: int = 255, source_component: int = 190,
+                 signing_key: bytes | None = None, gcs: bool = False) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega, common
+
+        self.handle = handle
+        self.dialect = ardupilotmega if handle.config.autopilot == "ardupilot" else common
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        cfg = handle.config
+        self.sock.bind((cfg.remote_host, cfg.gcs_remote_port if gcs else cfg.remote_port))
+        self.target = (cfg.bind_host, handle.ports[1]) if gcs else handle.vehicle_address
+        self.mav = self.dialect.MAVLink(self, srcSystem=source_system, srcComponent=source_component)
+        self.parser = self.dialect.MAVLink(None)
+        self.parser.robust_parsing = True
+        self._pending: deque[Any] = deque()
+        if signing_key is not None:
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+            self.parser.signing.secret_key = signing_key
+
+    def write(self, buf: bytes) -> None:
+        """File-like sink of :attr:`mav`: send one frame to the vehicle."""
+        self.sock.sendto(bytes(buf), self.target)
+
+    def send_raw(self, data: bytes) -> None:
+        """Send a datagram as is (garbage, truncated frames, ...)."""
+        self.sock.sendto(data, self.target)
+
+    def close(self) -> None:
+        """Close the socket."""
+        self.sock.close()
+
+    def recv(self, timeout_s: float = 0.0) -> list[Any]:
+        """Every message not yet consumed, and those arriving within ``timeout_s`` wall seconds (0: what is queued)."""
+        out: list[Any] = list(self._pending)
+        self._pending.clear()
+        self.sock.settimeout(max(timeout_s, 0.0))
+        while True:
+            try:
+                data = self.sock.recv(65535)
+            except (BlockingIOError, TimeoutError):
+                return out
+            p = self.parser
+            p.buf, p.buf_index, p.expected_length, p.have_prefix_error = bytearray(), 0, 8, False
+            out.extend(m for m in (p.parse_buffer(data) or []) if m.get_type() != "BAD_DATA")
+            self.sock.settimeout(0.0)
+
+    def wait(self, kind: str, timeout_s: float = 5.0, cond: Callable[[Any], bool] | None = None) -> Any:
+        """The next message of type ``kind`` (matching ``cond``); TimeoutError after ``timeout_s`` wall s."""
+        end = time.monotonic() + timeout_s
+        lockstep = self.handle.config.lockstep
+        first = True
+        while time.monotonic() < end:
+            # lockstep: give a reply that needs no sim time (an ACK) a moment before stepping
+            self._pending.extend(self.recv(0.02 if first or not lockstep else 0.0))
+            first = False
+            while self._pending:
+                m = self._pending.popleft()
+                if m.get_type() == kind and (cond is None or cond(m)):
+                    return m
+            if lockstep:
+                self.handle.step(1)
+        raise TimeoutError(f"no {kind} within {timeout_s} s")
+
+    def command(self, command: int, *params: float, timeout_s: float = 5.0) -> Any:
+        """COMMAND_LONG to 1/1 with up to 7 params; returns its COMMAND_ACK."""
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        self.recv()
+        self.mav.command_long_send(1, 1, command, 0, *p)
+        return self.wait("COMMAND_ACK", timeout_s, lambda m: m.command == command)

@@ -1,0 +1,165 @@
+"""``esaf2c-sitl``: fly the simulated quadrotor as a MAVLink vehicle on UDP, like PX4 SITL."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+from dataclasses import fields, replace
+from typing import Any, NoReturn
+
+from sim_bridge.plant import EnvironmentConfig, load_environment
+from sim_bridge.sitl import STREAMS, LinkFaults, Sitl, SitlConfig, load_sitl_config, parse_signing_key
+
+PROG = "esaf2c-sitl"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error message and exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line; every flag overrides the config file."""
+    p = _Parser(prog=PROG, description="Fly the simulated quadrotor as a MAVLink vehicle on UDP, like PX4 SITL. "
+                                       "Flags override the config file (configs/sitl.toml).")
+    p.add_argument("--config", default=None, metavar="PATH",
+                   help="SITL config TOML (default: configs/sitl.toml of the repository)")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), help="autopilot flavour: modes, rules, HEARTBEAT")
+    p.add_argument("--bind", dest="bind_host", metavar="HOST",
+                   help="address the UDP sockets bind to (default 127.0.0.1)")
+    p.add_argument("--port", dest="remote_port", type=int, metavar="N",
+                   help="offboard port: the streams go there, clients listen on it (default 14540)")
+    p.add_argument("--local-port", dest="local_port", type=int, metavar="N",
+                   help="UDP port the offboard link binds (default 14580; 0 or taken = any free port)")
+    p.add_argument("--remote", dest="remote_host", metavar="HOST", help="host the streams go to (default 127.0.0.1)")
+    p.add_argument("--gcs", action="store_true", default=None, help="add a second link streaming to the GCS port")
+    p.add_argument("--gcs-port", dest="gcs_remote_port", type=int, metavar="N",
+                   help="port the GCS streams go to (default 14550)")
+    p.add_argument("--gcs-local-port", dest="gcs_local_port", type=int, metavar="N",
+                   help="UDP port the GCS link binds (default 18570; 0 or taken = any free port)")
+    p.add_argument("--speed", type=float, metavar="K",
+                   help="real-time factor K: sim runs K times faster than real time (default 1)")
+    p.add_argument("--seed", type=int, metavar="N", help="seed of the disturbances and of the link faults (default 0)")
+    p.add_argument("--environment", metavar="PATH",
+                   help="environment TOML (wind, ground effect, noise), as the study's")
+    p.add_argument("--gusts", action="store_true", help="turn on the environment's 1-cos gusts (wind.gusts_enabled)")
+    p.add_argument("--turbulence", action="store_true",
+                   help="turn on the environment's Dryden turbulence (wind.dryden_enabled)")
+    p.add_argument("--noise", action="store_true", help="turn on the position measurement noise (noise.enabled)")
+    p.add_argument("--vehicle", metavar="PATH", help="vehicle parameters TOML for the plant")
+    p.add_argument("--signing-key", metavar="HEX",
+                   help="MAVLink 2 signing key, 64 hex digits: sign all, refuse unsigned commands")
+    p.add_argument("--home", metavar="LAT,LON,ALT", help="home latitude, longitude (deg) and altitude AMSL (m)")
+    p.add_argument("--rate", action="append", default=[], metavar="STREAM=HZ",
+                   help=f"stream rate in Hz (0 = off), repeatable; streams: {', '.join(STREAMS)}")
+    p.add_argument("--loss", type=float, metavar="P",
+                   help="link fault: probability a datagram is dropped (both directions)")
+    p.add_argument("--delay", dest="delay_s", type=float, metavar="S", help="link fault: fixed delay, sim seconds")
+    p.add_argument("--jitter", dest="jitter_s", type=float, metavar="S",
+                   help="link fault: extra uniform random delay up to S sim seconds")
+    p.add_argument("--duplicate", type=float, metavar="P", help="link fault: probability a datagram is sent twice")
+    p.add_argument("--reorder", type=float, metavar="P",
+                   help="link fault: probability a datagram is held back behind later ones")
+    p.add_argument("--prearm-delay", dest="prearm_delay_s", type=float, metavar="S",
+                   help="seconds after boot during which arming is refused (Need Position Estimate)")
+    p.add_argument("--offboard-loss-timeout", dest="offboard_loss_timeout_s", type=float, metavar="S",
+                   help="PX4 COM_OF_LOSS_T: seconds without setpoints before the failsafe (default 1)")
+    p.add_argument("--offboard-loss-action", dest="offboard_loss_action", choices=("hold", "land"),
+                   help="PX4 offboard-loss failsafe (default hold)")
+    p.add_argument("--guided-timeout", dest="guided_timeout_s", type=float, metavar="S",
+                   help="ArduPilot GUID_TIMEOUT: seconds before a velocity setpoint stops (default 3)")
+    p.add_argument("--duration", type=float, default=0.0, metavar="S",
+                   help="stop after this many sim seconds (default 0 = run until interrupted)")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> SitlConfig:
+    """The config file with the flags applied on top; ValueError naming the bad value."""
+    cfg = load_sitl_config(args.config, args.autopilot)
+    kw: dict[str, Any] = {}
+    for name in ("bind_host", "local_port", "remote_host", "remote_port", "gcs", "gcs_local_port",
+                 "gcs_remote_port", "speed", "seed", "environment", "vehicle"):
+        value = getattr(args, name)
+        if value is not None:
+            kw[name] = value
+    if args.gusts or args.turbulence or args.noise:
+        path = kw.get("environment", cfg.environment)
+        base = path if isinstance(path, EnvironmentConfig) else load_environment(path or None)
+        kw["environment"] = replace(base, wind=replace(base.wind, gusts_enabled=base.wind.gusts_enabled or args.gusts,
+                                                       dryden_enabled=base.wind.dryden_enabled or args.turbulence),
+                                    noise=replace(base.noise, enabled=base.noise.enabled or args.noise))
+    if args.signing_key is not None:
+        kw["signing_key"] = parse_signing_key(args.signing_key)
+    if args.home is not None:
+        parts = args.home.split(",")
+        try:
+            lat, lon, alt = (float(x) for x in parts)
+        except ValueError:
+            raise ValueError(f"--home must be LAT,LON,ALT, got {args.home!r}") from None
+        kw.update(home_lat_deg=lat, home_lon_deg=lon, home_alt_amsl_m=alt)
+    if args.rate:
+        rates = dict(cfg.stream_hz)
+        for item in args.rate:
+            name, sep, hz = item.partition("=")
+            if not sep or name not in STREAMS:
+                raise ValueError(f"--rate {item!r}: expected STREAM=HZ with STREAM one of {', '.join(STREAMS)}")
+            try:
+                rates[name] = float(hz)
+            except ValueError:
+                raise ValueError(f"--rate {item!r}: {hz!r} is not a number") from None
+        kw["stream_hz"] = rates
+    fault_changes = {f.name: getattr(args, f.name) for f in fields(LinkFaults)
+                     if getattr(args, f.name, None) is not None}
+    if fault_changes:
+        kw["faults"] = replace(cfg.faults, **fault_changes)
+    rule_changes = {n: getattr(args, n) for n in ("prearm_delay_s", "offboard_loss_timeout_s",
+                                                  "offboard_loss_action", "guided_timeout_s")
+                    if getattr(args, n) is not None}
+    kw["rules"] = replace(cfg.vehicle_rules, **rule_changes)
+    if not (args.duration >= 0.0):
+        raise ValueError(f"--duration must be >= 0 s, got {args.duration!r}")
+    return replace(cfg, **kw)
+
+
+async def _serve(sitl: Sitl, duration_s: float) -> None:
+    cfg = sitl.config
+    await sitl.open()
+    print(f"{PROG}: {cfg.autopilot} vehicle 1/1 on {cfg.bind_host}:{sitl.local_ports[0]}, streaming to "
+          f"{cfg.remote_host}:{cfg.remote_port} (clients: udpin://0.0.0.0:{cfg.remote_port}), speed x{cfg.speed:g}",
+          flush=True)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        await sitl.run(stop, until_s=duration_s if duration_s > 0 else None)
+    finally:
+        sitl.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``esaf2c-sitl``; exit status 2 on bad flags or config values."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        sitl = Sitl(config_from_args(args))
+    except ValueError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        asyncio.run(_serve(sitl, args.duration))
+    except OSError as exc:
+        print(f"{PROG}: error: cannot open the UDP link: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,196 @@
+"""``esaf2c-offboard``: fly a mission over MAVLink offboard with ESAF2C (or PID, T1-FSMC, IT2-FSMC).
+
+Exit codes: 0 the mission was flown and the vehicle landed; 1 a failsafe or an error ended
+the flight (the summary says which); 2 a bad flag or config key (one line names it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime as dt
+import logging
+import os
+import signal
+import socket
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from esaf2c_offboard.config import AppConfig, ConfigError, dump_config, load_config
+from esaf2c_offboard.flight import Flight, FlightResult
+from esaf2c_offboard.link.telemetry import VelocityLimits
+from esaf2c_offboard.link.url import parse_url
+from esaf2c_offboard.log import (
+    FlightLog,
+    format_summary,
+    plot_flight,
+    write_summary_json,
+)
+
+log = logging.getLogger("esaf2c_offboard")
+
+EPILOG = """exit codes: 0 mission flown and landed; 1 ended by a failsafe or an error
+(see the summary's "exit" and "failsafe"); 2 bad flag or config key.
+
+examples:
+  esaf2c-offboard --sitl                               simulated PX4 at 5x, gusts on, Case 1 hover
+  esaf2c-offboard -c configs/px4-sitl.toml             PX4 SITL on udpin://0.0.0.0:14540
+  esaf2c-offboard -c configs/ardupilot-sitl.toml --controller pid
+  esaf2c-offboard --print-config --set loop.rate_hz=250"""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface."""
+    p = _Parser(prog="esaf2c-offboard", description="Fly a mission over MAVLink offboard with ESAF2C "
+                "(or PID, T1-FSMC, IT2-FSMC).", epilog=EPILOG,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("-c", "--config", metavar="TOML", help="config file (default: built-in defaults)")
+    p.add_argument("--set", dest="overrides", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                   help="override one config value (repeatable), e.g. --set failsafe.position_max_age_s=0.5")
+    p.add_argument("--print-config", action="store_true", help="print the merged config as TOML and exit")
+    p.add_argument("--controller", choices=("pid", "t1fsmc", "it2fsmc", "esaf2c"), help="controller to fly")
+    p.add_argument("--url", help="connection string (link.url), e.g. udpin://0.0.0.0:14540, tcp://127.0.0.1:5760")
+    p.add_argument("--backend", choices=("pymavlink", "mavsdk"), help="link backend (link.backend)")
+    p.add_argument("--summary-json", metavar="PATH", help="write the flight summary as JSON")
+    p.add_argument("--plot", metavar="PNG", help="write a plot of the flight")
+    p.add_argument("--sitl", action="store_true",
+                   help="start the bundled simulator (esaf2c-sitl) as a child process on loopback and fly it")
+    p.add_argument("--sitl-autopilot", choices=("px4", "ardupilot"), default="px4",
+                   help="flavour of the simulated autopilot (with --sitl)")
+    p.add_argument("--speed", type=float, default=5.0, help="--sitl: simulation speed-up factor (default 5)")
+    p.add_argument("--no-gusts", action="store_true", help="--sitl: no wind gusts")
+    p.add_argument("--seed", type=int, default=0, help="--sitl: random seed of the simulated world")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def make_link(cfg: AppConfig) -> Any:
+    """The link backend the config names, not yet connected."""
+    key = bytes.fromhex(cfg.link.signing_key) if cfg.link.signing_key else None
+    limits = VelocityLimits(cfg.vehicle.max_vel_xy_mps, cfg.vehicle.max_vel_up_mps, cfg.vehicle.max_vel_down_mps)
+    common: dict[str, Any] = {"source_system": cfg.link.source_system, "limits": limits,
+                              "autopilot": cfg.link.autopilot, "target_system": cfg.link.target_system,
+                              "max_jump_m": cfg.failsafe.max_jump_m}
+    if cfg.link.backend == "mavsdk":
+        from esaf2c_offboard.link.mavsdk_link import MavsdkLink
+
+        if key is not None:
+            raise ConfigError("link.signing_key: signing is not available with link.backend = mavsdk")
+        return MavsdkLink(cfg.link.url, **common)
+    from esaf2c_offboard.link.mavlink import MavlinkLink
+
+    return MavlinkLink(cfg.link.url, source_component=cfg.link.source_component, signing_key=key,
+                       accept_unsigned=cfg.link.accept_unsigned, heartbeat_hz=cfg.link.heartbeat_hz,
+                       command_timeout_s=cfg.link.command_timeout_s, command_retries=cfg.link.command_retries,
+                       **common)
+
+
+def sitl_command(port: int, args: argparse.Namespace) -> list[str]:
+    """The ``esaf2c-sitl`` child process that sends to our UDP ``port`` (as PX4 SITL sends to 14540)."""
+    cmd = [sys.executable, "-m", "sim_bridge.sitl_cli", "--autopilot", args.sitl_autopilot,
+           "--speed", f"{args.speed:g}", "--port", str(port), "--local-port", "0", "--seed", str(args.seed)]
+    if not args.no_gusts:
+        cmd.append("--gusts")
+    return cmd
+
+
+async def fly(cfg: AppConfig, args: argparse.Namespace) -> FlightResult:
+    """Open the link (and the SITL child with ``--sitl``), fly, close everything."""
+    link = make_link(cfg)
+    child: asyncio.subprocess.Process | None = None
+    path = None
+    if cfg.log.dir:
+        stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+        path = Path(cfg.log.dir) / f"flight-{stamp}-{cfg.controller.name}.csv"
+    flight = Flight(cfg, link, FlightLog(path, cfg.log.flush_s))
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, flight.request_stop, sig.name)
+    try:
+        if hasattr(link, "open"):
+            await link.open()
+        if args.sitl:
+            port = parse_url(cfg.link.url).port or link.local_port
+            cmd = sitl_command(port, args)
+            log.info("starting the simulator: %s", " ".join(cmd[1:]))
+            child = await asyncio.create_subprocess_exec(*cmd, stdin=asyncio.subprocess.DEVNULL,
+                                                         start_new_session=True)
+        result = await flight.run()
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        await link.close()
+        if child is not None and child.returncode is None:
+            child.terminate()
+            try:
+                await asyncio.wait_for(child.wait(), 5.0)
+            except TimeoutError:
+                child.kill()
+                await child.wait()
+    if path is not None:
+        log.info("flight log: %s", path)
+    return result
+
+
+def resolve_config(args: argparse.Namespace) -> AppConfig:
+    """The config file plus the flags and ``--set`` overrides (flags last)."""
+    overrides = list(args.overrides)
+    if args.controller:
+        overrides.append(f'controller.name="{args.controller}"')
+    if args.url:
+        overrides.append(f'link.url="{args.url}"')
+    if args.backend:
+        overrides.append(f'link.backend="{args.backend}"')
+    if args.sitl:
+        overrides.append('link.url="udpin://127.0.0.1:0"' if args.backend != "mavsdk"
+                         else f'link.url="udpin://127.0.0.1:{_free_udp_port()}"')
+        overrides.append('link.connect_timeout_s=30.0')
+    return load_config(args.config, overrides)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``esaf2c-offboard``; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    if args.speed <= 0:
+        parser.error(f"argument --speed: expected a positive number, got {args.speed:g}")
+    try:
+        cfg = resolve_config(args)
+    except ConfigError as exc:
+        print(f"esaf2c-offboard: config error: {exc}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        sys.stdout.write(dump_config(cfg))
+        return 0
+    os.environ.setdefault("MAVLINK20", "1")
+    try:
+        result = asyncio.run(fly(cfg, args))
+    except ConfigError as exc:
+        print(f"esaf2c-offboard: config error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"esaf2c-offboard: cannot open {cfg.link.url}: {exc}", file=sys.stderr)
+        return 1
+    print(format_summary(result.summary))
+    if args.summary_json:
+        write_summary_json(result.summary, args.summary_json)
+    if args.plot:
+        plot_flight(result.samples, args.plot)
+    return result.exit_code

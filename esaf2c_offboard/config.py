@@ -1,0 +1,333 @@
+"""The app's TOML config: link, loop, vehicle limits, mission, failsafes, controllers, log.
+
+Loaded into frozen dataclasses and validated at load: an unknown key, a wrong type or an
+out-of-range value raises ``ConfigError`` naming the key path (``failsafe.position_max_age_s``).
+Altitudes in the file are ``alt_m`` (up, m); everything inside the app is NED (z down).
+Defaults are the paper's values where it gives one (Case 1 hover points, 100 Hz loop).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from esaf2c_offboard.control import controller_config
+from esaf2c_offboard.link.url import DEFAULT_URL, parse_url
+
+
+class ConfigError(ValueError):
+    """A config file, key or ``--set`` override that is not valid; the message names the key."""
+
+
+def _opt(default: Any, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
+         choices: tuple[str, ...] | None = None, doc: str = "") -> Any:
+    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices, "doc": doc}
+    if isinstance(default, dict):
+        return field(default_factory=lambda: dict(default), metadata=meta)
+    if isinstance(default, tuple):
+        return field(default_factory=lambda: default, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """How to reach the vehicle (see ``link.url`` for the connection strings)."""
+
+    url: str = _opt(DEFAULT_URL, doc="connection string")
+    backend: str = _opt("pymavlink", choices=("pymavlink", "mavsdk"), doc="link implementation")
+    autopilot: str = _opt("auto", choices=("auto", "px4", "ardupilot"), doc="flavour; auto = from HEARTBEAT")
+    source_system: int = _opt(1, 1, 255, doc="our MAVLink system id")
+    source_component: int = _opt(191, 1, 255, doc="our component id (191 = onboard computer)")
+    target_system: int = _opt(0, 0, 255, doc="vehicle system id; 0 = first autopilot heard")
+    signing_key: str = _opt("", doc="MAVLink 2 signing key, 64 hex digits; empty = unsigned")
+    accept_unsigned: bool = _opt(False, doc="with a key: still accept unsigned packets")
+    heartbeat_hz: float = _opt(1.0, 0.0, 10.0, lo_open=True, doc="our HEARTBEAT rate, Hz (vehicle time)")
+    connect_timeout_s: float = _opt(30.0, 0.0, 3600.0, lo_open=True, doc="wait for the vehicle, wall s")
+    command_timeout_s: float = _opt(0.5, 0.0, 10.0, lo_open=True, doc="COMMAND_ACK wait per try, wall s")
+    command_retries: int = _opt(3, 1, 20, doc="tries per command")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The control loop: rate, clock and how edot is obtained."""
+
+    rate_hz: float = _opt(100.0, 1.0, 1000.0, doc="control rate, Hz (paper: Ts = 0.01 s)")
+    clock: str = _opt("vehicle", choices=("vehicle", "wall"),
+                      doc="vehicle: step on each LOCAL_POSITION_NED; wall: absolute deadlines")
+    edot: str = _opt("velocity", choices=("velocity", "difference"),
+                     doc="edot from the reported velocity or a filtered difference of e")
+    edot_filter_hz: float = _opt(20.0, 0.0, 500.0, lo_open=True, doc="low-pass cut-off of the difference, Hz")
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Limits on what we command and how long we wait for the autopilot."""
+
+    max_vel_xy_mps: float = _opt(1.0, 0.0, 20.0, lo_open=True, doc="horizontal velocity limit per axis, m/s")
+    max_vel_up_mps: float = _opt(1.0, 0.0, 10.0, lo_open=True, doc="climb limit, m/s")
+    max_vel_down_mps: float = _opt(0.7, 0.0, 10.0, lo_open=True, doc="descent limit, m/s")
+    max_accel_mps2: float = _opt(4.0, 0.0, 100.0, lo_open=True, doc="slew limit of the setpoint, m/s^2")
+    prestream_s: float = _opt(1.0, 0.0, 10.0, doc="setpoints streamed before OFFBOARD, s")
+    ready_timeout_s: float = _opt(90.0, 0.0, 3600.0, lo_open=True, doc="bounded wait for mode + arm, s")
+    arm_retry_s: float = _opt(2.0, 0.0, 60.0, lo_open=True, doc="time between arming tries, s")
+    position_timeout_s: float = _opt(60.0, 0.0, 3600.0, lo_open=True, doc="wait for a valid position, s")
+    takeoff_timeout_s: float = _opt(30.0, 0.0, 600.0, lo_open=True, doc="NAV_TAKEOFF climb wait, s")
+    takeoff_tolerance_m: float = _opt(0.15, 0.0, 5.0, lo_open=True, doc="takeoff done within this of alt, m")
+    land_timeout_s: float = _opt(60.0, 0.0, 600.0, lo_open=True, doc="wait for touchdown + disarm, s")
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """A point to hover at (hover) or pass through (waypoints): north, east, altitude up (m), hold (s)."""
+
+    x_m: float = _opt(0.0, -1e4, 1e4)
+    y_m: float = _opt(0.0, -1e4, 1e4)
+    alt_m: float = _opt(1.0, 0.0, 1e4)
+    hold_s: float = _opt(5.0, 0.0, 1e5)
+
+
+CASE1_POINTS = (Waypoint(0.7, 0.8, 1.0, 5.0), Waypoint(0.7, 0.8, 1.2, 25.0))
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    """What to fly: hover steps (default: the paper's Case 1), a sine, or waypoints."""
+
+    kind: str = _opt("hover", choices=("hover", "sine", "waypoints"), doc="reference type")
+    points: tuple[Waypoint, ...] = _opt(CASE1_POINTS, doc="hover points / waypoints")
+    cruise_mps: float = _opt(0.5, 0.0, 20.0, lo_open=True, doc="waypoints: reference speed between points, m/s")
+    sine_center_m: tuple[float, float, float] = _opt((0.0, 0.0, 1.0), doc="sine: centre x, y, alt (m)")
+    sine_amplitude_m: tuple[float, float, float] = _opt((0.7, 0.8, 0.2), doc="sine: amplitude x, y, alt (m)")
+    sine_period_s: float = _opt(10.0, 0.0, 1e4, lo_open=True, doc="sine: period, s")
+    sine_duration_s: float = _opt(30.0, 0.0, 1e5, lo_open=True, doc="sine: duration, s")
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    """When the app stops flying the mission and what it does then."""
+
+    position_max_age_s: float = _opt(0.3, 0.0, 10.0, lo_open=True, doc="older position = stale, s")
+    stale_zero_s: float = _opt(0.5, 0.0, 10.0, doc="zero-velocity setpoints before the mode switch, s")
+    stale_action: str = _opt("hold", choices=("hold", "land"), doc="after a stale position")
+    max_jump_m: float = _opt(1.0, 0.0, 100.0, lo_open=True, doc="reject positions jumping more, m")
+    runaway_u_mps: float = _opt(10.0, 0.0, 1000.0, lo_open=True, doc="|controller output| above = runaway, m/s")
+    max_error_m: float = _opt(5.0, 0.0, 1000.0, lo_open=True, doc="|tracking error| above = runaway, m")
+    fence_north_m: tuple[float, float] = _opt((-10.0, 10.0), doc="geofence north min, max (m)")
+    fence_east_m: tuple[float, float] = _opt((-10.0, 10.0), doc="geofence east min, max (m)")
+    fence_alt_max_m: float = _opt(5.0, 0.0, 1e4, lo_open=True, doc="geofence ceiling, m")
+    fence_action: str = _opt("land", choices=("hold", "land"), doc="outside the geofence")
+    signal_action: str = _opt("land", choices=("hold", "land"), doc="on Ctrl-C / SIGTERM")
+    resume_on_mode_return: bool = _opt(False, doc="resume when the pilot hands the mode back")
+    mode_return_wait_s: float = _opt(10.0, 0.0, 3600.0, doc="how long to wait for that, s")
+    on_vehicle_restart: str = _opt("exit", choices=("exit", "wait"), doc="vehicle rebooted mid-flight")
+    restart_wait_s: float = _opt(30.0, 0.0, 3600.0, doc="with wait: how long, s")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Which controller flies and the per-axis parameter overrides (paper values by default)."""
+
+    name: str = _opt("esaf2c", choices=("pid", "t1fsmc", "it2fsmc", "esaf2c"), doc="controller")
+    x: dict[str, Any] = _opt({}, doc="overrides of the x (north) controller")  # noqa: RUF009 - a field()
+    y: dict[str, Any] = _opt({}, doc="overrides of the y (east) controller")  # noqa: RUF009 - a field()
+    z: dict[str, Any] = _opt({}, doc="overrides of the z (down) controller")  # noqa: RUF009 - a field()
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """The per-flight CSV log and the summary."""
+
+    dir: str = _opt("logs", doc="directory of the flight CSVs; empty = no CSV")
+    flush_s: float = _opt(0.1, 0.0, 0.2, lo_open=True, doc="flush the CSV at least this often, wall s")
+    settle_s: float = _opt(3.0, 0.0, 1e4, doc="summary rmse_settled_m skips this long after each step, s")
+
+
+@dataclass(frozen=True)
+class AppConfig:
+    """The whole app config."""
+
+    link: LinkConfig = field(default_factory=LinkConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+
+
+def _type_name(tp: Any) -> str:
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(tp, str(tp))
+
+
+def _scalar(path: str, value: Any, tp: Any, meta: dict[str, Any]) -> Any:
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{path}: expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{path}: expected a finite number, got {value!r}")
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: expected an integer, got {value!r}")
+    elif tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true or false, got {value!r}")
+        return value
+    elif tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected a string, got {value!r}")
+        choices = meta.get("choices")
+        if choices and value not in choices:
+            raise ConfigError(f"{path}: expected one of {', '.join(choices)}, got {value!r}")
+        return value
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and (value < lo or (meta.get("lo_open") and value == lo)):
+        op = ">" if meta.get("lo_open") else ">="
+        raise ConfigError(f"{path}: expected a value {op} {lo:g}, got {value!r}")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{path}: expected a value <= {hi:g}, got {value!r}")
+    return value
+
+
+def _build(cls: type, data: Any, path: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path or 'config'}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        where = f"{path}.{unknown[0]}" if path else unknown[0]
+        raise ConfigError(f"{where}: unknown key (known: {', '.join(names)})")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        key = f"{path}.{name}" if path else name
+        kwargs[name] = _value(key, value, hints[name], dict(names[name].metadata))
+    return cls(**kwargs)
+
+
+def _value(path: str, value: Any, tp: Any, meta: dict[str, Any]) -> Any:
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, path)
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ConfigError(f"{path}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            if not value:
+                raise ConfigError(f"{path}: expected at least one entry")
+            return tuple(_value(f"{path}[{i}]", v, args[0], {}) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{path}: expected {len(args)} numbers, got {len(value)}")
+        return tuple(_scalar(f"{path}[{i}]", v, a, {}) for i, (v, a) in enumerate(zip(value, args)))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: expected a table, got {value!r}")
+        return dict(value)
+    return _scalar(path, value, tp, meta)
+
+
+def _check(cfg: AppConfig) -> None:
+    try:
+        parse_url(cfg.link.url)
+    except ValueError as exc:
+        raise ConfigError(f"link.url: {exc}") from None
+    if cfg.link.signing_key:
+        try:
+            key = bytes.fromhex(cfg.link.signing_key)
+        except ValueError:
+            key = b""
+        if len(key) != 32:
+            raise ConfigError("link.signing_key: expected 64 hex digits (32 bytes)")
+    for name, (lo, hi) in (("fence_north_m", cfg.failsafe.fence_north_m), ("fence_east_m", cfg.failsafe.fence_east_m)):
+        if not lo < hi:
+            raise ConfigError(f"failsafe.{name}: expected [min, max] with min < max, got [{lo:g}, {hi:g}]")
+    for i, p in enumerate(cfg.mission.points):
+        f = cfg.failsafe
+        inside = (f.fence_north_m[0] < p.x_m < f.fence_north_m[1] and f.fence_east_m[0] < p.y_m < f.fence_east_m[1]
+                  and p.alt_m < f.fence_alt_max_m)
+        if not inside and cfg.mission.kind != "sine":
+            raise ConfigError(f"mission.points[{i}]: outside the geofence (failsafe.fence_*)")
+    for axis in ("x", "y", "z"):
+        controller_params(cfg, axis)
+
+
+def controller_params(cfg: AppConfig, axis: str) -> Any:
+    """The controller's frozen config for ``axis`` (defaults + overrides); ConfigError names the key."""
+    overrides = getattr(cfg.controller, axis)
+    try:
+        return controller_config(cfg.controller.name, axis, **overrides)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"controller.{axis}: {exc}") from None
+
+
+def config_from_dict(data: dict[str, Any]) -> AppConfig:
+    """Build and validate an AppConfig from a parsed TOML table."""
+    cfg = _build(AppConfig, data, "")
+    _check(cfg)
+    return cfg
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"section.key=value"`` -> (key path, value); the value is TOML, else a bare string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.split("."), value
+
+
+def _merge(data: dict[str, Any], path: list[str], value: Any) -> None:
+    node = data
+    for part in path[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"{'.'.join(path)}: {part} is not a table")
+        node = child
+    node[path[-1]] = value
+
+
+def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = ()) -> AppConfig:
+    """Read ``path`` (None: the built-in defaults), apply ``--set`` overrides, validate."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except OSError as exc:
+            raise ConfigError(f"config file {str(path)!r}: {exc.strerror}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {str(path)!r}: not valid TOML ({exc})") from None
+    for text in overrides:
+        key_path, value = parse_override(text)
+        _merge(data, key_path, value)
+    return config_from_dict(data)
+
+
+def config_to_dict(cfg: AppConfig, with_controller_defaults: bool = True) -> dict[str, Any]:
+    """The config as plain TOML-ready data; with the controllers' full parameter sets if asked."""
+    out = dataclasses.asdict(cfg)
+    for section in out.values():
+        for key, value in list(section.items()):
+            if isinstance(value, tuple):
+                section[key] = list(value)
+    if with_controller_defaults:
+        for axis in ("x", "y", "z"):
+            out["controller"][axis] = dataclasses.asdict(controller_params(cfg, axis))
+    return out
+
+
+def dump_config(cfg: AppConfig) -> str:
+    """The merged config as TOML text (``--print-config``)."""
+    return tomli_w.dumps(config_to_dict(cfg))

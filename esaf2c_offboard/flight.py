@@ -1,0 +1,545 @@
+"""The offboard flight: a state machine read top to bottom, the control loop and the failsafes.
+
+connect -> wait for a valid position -> pre-stream setpoints (PX4) -> OFFBOARD / GUIDED,
+checked in the HEARTBEAT -> arm (retried within a bounded wait) -> take off (ArduCopter:
+MAV_CMD_NAV_TAKEOFF; PX4: the controllers fly the first step from the ground) -> fly the
+mission -> land -> disarm. One ESAF2C (or PID, T1-FSMC, IT2-FSMC) per NED axis turns
+e = x_d - x and edot = v_d - v into a velocity setpoint (m/s), clamped per axis and
+slew-limited, sent velocity-only with yaw held.
+
+Clock: in ``vehicle`` mode the loop steps on each LOCAL_POSITION_NED and takes dt from its
+time_boot_ms, so a SITL running K times faster than real time flies a 30 s mission in
+30/K s of wall time with the true dt; in ``wall`` mode it steps on absolute monotonic
+deadlines (no drift) with the newest position. Timeouts are measured on the vehicle clock.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from esaf2c_offboard.config import AppConfig, controller_params
+from esaf2c_offboard.control import AxisController, controller_from_config
+from esaf2c_offboard.link import VehicleLink
+from esaf2c_offboard.link.telemetry import Position
+from esaf2c_offboard.log import AXES, FlightLog, Sample, link_columns, summarize
+from esaf2c_offboard.mission import Mission
+
+log = logging.getLogger(__name__)
+Vec3 = tuple[float, float, float]
+ZERO: Vec3 = (0.0, 0.0, 0.0)
+#: A mode other than OFFBOARD/GUIDED must last this long (vehicle s) before it counts as taken
+#: away; setpoints stop at once. A rebooting vehicle reports its boot mode before its new clock.
+MODE_CONFIRM_S = 0.1
+
+
+class FlightError(RuntimeError):
+    """The flight could not start or continue (vehicle never ready, link lost, ...)."""
+
+
+class _Interrupted(Exception):
+    """A signal (Ctrl-C, SIGTERM) arrived before the controllers took over."""
+
+
+@dataclass(frozen=True)
+class Failsafe:
+    """Why the mission stopped and what to do: ``land``, ``hold``, ``release`` (stop commanding) or ``exit``."""
+
+    reason: str
+    action: str
+
+
+@dataclass
+class FlightResult:
+    """How the flight ended: exit code (0 ok, 1 failsafe or error), reason, summary."""
+
+    exit_code: int
+    exit_reason: str
+    failsafe: str | None
+    landed: bool
+    summary: dict
+    samples: list[Sample]
+
+
+@dataclass
+class SetpointShaper:
+    """Per-axis clamp and slew limit of the velocity setpoint (NED, m/s; slew m/s^2)."""
+
+    xy_mps: float
+    up_mps: float
+    down_mps: float
+    accel_mps2: float
+    last: Vec3 = ZERO
+
+    def step(self, u: Vec3, dt_s: float) -> Vec3:
+        """The next setpoint: ``u`` clamped to the limits and to ``accel_mps2 * dt_s`` from the last one."""
+        bounds = ((-self.xy_mps, self.xy_mps), (-self.xy_mps, self.xy_mps), (-self.up_mps, self.down_mps))
+        dv = self.accel_mps2 * dt_s
+        out = []
+        for ui, prev, (lo, hi) in zip(u, self.last, bounds):
+            v = min(max(ui, prev - dv), prev + dv)
+            out.append(min(max(v, lo), hi))
+        self.last = (out[0], out[1], out[2])
+        return self.last
+
+
+@dataclass
+class EdotFilter:
+    """edot as a first-order low-pass filtered difference of e (m/s), cut-off ``cutoff_hz``."""
+
+    cutoff_hz: float
+    _e: Vec3 | None = None
+    _d: Vec3 = ZERO
+
+    def step(self, e: Vec3, dt_s: float) -> Vec3:
+        """Filtered (e - e_prev) / dt per axis; 0 on the first call."""
+        if self._e is None:
+            self._e = e
+            return ZERO
+        alpha = dt_s / (dt_s + 1.0 / (2.0 * math.pi * self.cutoff_hz))
+        self._d = tuple(d + alpha * ((a - b) / dt_s - d) for a, b, d in zip(e, self._e, self._d))  # type: ignore[assignment]
+        self._e = e
+        return self._d
+
+
+def outside_fence(pos_ned_m: Vec3, north: tuple[float, float], east: tuple[float, float], alt_max_m: float) -> bool:
+    """True when a NED position is outside the geofence box (north, east ranges, ceiling up)."""
+    x, y, z = pos_ned_m
+    return not (north[0] <= x <= north[1] and east[0] <= y <= east[1] and -z <= alt_max_m)
+
+
+def runaway(u_raw: Vec3, e: Vec3, runaway_u_mps: float, max_error_m: float) -> str | None:
+    """Why a control output is unusable: non-finite, beyond ``runaway_u_mps`` or error beyond ``max_error_m``."""
+    if not all(math.isfinite(v) for v in u_raw):
+        return "nonfinite_output"
+    if max(abs(v) for v in u_raw) > runaway_u_mps:
+        return "runaway_output"
+    if max(abs(v) for v in e) > max_error_m:
+        return "runaway_error"
+    return None
+
+
+class Flight:
+    """One flight of the mission over ``link``; ``await run()`` returns the FlightResult."""
+
+    def __init__(self, cfg: AppConfig, link: VehicleLink, flight_log: FlightLog | None = None) -> None:
+        self.cfg = cfg
+        self.link = link
+        self.log = flight_log if flight_log is not None else FlightLog()
+        self.controllers: list[AxisController] = [
+            controller_from_config(controller_params(cfg, a), a) for a in AXES]
+        v = cfg.vehicle
+        self.shaper = SetpointShaper(v.max_vel_xy_mps, v.max_vel_up_mps, v.max_vel_down_mps, v.max_accel_mps2)
+        self.edot_filter = EdotFilter(cfg.loop.edot_filter_hz)
+        self.period_s = 1.0 / cfg.loop.rate_hz
+        self.phase = "connect"
+        self.mission: Mission | None = None
+        self.failsafe: Failsafe | None = None
+        self.failsafe_history: list[str] = []
+        self.signal: str | None = None
+        self._event = asyncio.Event()
+        self._tick = asyncio.Event()
+        self._ticker: asyncio.Task[None] | None = None
+        self._t0: float | None = None
+        self._last_t: float | None = None
+        self.missed_deadlines = 0
+        self._stale_since: float | None = None
+        self._mode_lost_since: float | None = None
+        self._restarts0 = 0
+        self._mission_done = False
+        self._running = True
+
+    # -- the state machine, top to bottom ------------------------------------------------
+    async def run(self) -> FlightResult:
+        """Fly the whole flight; never raises for flight problems (they end in the result)."""
+        error: str | None = None
+        landed = False
+        try:
+            await self._connect()
+            await self._wait_for_position()
+            self._ticker = asyncio.create_task(self._tick_loop())
+            await self._prestream()
+            await self._enter_offboard_and_arm()
+            await self._take_off()
+            await self._fly_mission()
+            landed = await self._finish()
+        except _Interrupted:
+            error = f"signal:{self.signal}"
+            landed = await self._abort_on_ground_or_land()
+        except FlightError as exc:
+            error = str(exc)
+            log.error("%s", exc)
+            landed = await self._abort_on_ground_or_land()
+        finally:
+            if self._ticker is not None:
+                self._running = False
+                self._ticker.cancel()
+                await asyncio.wait([self._ticker], timeout=1.0)
+            self.log.close()
+        fs = self.failsafe.reason if self.failsafe else None
+        reason = error or (fs or "ok")
+        code = 0 if reason == "ok" else 1
+        summary = self._summary(fs, landed, reason)
+        summary["failsafes"] = list(self.failsafe_history)
+        if self.cfg.loop.clock == "wall":
+            summary["missed_deadlines"] = self.missed_deadlines
+        return FlightResult(code, reason, fs, landed, summary, self.log.samples)
+
+    async def _connect(self) -> None:
+        self.phase = "connect"
+        try:
+            autopilot = await self.link.connect(self.cfg.link.connect_timeout_s)
+        except TimeoutError as exc:
+            raise FlightError(str(exc)) from None
+        log.info("connected to %s, mode %s", autopilot.name, self.link.mode or "?")
+        await self.link.request_rates(self.cfg.loop.rate_hz)
+        self._restarts0 = self.link.restarts
+
+    async def _wait_for_position(self) -> None:
+        self.phase = "wait_position"
+        ok = await self._wait_until(lambda: self.link.position is not None, self.cfg.vehicle.position_timeout_s,
+                                    wall_fallback=True)
+        if not ok:
+            raise FlightError(f"no valid LOCAL_POSITION_NED within {self.cfg.vehicle.position_timeout_s:g} s")
+        p = self.link.position
+        assert p is not None
+        self.mission = Mission(self.cfg.mission, p.pos_ned_m)
+        log.info("position valid: NED %.2f %.2f %.2f m", *p.pos_ned_m)
+
+    async def _prestream(self) -> None:
+        assert self.link.autopilot is not None
+        if self.link.autopilot.takeoff_command:
+            return
+        self.phase = "prestream"
+        await self._sleep_vehicle(self.cfg.vehicle.prestream_s)
+
+    async def _enter_offboard_and_arm(self) -> None:
+        autopilot = self.link.autopilot
+        assert autopilot is not None
+        want = autopilot.offboard_mode
+        self.phase = "arming_quiet" if autopilot.takeoff_command else "arming"
+        timeout = self.cfg.vehicle.ready_timeout_s
+        deadline = self.link.vehicle_time_s() + timeout
+        while True:
+            if self.link.mode != want:
+                await self.link.set_mode(want)
+                await self._wait_until(lambda: self.link.mode == want, 1.0)
+            if self.link.mode == want and not self.link.armed:
+                await self.link.arm()
+                await self._wait_until(lambda: self.link.armed, 1.0)
+            if self.link.mode == want and self.link.armed:
+                log.info("%s and armed", want)
+                return
+            if self.link.vehicle_time_s() > deadline:
+                last = self.link.statustexts[-1] if self.link.statustexts else "none"
+                raise FlightError(f"vehicle not ready within vehicle.ready_timeout_s = {timeout:g} s "
+                                  f"(mode {self.link.mode or '?'}, armed {self.link.armed}; "
+                                  f"last autopilot message: {last})")
+            await self._sleep_vehicle(self.cfg.vehicle.arm_retry_s)
+
+    async def _take_off(self) -> None:
+        autopilot = self.link.autopilot
+        assert autopilot is not None and self.mission is not None
+        if autopilot.takeoff_command:
+            self.phase = "takeoff"
+            alt = -self.mission.first_target_ned_m[2]
+            log.info("taking off to %.2f m with MAV_CMD_NAV_TAKEOFF", alt)
+            if not await self.link.takeoff(alt):
+                raise FlightError(f"MAV_CMD_NAV_TAKEOFF to {alt:.2f} m refused")
+            tol = self.cfg.vehicle.takeoff_tolerance_m
+
+            def high_enough() -> bool:
+                p = self.link.position
+                return p is not None and -p.pos_ned_m[2] >= alt - tol
+
+            if not await self._wait_until(high_enough, self.cfg.vehicle.takeoff_timeout_s):
+                raise FlightError(f"take-off to {alt:.2f} m not reached within {self.cfg.vehicle.takeoff_timeout_s:g} s")
+        self._mission_done = False
+        self.phase = "control"
+
+    async def _fly_mission(self) -> None:
+        while True:
+            await self._event.wait()
+            self._event.clear()
+            if self._mission_done:
+                log.info("mission complete")
+                return
+            if self.signal is not None and self.failsafe is None:
+                self.failsafe = Failsafe(f"signal:{self.signal}", self.cfg.failsafe.signal_action)
+                self.failsafe_history.append(self.failsafe.reason)
+            fs = self.failsafe
+            if fs is None:
+                continue
+            log.warning("failsafe: %s -> %s", fs.reason, fs.action)
+            if await self._recover(fs):
+                self.failsafe = None
+                continue
+            return
+
+    async def _finish(self) -> bool:
+        fs = self.failsafe
+        if fs is None or fs.action == "land":
+            return await self._land()
+        if fs.action == "hold":
+            return self.link.on_ground
+        self.phase = "released"
+        if fs.action == "exit" and self.cfg.failsafe.on_vehicle_restart == "wait":
+            await self._wait_until(lambda: self.link.heartbeat_age_s() < 1.0, self.cfg.failsafe.restart_wait_s,
+                                   interruptible=False)
+        return self.link.on_ground
+
+    # -- the pieces ----------------------------------------------------------------------
+    async def _recover(self, fs: Failsafe) -> bool:
+        """Act on a failsafe; True when control resumes (the pilot handed the mode back)."""
+        autopilot = self.link.autopilot
+        assert autopilot is not None
+        if fs.action in ("land", "exit"):
+            return False
+        if fs.action == "hold":
+            self.phase = "hold"
+            await self.link.set_mode(autopilot.hold_mode)
+        else:
+            log.warning("pilot took the vehicle (mode %s): no more setpoints", self.link.mode)
+            self.phase = "released"
+        if not self.cfg.failsafe.resume_on_mode_return or self.signal is not None:
+            return False
+        self.phase = "wait_mode"
+        log.info("waiting up to %g s for %s to be handed back", self.cfg.failsafe.mode_return_wait_s,
+                 autopilot.offboard_mode)
+        mark = self.link.heartbeat_wall_s
+        away = [False]
+
+        def handed_back() -> bool:
+            if self.link.heartbeat_wall_s <= mark:
+                return False
+            if self.link.mode != autopilot.offboard_mode:
+                away[0] = True
+                return False
+            return away[0] and self._position_fresh()
+
+        back = await self._wait_until(handed_back, self.cfg.failsafe.mode_return_wait_s)
+        if back:
+            log.info("%s handed back: resuming control", autopilot.offboard_mode)
+            self._stale_since = None
+            self._mode_lost_since = None
+            self._last_t = None
+            self.phase = "control"
+        return back
+
+    async def _land(self) -> bool:
+        autopilot = self.link.autopilot
+        assert autopilot is not None
+        self.phase = "land"
+        deadline = self.link.vehicle_time_s() + self.cfg.vehicle.land_timeout_s
+        while self.link.mode != autopilot.land_mode and not self.link.on_ground:
+            await self.link.set_mode(autopilot.land_mode)
+            if await self._wait_until(lambda: self.link.mode == autopilot.land_mode or self.link.on_ground, 1.0,
+                                      interruptible=False):
+                break
+            if self.link.vehicle_time_s() > deadline:
+                log.error("vehicle did not accept %s", autopilot.land_mode)
+                return False
+        log.info("landing")
+        remaining = max(deadline - self.link.vehicle_time_s(), 0.0)
+        if not await self._wait_until(lambda: self.link.on_ground, remaining, interruptible=False):
+            log.error("not landed within vehicle.land_timeout_s = %g s", self.cfg.vehicle.land_timeout_s)
+            return False
+        if self.link.armed and not await self._wait_until(lambda: not self.link.armed, 3.0, interruptible=False):
+            await self.link.disarm()
+            await self._wait_until(lambda: not self.link.armed, 2.0, interruptible=False)
+        log.info("landed%s", "" if not self.link.armed else " (still armed)")
+        return True
+
+    async def _abort_on_ground_or_land(self) -> bool:
+        if not self.link.armed or self.link.autopilot is None:
+            self.phase = "released"
+            return self.link.on_ground
+        if self.signal is not None and self.cfg.failsafe.signal_action == "hold":
+            self.phase = "hold"
+            await self.link.set_mode(self.link.autopilot.hold_mode)
+            return self.link.on_ground
+        return await self._land()
+
+    def request_stop(self, name: str) -> None:
+        """Ctrl-C / SIGTERM: land (or hold) and wait until landed; a second request is ignored."""
+        if self.signal is not None:
+            log.warning("%s again: still landing, please wait", name)
+            return
+        log.warning("%s: %s", name, "landing" if self.cfg.failsafe.signal_action == "land" else "holding")
+        self.signal = name
+        if self.phase == "control":
+            self._trip(f"signal:{name}", self.cfg.failsafe.signal_action)
+        self._event.set()
+        self._tick.set()
+
+    def _position_fresh(self) -> bool:
+        p = self.link.position
+        return p is not None and self.link.vehicle_time_s() - p.t_s <= self.cfg.failsafe.position_max_age_s
+
+    async def _wait_until(self, pred: Callable[[], bool], timeout_s: float, *, interruptible: bool = True,
+                          wall_fallback: bool = False) -> bool:
+        """Wait until ``pred()`` or ``timeout_s`` of vehicle time; _Interrupted on a signal if interruptible.
+
+        ``wall_fallback``: before the vehicle has sent a timestamp, the timeout runs on the wall clock.
+        """
+        start_v, start_w = self.link.vehicle_time_s(), time.monotonic()
+        while True:
+            if pred():
+                return True
+            if interruptible and self.signal is not None:
+                raise _Interrupted()
+            elapsed = self.link.vehicle_time_s() - start_v
+            if wall_fallback and not self.link.clock.started:
+                elapsed = time.monotonic() - start_w
+            if elapsed >= timeout_s:
+                return False
+            self._tick.clear()
+            try:
+                await asyncio.wait_for(self._tick.wait(), 0.02)
+            except TimeoutError:
+                pass
+
+    async def _sleep_vehicle(self, duration_s: float) -> None:
+        await self._wait_until(lambda: False, duration_s)
+
+    # -- the control loop ----------------------------------------------------------------
+    async def _tick_loop(self) -> None:
+        if self.cfg.loop.clock == "vehicle":
+            while self._running:
+                timeout = 2.0 * self.period_s / self.link.clock.speed
+                pos = await self.link.next_position(timeout)
+                latest = pos if pos is not None else self.link.position
+                self._on_tick(latest, pos is not None, latest.t_s if latest is not None else 0.0)
+                self._tick.set()
+        else:
+            start = time.monotonic()
+            k = 0
+            last_seen: Position | None = None
+            while self._running:
+                k += 1
+                deadline = start + k * self.period_s
+                delay = deadline - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                elif -delay > self.period_s:
+                    behind = int(-delay / self.period_s)
+                    if self.phase == "control":
+                        self.missed_deadlines += behind
+                        log.debug("%d deadlines missed (%.2f ms late)", behind, -delay * 1e3)
+                    k += behind
+                    deadline = start + k * self.period_s
+                pos = self.link.position
+                self._on_tick(pos, pos is not None and pos is not last_seen, deadline)
+                last_seen = pos
+                self._tick.set()
+
+    def _on_tick(self, pos: Position | None, fresh: bool, tick_s: float) -> None:
+        phase = self.phase
+        if phase in ("prestream", "arming", "wait_mode"):
+            self.link.send_velocity_ned(ZERO)
+        elif phase == "control" and pos is not None:
+            self._control_step(pos, fresh, tick_s)
+
+    def _trip(self, reason: str, action: str) -> None:
+        if self.failsafe is None:
+            self.failsafe = Failsafe(reason, action)
+            self.failsafe_history.append(reason)
+            self.phase = "failsafe"
+            self._event.set()
+
+    def _control_step(self, pos: Position, fresh: bool, tick_s: float) -> None:
+        """One step: failsafe checks, e and edot, three controllers, shaping, send, log.
+
+        ``tick_s`` is the step's time: the position's time_boot_ms (vehicle clock) or the
+        monotonic deadline (wall clock); dt is the difference of consecutive ones, capped at
+        ``failsafe.position_max_age_s`` so a gap never reaches the controllers as one huge step.
+        """
+        fs_cfg = self.cfg.failsafe
+        autopilot = self.link.autopilot
+        assert autopilot is not None and self.mission is not None
+        now_v = self.link.vehicle_time_s() if not fresh else max(pos.t_s, self.link.vehicle_time_s())
+        if self.link.restarts != self._restarts0:
+            self._trip("vehicle_restart", "exit")
+            return
+        if self.link.mode != autopilot.offboard_mode:
+            if self._mode_lost_since is None:
+                self._mode_lost_since = now_v
+            if now_v - self._mode_lost_since >= MODE_CONFIRM_S:
+                self._trip(f"mode_taken:{self.link.mode}", "release")
+            return
+        self._mode_lost_since = None
+        if now_v - pos.t_s > fs_cfg.position_max_age_s:
+            if self._stale_since is None:
+                self._stale_since = now_v
+                log.warning("position %.2f s old: zero velocity", now_v - pos.t_s)
+            self.shaper.last = ZERO
+            sent, _ = self.link.send_velocity_ned(ZERO)
+            self._record(tick_s - (self._t0 if self._t0 is not None else tick_s), pos, sent, sent, None, "stale")
+            if now_v - self._stale_since >= fs_cfg.stale_zero_s:
+                self._trip("stale_position", fs_cfg.stale_action)
+            return
+        if self._stale_since is not None:
+            log.info("position fresh again after %.2f s", max(now_v - self._stale_since, 0.0))
+            self._stale_since = None
+        if not fresh and self._last_t is not None and self.cfg.loop.clock == "vehicle":
+            self.link.send_velocity_ned(self.shaper.last)
+            return
+        if self._t0 is None:
+            self._t0 = tick_s
+        dt = self.period_s if self._last_t is None else tick_s - self._last_t
+        if dt <= 0.0:
+            return
+        dt = min(dt, fs_cfg.position_max_age_s)
+        self._last_t = tick_s
+        t_m = tick_s - self._t0
+        if t_m >= self.mission.duration_s:
+            self._mission_done = True
+            self._event.set()
+            return
+        ref, ref_vel = self.mission.reference(t_m)
+        e = (ref[0] - pos.pos_ned_m[0], ref[1] - pos.pos_ned_m[1], ref[2] - pos.pos_ned_m[2])
+        if self.cfg.loop.edot == "velocity":
+            edot = (ref_vel[0] - pos.vel_ned_mps[0], ref_vel[1] - pos.vel_ned_mps[1], ref_vel[2] - pos.vel_ned_mps[2])
+        else:
+            edot = self.edot_filter.step(e, dt)
+        if outside_fence(pos.pos_ned_m, fs_cfg.fence_north_m, fs_cfg.fence_east_m, fs_cfg.fence_alt_max_m):
+            self._trip("geofence", fs_cfg.fence_action)
+            return
+        u_raw = (self.controllers[0].update(e[0], edot[0], dt), self.controllers[1].update(e[1], edot[1], dt),
+                 self.controllers[2].update(e[2], edot[2], dt))
+        bad = runaway(u_raw, e, fs_cfg.runaway_u_mps, fs_cfg.max_error_m)
+        if bad is not None:
+            self.link.send_velocity_ned(ZERO)
+            self._trip(bad, "land")
+            return
+        u = self.shaper.step(u_raw, dt)
+        sent, tx_ns = self.link.send_velocity_ned(u)
+        latency = (tx_ns - pos.rx_ns) / 1000.0 if fresh and pos.rx_ns else None
+        self._record(t_m, pos, u_raw, sent, latency, "", ref, e, edot)
+
+    def _record(self, t_s: float, pos: Position, u_raw: Vec3, sent: Vec3, latency_us: float | None, failsafe: str,
+                ref: Vec3 | None = None, e: Vec3 = ZERO, edot: Vec3 = ZERO) -> None:
+        states = [c.state for c in self.controllers]
+        phase = "control" if failsafe == "" else failsafe
+        self.log.add(Sample(
+            t_s=t_s, wall_s=time.monotonic(), phase=phase, pos=pos.pos_ned_m, vel=pos.vel_ned_mps,
+            ref=ref if ref is not None else pos.pos_ned_m, e=e, edot=edot,
+            s=(states[0].s, states[1].s, states[2].s), u_raw=u_raw, u=sent,
+            params=(states[0].params, states[1].params, states[2].params),
+            failsafe=failsafe, latency_us=latency_us, link=link_columns(self.link.counters.as_dict())))
+
+    def _summary(self, failsafe: str | None, landed: bool, reason: str) -> dict:
+        m = self.mission
+        first_end = m.change_times_s[1] if m is not None and len(m.change_times_s) > 1 else (
+            m.duration_s if m is not None else 0.0)
+        return summarize(
+            self.log.samples, change_times_s=m.change_times_s if m else [0.0],
+            first_target_ned_m=m.first_target_ned_m if m else ZERO, first_segment_end_s=first_end,
+            settle_s=self.cfg.log.settle_s, rate_hz=self.cfg.loop.rate_hz,
+            counters=self.link.counters.as_dict(), failsafe=failsafe, landed=landed, exit_reason=reason,
+            controller=self.cfg.controller.name,
+            autopilot=self.link.autopilot.name if self.link.autopilot else "none")

@@ -1,0 +1,423 @@
+"""The default link: pymavlink's MAVLink 2 codec on asyncio transports, no threads.
+
+UDP (``udpin``/``udpout``): every datagram is parsed on its own with fresh parser state,
+so a garbage datagram never swallows the next valid one. TCP and serial are byte
+streams and keep one parser across reads. Only the locked vehicle (system and
+component of the first autopilot HEARTBEAT, or ``target_system``) is listened to;
+everything else is dropped and counted. Positions are LOCAL_POSITION_NED (NED, m, m/s).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections import deque
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from esaf2c_offboard.link.autopilot import FLAVOURS, Autopilot, autopilot_from_heartbeat
+from esaf2c_offboard.link.telemetry import (
+    LinkCounters,
+    Position,
+    PositionValidator,
+    SequenceTracker,
+    VehicleClock,
+    VelocityLimits,
+)
+from esaf2c_offboard.link.url import LinkUrl, parse_url
+
+log = logging.getLogger(__name__)
+vehicle_log = logging.getLogger("esaf2c_offboard.vehicle")
+
+#: SET_POSITION_TARGET_LOCAL_NED type_mask: velocity only, yaw and yaw rate ignored (yaw held).
+TYPE_MASK_VELOCITY_ONLY = 3527
+MAV_FRAME_LOCAL_NED = 1
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_INVALID = 8
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_LANDED_STATE_ON_GROUND = 1
+MSG_ID_LOCAL_POSITION_NED = 32
+MSG_ID_EXTENDED_SYS_STATE = 245
+#: Seconds between 1970 and 2015-01-01, the MAVLink signing epoch.
+SIGNING_EPOCH_S = 1420070400
+_HEADER_RESET_LEN = mavlink2.HEADER_LEN_V1 + 2
+
+
+class _Writer:
+    """The file-like object pymavlink writes encoded packets to."""
+
+    def __init__(self, link: MavlinkLink) -> None:
+        self._link = link
+
+    def write(self, buf: bytes) -> None:
+        self._link._write(buf)
+
+
+class _Datagrams(asyncio.DatagramProtocol):
+    def __init__(self, link: MavlinkLink) -> None:
+        self._link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self._link._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        log.debug("UDP error: %s", exc)
+
+
+class _Stream(asyncio.Protocol):
+    def __init__(self, link: MavlinkLink) -> None:
+        self._link = link
+
+    def data_received(self, data: bytes) -> None:
+        self._link._on_bytes(data)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        log.warning("link closed by the other end%s", f": {exc}" if exc else "")
+
+
+class MavlinkLink:
+    """A VehicleLink over pymavlink: heartbeat, vehicle lock, telemetry checks, commands.
+
+    ``signing_key`` (32 bytes) signs everything sent (MAVLink 2 signing) and rejects
+    unsigned incoming packets unless ``accept_unsigned``. ``limits`` is the final guard of
+    every velocity setpoint. ``autopilot`` is ``"auto"`` (from the HEARTBEAT), ``"px4"`` or
+    ``"ardupilot"``.
+    """
+
+    def __init__(self, url: str | LinkUrl, *, source_system: int = 1, source_component: int = 191,
+                 target_system: int = 0, signing_key: bytes | None = None, accept_unsigned: bool = False,
+                 limits: VelocityLimits | None = None, max_jump_m: float = 1.0,
+                 heartbeat_hz: float = 1.0, command_timeout_s: float = 0.5, command_retries: int = 3,
+                 autopilot: str = "auto") -> None:
+        self.url = parse_url(url) if isinstance(url, str) else url
+        if autopilot != "auto" and autopilot not in FLAVOURS:
+            raise ValueError(f"autopilot {autopilot!r}: expected auto, px4 or ardupilot")
+        self._forced_autopilot = FLAVOURS.get(autopilot)
+        self.mav = mavlink2.MAVLink(_Writer(self), srcSystem=source_system, srcComponent=source_component)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ValueError(f"signing_key must be 32 bytes, got {len(signing_key)}")
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = 1
+            self.mav.signing.timestamp = int((max(time.time(), SIGNING_EPOCH_S) - SIGNING_EPOCH_S) * 100_000)
+            if accept_unsigned:
+                self.mav.signing.allow_unsigned_callback = lambda _mav, _msg_id: True
+        self.limits = limits if limits is not None else VelocityLimits()
+        self.heartbeat_hz = heartbeat_hz
+        self.command_timeout_s = command_timeout_s
+        self.command_retries = command_retries
+        self.want_system = target_system
+        self.counters = LinkCounters()
+        self.clock = VehicleClock()
+        self.validator = PositionValidator(max_jump_m=max_jump_m)
+        self.autopilot: Autopilot | None = None
+        self.target_system = 0
+        self.target_component = 0
+        self.custom_mode = -1
+        self.base_mode = 0
+        self.landed_state = 0
+        self.heartbeat_wall_s = 0.0
+        self.position: Position | None = None
+        self.restarts = 0
+        self.statustexts: deque[str] = deque(maxlen=50)
+        self._seq = SequenceTracker()
+        self._transport: asyncio.BaseTransport | None = None
+        self._peer: tuple[str, int] | None = None
+        self._locked = asyncio.Event()
+        self._position_event = asyncio.Event()
+        self._acks: dict[int, asyncio.Future[int]] = {}
+        self._heartbeat_task: asyncio.Task[None] | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------
+    async def open(self) -> None:
+        """Open the transport and start sending our HEARTBEAT."""
+        loop = asyncio.get_running_loop()
+        u = self.url
+        if u.kind == "udpin":
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Datagrams(self), local_addr=(u.host, u.port))
+        elif u.kind == "udpout":
+            self._peer = (u.host, u.port)
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Datagrams(self), remote_addr=(u.host, u.port))
+        elif u.kind == "tcp":
+            self._transport, _ = await loop.create_connection(lambda: _Stream(self), u.host, u.port)
+        else:
+            try:
+                import serial_asyncio
+            except ImportError:
+                raise ValueError("serial links need pyserial-asyncio: pip install 'esaf2c-offboard[serial]'") from None
+            self._transport, _ = await serial_asyncio.create_serial_connection(
+                loop, lambda: _Stream(self), u.device, baudrate=u.baud)
+        self._heartbeat_task = asyncio.create_task(self._heartbeat_loop())
+
+    @property
+    def local_port(self) -> int:
+        """The UDP port we listen on (useful with ``udpin://127.0.0.1:0``)."""
+        if self._transport is None:
+            return 0
+        sock = self._transport.get_extra_info("sockname")
+        return int(sock[1]) if sock else 0
+
+    async def connect(self, timeout_s: float) -> Autopilot:
+        """Open if needed and wait for the vehicle's HEARTBEAT; returns its flavour."""
+        if self._transport is None:
+            await self.open()
+        try:
+            await asyncio.wait_for(self._locked.wait(), timeout_s)
+        except TimeoutError:
+            raise TimeoutError(f"no autopilot HEARTBEAT on {self.url} within {timeout_s:g} s") from None
+        assert self.autopilot is not None
+        return self.autopilot
+
+    async def close(self) -> None:
+        """Stop the heartbeat and close the transport."""
+        if self._heartbeat_task is not None:
+            self._heartbeat_task.cancel()
+            try:
+                await self._heartbeat_task
+            except asyncio.CancelledError:
+                pass
+            self._heartbeat_task = None
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+    # -- state -------------------------------------------------------------------------
+    @property
+    def mode(self) -> str:
+        """The vehicle's current mode name from its last HEARTBEAT ("" before one)."""
+        if self.autopilot is None or self.custom_mode < 0:
+            return ""
+        return self.autopilot.mode_name(self.custom_mode)
+
+    @property
+    def armed(self) -> bool:
+        """True while the last HEARTBEAT says armed."""
+        return bool(self.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def on_ground(self) -> bool:
+        """True when EXTENDED_SYS_STATE says landed, or when disarmed."""
+        return self.landed_state == MAV_LANDED_STATE_ON_GROUND or not self.armed
+
+    def vehicle_time_s(self) -> float:
+        """The vehicle's clock now, s (extrapolated between its timestamps)."""
+        return self.clock.now(time.monotonic())
+
+    def heartbeat_age_s(self) -> float:
+        """Wall seconds since the vehicle's last HEARTBEAT (inf before one)."""
+        return time.monotonic() - self.heartbeat_wall_s if self.heartbeat_wall_s else math.inf
+
+    async def next_position(self, timeout_s: float) -> Position | None:
+        """Wait up to ``timeout_s`` wall seconds for a new accepted position."""
+        if not self._position_event.is_set():
+            try:
+                await asyncio.wait_for(self._position_event.wait(), timeout_s)
+            except TimeoutError:
+                return None
+        self._position_event.clear()
+        return self.position
+
+    # -- sending -----------------------------------------------------------------------
+    def _write(self, buf: bytes) -> None:
+        t: Any = self._transport
+        if t is None or t.is_closing():
+            return
+        if self.url.kind == "udpout":
+            t.sendto(buf)
+        elif self.url.kind == "udpin":
+            if self._peer is not None:
+                t.sendto(buf, self._peer)
+        else:
+            t.write(buf)
+
+    def send_velocity_ned(self, v_ned_mps: tuple[float, float, float]) -> tuple[tuple[float, float, float], int]:
+        """Send one velocity-only setpoint (yaw held) through the final guard.
+
+        Returns the setpoint actually sent and ``perf_counter_ns()`` after sending.
+        """
+        v, changed = self.limits.guard(v_ned_mps)
+        if changed:
+            self.counters.setpoints_guarded += 1
+        boot_ms = int(self.vehicle_time_s() * 1000) & 0xFFFFFFFF
+        self.mav.set_position_target_local_ned_send(
+            boot_ms, self.target_system, self.target_component, MAV_FRAME_LOCAL_NED,
+            TYPE_MASK_VELOCITY_ONLY, 0.0, 0.0, 0.0, v[0], v[1], v[2], 0.0, 0.0, 0.0, 0.0, 0.0)
+        self.counters.setpoints_sent += 1
+        return v, time.perf_counter_ns()
+
+    async def _heartbeat_loop(self) -> None:
+        while True:
+            self.mav.heartbeat_send(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, 4)
+            await asyncio.sleep(1.0 / (self.heartbeat_hz * self.clock.speed))
+
+    async def command(self, command: int, *params: float, timeout_s: float | None = None) -> int | None:
+        """Send COMMAND_LONG and wait for its COMMAND_ACK; returns MAV_RESULT or None (no ACK)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        timeout = self.command_timeout_s if timeout_s is None else timeout_s
+        fut: asyncio.Future[int] = asyncio.get_running_loop().create_future()
+        self._acks[command] = fut
+        try:
+            for attempt in range(self.command_retries):
+                self.mav.command_long_send(self.target_system, self.target_component, command, attempt, *p)
+                try:
+                    return await asyncio.wait_for(asyncio.shield(fut), timeout)
+                except TimeoutError:
+                    continue
+            return None
+        finally:
+            self._acks.pop(command, None)
+
+    async def set_mode(self, mode: str) -> bool:
+        """Ask for ``mode``; True once the vehicle ACKs it (the HEARTBEAT is checked by the caller)."""
+        assert self.autopilot is not None
+        result = await self.command(mavlink2.MAV_CMD_DO_SET_MODE, *self.autopilot.mode_params(mode))
+        return result == mavlink2.MAV_RESULT_ACCEPTED
+
+    async def arm(self) -> bool:
+        """Ask to arm; True when accepted."""
+        return await self.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == mavlink2.MAV_RESULT_ACCEPTED
+
+    async def disarm(self) -> bool:
+        """Ask to disarm; True when accepted."""
+        return await self.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0) == mavlink2.MAV_RESULT_ACCEPTED
+
+    async def takeoff(self, alt_m: float) -> bool:
+        """MAV_CMD_NAV_TAKEOFF to ``alt_m`` above home (ArduCopter in GUIDED); True when accepted."""
+        result = await self.command(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt_m)
+        return result == mavlink2.MAV_RESULT_ACCEPTED
+
+    async def request_rates(self, position_hz: float) -> None:
+        """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``position_hz``, EXTENDED_SYS_STATE at 5 Hz."""
+        for msg_id, hz in ((MSG_ID_LOCAL_POSITION_NED, position_hz), (MSG_ID_EXTENDED_SYS_STATE, 5.0)):
+            result = await self.command(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            if result != mavlink2.MAV_RESULT_ACCEPTED:
+                log.warning("vehicle did not accept message %d at %g Hz (result %s)", msg_id, hz, result)
+
+    # -- receiving ---------------------------------------------------------------------
+    def _reset_parser(self) -> None:
+        mav = self.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = _HEADER_RESET_LEN
+        mav.have_prefix_error = False
+
+    def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.counters.datagrams += 1
+        self._reset_parser()
+        self._parse(data, addr)
+
+    def _on_bytes(self, data: bytes) -> None:
+        self.counters.datagrams += 1
+        self._parse(data, None)
+
+    def _parse(self, data: bytes, addr: tuple[str, int] | None) -> None:
+        rx_ns = time.perf_counter_ns()
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except mavlink2.MAVError as exc:
+            self.counters.bad_data += 1
+            log.debug("undecodable data: %s", exc)
+            return
+        for msg in msgs:
+            self._dispatch(msg, addr, rx_ns)
+
+    def _dispatch(self, msg: Any, addr: tuple[str, int] | None, rx_ns: int) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            reason = str(getattr(msg, "reason", ""))
+            if "CRC" in reason:
+                self.counters.bad_crc += 1
+            elif "signature" in reason:
+                self.counters.bad_signature += 1
+            else:
+                self.counters.bad_data += 1
+            return
+        if kind == "UNKNOWN" or kind.startswith("UNKNOWN_"):
+            self.counters.bad_data += 1
+            return
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if not self._locked.is_set():
+            if kind == "HEARTBEAT":
+                self._try_lock(msg, src_sys, src_comp, addr)
+            if not self._locked.is_set():
+                return
+        if src_sys != self.target_system:
+            self.counters.foreign_system += 1
+            return
+        if src_comp != self.target_component:
+            return
+        self.counters.messages += 1
+        self._seq.observe(msg.get_seq(), self.counters)
+        if addr is not None and self.url.kind == "udpin":
+            self._peer = addr
+        handler = getattr(self, f"_on_{kind.lower()}", None)
+        if handler is not None:
+            handler(msg, rx_ns)
+
+    def _try_lock(self, msg: Any, src_sys: int, src_comp: int, addr: tuple[str, int] | None) -> None:
+        flavour = autopilot_from_heartbeat(msg.autopilot)
+        if msg.type in (MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER) or msg.autopilot == MAV_AUTOPILOT_INVALID:
+            return
+        if self.want_system and src_sys != self.want_system:
+            return
+        if flavour is None and self._forced_autopilot is None:
+            log.warning("system %d autopilot %d is neither PX4 nor ArduPilot; ignored", src_sys, msg.autopilot)
+            return
+        self.autopilot = self._forced_autopilot or flavour
+        self.target_system, self.target_component = src_sys, src_comp
+        if addr is not None and self.url.kind == "udpin":
+            self._peer = addr
+        log.info("vehicle: system %d component %d, %s", src_sys, src_comp, self.autopilot.name)
+        self._locked.set()
+
+    def _on_heartbeat(self, msg: Any, rx_ns: int) -> None:
+        if int(msg.custom_mode) != self.custom_mode and self.autopilot is not None and self.custom_mode >= 0:
+            log.info("vehicle mode %s -> %s", self.mode, self.autopilot.mode_name(int(msg.custom_mode)))
+        self.custom_mode = int(msg.custom_mode)
+        self.base_mode = int(msg.base_mode)
+        self.heartbeat_wall_s = time.monotonic()
+
+    def _on_extended_sys_state(self, msg: Any, rx_ns: int) -> None:
+        self.landed_state = int(msg.landed_state)
+
+    def _on_statustext(self, msg: Any, rx_ns: int) -> None:
+        text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else str(msg.text)
+        self.statustexts.append(text)
+        level = logging.WARNING if msg.severity <= mavlink2.MAV_SEVERITY_WARNING else logging.INFO
+        vehicle_log.log(level, "%s", text)
+
+    def _on_command_ack(self, msg: Any, rx_ns: int) -> None:
+        fut = self._acks.get(int(msg.command))
+        if fut is not None and not fut.done() and msg.result != mavlink2.MAV_RESULT_IN_PROGRESS:
+            fut.set_result(int(msg.result))
+
+    def _on_system_time(self, msg: Any, rx_ns: int) -> None:
+        self._observe_time(msg.time_boot_ms / 1000.0)
+
+    def _on_attitude(self, msg: Any, rx_ns: int) -> None:
+        self._observe_time(msg.time_boot_ms / 1000.0)
+
+    def _observe_time(self, t_s: float) -> None:
+        if self.clock.started and t_s < self.clock.now(time.monotonic()) - 5.0:
+            return
+        self.clock.observe(t_s, time.monotonic())
+
+    def _on_local_position_ned(self, msg: Any, rx_ns: int) -> None:
+        pos = Position(msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), rx_ns)
+        verdict = self.validator.check(pos, self.counters)
+        if verdict == "restart":
+            self.restarts += 1
+            log.warning("vehicle restarted (time_boot_ms went back to %.3f s)", pos.t_s)
+        elif verdict != "ok":
+            return
+        self.clock.observe(pos.t_s, time.monotonic())
+        self.position = pos
+        self._position_event.set()

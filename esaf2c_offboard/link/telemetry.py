@@ -1,0 +1,168 @@
+"""What the link learns from the vehicle, checked before anyone uses it (pure).
+
+Positions are MAVLink LOCAL_POSITION_NED: x north, y east, z down (m), velocities m/s;
+times are the vehicle's ``time_boot_ms`` in seconds. Every rejection is counted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Position:
+    """One accepted LOCAL_POSITION_NED: vehicle time (s), NED position (m), NED velocity (m/s).
+
+    ``rx_ns`` is ``time.perf_counter_ns()`` when its datagram arrived (for the latency figure).
+    """
+
+    t_s: float
+    pos_ned_m: tuple[float, float, float]
+    vel_ned_mps: tuple[float, float, float]
+    rx_ns: int = 0
+
+
+@dataclass
+class LinkCounters:
+    """Counts of what arrived and what was thrown away; reported in the log and summary."""
+
+    datagrams: int = 0
+    messages: int = 0
+    bad_crc: int = 0
+    bad_data: int = 0
+    bad_signature: int = 0
+    foreign_system: int = 0
+    lost: int = 0
+    reordered: int = 0
+    duplicates: int = 0
+    rejected_nonfinite: int = 0
+    rejected_jump: int = 0
+    rejected_backwards: int = 0
+    vehicle_restarts: int = 0
+    setpoints_sent: int = 0
+    setpoints_guarded: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        """The counters by name."""
+        return dict(vars(self))
+
+
+@dataclass
+class SequenceTracker:
+    """Gaps, duplicates and late packets in one sender's 8-bit MAVLink sequence numbers."""
+
+    last: int | None = None
+
+    def observe(self, seq: int, counters: LinkCounters) -> None:
+        """Account for sequence number ``seq`` (0-255) of the next packet from the sender."""
+        if self.last is None:
+            self.last = seq
+            return
+        delta = (seq - self.last) % 256
+        if delta == 0:
+            counters.duplicates += 1
+        elif delta > 128:
+            counters.reordered += 1
+        else:
+            counters.lost += delta - 1
+            self.last = seq
+
+
+@dataclass
+class PositionValidator:
+    """Accepts a LOCAL_POSITION_NED only if finite, not older than the last, and no jump.
+
+    A ``time_boot_ms`` that goes back by more than ``restart_backstep_s`` is a vehicle
+    restart (it rebooted: its clock starts again near 0), not a late packet: the
+    validator reports it, forgets the old vehicle and accepts the new one's positions.
+    """
+
+    max_jump_m: float = 1.0
+    restart_backstep_s: float = 1.0
+    last: Position | None = None
+
+    def check(self, pos: Position, counters: LinkCounters) -> str:
+        """``"ok"``, ``"restart"`` (accepted, vehicle rebooted) or the reason it was rejected."""
+        values = pos.pos_ned_m + pos.vel_ned_mps + (pos.t_s,)
+        if not all(math.isfinite(v) for v in values):
+            counters.rejected_nonfinite += 1
+            return "nonfinite"
+        last = self.last
+        if last is not None and pos.t_s < last.t_s - self.restart_backstep_s:
+            counters.vehicle_restarts += 1
+            self.last = pos
+            return "restart"
+        if last is not None and pos.t_s <= last.t_s:
+            counters.rejected_backwards += 1
+            return "backwards"
+        if last is not None and math.dist(pos.pos_ned_m, last.pos_ned_m) > self.max_jump_m:
+            counters.rejected_jump += 1
+            return "jump"
+        self.last = pos
+        return "ok"
+
+
+@dataclass
+class VehicleClock:
+    """The vehicle's time (s) between its timestamps, extrapolated with the measured speed.
+
+    A SITL running K times faster than real time advances its ``time_boot_ms`` K times
+    faster than the wall clock; ``speed`` estimates K from timestamps at least
+    ``window_s`` of wall time apart (clamped to [0.1, 1000]), so timeouts measured on
+    this clock mean vehicle seconds even when no message arrives. While messages flow the
+    clock reads the newest timestamp; it extrapolates only after ``grace_s`` of wall-time
+    silence, so scheduling jitter of a sped-up simulator is not mistaken for lost time.
+    """
+
+    window_s: float = 0.2
+    grace_s: float = 0.05
+    speed: float = 1.0
+    _vehicle_s: float | None = None
+    _wall_s: float = 0.0
+    _anchor: tuple[float, float] | None = field(default=None, repr=False)
+
+    def observe(self, vehicle_s: float, wall_s: float) -> None:
+        """Record that the vehicle's clock read ``vehicle_s`` at wall time ``wall_s``."""
+        if self._vehicle_s is not None and vehicle_s < self._vehicle_s - 1.0:
+            self._anchor = None
+        self._vehicle_s, self._wall_s = vehicle_s, wall_s
+        if self._anchor is None:
+            self._anchor = (vehicle_s, wall_s)
+            return
+        dv, dw = vehicle_s - self._anchor[0], wall_s - self._anchor[1]
+        if dw >= self.window_s and dv > 0.0:
+            self.speed = min(max(dv / dw, 0.1), 1000.0)
+            self._anchor = (vehicle_s, wall_s)
+
+    @property
+    def started(self) -> bool:
+        """True once the vehicle has sent a timestamp."""
+        return self._vehicle_s is not None
+
+    def now(self, wall_s: float) -> float:
+        """The vehicle's time at wall time ``wall_s``, s (0 before it sent anything)."""
+        if self._vehicle_s is None:
+            return 0.0
+        return self._vehicle_s + max(wall_s - self._wall_s - self.grace_s, 0.0) * self.speed
+
+
+@dataclass(frozen=True)
+class VelocityLimits:
+    """The last guard before the wire: per-axis velocity limits, NED, m/s (all positive)."""
+
+    xy_mps: float = 1.0
+    up_mps: float = 1.0
+    down_mps: float = 0.7
+
+    def guard(self, v_ned_mps: tuple[float, float, float]) -> tuple[tuple[float, float, float], bool]:
+        """Clamp to the limits; a non-finite component becomes 0. Returns (setpoint, changed)."""
+        out = []
+        changed = False
+        bounds = ((-self.xy_mps, self.xy_mps), (-self.xy_mps, self.xy_mps), (-self.up_mps, self.down_mps))
+        for v, (lo, hi) in zip(v_ned_mps, bounds):
+            w = float(v) if math.isfinite(v) else 0.0
+            w = min(max(w, lo), hi)
+            changed |= w != v
+            out.append(w)
+        return (out[0], out[1], out[2]), changed

@@ -1,0 +1,85 @@
+"""Mission references as functions of mission time: hover steps, a sine, waypoints (pure).
+
+``reference(t_s) -> (pos_ned_m, vel_ned_mps)`` in local NED (z down; config altitudes are
+up, ``z = -alt_m``). Mission time 0 is the first control step. ``change_times_s`` are the
+moments the reference jumps or arrives somewhere (the summary's settling windows).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from esaf2c_offboard.config import MissionConfig
+
+Vec3 = tuple[float, float, float]
+
+
+def _ned(x_m: float, y_m: float, alt_m: float) -> Vec3:
+    return (x_m, y_m, -alt_m)
+
+
+@dataclass(frozen=True)
+class Segment:
+    """From ``t0_s`` to ``t1_s`` the reference moves linearly from ``p0`` to ``p1`` (NED, m)."""
+
+    t0_s: float
+    t1_s: float
+    p0: Vec3
+    p1: Vec3
+
+
+class Mission:
+    """A reference built from the config; hover and waypoints are piecewise linear, sine is analytic.
+
+    Hover (paper Case 1): the reference steps to each point and stays for its ``hold_s``.
+    Waypoints: it travels from the start position to each point at ``cruise_mps``, then holds.
+    Sine: centre + amplitude * sin(2 pi t / period) per axis for ``sine_duration_s``.
+    """
+
+    def __init__(self, cfg: MissionConfig, start_ned_m: Vec3) -> None:
+        self.kind = cfg.kind
+        self.cfg = cfg
+        self.segments: list[Segment] = []
+        self.change_times_s: list[float] = [0.0]
+        t = 0.0
+        here = start_ned_m
+        for p in cfg.points:
+            target = _ned(p.x_m, p.y_m, p.alt_m)
+            if cfg.kind == "waypoints":
+                travel = math.dist(here, target) / cfg.cruise_mps
+                if travel > 0.0:
+                    self.segments.append(Segment(t, t + travel, here, target))
+                    t += travel
+                    self.change_times_s.append(t)
+            elif t > 0.0:
+                self.change_times_s.append(t)
+            if p.hold_s > 0.0:
+                self.segments.append(Segment(t, t + p.hold_s, target, target))
+                t += p.hold_s
+            here = target
+        if not self.segments:
+            self.segments.append(Segment(0.0, 0.0, here, here))
+        self.duration_s = cfg.sine_duration_s if cfg.kind == "sine" else t
+        self.first_target_ned_m = (self.reference(0.0)[0] if cfg.kind == "sine"
+                                   else _ned(cfg.points[0].x_m, cfg.points[0].y_m, cfg.points[0].alt_m))
+
+    def reference(self, t_s: float) -> tuple[Vec3, Vec3]:
+        """Reference position (NED, m) and velocity (NED, m/s) at mission time ``t_s``."""
+        if self.kind == "sine":
+            c, a, w = self.cfg.sine_center_m, self.cfg.sine_amplitude_m, 2.0 * math.pi / self.cfg.sine_period_s
+            s, co = math.sin(w * t_s), math.cos(w * t_s)
+            pos = (c[0] + a[0] * s, c[1] + a[1] * s, -(c[2] + a[2] * s))
+            vel = (a[0] * w * co, a[1] * w * co, -a[2] * w * co)
+            return pos, vel
+        seg = self.segments[-1]
+        for candidate in self.segments:
+            if t_s < candidate.t1_s:
+                seg = candidate
+                break
+        span = seg.t1_s - seg.t0_s
+        frac = min(max((t_s - seg.t0_s) / span, 0.0), 1.0) if span > 0.0 else 1.0
+        pos = tuple(a + (b - a) * frac for a, b in zip(seg.p0, seg.p1))
+        moving = seg.p0 != seg.p1 and 0.0 <= frac < 1.0
+        vel = tuple((b - a) / span if moving else 0.0 for a, b in zip(seg.p0, seg.p1))
+        return (pos[0], pos[1], pos[2]), (vel[0], vel[1], vel[2])

@@ -1,0 +1,156 @@
+"""App figures for ``esaf2c-study bench``: position-to-setpoint latency and the highest held loop rate.
+
+The app (``esaf2c_offboard.flight`` with the pymavlink link and three ESAF2C axes) flies a
+hover against a small MAVLink vehicle peer in a child process on 127.0.0.1: the peer
+streams HEARTBEAT (PX4, OFFBOARD, armed) and LOCAL_POSITION_NED stamped with its own clock,
+integrates the received velocity setpoints (a kinematic point: enough for the controllers to
+work, the plant does not matter here), ACKs commands and disarms on LAND.
+
+- ``app_latency_p50_us`` / ``app_latency_p99_us``: from each LOCAL_POSITION_NED datagram
+  received to its setpoint sent, vehicle clock, 100 Hz (targets 500 us and 3000 us).
+- ``app_max_rate_hz``: the highest wall-clock loop rate (100, 250, 500, 750, 1000, 1500, 2000 Hz)
+  held for 10 s (2 s with ``quick``) with under 1 % missed deadlines, flight log on (target 500 Hz).
+  A deadline is missed when its step starts after the next deadline (a period lost); the
+  peer streams positions at up to 250 Hz, the loop steps on the newest one. This figure
+  includes the operating system's wake-up latency, so it drops on a loaded machine.
+- ``app_step_cpu_us``: CPU time of the app's process per control step in the 100 Hz run
+  (receive, parse, three ESAF2C, send, log, heartbeat): 1e6 / this bounds the loop rate
+  on one free core, whatever the load.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import multiprocessing as mp
+import select
+import socket
+import tempfile
+import time
+from typing import Any
+
+FIGURES = ("app_latency_p50_us", "app_latency_p99_us", "app_max_rate_hz", "app_step_cpu_us")
+RATES_HZ = (100.0, 250.0, 500.0, 750.0, 1000.0, 1500.0, 2000.0)
+PEER_MAX_HZ = 250.0
+log = logging.getLogger(__name__)
+
+
+def _peer_main(app_port: int, rate_hz: float, stop_after_s: float) -> None:
+    """The vehicle peer (child process): blocking UDP, absolute deadlines on its own clock."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    class Sink:
+        data = b""
+
+        def write(self, b: bytes) -> None:
+            Sink.data = b
+
+    mav = mavlink2.MAVLink(Sink(), srcSystem=1, srcComponent=1)
+    rx = mavlink2.MAVLink(None)
+    rx.robust_parsing = True
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    target = ("127.0.0.1", app_port)
+    offboard, land = 6 << 16, (4 << 16) | (6 << 24)
+    mode, armed = offboard, True
+    pos, vel = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+    t0 = time.monotonic()
+    period = 1.0 / rate_hz
+    k, next_hb, landed_at = 0, 0.0, None
+
+    def send(msg: Any) -> None:
+        mav.send(msg)
+        sock.sendto(Sink.data, target)
+
+    while True:
+        now = time.monotonic() - t0
+        if now > stop_after_s or (landed_at is not None and now - landed_at > 0.5):
+            break
+        while True:
+            try:
+                data = sock.recv(2048)
+            except BlockingIOError:
+                break
+            rx.buf, rx.buf_index = bytearray(), 0
+            for m in rx.parse_buffer(data) or []:
+                kind = m.get_type()
+                if kind == "SET_POSITION_TARGET_LOCAL_NED" and mode == offboard:
+                    vel = [m.vx, m.vy, m.vz]
+                elif kind == "COMMAND_LONG":
+                    if m.command == mavlink2.MAV_CMD_DO_SET_MODE and int(m.param2) == 4 and int(m.param3) == 6:
+                        mode, vel, landed_at, armed = land, [0.0, 0.0, 0.0], now, False
+                    send(mav.command_ack_encode(m.command, mavlink2.MAV_RESULT_ACCEPTED))
+        if now >= next_hb:
+            send(mav.heartbeat_encode(2, 12, 128 * armed | 1, mode, 4))
+            next_hb += 0.5
+        deadline = (k + 1) * period
+        if now >= deadline:
+            k += 1
+            pos = [p + v * period for p, v in zip(pos, vel)]
+            send(mav.local_position_ned_encode(int(deadline * 1000), *pos, *vel))
+        else:
+            select.select([sock], [], [], min(deadline - now, next_hb - now, 0.05))
+    sock.close()
+
+
+def _fly(rate_hz: float, clock: str, duration_s: float, log_dir: str) -> dict[str, Any]:
+    from pathlib import Path
+
+    from esaf2c_offboard.config import load_config
+    from esaf2c_offboard.flight import Flight
+    from esaf2c_offboard.link.mavlink import MavlinkLink
+    from esaf2c_offboard.log import FlightLog
+
+    cfg = load_config(None, [
+        'link.url="udpin://127.0.0.1:0"', f"loop.rate_hz={rate_hz}", f'loop.clock="{clock}"',
+        f"mission.points=[{{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s={duration_s}}}]", "vehicle.prestream_s=0.2",
+        f'log.dir="{log_dir}"', "failsafe.position_max_age_s=1.0", "link.connect_timeout_s=10.0"])
+    peer_hz = min(rate_hz, PEER_MAX_HZ) if clock == "wall" else rate_hz
+
+    async def main() -> dict[str, Any]:
+        link = MavlinkLink(cfg.link.url)
+        await link.open()
+        ctx = mp.get_context("spawn")
+        peer = ctx.Process(target=_peer_main, args=(link.local_port, peer_hz, duration_s + 15.0), daemon=True)
+        peer.start()
+        try:
+            flight = Flight(cfg, link, FlightLog(Path(log_dir) / f"bench-{clock}-{rate_hz:g}.csv"))
+            cpu0 = time.process_time()
+            result = await flight.run()
+            result.summary["cpu_s"] = time.process_time() - cpu0
+        finally:
+            await link.close()
+            peer.join(5.0)
+            if peer.is_alive():
+                peer.terminate()
+                peer.join()
+        return result.summary
+
+    return asyncio.run(main())
+
+
+def suite(quick: bool) -> dict[str, float]:
+    """The app figures (see the module docstring)."""
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        s = _fly(100.0, "vehicle", 3.0 if quick else 10.0, tmp)
+        out["app_latency_p50_us"] = float(s["latency_us"]["p50"])
+        out["app_latency_p99_us"] = float(s["latency_us"]["p99"])
+        out["app_step_cpu_us"] = 1e6 * float(s["cpu_s"]) / max(int(s["steps"]), 1)
+        best = 0.0
+        for rate in RATES_HZ:
+            s = _fly(rate, "wall", 2.0 if quick else 10.0, tmp)
+            steps = max(int(s["steps"]), 1)
+            missed = int(s["missed_deadlines"])
+            log.info("wall loop at %g Hz: %d steps, %d missed (%.2f %%)", rate, steps, missed, 100 * missed / steps)
+            if missed / steps >= 0.01 or s["exit"] != "ok":
+                break
+            best = rate
+        out["app_max_rate_hz"] = best
+    return out
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO)
+    print(suite(quick=True))

@@ -1,0 +1,166 @@
+"""Every failsafe, end to end against the SITL over UDP on 127.0.0.1."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from test_app_flight import HOVER_6S, fly, pilot_sets_mode, until_mission_time
+
+from esaf2c_offboard.flight import Flight, SetpointShaper, outside_fence, runaway
+
+
+def test_stale_position_sends_zero_velocity_then_switches_to_hold(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0)
+
+    async def scenario(flight: Flight) -> None:
+        await until_mission_time(flight, 2.0)
+        await asyncio.to_thread(sitl.cut_link, 3.0, "tx")  # the vehicle's telemetry stops reaching us
+
+    result, _ = fly(sitl, [HOVER_6S, "failsafe.position_max_age_s=0.3", "failsafe.stale_zero_s=0.5"], scenario)
+    assert result.exit_code == 1 and result.failsafe == "stale_position"
+    stale = [s for s in result.samples if s.phase == "stale"]
+    assert stale and all(s.u == (0.0, 0.0, 0.0) for s in stale)
+    assert sitl.state().mode == "HOLD" and sitl.state().armed
+
+
+def test_stale_position_can_land_instead(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="ardupilot", speed=4.0)
+
+    async def scenario(flight: Flight) -> None:
+        await until_mission_time(flight, 1.0)
+        await asyncio.to_thread(sitl.cut_link, 1.5, "tx")
+
+    result, _ = fly(sitl, [HOVER_6S, "failsafe.position_max_age_s=0.3", 'failsafe.stale_action="land"'], scenario)
+    assert result.failsafe == "stale_position" and result.exit_code == 1 and result.landed
+    assert not sitl.state().armed
+
+
+def test_pilot_taking_the_mode_stops_the_setpoints(sitl_vehicle, caplog):
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0)
+
+    async def scenario(flight: Flight) -> None:
+        await until_mission_time(flight, 2.0)
+        pilot_sets_mode(sitl, "POSCTL")
+
+    with caplog.at_level("WARNING"):
+        result, flight = fly(sitl, [HOVER_6S], scenario)
+    assert result.exit_code == 1 and result.failsafe == "mode_taken:POSCTL"
+    assert any("pilot took the vehicle" in r.getMessage() for r in caplog.records)
+    sent = flight.link.counters.setpoints_sent
+    assert sitl.counters["setpoints_accepted"] <= sent
+    assert sitl.state().mode == "POSCTL" and sitl.state().armed  # the app left it to the pilot
+
+
+def test_link_loss_and_return_resumes_only_when_the_mode_is_handed_back(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0)
+    waited: list[str] = []
+
+    async def scenario(flight: Flight) -> None:
+        await until_mission_time(flight, 1.5)
+        await asyncio.to_thread(sitl.cut_link, 2.0, "both")
+        while flight.phase != "wait_mode":
+            await asyncio.sleep(0.005)
+        await asyncio.to_thread(sitl.wait_until, lambda st: st.mode == "HOLD", 10.0)  # vehicle's own failsafe
+        await asyncio.sleep(0.3)
+        waited.append(flight.phase)  # link back, mode not handed back: still waiting, not commanding
+        pilot_sets_mode(sitl, "OFFBOARD")
+
+    result, _ = fly(sitl, ['mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=10.0}]',
+                           "failsafe.position_max_age_s=0.3", "failsafe.resume_on_mode_return=true",
+                           "failsafe.mode_return_wait_s=30"], scenario)
+    assert waited == ["wait_mode"]
+    assert result.exit_code == 0 and result.landed, result.exit_reason
+    assert result.summary["failsafes"] == ["stale_position"]
+    last_stale = max(s.t_s for s in result.samples if s.phase == "stale")
+    assert sum(1 for s in result.samples if s.phase == "control" and s.t_s > last_stale) > 50  # resumed
+
+
+def test_runaway_controller_output_lands(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0)
+    result, _ = fly(sitl, [HOVER_6S, 'controller.name="pid"', "controller.x.kp=100.0", "controller.x.u_max=50.0"])
+    assert result.failsafe == "runaway_output" and result.exit_code == 1 and result.landed
+    assert not sitl.state().armed
+
+
+def test_leaving_the_geofence_lands(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0)
+    result, _ = fly(sitl, ['mission.kind="sine"', "mission.sine_amplitude_m=[1.5, 0.0, 0.0]", "mission.sine_period_s=8.0",
+                           "mission.sine_duration_s=10.0", "failsafe.fence_north_m=[-1.0, 1.0]"])
+    assert result.failsafe == "geofence" and result.exit_code == 1 and result.landed
+    last = [s for s in result.samples if s.phase == "control"][-1]
+    assert abs(last.pos[0]) > 0.9
+
+
+def test_vehicle_restart_stops_commanding_and_exits(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0)
+
+    async def scenario(flight: Flight) -> None:
+        await until_mission_time(flight, 1.5)
+        await asyncio.to_thread(sitl.restart)
+
+    result, _ = fly(sitl, [HOVER_6S], scenario)
+    assert result.failsafe == "vehicle_restart" and result.exit_code == 1
+    assert result.summary["counters"]["vehicle_restarts"] == 1
+
+
+def test_sigterm_lands_waits_until_landed_and_writes_log_and_summary(sitl_vehicle, tmp_path: Path):
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0)
+    summary = tmp_path / "summary.json"
+    cmd = [sys.executable, "-m", "esaf2c_offboard", "--url", sitl.url, "--summary-json", str(summary),
+           "--set", f'log.dir="{tmp_path}"', "--set", "link.connect_timeout_s=5.0"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        sitl.wait_until(lambda st: st.armed and st.alt_m > 0.5, 30.0)
+        csv = next(tmp_path.glob("flight-*.csv"))
+        time.sleep(0.3)
+        rows_before = csv.read_text().count("\n")
+        assert rows_before > 10  # flushed while flying, not only at the end
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, err.decode()[-2000:]
+    data = json.loads(summary.read_text())
+    assert data["exit"] == "signal:SIGTERM" and data["landed"] is True and data["failsafe"] == "signal:SIGTERM"
+    assert set(data["rmse_m"]) == {"x", "y", "z"} and data["latency_us"]["p50"] > 0
+    assert not sitl.state().armed and sitl.state().landed
+    assert b"RMSE" in out
+
+
+def test_nonfinite_or_runaway_output_and_errors_are_recognised():
+    assert runaway((math.nan, 0.0, 0.0), (0.0, 0.0, 0.0), 10.0, 5.0) == "nonfinite_output"
+    assert runaway((0.0, math.inf, 0.0), (0.0, 0.0, 0.0), 10.0, 5.0) == "nonfinite_output"
+    assert runaway((0.0, 0.0, -10.5), (0.0, 0.0, 0.0), 10.0, 5.0) == "runaway_output"
+    assert runaway((0.5, 0.0, 0.0), (0.0, 6.0, 0.0), 10.0, 5.0) == "runaway_error"
+    assert runaway((0.5, -0.5, 0.3), (1.0, 1.0, 1.0), 10.0, 5.0) is None
+
+
+def test_geofence_box_includes_its_faces_and_uses_altitude_up():
+    box = ((-1.0, 1.0), (-2.0, 2.0), 3.0)
+    assert not outside_fence((1.0, -2.0, -3.0), *box)
+    assert outside_fence((1.01, 0.0, -1.0), *box)
+    assert outside_fence((0.0, -2.5, -1.0), *box)
+    assert outside_fence((0.0, 0.0, -3.2), *box)
+
+
+def test_setpoint_shaper_clamps_per_axis_and_limits_the_slew():
+    sh = SetpointShaper(xy_mps=1.0, up_mps=0.8, down_mps=0.5, accel_mps2=2.0)
+    assert sh.step((5.0, -5.0, -5.0), 0.01) == pytest.approx((0.02, -0.02, -0.02))
+    for _ in range(200):
+        out = sh.step((5.0, -5.0, -5.0), 0.01)
+    assert out == pytest.approx((1.0, -1.0, -0.8))
+    for _ in range(200):
+        out = sh.step((0.0, 0.0, 3.0), 0.01)
+    assert out == pytest.approx((0.0, 0.0, 0.5))

@@ -1,0 +1,150 @@
+"""End to end: the app flies the SITL over UDP on 127.0.0.1 (PX4 and ArduPilot flavours, both backends).
+
+The SITL runs faster than real time; the app follows the vehicle's clock, so the
+controllers see the true dt and no test waits for simulated time to pass.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+from collections.abc import Awaitable, Callable
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from esaf2c_offboard.cli import make_link
+from esaf2c_offboard.config import load_config
+from esaf2c_offboard.flight import Flight, FlightResult
+from esaf2c_offboard.link.autopilot import FLAVOURS
+
+SHORT_CASE1 = "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=5.0}, {x_m=0.7, y_m=0.8, alt_m=1.2, hold_s=7.0}]"
+HOVER_6S = "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=6.0}]"
+
+
+def fly(sitl, overrides: list[str], scenario: Callable[[Flight], Awaitable[None]] | None = None,
+        timeout_s: float = 40.0) -> tuple[FlightResult, Flight]:
+    """Fly one flight of the app against ``sitl`` (in this process), with an optional scenario alongside."""
+    robust = ["failsafe.position_max_age_s=1.0"]  # a loaded test machine may stall a sped-up SITL for a moment
+    cfg = load_config(None, [f'link.url="{sitl.url}"', 'log.dir=""', "link.connect_timeout_s=5.0", *robust,
+                             *overrides])
+
+    async def main() -> tuple[FlightResult, Flight]:
+        link = make_link(cfg)
+        flight = Flight(cfg, link)
+        side = asyncio.create_task(scenario(flight)) if scenario else None
+        try:
+            result = await asyncio.wait_for(flight.run(), timeout_s)
+        finally:
+            await link.close()
+        if side is not None:
+            if side.done() and not side.cancelled() and side.exception() is not None:
+                raise side.exception()
+            side.cancel()
+            await asyncio.wait([side], timeout=1.0)
+        return result, flight
+
+    return asyncio.run(main())
+
+
+async def until_mission_time(flight: Flight, t_s: float, timeout_s: float = 20.0) -> None:
+    """Wait (wall-bounded) until the flight's mission clock reaches ``t_s`` (vehicle seconds)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        p = flight.link.position
+        if flight._t0 is not None and p is not None and p.t_s - flight._t0 >= t_s:
+            return
+        await asyncio.sleep(0.005)
+    raise TimeoutError(f"mission time {t_s} s not reached")
+
+
+def pilot_sets_mode(sitl, mode: str) -> None:
+    """A second MAVLink user (system 255, a GCS) switches the vehicle's mode, as a pilot would."""
+    flavour = FLAVOURS[sitl.config.autopilot]
+
+    class Sink:
+        data = b""
+
+        def write(self, b: bytes) -> None:
+            Sink.data = b
+
+    mav = mavlink2.MAVLink(Sink(), srcSystem=255, srcComponent=190)
+    mav.command_long_send(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, 0, *flavour.mode_params(mode), 0, 0, 0, 0)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(Sink.data, sitl.vehicle_address)
+
+
+def settled(result: FlightResult) -> dict[str, float]:
+    return result.summary["rmse_settled_m"]
+
+
+def test_px4_flies_case1_on_the_vehicle_clock_and_lands(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="px4", speed=5.0)
+    t0 = time.monotonic()
+    result, _ = fly(sitl, [SHORT_CASE1])
+    wall = time.monotonic() - t0
+    assert result.exit_code == 0 and result.exit_reason == "ok" and result.landed
+    assert all(v < 0.1 for v in settled(result).values()), settled(result)
+    assert result.summary["mission_time_s"] == pytest.approx(12.0, abs=0.1)
+    t = np.array([s.t_s for s in result.samples if s.phase == "control"])
+    assert np.median(np.diff(t)) == pytest.approx(0.01, abs=1e-6)  # the controllers' dt: vehicle time
+    assert wall < 12.0  # 12 s of mission (plus boot and landing) at 5x
+    assert result.summary["t_r_s"]["x"] is not None and 0.5 < result.summary["t_r_s"]["x"] < 4.0
+    state = sitl.state()
+    assert not state.armed and state.landed and state.pos_ned_m[0] == pytest.approx(0.7, abs=0.15)
+
+
+def test_ardupilot_waits_for_arming_takes_off_with_nav_takeoff_and_flies_case1(sitl_vehicle, caplog):
+    sitl = sitl_vehicle(autopilot="ardupilot", speed=5.0, rules={"prearm_delay_s": 8.0})
+    with caplog.at_level("INFO"):
+        result, _ = fly(sitl, [SHORT_CASE1])
+    assert result.exit_code == 0 and result.landed, result.exit_reason
+    assert all(v < 0.1 for v in settled(result).values()), settled(result)
+    assert any("Need Position Estimate" in r.getMessage() for r in caplog.records)  # STATUSTEXT shown
+    first = next(s for s in result.samples if s.phase == "control")
+    assert -first.pos[2] > 0.8  # the controllers took over after NAV_TAKEOFF climbed
+    assert not sitl.state().armed
+
+
+def test_arming_gives_up_after_the_bounded_wait_with_the_autopilots_reason(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="ardupilot", speed=10.0, rules={"prearm_delay_s": 60.0})
+    result, _ = fly(sitl, [HOVER_6S, "vehicle.ready_timeout_s=4.0", "vehicle.arm_retry_s=1.0"])
+    assert result.exit_code == 1 and not sitl.state().armed
+    assert "vehicle.ready_timeout_s" in result.exit_reason and "Need Position Estimate" in result.exit_reason
+
+
+def test_pid_t1fsmc_and_it2fsmc_fly_too(sitl_vehicle):
+    for name in ("pid", "t1fsmc", "it2fsmc"):
+        sitl = sitl_vehicle(autopilot="px4", speed=5.0, rules={"prearm_delay_s": 1.0})
+        edot = "difference" if name == "t1fsmc" else "velocity"  # the filtered difference of e, once
+        result, _ = fly(sitl, ['mission.points=[{x_m=0.3, y_m=0.0, alt_m=0.8, hold_s=3.5}]',
+                               f'controller.name="{name}"', f'loop.edot="{edot}"'])
+        assert result.exit_code == 0 and result.summary["controller"] == name
+        assert result.summary["rmse_settled_m"]["z"] < 0.15
+
+
+def test_mavsdk_backend_flies_the_same_mission(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0)  # MAVSDK's own timers run on the wall clock
+    result, _ = fly(sitl, ['link.backend="mavsdk"', 'mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=5.0}]'])
+    assert result.exit_code == 0 and result.landed, result.exit_reason
+    assert all(v < 0.1 for v in settled(result).values()), settled(result)
+
+
+def test_signed_link_flies_against_a_sitl_that_refuses_unsigned(sitl_vehicle):
+    key = bytes(range(1, 33))
+    sitl = sitl_vehicle(autopilot="px4", speed=5.0, signing_key=key)
+    result, _ = fly(sitl, [f'link.signing_key="{key.hex()}"',
+                           'mission.points=[{x_m=0.0, y_m=0.0, alt_m=0.6, hold_s=3.0}]'])
+    assert result.exit_code == 0 and result.landed, result.exit_reason
+    assert result.summary["counters"]["bad_signature"] == 0
+
+
+def test_wall_clock_loop_runs_on_absolute_deadlines_at_250_hz(tmp_path):
+    from sim_bridge.app_bench import _fly
+
+    summary = _fly(250.0, "wall", 1.5, str(tmp_path))
+    assert summary["exit"] == "ok" and summary["landed"]
+    assert summary["mission_time_s"] == pytest.approx(1.5, abs=0.05)
+    assert summary["steps"] + summary["missed_deadlines"] == pytest.approx(375, abs=3)  # no drift

@@ -1,0 +1,84 @@
+"""Mission references, the edot filter, the CSV log and the summary (pure parts of the app)."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from esaf2c_offboard.config import MissionConfig, Waypoint, load_config
+from esaf2c_offboard.flight import EdotFilter
+from esaf2c_offboard.log import FlightLog, Sample, summarize
+from esaf2c_offboard.mission import Mission
+
+
+def test_case1_reference_steps_to_the_point_then_to_1_2_m_after_5_s_in_ned():
+    m = Mission(load_config().mission, (0.0, 0.0, 0.0))
+    assert m.reference(0.0) == ((0.7, 0.8, -1.0), (0.0, 0.0, 0.0))
+    assert m.reference(4.99)[0] == (0.7, 0.8, -1.0)
+    assert m.reference(5.0)[0] == (0.7, 0.8, -1.2)
+    assert m.duration_s == 30.0 and m.change_times_s == [0.0, 5.0]
+    assert m.first_target_ned_m == (0.7, 0.8, -1.0)
+
+
+def test_waypoints_travel_at_cruise_speed_with_the_matching_velocity_reference():
+    cfg = MissionConfig(kind="waypoints", points=(Waypoint(1.0, 0.0, 1.0, 2.0), Waypoint(1.0, 2.0, 1.0, 1.0)),
+                        cruise_mps=0.5)
+    m = Mission(cfg, (0.0, 0.0, -1.0))
+    pos, vel = m.reference(1.0)
+    assert pos == pytest.approx((0.5, 0.0, -1.0)) and vel == pytest.approx((0.5, 0.0, 0.0))
+    assert m.reference(2.5) == ((1.0, 0.0, -1.0), (0.0, 0.0, 0.0))
+    pos, vel = m.reference(6.0)
+    assert pos == pytest.approx((1.0, 1.0, -1.0)) and vel == pytest.approx((0.0, 0.5, 0.0))
+    assert m.duration_s == pytest.approx(2.0 + 2.0 + 4.0 + 1.0)
+
+
+@given(st.floats(0.0, 100.0))
+def test_sine_velocity_reference_is_the_derivative_of_the_position_reference(t):
+    m = Mission(MissionConfig(kind="sine", sine_period_s=7.0), (0.0, 0.0, 0.0))
+    h = 1e-5
+    (p0, v), (p1, _) = m.reference(t), m.reference(t + h)
+    for i in range(3):
+        assert (p1[i] - p0[i]) / h == pytest.approx(v[i], abs=1e-3)
+    assert -p0[2] == pytest.approx(1.0 + 0.2 * math.sin(2 * math.pi * t / 7.0))
+
+
+def test_edot_filter_converges_to_the_slope_of_a_ramp():
+    f = EdotFilter(cutoff_hz=20.0)
+    for k in range(200):
+        d = f.step((0.5 * 0.01 * k, -0.01 * k, 0.0), 0.01)
+    assert d == pytest.approx((0.5, -1.0, 0.0), rel=1e-6)
+
+
+def _sample(t: float, x: float) -> Sample:
+    z3 = (0.0, 0.0, 0.0)
+    return Sample(t, t, "control", (x, 0.0, -1.0), z3, (1.0, 0.0, -1.0), (1.0 - x, 0.0, 0.0), z3, z3, z3, z3,
+                  ((0.1, 0.2), (), ()), "", 100.0 + t)
+
+
+def test_summary_has_rmse_rise_settling_rate_and_latency():
+    samples = [_sample(0.01 * k, min(0.01 * k, 1.0)) for k in range(501)]  # ramp to 1 m in 1 s, then hold
+    s = summarize(samples, change_times_s=[0.0], first_target_ned_m=(1.0, 0.0, -1.0), first_segment_end_s=5.0,
+                  settle_s=2.0, rate_hz=100.0, counters={"lost": 2}, failsafe=None, landed=True,
+                  exit_reason="ok", controller="esaf2c", autopilot="px4")
+    assert s["t_r_s"]["x"] == pytest.approx(0.8, abs=0.011) and s["t_s_s"]["x"] == pytest.approx(0.99, abs=0.011)
+    assert s["rmse_settled_m"]["x"] == pytest.approx(0.0, abs=1e-12) and s["rmse_m"]["x"] > 0.2
+    assert s["loop_rate_hz"] == pytest.approx(100.0) and s["missed_deadlines"] == 0
+    assert s["latency_us"]["p50"] == pytest.approx(102.5) and s["counters"] == {"lost": 2}
+    assert s["failsafe"] is None and s["landed"] and s["exit"] == "ok"
+
+
+def test_flight_log_is_flushed_while_it_is_written(tmp_path: Path):
+    path = tmp_path / "f.csv"
+    flog = FlightLog(path, flush_s=1e-6)
+    for k in range(5):
+        flog.add(_sample(0.01 * k, 0.1 * k))
+    rows = list(csv.reader(path.open()))  # read before close: already on disk
+    assert len(rows) == 6 and rows[0][:3] == ["t_s", "wall_s", "phase"] and "p1_x" in rows[0]
+    assert rows[0][-5:] == ["lost", "dup_or_late", "malformed", "foreign", "rejected"]
+    assert float(rows[-1][rows[0].index("x_m")]) == pytest.approx(0.4)
+    flog.close()

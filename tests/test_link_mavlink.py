@@ -1,0 +1,366 @@
+"""The pymavlink link over real UDP/TCP on 127.0.0.1 against a pymavlink peer written here."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from esaf2c_offboard.link.autopilot import ARDUPILOT, PX4
+from esaf2c_offboard.link.mavlink import TYPE_MASK_VELOCITY_ONLY, MavlinkLink
+from esaf2c_offboard.link.telemetry import VelocityLimits
+
+PX4_OFFBOARD = PX4.custom_mode("OFFBOARD")
+
+
+class _Buf:
+    def __init__(self) -> None:
+        self.data = b""
+
+    def write(self, b: bytes) -> None:
+        self.data = b
+
+
+class Peer(asyncio.DatagramProtocol):
+    """A vehicle-side MAVLink endpoint: encodes with its own system id, decodes what the app sends."""
+
+    def __init__(self, system: int = 1, autopilot: int = mavlink2.MAV_AUTOPILOT_PX4, key: bytes | None = None) -> None:
+        self.buf = _Buf()
+        self.mav = mavlink2.MAVLink(self.buf, srcSystem=system, srcComponent=1)
+        self.rx = mavlink2.MAVLink(None, 0, 0)
+        self.rx.robust_parsing = True
+        if key is not None:
+            for m in (self.mav, self.rx):
+                m.signing.secret_key = key
+                m.signing.sign_outgoing = m is self.mav
+                m.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+        self.autopilot = autopilot
+        self.received: list = []
+        self.transport: asyncio.DatagramTransport | None = None
+        self.target: tuple[str, int] | None = None
+        self.auto_ack = True
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        for m in self.rx.parse_buffer(data) or []:
+            self.received.append(m)
+            if m.get_type() == "COMMAND_LONG" and self.auto_ack:
+                self.send(self.mav.command_ack_encode(m.command, mavlink2.MAV_RESULT_ACCEPTED))
+
+    def encode(self, msg) -> bytes:
+        self.mav.send(msg)
+        return self.buf.data
+
+    def send(self, msg, system: int | None = None) -> None:
+        if system is not None:
+            self.mav.srcSystem = system
+        data = self.encode(msg)
+        self.mav.srcSystem = self._system
+        self.raw(data)
+
+    def raw(self, data: bytes) -> None:
+        assert self.transport is not None and self.target is not None
+        self.transport.sendto(data, self.target)
+
+    @property
+    def _system(self) -> int:
+        return self.rx_system
+
+    def heartbeat(self, custom_mode: int = PX4_OFFBOARD, base_mode: int = 1) -> mavlink2.MAVLink_message:
+        return self.mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, self.autopilot, base_mode, custom_mode, 4)
+
+    def position(self, t_ms: int, pos=(0.0, 0.0, -1.0), vel=(0.0, 0.0, 0.0)) -> mavlink2.MAVLink_message:
+        return self.mav.local_position_ned_encode(t_ms, *pos, *vel)
+
+    def of_type(self, kind: str) -> list:
+        return [m for m in self.received if m.get_type() == kind]
+
+
+async def _pair(peer: Peer, **link_kwargs) -> MavlinkLink:
+    loop = asyncio.get_running_loop()
+    peer.rx_system = peer.mav.srcSystem
+    await loop.create_datagram_endpoint(lambda: peer, local_addr=("127.0.0.1", 0))
+    link = MavlinkLink("udpin://127.0.0.1:0", **link_kwargs)
+    await link.open()
+    peer.target = ("127.0.0.1", link.local_port)
+    return link
+
+
+async def _settle(pred, timeout_s: float = 2.0) -> bool:
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout_s
+    while loop.time() < end:
+        if pred():
+            return True
+        await asyncio.sleep(0.002)
+    return pred()
+
+
+async def _locked(peer: Peer, **kw) -> MavlinkLink:
+    link = await _pair(peer, **kw)
+    peer.send(peer.heartbeat())
+    await link.connect(2.0)
+    return link
+
+
+def test_link_identifies_px4_and_its_system_and_answers_the_source_address():
+    async def go():
+        peer = Peer(system=7)
+        link = await _pair(peer, heartbeat_hz=50.0)
+        peer.send(peer.heartbeat())
+        autopilot = await link.connect(2.0)
+        assert autopilot is PX4 and link.target_system == 7 and link.target_component == 1
+        assert link.mode == "OFFBOARD"
+        assert await _settle(lambda: len(peer.of_type("HEARTBEAT")) >= 3)
+        hb = peer.of_type("HEARTBEAT")[0]
+        assert hb.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER and hb.autopilot == mavlink2.MAV_AUTOPILOT_INVALID
+        assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 191
+        await link.close()
+
+    asyncio.run(go())
+
+
+def test_link_identifies_ardupilot_from_its_heartbeat():
+    async def go():
+        peer = Peer(system=1, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
+        link = await _pair(peer)
+        peer.send(peer.heartbeat(custom_mode=4))
+        assert await link.connect(2.0) is ARDUPILOT
+        assert link.mode == "GUIDED"
+        await link.close()
+
+    asyncio.run(go())
+
+
+def test_heartbeat_rate_follows_the_configured_hz():
+    async def go():
+        peer = Peer()
+        link = await _locked(peer, heartbeat_hz=20.0)
+        n0 = len(peer.of_type("HEARTBEAT"))
+        await asyncio.sleep(0.5)
+        n = len(peer.of_type("HEARTBEAT")) - n0
+        await link.close()
+        return n
+
+    n = asyncio.run(go())
+    assert 7 <= n <= 12  # 20 Hz for 0.5 s
+
+
+def test_gcs_heartbeats_do_not_lock_and_other_systems_are_ignored_and_counted():
+    async def go():
+        peer = Peer(system=1)
+        link = await _pair(peer)
+        gcs = peer.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+        peer.send(gcs, system=255)
+        await asyncio.sleep(0.05)
+        assert link.autopilot is None
+        peer.send(peer.heartbeat())
+        await link.connect(2.0)
+        peer.send(peer.position(1000, pos=(5.0, 5.0, -5.0)), system=2)
+        peer.send(peer.heartbeat(custom_mode=PX4.custom_mode("LAND")), system=2)
+        peer.send(peer.position(1010, pos=(0.1, 0.2, -1.0)))
+        assert await _settle(lambda: link.position is not None)
+        assert link.position.pos_ned_m == pytest.approx((0.1, 0.2, -1.0))
+        assert link.counters.foreign_system == 2
+        assert link.mode == "OFFBOARD"
+        await link.close()
+
+    asyncio.run(go())
+
+
+def test_garbage_datagram_does_not_swallow_the_next_valid_one_and_bad_crc_is_counted():
+    async def go():
+        peer = Peer()
+        link = await _locked(peer)
+        good = peer.encode(peer.position(2000, pos=(0.3, 0.0, -1.0)))
+        peer.raw(b"\xfd\x40" + b"\x00" * 5)  # a v2 start byte announcing 64 bytes that never come
+        peer.raw(good)
+        assert await _settle(lambda: link.position is not None)
+        corrupt = bytearray(peer.encode(peer.position(2010, pos=(0.4, 0.0, -1.0))))
+        corrupt[-1] ^= 0xFF
+        peer.raw(bytes(corrupt))
+        peer.raw(peer.encode(peer.position(2020, pos=(0.5, 0.0, -1.0))))
+        assert await _settle(lambda: link.position.t_s == pytest.approx(2.02))
+        assert link.counters.bad_crc == 1
+        assert link.position.pos_ned_m[0] == pytest.approx(0.5)
+        await link.close()
+
+    asyncio.run(go())
+
+
+def test_lost_duplicate_and_reordered_packets_are_counted():
+    async def go():
+        peer = Peer()
+        link = await _locked(peer)
+        frames = [peer.encode(peer.position(3000 + 10 * i, pos=(0.01 * i, 0.0, -1.0))) for i in range(8)]
+        for i in (0, 1, 4, 4, 3, 5, 6, 7):  # 2 lost (2, 3 skipped at 4), one duplicate, 3 late
+            peer.raw(frames[i])
+        await _settle(lambda: link.counters.messages >= 9)
+        c = link.counters
+        await link.close()
+        return c
+
+    c = asyncio.run(go())
+    assert (c.lost, c.duplicates, c.reordered) == (2, 1, 1)
+
+
+def test_nonfinite_jumping_and_backwards_positions_are_rejected_and_counted():
+    async def go():
+        peer = Peer()
+        link = await _locked(peer, max_jump_m=1.0)
+        peer.send(peer.position(4000, pos=(0.0, 0.0, -1.0)))
+        peer.send(peer.position(4010, pos=(math.nan, 0.0, -1.0)))
+        peer.send(peer.position(4020, vel=(math.inf, 0.0, 0.0)))
+        peer.send(peer.position(4030, pos=(2.0, 0.0, -1.0)))
+        peer.send(peer.position(3990, pos=(0.0, 0.0, -1.0)))
+        peer.send(peer.position(4050, pos=(0.1, 0.0, -1.0)))
+        assert await _settle(lambda: link.position is not None and link.position.t_s == pytest.approx(4.05))
+        c = link.counters
+        await link.close()
+        return c
+
+    c = asyncio.run(go())
+    assert (c.rejected_nonfinite, c.rejected_jump, c.rejected_backwards) == (2, 1, 1)
+
+
+def test_vehicle_restart_is_noticed_when_time_boot_goes_back_to_zero():
+    async def go():
+        peer = Peer()
+        link = await _locked(peer)
+        peer.send(peer.position(60_000))
+        peer.send(peer.position(60_010))
+        peer.send(peer.position(150, pos=(0.0, 0.0, 0.0)))
+        assert await _settle(lambda: link.restarts == 1)
+        assert link.position.t_s == pytest.approx(0.15)
+        await link.close()
+
+    asyncio.run(go())
+
+
+def test_every_setpoint_on_the_wire_is_finite_clamped_and_velocity_only():
+    async def go():
+        peer = Peer()
+        link = await _locked(peer, limits=VelocityLimits(1.0, 0.8, 0.5))
+        for v in ((math.nan, 0.2, 0.1), (5.0, -5.0, -5.0), (0.1, 0.2, 9.0), (0.3, -0.4, 0.2)):
+            link.send_velocity_ned(v)
+        assert await _settle(lambda: len(peer.of_type("SET_POSITION_TARGET_LOCAL_NED")) == 4)
+        got = [(m.vx, m.vy, m.vz) for m in peer.of_type("SET_POSITION_TARGET_LOCAL_NED")]
+        masks = {m.type_mask for m in peer.of_type("SET_POSITION_TARGET_LOCAL_NED")}
+        frames = {m.coordinate_frame for m in peer.of_type("SET_POSITION_TARGET_LOCAL_NED")}
+        guarded = link.counters.setpoints_guarded
+        await link.close()
+        return got, masks, frames, guarded
+
+    got, masks, frames, guarded = asyncio.run(go())
+    assert got[0] == pytest.approx((0.0, 0.2, 0.1))
+    assert got[1] == pytest.approx((1.0, -1.0, -0.8))
+    assert got[2] == pytest.approx((0.1, 0.2, 0.5))
+    assert got[3] == pytest.approx((0.3, -0.4, 0.2))
+    assert masks == {TYPE_MASK_VELOCITY_ONLY} and frames == {1} and guarded == 3
+
+
+def test_set_mode_sends_do_set_mode_with_the_flavours_numbers_and_reads_the_ack():
+    async def go():
+        peer = Peer()
+        link = await _locked(peer)
+        ok = await link.set_mode("HOLD")
+        peer.auto_ack = False
+        link.command_retries, link.command_timeout_s = 2, 0.05
+        no_ack = await link.arm()
+        cmds = peer.of_type("COMMAND_LONG")
+        await link.close()
+        return ok, no_ack, cmds
+
+    ok, no_ack, cmds = asyncio.run(go())
+    assert ok is True and no_ack is False
+    mode = cmds[0]
+    assert mode.command == mavlink2.MAV_CMD_DO_SET_MODE and (mode.param1, mode.param2, mode.param3) == (1, 4, 3)
+    arms = [c for c in cmds if c.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM]
+    assert len(arms) == 2 and [c.confirmation for c in arms] == [0, 1]
+
+
+def test_signed_link_signs_what_it_sends_and_rejects_unsigned_packets():
+    key = bytes(range(32))
+
+    async def go():
+        peer = Peer(key=key)
+        link = await _pair(peer, signing_key=key)
+        peer.send(peer.heartbeat())
+        await link.connect(2.0)
+        unsigned = mavlink2.MAVLink(_Buf(), srcSystem=1, srcComponent=1)
+        unsigned.send(unsigned.local_position_ned_encode(5000, 9.0, 0.0, -1.0, 0, 0, 0))
+        peer.raw(unsigned.file.data)
+        peer.send(peer.position(5010, pos=(0.2, 0.0, -1.0)))
+        link.send_velocity_ned((0.1, 0.0, 0.0))
+        assert await _settle(lambda: peer.of_type("SET_POSITION_TARGET_LOCAL_NED") and link.position is not None)
+        sp = peer.of_type("SET_POSITION_TARGET_LOCAL_NED")[0]
+        pos, bad = link.position, link.counters.bad_signature
+        await link.close()
+        return sp, pos, bad, peer.rx.signing.goodsig_count
+
+    sp, pos, bad, good = asyncio.run(go())
+    assert sp.vx == pytest.approx(0.1) and good >= 1
+    assert pos.pos_ned_m[0] == pytest.approx(0.2) and bad == 1
+
+
+def test_tcp_link_reads_a_byte_stream_split_anywhere():
+    async def go():
+        peer = Peer()
+        sent: list[bytes] = []
+
+        async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            data = peer.encode(peer.heartbeat()) + peer.encode(peer.position(7000, pos=(0.7, 0.8, -1.0)))
+            writer.write(data[:5])
+            await writer.drain()
+            await asyncio.sleep(0.01)
+            writer.write(data[5:])
+            await writer.drain()
+            sent.append(await reader.read(1024))
+            await asyncio.sleep(0.2)
+            writer.close()
+
+        server = await asyncio.start_server(serve, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        link = MavlinkLink(f"tcp://127.0.0.1:{port}", heartbeat_hz=50.0)
+        assert await link.connect(2.0) is PX4
+        assert await _settle(lambda: link.position is not None and bool(sent))
+        await link.close()
+        server.close()
+        return link.position, sent[0]
+
+    pos, sent = asyncio.run(go())
+    assert pos.pos_ned_m == pytest.approx((0.7, 0.8, -1.0))
+    rx = mavlink2.MAVLink(None)
+    assert any(m.get_type() == "HEARTBEAT" for m in rx.parse_buffer(sent) or [])
+
+
+def test_serial_link_reads_and_writes_a_uart_here_a_pty():
+    import os
+    import tty
+
+    async def go():
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        peer = Peer()
+        link = MavlinkLink(f"serial://{os.ttyname(slave)}:921600", heartbeat_hz=50.0)
+        await link.open()
+        os.write(master, peer.encode(peer.heartbeat()) + peer.encode(peer.position(8000, pos=(0.1, 0.2, -0.3))))
+        assert await link.connect(2.0) is PX4
+        assert await _settle(lambda: link.position is not None)
+        await asyncio.sleep(0.1)
+        out = os.read(master, 4096)
+        pos = link.position
+        await link.close()
+        os.close(master)
+        os.close(slave)
+        return pos, out
+
+    pos, out = asyncio.run(go())
+    assert pos.pos_ned_m == pytest.approx((0.1, 0.2, -0.3))
+    rx = mavlink2.MAVLink(None)
+    assert any(m.get_type() == "HEARTBEAT" for m in rx.parse_buffer(out) or [])

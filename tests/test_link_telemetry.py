@@ -1,0 +1,64 @@
+"""The pure telemetry checks: final setpoint guard, sequence tracking, position validation, vehicle clock."""
+
+from __future__ import annotations
+
+import math
+
+from hypothesis import given
+from hypothesis import strategies as st
+
+from esaf2c_offboard.link.telemetry import (
+    LinkCounters,
+    Position,
+    PositionValidator,
+    SequenceTracker,
+    VehicleClock,
+    VelocityLimits,
+)
+
+anything = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@given(anything, anything, anything)
+def test_guard_never_lets_a_nonfinite_or_unclamped_value_through(vx, vy, vz):
+    lim = VelocityLimits(xy_mps=1.5, up_mps=1.0, down_mps=0.5)
+    (gx, gy, gz), changed = lim.guard((vx, vy, vz))
+    assert all(math.isfinite(v) for v in (gx, gy, gz))
+    assert -1.5 <= gx <= 1.5 and -1.5 <= gy <= 1.5 and -1.0 <= gz <= 0.5
+    assert changed == ((gx, gy, gz) != (vx, vy, vz) or any(math.isnan(v) for v in (vx, vy, vz)))
+
+
+@given(st.lists(st.integers(0, 255), min_size=1, max_size=60))
+def test_in_order_sequences_count_exactly_the_skipped_numbers(steps):
+    tracker, c = SequenceTracker(), LinkCounters()
+    seq, expected_lost = 0, 0
+    tracker.observe(seq, c)
+    for gap in steps:
+        gap = gap % 100
+        seq = (seq + gap + 1) % 256
+        expected_lost += gap
+        tracker.observe(seq, c)
+    assert (c.lost, c.duplicates, c.reordered) == (expected_lost, 0, 0)
+
+
+def test_validator_accepts_a_good_stream_and_notices_a_restart():
+    v, c = PositionValidator(max_jump_m=0.5), LinkCounters()
+    for i in range(5):
+        assert v.check(Position(10.0 + 0.01 * i, (0.01 * i, 0.0, -1.0), (1.0, 0.0, 0.0)), c) == "ok"
+    assert v.check(Position(10.02, (0.0, 0.0, -1.0), (0, 0, 0)), c) == "backwards"
+    assert v.check(Position(10.10, (0.7, 0.0, -1.0), (0, 0, 0)), c) == "jump"
+    assert v.check(Position(0.02, (0.7, 0.0, -1.0), (0, 0, 0)), c) == "restart"
+    assert v.check(Position(0.03, (0.71, 0.0, -1.0), (0, 0, 0)), c) == "ok"
+    assert (c.rejected_backwards, c.rejected_jump, c.vehicle_restarts) == (1, 1, 1)
+
+
+@given(st.floats(0.5, 50.0))
+def test_vehicle_clock_measures_the_speed_up_and_extrapolates_only_after_silence(k):
+    clock = VehicleClock(window_s=0.2, grace_s=0.05)
+    for i in range(30):
+        wall = 0.01 * i
+        clock.observe(100.0 + k * wall, wall)
+    assert math.isclose(clock.speed, k, rel_tol=1e-6)
+    last_v = 100.0 + k * 0.29
+    assert clock.now(0.30) == last_v  # within the grace: the newest timestamp
+    assert math.isclose(clock.now(0.29 + 0.05 + 0.1), last_v + 0.1 * k, rel_tol=1e-9)

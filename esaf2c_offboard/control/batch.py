@@ -1,8 +1,11 @@
-"""Batched fuzzy sliding-mode controllers: N independent axes with one config, numpy over (N, 9).
+"""Batched fuzzy sliding-mode controllers: N independent axes with one config, numpy over the 9 rules.
 
 The same equations as :class:`~esaf2c_offboard.control.esaf2c.FuzzySlidingModeController`
 (see its module docstring for the adaptive law and the variants); type reduction evaluates
 every switch point at once (:mod:`esaf2c_offboard.fuzzy.batch`), which gives EIASC's optimum.
+The parameters are stored rule-major, shape (54, N), so that every per-rule step is one
+contiguous operation over the N systems, updated in place with preallocated work arrays;
+``params`` gives a (N, 54) copy.
 Units: e in m, edot in m/s, u in m/s; arrays of shape (N,).
 """
 
@@ -10,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..fuzzy.batch import batch_consequents, batch_firing, batch_y_left, batch_y_right
-from ..fuzzy.rules import N_PARAMS
+from ..fuzzy.batch import clamp, consequents_rm, firing_rm, type_reduce_rm
+from ..fuzzy.rules import N_PARAMS, N_RULES
 from .base import check_batch_step
 from .esaf2c import FUZZY_NAMES, FuzzyConfig, IT2FSMCConfig, rule_base_for
 
@@ -33,9 +36,28 @@ class BatchFuzzySlidingModeController:
         self._iota = float(getattr(config, "iota", 1.0))
         self.reset()
 
+    @property
+    def params(self) -> np.ndarray:
+        """A copy of the 54 consequent coefficients of each system, shape (N, 54), rule by rule as (v0l, ..., v2r).
+
+        A copy, so that a value read between steps stays as it was; assign to set them.
+        """
+        return np.ascontiguousarray(self._params_rm.T)
+
+    @params.setter
+    def params(self, value: np.ndarray) -> None:
+        value = np.asarray(value, dtype=float)
+        if value.shape != (self.n, N_PARAMS):
+            raise ValueError(f"params must have shape ({self.n}, {N_PARAMS}), got {value.shape}")
+        self._params_rm = np.ascontiguousarray(value.T)
+
     def reset(self) -> None:
         """All consequents back to zero."""
-        self.params = np.zeros((self.n, N_PARAMS))
+        self._params_rm = np.zeros((N_PARAMS, self.n))
+        self._phi = np.empty((3, self.n))  # regressor [1, e, edot], inputs clamped to the universe
+        self._phi[0] = 1.0
+        self._weights = np.empty((N_RULES, 2, self.n))
+        self._scratch = np.empty((N_RULES, 2, self.n))
         self.s = np.zeros(self.n)
         self.y_fuzzy = np.zeros(self.n)
         self.u_robust = np.zeros(self.n)
@@ -44,34 +66,47 @@ class BatchFuzzySlidingModeController:
         """One step for N systems, eqs. (19), (7), (9)-(11), (23)-(30): e (m), edot (m/s), dt (s) -> u (m/s)."""
         e, edot = check_batch_step(e, edot, dt, self.n)
         c = self.config
-        s = c.delta * e + edot
-        ec = np.clip(e, -c.universe, c.universe)
-        dc = np.clip(edot, -c.universe, c.universe)
-        fl, fu = batch_firing(self.rule_base, ec, dc)
-        yl, yr = batch_consequents(self.params, ec, dc)
-        y = 0.5 * (batch_y_left(yl, fl, fu) + batch_y_right(yr, fl, fu))
+        n = self.n
+        s = c.delta * e
+        s += edot
+        phi = self._phi
+        clamp(e, -c.universe, c.universe, out=phi[1])
+        clamp(edot, -c.universe, c.universe, out=phi[2])
+        fl, fu = firing_rm(self.rule_base, phi[1:])
+        p = self._params_rm
+        yl, yr = consequents_rm(p, phi)
+        y_l, y_r = type_reduce_rm(yl, yr, fl, fu)
+        y = y_l + y_r
+        y *= 0.5
         if self._smooth:
-            robust = c.beta * np.clip(s / self._iota, -1.0, 1.0)
+            robust = s / self._iota
+            clamp(robust, -1.0, 1.0, out=robust)
         else:
-            robust = c.beta * np.sign(s)
+            robust = np.sign(s)
+        robust *= c.beta
         u_raw = y + robust
-        u = np.clip(u_raw, -c.u_max, c.u_max)
+        u = clamp(u_raw, -c.u_max, c.u_max)
         dz = self._deadzone
-        s_dz = np.where(s > dz, s - dz, np.where(s < -dz, s + dz, 0.0))
+        s_dz = s - clamp(s, -dz, dz)
         frozen = ((u_raw >= c.u_max) & (s > 0.0)) | ((u_raw <= -c.u_max) & (s < 0.0))
-        s_dz = np.where(frozen, 0.0, s_dz)
-        x = self._kappa * np.abs(s_dz) * dt
-        leak = np.exp(-x)
+        s_dz[frozen] = 0.0
+        x = np.abs(s_dz)
+        x *= self._kappa
+        x *= dt
         with np.errstate(invalid="ignore", divide="ignore"):
             step = np.where(x > 0.0, -np.expm1(-x) / x * dt, dt)
-        g = c.lam * s_dz * step / (np.sum(fl, axis=1) + np.sum(fu, axis=1))
-        phi = np.stack([np.ones(self.n), ec, dc], axis=1)
-        p = self.params * leak[:, None]
-        p += np.einsum("nks,nj->nksj", np.stack([fl, fu], axis=2), g[:, None] * phi).reshape(self.n, N_PARAMS)
-        norm = np.sqrt(np.einsum("ij,ij->i", p, p))
+        g = c.lam * s_dz * step / (np.sum(fl, axis=0) + np.sum(fu, axis=0))
+        w = self._weights
+        np.multiply(fl, g, out=w[:, 0])
+        np.multiply(fu, g, out=w[:, 1])
+        p *= np.exp(-x)
+        by_term = p.reshape(N_RULES, 2, 3, n)
+        by_term[:, :, 0] += w
+        for j in (1, 2):
+            by_term[:, :, j] += np.multiply(w, phi[j], out=self._scratch)
+        norm = np.sqrt(np.einsum("kn,kn->n", p, p))
         if np.any(norm > c.theta_max):
-            p *= np.where(norm > c.theta_max, c.theta_max / np.maximum(norm, 1e-300), 1.0)[:, None]
-        self.params = p
+            p *= np.where(norm > c.theta_max, c.theta_max / np.maximum(norm, 1e-300), 1.0)
         self.s = s
         self.y_fuzzy = y
         self.u_robust = robust

@@ -2,7 +2,9 @@
 
 Same equations as the scalar path (eqs. 3-4, 7, 9-11). Type reduction evaluates eq. (9)/(10)
 at every switch point with cumulative sums and takes the min/max: the exact optimum that
-EIASC finds by its early stop, without a data-dependent loop, so it vectorises.
+EIASC finds by its early stop, without a data-dependent loop, so it vectorises. Inside, the
+arrays are rule-major, shape (M, N) (the ``*_rm`` helpers): every per-rule step is then one
+contiguous numpy operation over the N systems.
 """
 
 from __future__ import annotations
@@ -10,71 +12,131 @@ from __future__ import annotations
 import numpy as np
 
 from .reduce import REL_TINY
-from .rules import N_PARAMS, RuleBase
+from .rules import N_PARAMS, N_RULES, RuleBase
 
 
-def _shape(adx: np.ndarray, half_width: float, plateau: float) -> np.ndarray:
-    """Symmetric unit-height trapezoid at distance ``adx`` >= 0, elementwise."""
-    return np.clip((half_width - adx) / (half_width - plateau), 0.0, 1.0)
+def clamp(x: np.ndarray, lo: float, hi: float, out: np.ndarray | None = None) -> np.ndarray:
+    """``x`` clamped to ``[lo, hi]`` elementwise, as ``np.clip`` for finite input; two ufunc calls, a few us cheaper."""
+    out = np.maximum(x, lo, out=out)
+    return np.minimum(out, hi, out=out)
+
+
+def memberships_rm(rule_base: RuleBase, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper memberships of (N, Z, P), each of shape ``(3,) + x.shape``, at ``x`` clamped to the universe."""
+    p = rule_base.partition
+    u = p.universe
+    x = clamp(x, -u, u)
+    b = p.half_width
+    d = p.plateau
+    c = d if p.type1 else 0.0
+    # the distance to each set's centre, then the symmetric unit-height trapezoid of eqs. (3)-(4)
+    t = np.empty((3,) + x.shape)
+    np.add(x, u, out=t[0])
+    np.abs(x, out=t[1])
+    np.subtract(u, x, out=t[2])
+    np.subtract(b, t, out=t)
+    lower = np.divide(t, b - c)
+    return clamp(lower, 0.0, 1.0, out=lower), clamp(np.divide(t, b - d, out=t), 0.0, 1.0, out=t)
+
+
+def firing_rm(rule_base: RuleBase, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Firing intervals ``(f_lower, f_upper)`` of shape (9, N), rules in Table 1 order, eq. (7).
+
+    ``inputs`` is ``[e, edot]`` of shape (2, N); both go through the memberships at once.
+    """
+    lower, upper = memberships_rm(rule_base, inputs)
+    n = inputs.shape[1]
+    t_norm = np.multiply if rule_base.t_norm == "product" else np.minimum
+    return (t_norm(lower[:, None, 0], lower[None, :, 1]).reshape(N_RULES, n),
+            t_norm(upper[:, None, 0], upper[None, :, 1]).reshape(N_RULES, n))
+
+
+def consequents_rm(params_rm: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ordered consequent intervals ``(y_left, y_right)`` of shape (9, N) from ``params_rm`` (54, N).
+
+    ``phi`` is the regressor ``[1, e, edot]`` of shape (3, N), inputs already clamped.
+    """
+    v = np.einsum("ksjn,jn->ksn", params_rm.reshape(N_RULES, 2, 3, -1), phi)
+    return np.minimum(v[:, 0], v[:, 1]), np.maximum(v[:, 0], v[:, 1])
+
+
+def regressor_rm(e: np.ndarray, edot: np.ndarray) -> np.ndarray:
+    """The consequents' regressor ``[1, e, edot]``, shape (3, N)."""
+    return np.stack((np.ones_like(e), e, edot))
+
+
+def _min_switch(z: np.ndarray, num0: np.ndarray, den0: np.ndarray) -> np.ndarray:
+    """Minimum of eq. (9) over all switch points, shape (K,); ``z = y + 1j * (f_upper - f_lower)`` of shape (M, K).
+
+    ``num0`` and ``den0`` are the L = 0 sums ``sum(y * f_lower)`` and ``sum(f_lower)``, which do
+    not depend on the order, so only ``y`` and the increments are sorted, together in one call
+    as the real and imaginary parts (numpy sorts complex numbers by real part, then imaginary
+    part; the result does not depend on how ties are ordered); ``z`` is sorted in place, along
+    the rules (measured faster than transposing to sort each system's row). The increments are
+    >= 0, so the denominators never cancel; a switch point with a zero denominator has a zero
+    numerator (all its weights are 0), gives NaN and is ignored by ``fmin``. After the sort,
+    ``z`` holds ``y * dw + 1j * dw`` and one complex running sum gives numerators and denominators.
+    """
+    z.sort(axis=0)
+    np.multiply(z.real, z.imag, out=z.real)
+    z.real[0] += num0
+    z.imag[0] += den0
+    for k in range(1, z.shape[0]):
+        z[k] += z[k - 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        start = num0 / den0
+        ratio = z.real / z.imag
+    return np.fmin(start, np.fmin.reduce(ratio, axis=0))
+
+
+def type_reduce_rm(y_left: np.ndarray, y_right: np.ndarray, f_lower: np.ndarray,
+                   f_upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unchecked ``(y_l, y_r)`` of shape (N,) from rule-major (M, N) inputs, eqs. (9)-(10).
+
+    ``y_r`` is ``-y_l(-y_right)`` (upper firings on the largest consequents); both sides are
+    sorted and summed together as 2N systems.
+    """
+    n = y_left.shape[1]
+    z = np.empty((y_left.shape[0], 2 * n), dtype=complex)
+    z.real[:, :n] = y_left
+    np.negative(y_right, out=z.real[:, n:])
+    np.subtract(f_upper, f_lower, out=z.imag[:, :n])
+    z.imag[:, n:] = z.imag[:, :n]
+    num0 = np.empty(2 * n)
+    num0[:n] = np.einsum("ij,ij->j", y_left, f_lower)
+    num0[n:] = np.einsum("ij,ij->j", y_right, f_lower)
+    np.negative(num0[n:], out=num0[n:])
+    den0 = np.sum(f_lower, axis=0)
+    y = _min_switch(z, num0, np.concatenate((den0, den0)))
+    right = y[n:]
+    np.negative(right, out=right)
+    return y[:n], right
 
 
 def batch_memberships(rule_base: RuleBase, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper memberships of (N, Z, P), each of shape (N, 3), at ``x`` (N,) clamped to the universe."""
-    p = rule_base.partition
-    u = p.universe
-    x = np.clip(x, -u, u)
-    b = p.half_width
-    d = p.plateau
-    c = d if p.type1 else 0.0
-    dist = np.stack([x + u, np.abs(x), u - x], axis=1)
-    return _shape(dist, b, c), _shape(dist, b, d)
+    lower, upper = memberships_rm(rule_base, x)
+    return lower.T, upper.T
 
 
 def batch_firing(rule_base: RuleBase, e: np.ndarray, edot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Firing intervals ``(f_lower, f_upper)`` of shape (N, 9) in Table 1 order, eq. (7)."""
-    le, ue = batch_memberships(rule_base, e)
-    ld, ud = batch_memberships(rule_base, edot)
-    n = e.shape[0]
-    if rule_base.t_norm == "product":
-        fl = (le[:, :, None] * ld[:, None, :]).reshape(n, 9)
-        fu = (ue[:, :, None] * ud[:, None, :]).reshape(n, 9)
-    else:
-        fl = np.minimum(le[:, :, None], ld[:, None, :]).reshape(n, 9)
-        fu = np.minimum(ue[:, :, None], ud[:, None, :]).reshape(n, 9)
-    return fl, fu
+    fl, fu = firing_rm(rule_base, np.stack((e, edot)))
+    return fl.T, fu.T
 
 
 def batch_consequents(params: np.ndarray, e: np.ndarray, edot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ordered consequent intervals ``(y_left, y_right)`` of shape (N, 9) from ``params`` of shape (N, 54)."""
-    p = params.reshape(-1, 9, 6)
-    a = p[:, :, 0] + p[:, :, 1] * e[:, None] + p[:, :, 2] * edot[:, None]
-    b = p[:, :, 3] + p[:, :, 4] * e[:, None] + p[:, :, 5] * edot[:, None]
-    return np.minimum(a, b), np.maximum(a, b)
+    yl, yr = consequents_rm(np.ascontiguousarray(params.T), regressor_rm(e, edot))
+    return yl.T, yr.T
 
 
 def batch_y_left(y: np.ndarray, f_lower: np.ndarray, f_upper: np.ndarray) -> np.ndarray:
-    """``y_l`` of eq. (9) for each row: the minimum over switch points L = 0..M, shape (N,).
-
-    The L = 0 sums do not depend on the order, so only ``y`` and ``f_upper - f_lower`` are
-    sorted, together in one call as the real and imaginary parts of a complex array (numpy
-    sorts complex numbers by real part, then imaginary part; the result does not depend on
-    how ties are ordered). The increments are >= 0, so the denominators never cancel; a
-    switch point with a zero denominator has a zero numerator (all its weights are 0),
-    gives NaN and is ignored by ``fmin``.
-    """
-    z = np.sort(y + 1j * (f_upper - f_lower), axis=1)
-    ys = z.real
-    dw = z.imag
-    num0 = np.einsum("ij,ij->i", y, f_lower)
-    den0 = np.sum(f_lower, axis=1)
-    num = np.cumsum(ys * dw, axis=1)
-    num += num0[:, None]
-    den = np.cumsum(dw, axis=1)
-    den += den0[:, None]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        start = num0 / den0
-        ratio = num / den
-    return np.fmin(start, np.fmin.reduce(ratio, axis=1))
+    """``y_l`` of eq. (9) for each row: the minimum over switch points L = 0..M, shape (N,)."""
+    z = np.empty(y.shape[::-1], dtype=complex)
+    z.real = y.T
+    np.subtract(f_upper.T, f_lower.T, out=z.imag)
+    return _min_switch(z, np.einsum("ij,ij->i", y, f_lower), np.sum(f_lower, axis=1))
 
 
 def batch_y_right(y: np.ndarray, f_lower: np.ndarray, f_upper: np.ndarray) -> np.ndarray:
@@ -118,8 +180,9 @@ def batch_it2_evaluate(rule_base: RuleBase, params: np.ndarray, e: np.ndarray, e
     if params.ndim != 2 or params.shape[1] != N_PARAMS:
         raise ValueError(f"batch_it2_evaluate: params must have shape (N, {N_PARAMS}), got {params.shape}")
     u = rule_base.partition.universe
-    e = np.clip(e, -u, u)
-    edot = np.clip(edot, -u, u)
-    fl, fu = batch_firing(rule_base, e, edot)
-    yl, yr = batch_consequents(params, e, edot)
-    return 0.5 * (batch_y_left(yl, fl, fu) + batch_y_right(yr, fl, fu))
+    e = clamp(e, -u, u)
+    edot = clamp(edot, -u, u)
+    fl, fu = firing_rm(rule_base, np.stack((e, edot)))
+    yl, yr = consequents_rm(np.ascontiguousarray(params.T), regressor_rm(e, edot))
+    y_l, y_r = type_reduce_rm(yl, yr, fl, fu)
+    return 0.5 * (y_l + y_r)

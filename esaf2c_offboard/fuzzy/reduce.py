@@ -22,64 +22,80 @@ Floats = Sequence[float]
 _TINY = sys.float_info.min
 #: firings below this fraction of the largest one count as zero in :func:`type_reduce`.
 REL_TINY = 1e-12
-_FIRST = operator.itemgetter(0)
+
+
+def _eiasc_left(order: Sequence[int], y: Floats, dw: Floats, a: float, b: float) -> float:
+    """``y_l`` by EIASC (Wu & Nie 2011), eq. (9), visiting the rules in ``order`` (indices by ascending ``y``).
+
+    ``dw = f_upper - f_lower``; ``a = sum(y * f_lower)`` and ``b = sum(f_lower)`` over all
+    rules (the L = 0 start). Rules 1..L take the upper firing, the rest the lower one; L grows
+    until the average stops falling. A zero denominator (no lower firing and no upper firing
+    yet) just continues, so all-zero lower firings work. Sorting indices instead of
+    ``(y, dw)`` rows saves building the tuples (about 0.2 us a side at M = 9).
+    """
+    i = order[0]
+    it = iter(order)
+    next(it)
+    for j in it:
+        a += y[i] * dw[i]
+        b += dw[i]
+        if b > 0.0:
+            yl = a / b
+            if yl <= y[j]:
+                return yl
+        i = j
+    return (a + y[i] * dw[i]) / (b + dw[i]) if b <= 0.0 else a / b
+
+
+def _eiasc_right(order: Sequence[int], y: Floats, dw: Floats, a: float, b: float) -> float:
+    """``y_r`` by EIASC, eq. (10), ``order`` as in :func:`_eiasc_left`; rules R+1..M take the upper firing.
+
+    ``a`` and ``b`` are the same sums as there (the R = M start).
+    """
+    i = order[-1]
+    it = reversed(order)
+    next(it)
+    for j in it:
+        a += y[i] * dw[i]
+        b += dw[i]
+        if b > 0.0:
+            yr = a / b
+            if yr >= y[j]:
+                return yr
+        i = j
+    return (a + y[i] * dw[i]) / (b + dw[i]) if b <= 0.0 else a / b
 
 
 def eiasc_left_rows(rows: Sequence[tuple[float, float]], a: float, b: float) -> float:
-    """``y_l`` by EIASC (Wu & Nie 2011), eq. (9): rows ``(y, f_upper - f_lower)`` sorted by y.
-
-    ``a = sum(y * f_lower)`` and ``b = sum(f_lower)`` over all rules (the L = 0 start). Rules
-    1..L take the upper firing, the rest the lower one; L grows until the average stops
-    falling. A zero denominator (no lower firing and no upper firing yet) just continues,
-    so all-zero lower firings work.
-    """
-    last = len(rows) - 1
-    for i in range(last):
-        y, dw = rows[i]
-        a += y * dw
-        b += dw
-        if b > 0.0:
-            yl = a / b
-            if yl <= rows[i + 1][0]:
-                return yl
-    y, dw = rows[last]
-    return (a + y * dw) / (b + dw) if b <= 0.0 else a / b
+    """``y_l`` by EIASC, eq. (9), of rows ``(y, f_upper - f_lower)`` sorted by y; ``a``, ``b`` as in ``_eiasc_left``."""
+    return _eiasc_left(range(len(rows)), [r[0] for r in rows], [r[1] for r in rows], a, b)
 
 
 def eiasc_right_rows(rows: Sequence[tuple[float, float]], a: float, b: float) -> float:
-    """``y_r`` by EIASC, eq. (10): rows ``(y, f_upper - f_lower)`` sorted by y, rules R+1..M take the upper firing.
-
-    ``a = sum(y * f_lower)`` and ``b = sum(f_lower)`` over all rules (the R = M start).
-    """
-    for i in range(len(rows) - 1, 0, -1):
-        y, dw = rows[i]
-        a += y * dw
-        b += dw
-        if b > 0.0:
-            yr = a / b
-            if yr >= rows[i - 1][0]:
-                return yr
-    y, dw = rows[0]
-    return (a + y * dw) / (b + dw) if b <= 0.0 else a / b
+    """``y_r`` by EIASC, eq. (10), of rows ``(y, f_upper - f_lower)`` sorted by y; ``a``, ``b`` as in ``_eiasc_left``."""
+    return _eiasc_right(range(len(rows)), [r[0] for r in rows], [r[1] for r in rows], a, b)
 
 
 def eiasc(f_lower: list[float], f_upper: list[float], y_left: list[float],
           y_right: list[float]) -> tuple[float, float]:
-    """Unchecked EIASC ``(y_l, y_r)`` of validated lists in any order, eqs. (9)-(10); the scalar fast path."""
+    """Unchecked EIASC ``(y_l, y_r)`` of validated lists or tuples in any order, eqs. (9)-(10); the scalar fast path."""
     dw = list(map(operator.sub, f_upper, f_lower))
     b = sum(f_lower)
-    return (eiasc_left_rows(sorted(zip(y_left, dw), key=_FIRST), sum(map(operator.mul, y_left, f_lower)), b),
-            eiasc_right_rows(sorted(zip(y_right, dw), key=_FIRST), sum(map(operator.mul, y_right, f_lower)), b))
+    rules = range(len(dw))
+    a_left = sum(map(operator.mul, y_left, f_lower))
+    a_right = sum(map(operator.mul, y_right, f_lower))
+    return (_eiasc_left(sorted(rules, key=y_left.__getitem__), y_left, dw, a_left, b),
+            _eiasc_right(sorted(rules, key=y_right.__getitem__), y_right, dw, a_right, b))
 
 
 def eiasc_left_sorted(y: Floats, fl: Floats, fu: Floats) -> float:
     """``y_l`` by EIASC for ``y`` sorted ascending, eq. (9)."""
-    return eiasc_left_rows(list(zip(y, map(operator.sub, fu, fl))), sum(map(operator.mul, y, fl)), sum(fl))
+    return _eiasc_left(range(len(y)), y, list(map(operator.sub, fu, fl)), sum(map(operator.mul, y, fl)), sum(fl))
 
 
 def eiasc_right_sorted(y: Floats, fl: Floats, fu: Floats) -> float:
     """``y_r`` by EIASC for ``y`` sorted ascending, eq. (10)."""
-    return eiasc_right_rows(list(zip(y, map(operator.sub, fu, fl))), sum(map(operator.mul, y, fl)), sum(fl))
+    return _eiasc_right(range(len(y)), y, list(map(operator.sub, fu, fl)), sum(map(operator.mul, y, fl)), sum(fl))
 
 
 def _switch_value(y: Floats, w_first: Floats, w_rest: Floats, k: int) -> tuple[float, float]:
@@ -147,7 +163,10 @@ def _km(y: Floats, w_first: Floats, w_rest: Floats, left: bool, k: int | None, i
 
     The switch point is the number of consequents below the current value; a consequent
     equal to the value (a tie, often made by rounding) is tried on both sides and the better
-    side kept, so KM cannot stall on a tie that is not the optimum.
+    side kept, so KM cannot stall on a tie that is not the optimum. EKM's incremental sums only
+    choose the switch point: the value returned is recomputed from scratch there, because the
+    rounding of a large firing that was added and removed again can exceed 1e-9 of a small
+    remaining denominator (e.g. firings 1 and 1e-6), which the per-step cancellation check misses.
     """
     n = len(y)
     k_min = _first_valid_left(w_rest, w_first) if left else 0
@@ -174,6 +193,9 @@ def _km(y: Floats, w_first: Floats, w_rest: Floats, left: bool, k: int | None, i
         if best[1] == k:
             break
         value, k, a, b = best
+    if incremental:
+        a, b = _switch_value(y, w_first, w_rest, k)
+        value = a / b
     return value
 
 
@@ -214,14 +236,30 @@ METHODS: dict[str, tuple[SortedReducer, SortedReducer]] = {
 
 
 _NAMES = ("f_lower", "f_upper", "y_left", "y_right")
+_PLAIN = (list, tuple)
 
 
 def _as_floats(arrays: tuple[Floats, Floats, Floats, Floats]) -> tuple[Sequence[float], ...]:
     """The four arrays as finite real sequences (lists or tuples), or ValueError naming the array and index.
 
     Lists and tuples are used as they are (no copy: this is on the measured path), numpy
-    arrays become lists; every element must be a real number.
+    arrays become lists; every element must be a real number. Fast path: four plain lists or
+    tuples of equal nonzero length whose sums add up to a finite number pass in one check;
+    anything else (including a finite input whose sums overflow) gets the full check below.
     """
+    fl, fu, yl, yr = arrays
+    if type(fl) in _PLAIN and type(fu) in _PLAIN and type(yl) in _PLAIN and type(yr) in _PLAIN:
+        try:
+            finite = math.isfinite(sum(fl) + sum(fu) + sum(yl) + sum(yr))
+        except TypeError:
+            finite = False
+        if finite and len(fl) == len(fu) == len(yl) == len(yr) != 0:
+            return arrays
+    return _as_floats_checked(arrays)
+
+
+def _as_floats_checked(arrays: tuple[Floats, Floats, Floats, Floats]) -> tuple[Sequence[float], ...]:
+    """:func:`_as_floats` array by array, converting numpy arrays and iterables; ValueError on the first bad one."""
     out = []
     for name, a in zip(_NAMES, arrays):
         if isinstance(a, np.ndarray):
@@ -271,17 +309,17 @@ def type_reduce(f_lower: Floats, f_upper: Floats, y_left: Floats, y_right: Float
     if min(fl) < 0.0:
         i = list(fl).index(min(fl))
         raise ValueError(f"type_reduce: f_lower[{i}] = {fl[i]} is negative")
-    if any(map(operator.gt, chain(fl, yl), chain(fu, yr))):
-        if any(map(operator.gt, fl, fu)):
-            i = _first_bad(operator.gt, fl, fu)
-            raise ValueError(f"type_reduce: f_lower[{i}] = {fl[i]} > f_upper[{i}] = {fu[i]}")
+    if any(map(operator.gt, fl, fu)):
+        i = _first_bad(operator.gt, fl, fu)
+        raise ValueError(f"type_reduce: f_lower[{i}] = {fl[i]} > f_upper[{i}] = {fu[i]}")
+    if any(map(operator.gt, yl, yr)):
         i = _first_bad(operator.gt, yl, yr)
         raise ValueError(f"type_reduce: y_left[{i}] = {yl[i]} > y_right[{i}] = {yr[i]}")
     top = max(fu)
     if top <= 0.0:
         raise ValueError("type_reduce: all firings are zero, the output is undefined")
     tiny = max(_TINY, REL_TINY * top)
-    if min(filter(None, fl), default=1.0) < tiny or min(filter(None, fu)) < tiny:
+    if min(filter(None, chain(fl, fu))) < tiny:
         fl = [0.0 if v < tiny else v for v in fl]
         fu = [0.0 if v < tiny else v for v in fu]
     if method == "eiasc":

@@ -87,6 +87,18 @@ PARAMS: dict[str, dict[str, tuple[str, float, int]]] = {
     },
 }
 
+#: accepted PARAM_SET range of each parameter (parameter units), close to the PX4 and ArduCopter parameter
+#: references (lower bounds 0 where the rules refuse 0 themselves); a value outside is refused, as the
+#: autopilots refuse it (COM_OF_LOSS_T = 1e38 would switch the offboard-loss failsafe off). PX4's -1
+#: ("disabled") for the disarm timers is not modelled.
+PARAM_RANGES: dict[str, tuple[float, float]] = {
+    "COM_OF_LOSS_T": (0.0, 60.0), "COM_DISARM_PRFLT": (0.0, 20.0), "COM_DISARM_LAND": (0.0, 20.0),
+    "MIS_TAKEOFF_ALT": (0.0, 80.0), "MPC_TKO_SPEED": (0.0, 5.0), "MPC_LAND_SPEED": (0.0, 4.0),
+    "MPC_XY_CRUISE": (0.0, 20.0), "RTL_RETURN_ALT": (0.0, 150.0),
+    "GUID_TIMEOUT": (0.1, 5.0), "DISARM_DELAY": (0.0, 127.0), "LAND_SPEED": (30.0, 200.0),
+    "RTL_ALT": (200.0, 300000.0), "PILOT_TKOFF_ALT": (0.0, 1000.0),
+}
+
 _EARTH_RADIUS_M = 6378137.0
 _CMD_ARM_DISARM, _CMD_DO_SET_MODE, _CMD_NAV_TAKEOFF, _CMD_NAV_LAND, _CMD_NAV_RTL = 400, 176, 22, 21, 20
 _CMD_REQUEST_MESSAGE, _CMD_SET_MESSAGE_INTERVAL, _CMD_GET_MESSAGE_INTERVAL = 512, 511, 510
@@ -167,9 +179,10 @@ class SitlConfig:
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
         if self.signing_key is not None and len(self.signing_key) != 32:
             raise ValueError(f"signing_key must be 32 bytes, got {len(self.signing_key)}")
-        if not (-90.0 <= self.home_lat_deg <= 90.0 and -180.0 <= self.home_lon_deg <= 180.0
-                and math.isfinite(self.home_alt_amsl_m)):
-            raise ValueError("home lat_deg/lon_deg/alt_amsl_m out of range")
+        for name, lo, hi in (("lat_deg", -90.0, 90.0), ("lon_deg", -180.0, 180.0), ("alt_amsl_m", -1e4, 1e5)):
+            value = getattr(self, f"home_{name}")
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
+                raise ValueError(f"home.{name} must be in [{lo:g}, {hi:g}], got {value!r}")
         for key, hz in self.stream_hz.items():
             if key not in STREAMS:
                 raise ValueError(f"streams.{key}: unknown stream; known: {', '.join(STREAMS)}")
@@ -238,7 +251,10 @@ def config_from_mapping(doc: Mapping[str, Any], where: str = "sitl config",
     if autopilot is not None:
         kw["autopilot"] = autopilot
     if "signing_key" in kw:
-        kw["signing_key"] = parse_signing_key(kw["signing_key"]) if kw["signing_key"] else None
+        try:
+            kw["signing_key"] = parse_signing_key(kw["signing_key"]) if kw["signing_key"] else None
+        except ValueError as exc:
+            raise ValueError(f"{where}: sitl.signing_key: {exc}") from None
     for key, value in _section(doc, "home", where).items():
         if key not in _HOME_KEYS:
             raise ValueError(f"{where}: unknown key home.{key}")
@@ -794,8 +810,9 @@ class Sitl:
             return
         field_name, scale, _ = table[name]
         try:
-            if not math.isfinite(msg.param_value):
-                raise ValueError(f"{name} must be finite")
+            lo, hi = PARAM_RANGES[name]
+            if not (math.isfinite(msg.param_value) and lo <= msg.param_value <= hi):
+                raise ValueError(f"{name} must be in [{lo:g}, {hi:g}], got {msg.param_value!r}")
             new = replace(self.rules, **{field_name: float(msg.param_value) / scale})
         except ValueError as exc:
             self.counters["rx_bad_values"] += 1

@@ -198,7 +198,7 @@ def test_lost_duplicate_and_reordered_packets_are_counted():
         peer = Peer()
         link = await _locked(peer)
         frames = [peer.encode(peer.position(3000 + 10 * i, pos=(0.01 * i, 0.0, -1.0))) for i in range(8)]
-        for i in (0, 1, 4, 4, 3, 5, 6, 7):  # 2 lost (2, 3 skipped at 4), one duplicate, 3 late
+        for i in (0, 1, 4, 4, 3, 5, 6, 7):  # 2 skipped at 4, one duplicate, 3 late: 1 lost, 1 reordered
             peer.raw(frames[i])
         await _settle(lambda: link.counters.messages >= 9)
         c = link.counters
@@ -206,7 +206,7 @@ def test_lost_duplicate_and_reordered_packets_are_counted():
         return c
 
     c = asyncio.run(go())
-    assert (c.lost, c.duplicates, c.reordered) == (2, 1, 1)
+    assert (c.lost, c.duplicates, c.reordered) == (1, 1, 1)
 
 
 def test_nonfinite_jumping_and_backwards_positions_are_rejected_and_counted():

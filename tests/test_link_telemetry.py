@@ -61,4 +61,5 @@ def test_vehicle_clock_measures_the_speed_up_and_extrapolates_only_after_silence
     assert math.isclose(clock.speed, k, rel_tol=1e-6)
     last_v = 100.0 + k * 0.29
     assert clock.now(0.30) == last_v  # within the grace: the newest timestamp
-    assert math.isclose(clock.now(0.29 + 0.05 + 0.1), last_v + 0.1 * k, rel_tol=1e-9)
+    # past the grace: extrapolated from the newest message's arrival, so its age is never underestimated
+    assert math.isclose(clock.now(0.29 + 0.05 + 0.1), last_v + 0.15 * k, rel_tol=1e-9)

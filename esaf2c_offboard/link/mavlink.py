@@ -310,9 +310,12 @@ class MavlinkLink:
         mav.have_prefix_error = False
 
     def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        """One UDP datagram, parsed on its own; one that ends mid-frame is a truncated frame, counted as bad data."""
         self.counters.datagrams += 1
         self._reset_parser()
         self._parse(data, addr)
+        if self.mav.buf_len() > 0:
+            self.counters.bad_data += 1
 
     def _on_bytes(self, data: bytes) -> None:
         self.counters.datagrams += 1

@@ -64,6 +64,7 @@ class SequenceTracker:
             counters.duplicates += 1
         elif delta > 128:
             counters.reordered += 1
+            counters.lost = max(counters.lost - 1, 0)  # it was counted lost at the gap it left
         else:
             counters.lost += delta - 1
             self.last = seq
@@ -112,7 +113,9 @@ class VehicleClock:
     ``window_s`` of wall time apart (clamped to [0.1, 1000]), so timeouts measured on
     this clock mean vehicle seconds even when no message arrives. While messages flow the
     clock reads the newest timestamp; it extrapolates only after ``grace_s`` of wall-time
-    silence, so scheduling jitter of a sped-up simulator is not mistaken for lost time.
+    silence, so scheduling jitter of a sped-up simulator is not mistaken for lost time;
+    past the grace it extrapolates from the newest message's arrival, so the age of that
+    message (and the stale-position failsafe) is never underestimated.
     """
 
     window_s: float = 0.2
@@ -144,7 +147,8 @@ class VehicleClock:
         """The vehicle's time at wall time ``wall_s``, s (0 before it sent anything)."""
         if self._vehicle_s is None:
             return 0.0
-        return self._vehicle_s + max(wall_s - self._wall_s - self.grace_s, 0.0) * self.speed
+        gap_s = wall_s - self._wall_s
+        return self._vehicle_s if gap_s <= self.grace_s else self._vehicle_s + gap_s * self.speed
 
 
 @dataclass(frozen=True)

@@ -71,7 +71,8 @@ def test_printed_config_loads_back_to_the_same_config():
     cfg = load_config(None, ["loop.rate_hz=250", "controller.x.delta=0.9"])
     again = config_from_dict(tomllib.loads(dump_config(cfg)))
     assert again.loop == cfg.loop and again.mission == cfg.mission and again.failsafe == cfg.failsafe
-    assert again.controller.x["delta"] == 0.9 and again.controller.x["lam"] == 5.0
+    assert again.controller.x["delta"] == 0.9
+    assert again.controller.x["lam"] == controller_config("esaf2c", "x").lam  # the shipped default, printed
 
 
 @pytest.mark.parametrize("name", ["px4-sitl.toml", "ardupilot-sitl.toml", "real-flight.toml"])

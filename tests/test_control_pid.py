@@ -84,7 +84,7 @@ def test_output_limits_hold():
 
 
 def test_pid_state_has_empty_fuzzy_fields():
-    c = make_controller("pid", "z")
+    c = make_controller("pid", "z", kp=1.5, ki=0.1, kd=0.1)
     c.update(0.4, 0.0, DT_S)
     s = c.state
     assert s.params == () and s.y_fuzzy == 0.0 and s.S == 0.0

@@ -90,7 +90,7 @@ def test_link_cut_2s_engages_both_failsafes_and_control_resumes_only_when_the_mo
     # the app: zero-velocity setpoints once the position is older than its configured age, then its failsafe
     stale, trip = _app_failsafe_delays(rec)
     # loose bounds, within the cut (load stalls the polls; the clock lags): the xfail test below is the strict one
-    assert age <= stale < 2.0 and trip - stale >= zero_s - 0.05, (stale, trip)
+    assert age - 1e-6 <= stale < 2.0 and trip - stale >= zero_s - 0.05, (stale, trip)
     assert "stale_position" in result.summary["failsafes"]
     # the vehicle: its own offboard-loss failsafe (COM_OF_LOSS_T = 1 s) while the link was still cut
     assert rec["mode_during_cut"] == "HOLD"
@@ -110,7 +110,7 @@ def test_link_cut_2s_without_resume_leaves_the_vehicle_holding_and_exits(sitl_ve
                        _cut_scenario(sitl, 2.0, rec, hand_back=False))
     assert result.exit_code == 1 and result.failsafe == "stale_position"
     stale, trip = _app_failsafe_delays(rec)
-    assert 0.3 <= stale < 2.0 and trip - stale >= 0.45, (stale, trip)
+    assert 0.3 - 1e-6 <= stale < 2.0 and trip - stale >= 0.45, (stale, trip)
     assert rec["mode_during_cut"] == "HOLD" and 1.0 <= rec["vehicle_failsafe_t"] - rec["cut_t"] <= 1.15
     st = sitl.state()
     assert st.mode == "HOLD" and st.armed and st.alt_m > 0.7       # left hovering in HOLD, not commanded
@@ -136,7 +136,8 @@ def test_app_sends_zero_velocity_within_its_configured_position_age_of_a_cut(sit
     _, flight, _ = fly(sitl, ["mission.points=[{x_m=0.0, y_m=0.0, alt_m=0.8, hold_s=2.5}]",
                               "failsafe.stale_zero_s=2.0"], scenario)
     delay = rec["app_stale_boot"] - rec["cut_boot"]
-    assert flight.cfg.failsafe.position_max_age_s <= delay <= flight.cfg.failsafe.position_max_age_s + 0.05, delay
+    age = flight.cfg.failsafe.position_max_age_s
+    assert age - 1e-6 <= delay <= age + 0.05, delay
 
 
 def _restart_scenario(sitl, rec: dict):

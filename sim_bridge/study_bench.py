@@ -1,0 +1,38 @@
+"""Study speed figures for ``esaf2c-study bench``: the whole Monte Carlo and the scalar real-time factor.
+
+``study_full_s``: wall time (s) of ``run`` over all four cases, four controllers, 100 seeds each
+(target <= 60 s on 2 cores; the paper's MATLAB needed 53.68 s for one 30 s ESAF2C run, Table 3).
+``sim_realtime_factor``: simulated seconds per wall second of one vehicle with three ESAF2C axis
+controllers on the scalar path the SITL uses, disturbance case (target >= 50). ``quick`` uses a
+2 s horizon and 4 seeds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+from sim_bridge import plant as plant_mod
+from sim_bridge.environment import load_environment
+from sim_bridge.study import CONTROLLERS, ControllerGroup, load_study_config, run_study, simulate_scalar
+
+#: the figures :func:`suite` returns (``esaf2c-study bench --only`` matches their names)
+FIGURES = ("study_full_s", "sim_realtime_factor")
+
+
+def suite(quick: bool) -> dict[str, float]:
+    """The two study figures: ``study_full_s`` (s) and ``sim_realtime_factor`` (simulated s / wall s)."""
+    cfg = load_study_config()
+    seeds = 100
+    if quick:
+        cfg = dataclasses.replace(cfg, duration_s=2.0, split_s=1.0)
+        seeds = 4
+    params = plant_mod.load_vehicle_params()
+    env = load_environment()
+    t0 = time.perf_counter()
+    run_study(cfg, ["nominal", "sine", "disturbance", "noise"], CONTROLLERS, seeds, {"nominal": params}, env)
+    full_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    simulate_scalar(cfg, cfg.case("disturbance"), ControllerGroup("esaf2c", 1), 0, params, env)
+    wall = time.perf_counter() - t0
+    return {"study_full_s": full_s, "sim_realtime_factor": cfg.duration_s / wall}

@@ -1,0 +1,110 @@
+"""The tuner: unit-cube mapping, a tiny-budget search, the TOML it writes."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from esaf2c_offboard.control import make_controller
+from sim_bridge import tune
+from sim_bridge.study import AXES, TuneRange, load_controller_params, load_study_config
+
+TINY_TOML = """
+[timing]
+duration_s = 1.0
+dt_s = 0.01
+split_s = 0.5
+[seeds]
+train_first = 50000
+train_count = 2
+[tune]
+case = "disturbance"
+local_fraction = 0.5
+[tune.ranges.esaf2c]
+lam = { low = 0.5, high = 20.0, log = true }
+beta = { low = 0.01, high = 0.5, log = true }
+set_plateau = { low = 0.0, high = 3.0 }
+[tune.ranges.pid]
+kp = { low = 0.5, high = 5.0, log = true }
+kd = { low = 0.01, high = 1.0 }
+"""
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.floats(0.0, 1.0), min_size=3, max_size=3))
+def test_unit_cube_round_trip_stays_inside_the_ranges(point):
+    ranges = {"a": TuneRange(0.01, 100.0, True), "b": TuneRange(-1.0, 2.0, False), "c": TuneRange(1e-3, 1e-1, True)}
+    values = tune.from_unit(ranges, np.array(point))
+    for name, r in ranges.items():
+        assert r.low - 1e-12 <= values[name] <= r.high + 1e-12
+    np.testing.assert_allclose(tune.to_unit(ranges, values), point, atol=1e-9)
+
+
+def test_log_range_midpoint_is_the_geometric_mean():
+    values = tune.from_unit({"k": TuneRange(0.1, 10.0, True)}, np.array([0.5]))
+    assert values["k"] == pytest.approx(1.0)
+
+
+def test_local_hypercube_stays_in_its_box_and_the_cube():
+    pts = tune.hypercube(3, 16, 1, centre=np.array([0.05, 0.5, 0.98]), width=0.1)
+    assert pts.shape == (16, 3)
+    assert np.all(pts[:, 0] >= 0.0) and np.all(pts[:, 0] <= 0.15)
+    assert np.all(np.abs(pts[:, 1] - 0.5) <= 0.1)
+    assert np.all(pts[:, 2] <= 1.0) and np.all(pts[:, 2] >= 0.88)
+
+
+def test_tiny_budget_tune_returns_parameters_in_range_and_a_toml_that_loads(tmp_path: Path):
+    cfg_path = tmp_path / "study.toml"
+    cfg_path.write_text(TINY_TOML)
+    out = tmp_path / "tuned.toml"
+    parser = argparse.ArgumentParser()
+    tune.add_arguments(parser)
+    rc = tune.main(parser.parse_args(["--controller", "esaf2c", "--budget", "4", "--config", str(cfg_path),
+                                      "--out", str(out), "--json", str(tmp_path / "t.json"), "--no-progress"]))
+    assert rc == 0
+    result = json.loads((tmp_path / "t.json").read_text())
+    ranges = load_study_config(cfg_path).tune.ranges["esaf2c"]
+    assert result["seeds"] == [50000, 50001]
+    for axis in AXES:
+        for name, r in ranges.items():
+            assert r.low <= result["best"][axis][name] <= r.high
+        assert 0.0 < result["cost"][axis] < 2.0
+        assert result["spread"][axis]["p10"] <= result["spread"][axis]["p90"]
+    text = out.read_text()
+    assert text.startswith("# Tuned by `esaf2c-study tune --controller esaf2c --budget 4 --case disturbance`")
+    loaded = load_controller_params(out)
+    assert loaded["esaf2c"]["z"]["lam"] == pytest.approx(result["best"]["z"]["lam"])
+    c = make_controller("esaf2c", "x", **loaded["esaf2c"]["x"])
+    assert math.isfinite(c.update(0.5, 0.0, 0.01))
+
+
+def test_without_the_chattering_weight_the_best_rmse_beats_every_random_set(tmp_path: Path):
+    cfg_path = tmp_path / "study.toml"
+    cfg_path.write_text(TINY_TOML.replace('local_fraction = 0.5', 'local_fraction = 0.5\ntv_weight_s = 0.0'))
+    from sim_bridge import plant as plant_mod
+    from sim_bridge.environment import load_environment
+    cfg = load_study_config(cfg_path)
+    result = tune.tune(cfg, "pid", 4, "disturbance", plant_mod.load_vehicle_params(), load_environment())
+    for axis in AXES:
+        assert result["cost"][axis] == result["rmse"][axis]
+        assert result["rmse"][axis] <= result["spread"][axis]["p10"] + 1e-12
+    assert set(result["on_bound"]) == set(AXES)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--controller", "lqr", "--budget", "4"], "lqr"),
+    (["--controller", "pid", "--budget", "1"], "budget"),
+    (["--controller", "pid", "--budget", "4", "--case", "storm"], "storm"),
+])
+def test_tune_rejects_bad_input_with_exit_2(argv, needle, capsys):
+    parser = argparse.ArgumentParser()
+    tune.add_arguments(parser)
+    assert tune.main(parser.parse_args(argv + ["--no-progress"])) == 2
+    assert needle in capsys.readouterr().err

@@ -311,7 +311,7 @@ class Flight:
         log.info("waiting up to %g s for %s to be handed back", self.cfg.failsafe.mode_return_wait_s,
                  autopilot.offboard_mode)
         mark = self.link.heartbeat_wall_s
-        away = [False]
+        away = [self.link.mode != autopilot.offboard_mode]  # already out of it (our HOLD, the pilot's mode)
 
         def handed_back() -> bool:
             if self.link.heartbeat_wall_s <= mark:

@@ -4,8 +4,8 @@ One control step (Ts = 0.01 s): measured position (noisy in Case 3) and true vel
 ``e = p_d - p``, ``edot = v_d - v`` per axis (NED, m and m/s) -> ``u = controller.update(e, edot, Ts)``
 -> ``plant.step(u)`` (velocity set-point, NED, m/s). The vehicle starts landed at the origin, as the
 paper's take-off; altitude is ``-z``. Every controller learns from zero in every run. The Monte-Carlo
-path (:func:`simulate`) flies every case, plant, controller and seed in lockstep: cases with the same
-wind share one :class:`~sim_bridge.plant.QuadrotorBatch`, each controller type is one batched
+path (:func:`simulate`) flies every case, plant, controller and seed in lockstep in one
+:class:`~sim_bridge.plant.QuadrotorBatch` (wind switched per vehicle), each controller type is one batched
 controller per axis; the scalar path (:func:`simulate_scalar`) is the one the SITL uses, and the two
 agree to 1e-9. Tracking metrics use the true position (the noise is a sensor error, not a tracking
 error). Every metric is smaller-is-better.
@@ -463,8 +463,8 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
              progress: bool = False, desc: str = "") -> list[Trace]:
     """Fly every segment in lockstep; one :class:`Trace` per segment (views into shared arrays).
 
-    Segments with the same wind setting share one :class:`~sim_bridge.plant.QuadrotorBatch` (plant
-    parameters and noise power per vehicle; zero noise power is exactly no noise), and every axis
+    All segments share one :class:`~sim_bridge.plant.QuadrotorBatch` (plant parameters, noise power
+    and the wind switch per vehicle; zero noise power is exactly no noise), and every axis
     controller type with the same overrides is one batched controller across all segments: this is
     what makes the 4-case, 4-controller, 100-seed study fast. ``record_first`` keeps the controller
     inputs of each segment's first vehicle (for the compute-time replay and the adaptation figure).
@@ -483,18 +483,16 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
     ref_stack = np.stack([r[1] for r in refs])
     vref_stack = np.stack([r[2] for r in refs])
     kind_of = np.concatenate([np.full(sz, kinds.index(s.case.reference)) for s, sz in zip(segments, sizes)])
-    plants = []
-    for wind in sorted({s.case.wind for s in segments}):
-        members = [i for i, s in enumerate(segments) if s.case.wind == wind]
-        idx = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in members])
-        seeds = [sd for i in members for sd in segments[i].seeds]
-        plist = [segments[i].params for i in members for _ in segments[i].seeds]
-        noisy = any(segments[i].noise_power for i in members)
-        powers = ([p for i in members for p in (segments[i].noise_power or (0.0,) * sizes[i])] if noisy else None)
-        penv = environment_for(CaseSpec("", "step", wind, ()), env)
-        same = all(p is plist[0] for p in plist)
-        quad = plant_mod.QuadrotorBatch(plist[0] if same else plist, penv, seeds, noise_power=powers)
-        plants.append((_index(idx), quad))
+    seeds = [sd for s in segments for sd in s.seeds]
+    plist = [s.params for s in segments for _ in s.seeds]
+    noisy = any(s.noise_power for s in segments)
+    powers = [p for s, sz in zip(segments, sizes) for p in (s.noise_power or (0.0,) * sz)] if noisy else None
+    windy = [s.case.wind for s in segments for _ in s.seeds]
+    penv = environment_for(CaseSpec("", "step", any(windy), ()), env)
+    same = all(p is plist[0] for p in plist)
+    quad = plant_mod.QuadrotorBatch(plist[0] if same else plist, penv, seeds, noise_power=powers,
+                                    wind_on=None if all(windy) or not any(windy) else windy)
+    plants = [(slice(0, n), quad)]
     plans: list[list[tuple[slice | np.ndarray, Any]]] = []
     for axis in AXES:
         owners: dict[Any, list[int]] = {}

@@ -10,7 +10,6 @@ every ``flush_s`` of wall time, so a SIGKILL loses at most that much.
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import math
@@ -65,14 +64,13 @@ class FlightLog:
     flush_s: float = 0.1
     samples: list[Sample] = field(default_factory=list)
     _fh: IO[str] | None = None
-    _writer: Any = None
+    _row_fmt: str = ""
     _last_flush: float = 0.0
 
     def _open(self, first: Sample) -> None:
         assert self.path is not None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115 - open for the whole flight
-        self._writer = csv.writer(self._fh)
         header = ["t_s", "wall_s", "phase", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps",
                   "x_ref_m", "y_ref_m", "z_ref_m"]
         for a in AXES:
@@ -80,7 +78,9 @@ class FlightLog:
         for a, params in zip(AXES, first.params):
             header += [f"p{i}_{a}" for i in range(len(params))]
         header += ["failsafe", "latency_us", *LINK_COLUMNS]
-        self._writer.writerow(header)
+        self._fh.write(",".join(header) + "\n")
+        n_float = 9 + 15 + sum(len(p) for p in first.params)
+        self._row_fmt = "%.4f,%.4f,%s," + "%.9g," * n_float + "%s,%s" + ",%d" * len(LINK_COLUMNS) + "\n"
         self._last_flush = time.monotonic()
 
     def add(self, sample: Sample) -> None:
@@ -90,14 +90,13 @@ class FlightLog:
             return
         if self._fh is None:
             self._open(sample)
-        row: list[Any] = [f"{sample.t_s:.4f}", f"{sample.wall_s:.4f}", sample.phase,
-                          *sample.pos, *sample.vel, *sample.ref]
+        row: list[Any] = [sample.t_s, sample.wall_s, sample.phase, *sample.pos, *sample.vel, *sample.ref]
         for i in range(3):
             row += [sample.e[i], sample.edot[i], sample.s[i], sample.u_raw[i], sample.u[i]]
         for params in sample.params:
             row += params
         row += [sample.failsafe, "" if sample.latency_us is None else f"{sample.latency_us:.1f}", *sample.link]
-        self._writer.writerow(row)
+        self._fh.write(self._row_fmt % tuple(row))  # %-formatting: a quarter of csv.writer's cost per row
         now = time.monotonic()
         if now - self._last_flush >= self.flush_s:
             self._fh.flush()

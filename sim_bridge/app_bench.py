@@ -13,6 +13,9 @@ work, the plant does not matter here), ACKs commands and disarms on LAND.
   A deadline is missed when its step starts after the next deadline (a period lost); the
   peer streams positions at up to 250 Hz, the loop steps on the newest one. This figure
   includes the operating system's wake-up latency, so it drops on a loaded machine.
+- ``app_baseline_max_rate_hz`` / ``app_baseline_missed_pct_100hz``: the same rule applied, in the same
+  run, to an empty asyncio loop: the baseline the machine itself allows (``app_missed_pct_100hz``
+  is the app's share of missed deadlines at 100 Hz, beside it).
 - ``app_step_cpu_us``: CPU time of the app's process per control step in the 100 Hz run
   (receive, parse, three ESAF2C, send, log, heartbeat): 1e6 / this bounds the loop rate
   on one free core, whatever the load.
@@ -29,7 +32,8 @@ import tempfile
 import time
 from typing import Any
 
-FIGURES = ("app_latency_p50_us", "app_latency_p99_us", "app_max_rate_hz", "app_step_cpu_us")
+FIGURES = ("app_latency_p50_us", "app_latency_p99_us", "app_max_rate_hz", "app_missed_pct_100hz",
+           "app_baseline_max_rate_hz", "app_baseline_missed_pct_100hz", "app_step_cpu_us")
 RATES_HZ = (100.0, 250.0, 500.0, 750.0, 1000.0, 1500.0, 2000.0)
 PEER_MAX_HZ = 250.0
 log = logging.getLogger(__name__)
@@ -138,17 +142,53 @@ def suite(quick: bool) -> dict[str, float]:
         out["app_latency_p50_us"] = float(s["latency_us"]["p50"])
         out["app_latency_p99_us"] = float(s["latency_us"]["p99"])
         out["app_step_cpu_us"] = 1e6 * float(s["cpu_s"]) / max(int(s["steps"]), 1)
+        hold_s = 2.0 if quick else 10.0
         best = 0.0
         for rate in RATES_HZ:
-            s = _fly(rate, "wall", 2.0 if quick else 10.0, tmp)
+            s = _fly(rate, "wall", hold_s, tmp)
             steps = max(int(s["steps"]), 1)
             missed = int(s["missed_deadlines"])
             log.info("wall loop at %g Hz: %d steps, %d missed (%.2f %%)", rate, steps, missed, 100 * missed / steps)
+            if rate == RATES_HZ[0]:
+                out["app_missed_pct_100hz"] = 100.0 * missed / steps
             if missed / steps >= 0.01 or s["exit"] != "ok":
                 break
             best = rate
         out["app_max_rate_hz"] = best
+        best = 0.0
+        for rate in RATES_HZ:
+            pct = asyncio.run(_bare_loop_missed_pct(rate, hold_s))
+            if rate == RATES_HZ[0]:
+                out["app_baseline_missed_pct_100hz"] = pct
+            if pct >= 1.0:
+                break
+            best = rate
+        out["app_baseline_max_rate_hz"] = best
     return out
+
+
+async def _bare_loop_missed_pct(rate_hz: float, duration_s: float) -> float:
+    """The baseline for ``app_max_rate_hz``: an empty asyncio loop on the same absolute deadlines, % missed.
+
+    What the machine itself allows (its wake-up latency and the time it is descheduled), measured
+    in the same run by the same rule as the app's loop: a deadline is missed when its step starts
+    after the next deadline.
+    """
+    period = 1.0 / rate_hz
+    n = int(rate_hz * duration_s)
+    start = time.monotonic()
+    missed = 0
+    k = 0
+    while k < n:
+        k += 1
+        delay = start + k * period - time.monotonic()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        elif -delay > period:
+            behind = int(-delay / period)
+            missed += behind
+            k += behind
+    return 100.0 * missed / n
 
 
 if __name__ == "__main__":

@@ -50,6 +50,11 @@ TARGETS: dict[str, tuple[str, float]] = {
     "eiasc_speedup_vs_pyit2fls": (">=", 3.0),
     "eiasc_core_speedup_vs_pyit2fls": (">=", 3.0),
     "it2_eval_speedup_vs_pyit2fls": (">=", 5.0),
+    "study_full_s": ("<=", 60.0),
+    "sim_realtime_factor": (">=", 50.0),
+    "app_latency_p50_us": ("<=", 500.0),
+    "app_latency_p99_us": ("<=", 3000.0),
+    "app_max_rate_hz": (">=", 500.0),
 }
 
 #: ratio figure -> (numerator, denominator); used when a suite did not measure the ratio itself

@@ -3,13 +3,14 @@
 ``study_full_s``: wall time (s) of ``run`` over all four cases, four controllers, 100 seeds each
 (target <= 60 s on 2 cores; the paper's MATLAB needed 53.68 s for one 30 s ESAF2C run, Table 3).
 ``sim_realtime_factor``: simulated seconds per wall second of one vehicle with three ESAF2C axis
-controllers on the scalar path the SITL uses, disturbance case (target >= 50). ``quick`` uses a
+controllers on the scalar path the SITL uses, disturbance case, median of 5 seeds (target >= 50). ``quick`` uses a
 2 s horizon and 4 seeds.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import statistics
 import time
 
 from sim_bridge import plant as plant_mod
@@ -32,7 +33,9 @@ def suite(quick: bool) -> dict[str, float]:
     t0 = time.perf_counter()
     run_study(cfg, ["nominal", "sine", "disturbance", "noise"], CONTROLLERS, seeds, {"nominal": params}, env)
     full_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    simulate_scalar(cfg, cfg.case("disturbance"), ControllerGroup("esaf2c", 1), 0, params, env)
-    wall = time.perf_counter() - t0
-    return {"study_full_s": full_s, "sim_realtime_factor": cfg.duration_s / wall}
+    walls = []
+    for seed in range(5):
+        t0 = time.perf_counter()
+        simulate_scalar(cfg, cfg.case("disturbance"), ControllerGroup("esaf2c", 1), seed, params, env)
+        walls.append(time.perf_counter() - t0)
+    return {"study_full_s": full_s, "sim_realtime_factor": cfg.duration_s / statistics.median(walls)}

@@ -15,7 +15,7 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -84,10 +84,16 @@ class FlightLog:
         self._last_flush = time.monotonic()
 
     def add(self, sample: Sample) -> None:
-        """Record one step; writes it and flushes when ``flush_s`` of wall time has passed."""
-        self.samples.append(sample)
+        """Record one step; writes it and flushes when ``flush_s`` of wall time has passed.
+
+        With a file, the adaptive parameters (162 numbers a step) go to the file only: the
+        samples kept in memory for the summary drop them, so a long flight does not fill the
+        companion computer's memory.
+        """
         if self.path is None:
+            self.samples.append(sample)
             return
+        self.samples.append(replace(sample, params=()))
         if self._fh is None:
             self._open(sample)
         row: list[Any] = [sample.t_s, sample.wall_s, sample.phase, *sample.pos, *sample.vel, *sample.ref]

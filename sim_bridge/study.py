@@ -320,6 +320,13 @@ def load_study_config(path: str | Path | None = None) -> StudyConfig:
     return study_config_from_mapping(doc)
 
 
+#: the tuner's output (``esaf2c-study tune``, same budget for every controller): what ``run`` flies by default.
+#: It is not the app's ``make_controller`` default: tuned on this zero-latency loop for step RMSE, its x axis
+#: falls into a limit cycle behind the app's extra control step of latency and setpoint slew limit (settled
+#: RMSE 0.05-0.12 m in the SITL against 0.01-0.03 m with the hand-picked defaults).
+TUNED_PARAMS = Path(__file__).with_name("data") / "tuned.toml"
+
+
 def load_controller_params(path: str | Path | None) -> dict[str, dict[str, dict[str, Any]]]:
     """Per-controller, per-axis parameter overrides from a TOML file (``[name.axis]`` tables), or ``{}``.
 
@@ -1087,7 +1094,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plant", default="nominal",
                         help="comma list: nominal and/or perturbations from the config, or 'all'")
     parser.add_argument("--config", default=None, help="study TOML (default configs/study.toml)")
-    parser.add_argument("--params", default=None, help="controller parameters TOML ([name.axis] tables)")
+    parser.add_argument("--params", default=str(TUNED_PARAMS),
+                        help="controller parameters TOML ([name.axis] tables); default: the tuner's output "
+                             "shipped as sim_bridge/data/tuned.toml")
     parser.add_argument("--vehicle", default=None, help="vehicle parameters TOML (default: the plant's)")
     parser.add_argument("--environment", default=None, help="environment TOML (default: the plant's)")
     parser.add_argument("--json", default=None, help="write the report JSON here")

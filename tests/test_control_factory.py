@@ -35,6 +35,11 @@ def test_every_name_and_axis_builds_a_fresh_controller(name, axis):
     assert isinstance(make_batch_controller(name, axis, 3), BatchAxisController)
 
 
+@pytest.mark.parametrize("name", ["esaf2c", "it2fsmc", "t1fsmc"])
+def test_shipped_delta_is_the_papers_per_axis_value(name):
+    assert [controller_config(name, axis).delta for axis in AXES] == [0.8, 0.7, 1.1]
+
+
 def test_every_shipped_value_is_a_field_of_its_config():
     for name, per_axis in shipped_defaults().items():
         assert name in NAMES

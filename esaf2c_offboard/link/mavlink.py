@@ -25,6 +25,7 @@ from esaf2c_offboard.link.telemetry import (
     PositionValidator,
     SequenceTracker,
     VehicleClock,
+    VehicleStateView,
     VelocityLimits,
 )
 from esaf2c_offboard.link.url import LinkUrl, parse_url
@@ -38,8 +39,6 @@ MAV_FRAME_LOCAL_NED = 1
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-MAV_LANDED_STATE_ON_GROUND = 1
 MSG_ID_LOCAL_POSITION_NED = 32
 MSG_ID_EXTENDED_SYS_STATE = 245
 #: Seconds between 1970 and 2015-01-01, the MAVLink signing epoch.
@@ -79,7 +78,7 @@ class _Stream(asyncio.Protocol):
         log.warning("link closed by the other end%s", f": {exc}" if exc else "")
 
 
-class MavlinkLink:
+class MavlinkLink(VehicleStateView):
     """A VehicleLink over pymavlink: heartbeat, vehicle lock, telemetry checks, commands.
 
     ``signing_key`` (32 bytes) signs everything sent (MAVLink 2 signing) and rejects
@@ -188,42 +187,6 @@ class MavlinkLink:
         if self._transport is not None:
             self._transport.close()
             self._transport = None
-
-    # -- state -------------------------------------------------------------------------
-    @property
-    def mode(self) -> str:
-        """The vehicle's current mode name from its last HEARTBEAT ("" before one)."""
-        if self.autopilot is None or self.custom_mode < 0:
-            return ""
-        return self.autopilot.mode_name(self.custom_mode)
-
-    @property
-    def armed(self) -> bool:
-        """True while the last HEARTBEAT says armed."""
-        return bool(self.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
-
-    @property
-    def on_ground(self) -> bool:
-        """True when EXTENDED_SYS_STATE says landed, or when disarmed."""
-        return self.landed_state == MAV_LANDED_STATE_ON_GROUND or not self.armed
-
-    def vehicle_time_s(self) -> float:
-        """The vehicle's clock now, s (extrapolated between its timestamps)."""
-        return self.clock.now(time.monotonic())
-
-    def heartbeat_age_s(self) -> float:
-        """Wall seconds since the vehicle's last HEARTBEAT (inf before one)."""
-        return time.monotonic() - self.heartbeat_wall_s if self.heartbeat_wall_s else math.inf
-
-    async def next_position(self, timeout_s: float) -> Position | None:
-        """Wait up to ``timeout_s`` wall seconds for a new accepted position."""
-        if not self._position_event.is_set():
-            try:
-                await asyncio.wait_for(self._position_event.wait(), timeout_s)
-            except TimeoutError:
-                return None
-        self._position_event.clear()
-        return self.position
 
     # -- sending -----------------------------------------------------------------------
     def _write(self, buf: bytes) -> None:

@@ -29,6 +29,7 @@ from esaf2c_offboard.link.telemetry import (
     Position,
     PositionValidator,
     VehicleClock,
+    VehicleStateView,
     VelocityLimits,
 )
 from esaf2c_offboard.link.url import LinkUrl, parse_url
@@ -37,8 +38,6 @@ log = logging.getLogger(__name__)
 vehicle_log = logging.getLogger("esaf2c_offboard.vehicle")
 
 MAV_RESULT_ACCEPTED = 0
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-MAV_LANDED_STATE_ON_GROUND = 1
 _CMD_DO_SET_MODE, _CMD_ARM_DISARM, _CMD_NAV_TAKEOFF, _CMD_SET_MESSAGE_INTERVAL = 176, 400, 22, 511
 
 
@@ -54,7 +53,7 @@ def mavsdk_url(url: LinkUrl) -> str:
     return f"{url.kind}://{url.host}:{url.port}"
 
 
-class MavsdkLink:
+class MavsdkLink(VehicleStateView):
     """A VehicleLink over MAVSDK 4 (``mavsdk.asyncio``); see the module docstring."""
 
     def __init__(self, url: str | LinkUrl, *, source_system: int = 1, target_system: int = 0,
@@ -123,42 +122,6 @@ class MavsdkLink:
         if self._mavsdk is not None:
             self._mavsdk.destroy()
             self._mavsdk = None
-
-    # -- state (same meaning as the pymavlink backend) ----------------------------------
-    @property
-    def mode(self) -> str:
-        """The vehicle's current mode name from its last HEARTBEAT ("" before one)."""
-        if self.autopilot is None or self.custom_mode < 0:
-            return ""
-        return self.autopilot.mode_name(self.custom_mode)
-
-    @property
-    def armed(self) -> bool:
-        """True while the last HEARTBEAT says armed."""
-        return bool(self.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
-
-    @property
-    def on_ground(self) -> bool:
-        """True when EXTENDED_SYS_STATE says landed, or when disarmed."""
-        return self.landed_state == MAV_LANDED_STATE_ON_GROUND or not self.armed
-
-    def vehicle_time_s(self) -> float:
-        """The vehicle's clock now, s."""
-        return self.clock.now(time.monotonic())
-
-    def heartbeat_age_s(self) -> float:
-        """Wall seconds since the vehicle's last HEARTBEAT (inf before one)."""
-        return time.monotonic() - self.heartbeat_wall_s if self.heartbeat_wall_s else math.inf
-
-    async def next_position(self, timeout_s: float) -> Position | None:
-        """Wait up to ``timeout_s`` wall seconds for a new accepted position."""
-        if not self._position_event.is_set():
-            try:
-                await asyncio.wait_for(self._position_event.wait(), timeout_s)
-            except TimeoutError:
-                return None
-        self._position_event.clear()
-        return self.position
 
     # -- sending -------------------------------------------------------------------------
     def send_velocity_ned(self, v_ned_mps: tuple[float, float, float]) -> tuple[tuple[float, float, float], int]:

@@ -6,8 +6,11 @@ times are the vehicle's ``time_boot_ms`` in seconds. Every rejection is counted.
 
 from __future__ import annotations
 
+import asyncio
 import math
+import time
 from dataclasses import dataclass, field
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -170,3 +173,59 @@ class VelocityLimits:
             changed |= w != v
             out.append(w)
         return (out[0], out[1], out[2]), changed
+
+
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_LANDED_STATE_ON_GROUND = 1
+
+
+class VehicleStateView:
+    """What both link backends derive the same way from the vehicle's HEARTBEAT, EXTENDED_SYS_STATE and clock.
+
+    The backend sets ``autopilot``, ``custom_mode`` (-1 before a HEARTBEAT), ``base_mode``,
+    ``landed_state``, ``clock``, ``heartbeat_wall_s``, ``position`` and ``_position_event``.
+    """
+
+    autopilot: Any
+    custom_mode: int
+    base_mode: int
+    landed_state: int
+    clock: VehicleClock
+    heartbeat_wall_s: float
+    position: Position | None
+    _position_event: asyncio.Event
+
+    @property
+    def mode(self) -> str:
+        """The vehicle's current mode name from its last HEARTBEAT ("" before one)."""
+        if self.autopilot is None or self.custom_mode < 0:
+            return ""
+        return self.autopilot.mode_name(self.custom_mode)
+
+    @property
+    def armed(self) -> bool:
+        """True while the last HEARTBEAT says armed."""
+        return bool(self.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def on_ground(self) -> bool:
+        """True when EXTENDED_SYS_STATE says landed, or when disarmed."""
+        return self.landed_state == MAV_LANDED_STATE_ON_GROUND or not self.armed
+
+    def vehicle_time_s(self) -> float:
+        """The vehicle's clock now, s (extrapolated between its timestamps)."""
+        return self.clock.now(time.monotonic())
+
+    def heartbeat_age_s(self) -> float:
+        """Wall seconds since the vehicle's last HEARTBEAT (inf before one)."""
+        return time.monotonic() - self.heartbeat_wall_s if self.heartbeat_wall_s else math.inf
+
+    async def next_position(self, timeout_s: float) -> Position | None:
+        """Wait up to ``timeout_s`` wall seconds for a new accepted position."""
+        if not self._position_event.is_set():
+            try:
+                await asyncio.wait_for(self._position_event.wait(), timeout_s)
+            except TimeoutError:
+                return None
+        self._position_event.clear()
+        return self.position

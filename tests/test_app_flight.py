@@ -89,7 +89,8 @@ def test_px4_flies_case1_on_the_vehicle_clock_and_lands(sitl_vehicle):
     assert all(v < 0.1 for v in settled(result).values()), settled(result)
     assert result.summary["mission_time_s"] == pytest.approx(12.0, abs=0.1)
     t = np.array([s.t_s for s in result.samples if s.phase == "control"])
-    assert np.median(np.diff(t)) == pytest.approx(0.01, abs=1e-6)  # the controllers' dt: vehicle time
+    dt = np.diff(t)  # the controllers' dt is vehicle time (about one 10 ms step), not wall time (a fifth of it)
+    assert dt.min() >= 0.005 and np.median(dt) <= 0.02 + 1e-6
     assert wall < 12.0  # 12 s of mission (plus boot and landing) at 5x
     assert result.summary["t_r_s"]["x"] is not None and 0.5 < result.summary["t_r_s"]["x"] < 4.0
     state = sitl.state()

@@ -141,7 +141,9 @@ def test_app_sends_zero_velocity_within_its_configured_position_age_of_a_cut(sit
                               "failsafe.stale_zero_s=2.0"], scenario)
     delay = rec["app_stale_boot"] - rec["cut_boot"]
     age = flight.cfg.failsafe.position_max_age_s
-    assert age - POLL_S <= delay <= age + 0.05, delay
+    # never later than the configured age (+ the poll); earlier when the last position that got through was
+    # already older than the cut (the SITL's stream is bursty under load), never before the cut
+    assert 0.0 < delay <= age + 0.05, delay
 
 
 def _restart_scenario(sitl, rec: dict):

@@ -16,7 +16,7 @@ import numpy as np
 from ..fuzzy.batch import clamp, consequents_rm, firing_rm, type_reduce_rm
 from ..fuzzy.rules import N_PARAMS, N_RULES
 from .base import check_batch_step
-from .esaf2c import FUZZY_NAMES, FuzzyConfig, IT2FSMCConfig, rule_base_for
+from .esaf2c import FuzzyConfig, setup_variant
 
 
 class BatchFuzzySlidingModeController:
@@ -25,15 +25,9 @@ class BatchFuzzySlidingModeController:
     def __init__(self, config: FuzzyConfig, n: int, axis: str = "x") -> None:
         if n < 1:
             raise ValueError(f"batch size n must be >= 1, got {n}")
-        self.config = config
         self.axis = axis
         self.n = n
-        self.name = FUZZY_NAMES[type(config)]
-        self.rule_base = rule_base_for(config)
-        self._smooth = not isinstance(config, IT2FSMCConfig)
-        self._kappa = float(getattr(config, "kappa", 0.0))
-        self._deadzone = float(getattr(config, "deadzone", 0.0))
-        self._iota = float(getattr(config, "iota", 1.0))
+        setup_variant(self, config)
         self.reset()
 
     @property

@@ -105,27 +105,13 @@ class IT2FSMCConfig:
 
 
 @dataclass(frozen=True)
-class T1FSMCConfig:
+class T1FSMCConfig(ESAF2CConfig):
     """T1-FSMC tunables: ESAF2C's fields with type-1 sets; ``set_plateau`` is the type-1 plateau.
 
     Default plateau 0.5: the middle of the IT2 sets' footprint (lower plateau 0, upper plateau 1).
     """
 
-    delta: float = 0.8
-    lam: float = 5.0
-    kappa: float = 0.1
-    iota: float = 0.2
-    beta: float = 0.2
-    deadzone: float = 0.005
-    u_max: float = 1.0
-    theta_max: float = 5.0
-    universe: float = 5.0
-    set_half_width: float = 5.0
     set_plateau: float = 0.5
-    t_norm: str = "product"
-
-    def __post_init__(self) -> None:
-        _check_fuzzy(self)
 
 
 FuzzyConfig = ESAF2CConfig | IT2FSMCConfig | T1FSMCConfig
@@ -140,18 +126,26 @@ def rule_base_for(config: FuzzyConfig) -> RuleBase:
                               type1=isinstance(config, T1FSMCConfig)), config.t_norm)
 
 
+def setup_variant(ctrl: object, config: FuzzyConfig) -> None:
+    """What the scalar and batch controllers read from their config: name, rule base, robust-term shape, gains.
+
+    IT2-FSMC has no ``kappa``, ``deadzone`` or ``iota``: leakage and dead zone 0, and sgn(S) instead of sat.
+    """
+    ctrl.config = config  # type: ignore[attr-defined]
+    ctrl.name = FUZZY_NAMES[type(config)]  # type: ignore[attr-defined]
+    ctrl.rule_base = rule_base_for(config)  # type: ignore[attr-defined]
+    ctrl._smooth = not isinstance(config, IT2FSMCConfig)  # type: ignore[attr-defined]
+    ctrl._kappa = float(getattr(config, "kappa", 0.0))  # type: ignore[attr-defined]
+    ctrl._deadzone = float(getattr(config, "deadzone", 0.0))  # type: ignore[attr-defined]
+    ctrl._iota = float(getattr(config, "iota", 1.0))  # type: ignore[attr-defined]
+
+
 class FuzzySlidingModeController:
     """One axis of ESAF2C, IT2-FSMC or T1-FSMC (chosen by the config's type); see the module docstring."""
 
     def __init__(self, config: FuzzyConfig = ESAF2CConfig(), axis: str = "x") -> None:
-        self.config = config
         self.axis = axis
-        self.name = FUZZY_NAMES[type(config)]
-        self.rule_base = rule_base_for(config)
-        self._smooth = not isinstance(config, IT2FSMCConfig)
-        self._kappa = float(getattr(config, "kappa", 0.0))
-        self._deadzone = float(getattr(config, "deadzone", 0.0))
-        self._iota = float(getattr(config, "iota", 1.0))
+        setup_variant(self, config)
         self._product = config.t_norm == "product"
         self.reset()
 

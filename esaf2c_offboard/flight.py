@@ -51,6 +51,7 @@ class Failsafe:
 
     reason: str
     action: str
+    vehicle_t_s: float  # when it tripped, on the vehicle's clock (s since its boot, extrapolated)
 
 
 @dataclass
@@ -147,7 +148,8 @@ class Flight:
         self._t0: float | None = None
         self._last_t: float | None = None
         self.missed_deadlines = 0
-        self._stale_since: float | None = None
+        #: vehicle-clock s at which the position went stale (None while it is fresh)
+        self.stale_since_s: float | None = None
         self._mode_lost_since: float | None = None
         self._restarts0 = 0
         self._mission_done = False
@@ -269,7 +271,8 @@ class Flight:
                 log.info("mission complete")
                 return
             if self.signal is not None and self.failsafe is None:
-                self.failsafe = Failsafe(f"signal:{self.signal}", self.cfg.failsafe.signal_action)
+                self.failsafe = Failsafe(f"signal:{self.signal}", self.cfg.failsafe.signal_action,
+                                         self.link.vehicle_time_s())
                 self.failsafe_history.append(self.failsafe.reason)
             fs = self.failsafe
             if fs is None:
@@ -324,7 +327,7 @@ class Flight:
         back = await self._wait_until(handed_back, self.cfg.failsafe.mode_return_wait_s)
         if back:
             log.info("%s handed back: resuming control", autopilot.offboard_mode)
-            self._stale_since = None
+            self.stale_since_s = None
             self._mode_lost_since = None
             self._last_t = None
             self.phase = "control"
@@ -446,7 +449,7 @@ class Flight:
 
     def _trip(self, reason: str, action: str) -> None:
         if self.failsafe is None:
-            self.failsafe = Failsafe(reason, action)
+            self.failsafe = Failsafe(reason, action, self.link.vehicle_time_s())
             self.failsafe_history.append(reason)
             self.phase = "failsafe"
             self._event.set()
@@ -473,18 +476,18 @@ class Flight:
             return
         self._mode_lost_since = None
         if now_v - pos.t_s > fs_cfg.position_max_age_s:
-            if self._stale_since is None:
-                self._stale_since = now_v
+            if self.stale_since_s is None:
+                self.stale_since_s = now_v
                 log.warning("position %.2f s old: zero velocity", now_v - pos.t_s)
             self.shaper.last = ZERO
             sent, _ = self.link.send_velocity_ned(ZERO)
             self._record(tick_s - (self._t0 if self._t0 is not None else tick_s), pos, sent, sent, None, "stale")
-            if now_v - self._stale_since >= fs_cfg.stale_zero_s:
+            if now_v - self.stale_since_s >= fs_cfg.stale_zero_s:
                 self._trip("stale_position", fs_cfg.stale_action)
             return
-        if self._stale_since is not None:
-            log.info("position fresh again after %.2f s", max(now_v - self._stale_since, 0.0))
-            self._stale_since = None
+        if self.stale_since_s is not None:
+            log.info("position fresh again after %.2f s", max(now_v - self.stale_since_s, 0.0))
+            self.stale_since_s = None
         if not fresh and self._last_t is not None and self.cfg.loop.clock == "vehicle":
             self.link.send_velocity_ned(self.shaper.last)
             return

@@ -281,6 +281,8 @@ class Vehicle:
         self._flew_since_arm = False
         self._t_prev = self.boot_t_s
         self._messages: list[tuple[Severity, str]] = []
+        #: the failsafes this autopilot took, as (sim t_s, mode it switched to), oldest first
+        self.failsafe_log: list[tuple[float, str]] = []
         self._sp: _Target | None = None
         self._sp_t: float | None = None
         self._sp_is_velocity = False
@@ -567,6 +569,7 @@ class Vehicle:
         if self.mode.behaviour == "offboard" and self.last_setpoint_age_s(t_s) > r.offboard_loss_timeout_s:
             target = "LAND" if r.offboard_loss_action == "land" else "HOLD"
             self._enter(self._modes[target])
+            self.failsafe_log.append((t_s, target))
             self._say(Severity.CRITICAL, f"Failsafe activated: no offboard setpoints, switching to {target}")
         if (self.mode.behaviour == "guided" and self._sp_is_velocity and not self._guided_stopped
                 and self.last_setpoint_age_s(t_s) > r.guided_timeout_s):

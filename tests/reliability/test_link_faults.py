@@ -21,10 +21,6 @@ NO_PREARM = {"prearm_delay_s": 0.0}
 
 log = logging.getLogger(__name__)
 
-#: resolution of these measurements in sim time: the SITL's state is polled every 5 ms of wall time, at speed <= 4.
-POLL_S = 0.025
-
-
 def test_hover_holds_within_0_3_m_rms_under_loss_delay_jitter_duplicates_reordering_and_gusts(sitl_vehicle):
     env = load_environment(None, wind={"gusts_enabled": True, "gust_mean_interval_s": 4.0})
     faults = LinkFaults(loss=0.2, delay_s=0.05, jitter_s=0.02, duplicate=0.05, reorder=0.05)
@@ -49,7 +45,7 @@ def test_hover_holds_within_0_3_m_rms_under_loss_delay_jitter_duplicates_reorder
 
 
 def _cut_scenario(sitl, cut_s: float, record: dict, hand_back: bool):
-    """Cut both directions at mission time 1.5 s; record sim times of the cut, the vehicle's HOLD, the app's phases."""
+    """Cut both directions at mission time 1.5 s; record sim times of the cut, the vehicle's failsafes, the app's phases."""
     async def scenario(flight: Flight) -> None:
         await until_mission_time(flight, 1.5)
 
@@ -58,14 +54,11 @@ def _cut_scenario(sitl, cut_s: float, record: dict, hand_back: bool):
                 inj.cut(s.t_s, cut_s)
             return s.t_s, s.vehicle.boot_time_s(s.t_s), s.t_s - s.vehicle.last_setpoint_age_s(s.t_s)
         record["cut_t"], record["cut_boot"], record["last_setpoint_t"] = await asyncio.to_thread(sitl.call, cut)
-        hold_task = asyncio.ensure_future(
-            asyncio.to_thread(sitl.wait_until, lambda st: st.mode != "OFFBOARD", 3.0, 0.005))
         await until(lambda: flight.log.samples[-1].phase == "stale", what="zero-velocity setpoints")
-        record["app_stale_boot"] = (await asyncio.to_thread(sitl.state)).boot_s
+        assert flight.link.position is not None and flight.stale_since_s is not None
+        record["last_position_t"], record["app_stale_t"] = flight.link.position.t_s, flight.stale_since_s
         await until(lambda: flight.failsafe is not None, what="the app's failsafe")
-        record["app_trip_boot"] = (await asyncio.to_thread(sitl.state)).boot_s
-        hold = await hold_task
-        record["vehicle_failsafe_t"], record["mode_during_cut"] = hold.t_s, hold.mode
+        record["app_trip_t"] = flight.failsafe.vehicle_t_s
         end = await asyncio.to_thread(sitl.wait_until, lambda st: st.t_s > record["cut_t"] + cut_s + 1.0, 10.0)
         record["after_return"] = (end.mode, flight.phase)
         later = await asyncio.to_thread(sitl.wait_until, lambda st: st.t_s > end.t_s + 1.0, 10.0)
@@ -78,9 +71,35 @@ def _cut_scenario(sitl, cut_s: float, record: dict, hand_back: bool):
     return scenario
 
 
-def _app_failsafe_delays(rec: dict) -> tuple[float, float]:
-    """(zero-velocity setpoints, failsafe trip) after the cut, sim s (measured on the SITL, 5 ms wall polls)."""
-    return rec["app_stale_boot"] - rec["cut_boot"], rec["app_trip_boot"] - rec["cut_boot"]
+def _assert_vehicle_held_once_during_the_cut(sitl, rec: dict, cut_s: float) -> None:
+    """PX4's offboard-loss failsafe (COM_OF_LOSS_T = 1 s after the last setpoint) took HOLD once, inside the cut.
+
+    The vehicle logs its failsafe at the control step (10 ms) it takes it, so the bound is exact to one step.
+    """
+    sitl.wait_until(lambda st: st.t_s > rec["cut_t"] + cut_s, 10.0)
+    [(t_hold, mode)] = sitl.call(lambda s: list(s.vehicle.failsafe_log))
+    assert mode == "HOLD" and rec["cut_t"] < t_hold < rec["cut_t"] + cut_s
+    assert 1.0 < t_hold - rec["last_setpoint_t"] <= 1.0 + 0.01 + 1e-9, (t_hold, rec["last_setpoint_t"])
+
+
+#: wall s the app's event loop can stall when the in-process SITL thread and other load share the cores
+#: (seen: 0.125 s with one of the two cores taken by another process)
+STALL_S = 0.25
+
+
+def _assert_app_failsafes(rec: dict, age_s: float, zero_s: float, cut_s: float, speed: float) -> None:
+    """The app: zero velocity once its last position is older than ``age_s``, its failsafe ``zero_s`` later.
+
+    Instants on the app's clock (the vehicle's, extrapolated through the cut). The app checks at every tick,
+    every two periods of wall time without positions, so each instant comes at most a stalled loop
+    (``STALL_S`` wall, ``STALL_S * speed`` sim) late, and never early.
+    """
+    late_s = STALL_S * speed
+    assert rec["last_position_t"] <= rec["cut_boot"] + 1e-3, rec    # time_boot_ms rounds down to the ms
+    waited = rec["app_stale_t"] - rec["last_position_t"]
+    assert age_s < waited <= age_s + late_s, waited
+    assert zero_s <= rec["app_trip_t"] - rec["app_stale_t"] <= zero_s + late_s, rec
+    assert rec["app_trip_t"] < rec["cut_boot"] + cut_s, rec         # both while the link was still cut
 
 
 def test_link_cut_2s_engages_both_failsafes_and_control_resumes_only_when_the_mode_is_handed_back(sitl_vehicle):
@@ -89,16 +108,9 @@ def test_link_cut_2s_engages_both_failsafes_and_control_resumes_only_when_the_mo
     result, flight, _ = fly(sitl, ["mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=7.0}]",
                                    "failsafe.resume_on_mode_return=true", "failsafe.mode_return_wait_s=30"],
                             _cut_scenario(sitl, 2.0, rec, hand_back=True))
-    age, zero_s = flight.cfg.failsafe.position_max_age_s, flight.cfg.failsafe.stale_zero_s
-    # the app: zero-velocity setpoints once the position is older than its configured age, then its failsafe
-    stale, trip = _app_failsafe_delays(rec)
-    # loose bounds, within the cut (load stalls the polls; the clock lags): the xfail test below is the strict one
-    # both instants are polled (+-POLL_S each) and the app's clock extrapolates with a measured speed-up
-    assert age - POLL_S <= stale < 2.0 and trip - stale >= zero_s - 2 * POLL_S - 0.05, (stale, trip)
+    _assert_app_failsafes(rec, flight.cfg.failsafe.position_max_age_s, flight.cfg.failsafe.stale_zero_s, 2.0, 4.0)
     assert "stale_position" in result.summary["failsafes"]
-    # the vehicle: its own offboard-loss failsafe (COM_OF_LOSS_T = 1 s) while the link was still cut
-    assert rec["mode_during_cut"] == "HOLD"
-    assert 1.0 - POLL_S <= rec["vehicle_failsafe_t"] - rec["last_setpoint_t"] <= 1.15  # COM_OF_LOSS_T after the last setpoint
+    _assert_vehicle_held_once_during_the_cut(sitl, rec, 2.0)
     # link back: the app waits in HOLD, streaming nothing that moves the vehicle, until OFFBOARD is handed back
     mode, phase = rec["after_return"]
     assert mode == "HOLD" and phase in ("hold", "wait_mode") and rec["phase_1s"] == "wait_mode"
@@ -110,12 +122,11 @@ def test_link_cut_2s_engages_both_failsafes_and_control_resumes_only_when_the_mo
 def test_link_cut_2s_without_resume_leaves_the_vehicle_holding_and_exits(sitl_vehicle):
     sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules=NO_PREARM)
     rec: dict = {}
-    result, _, _ = fly(sitl, ["mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=6.0}]"],
-                       _cut_scenario(sitl, 2.0, rec, hand_back=False))
+    result, flight, _ = fly(sitl, ["mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=6.0}]"],
+                            _cut_scenario(sitl, 2.0, rec, hand_back=False))
     assert result.exit_code == 1 and result.failsafe == "stale_position"
-    stale, trip = _app_failsafe_delays(rec)
-    assert 0.3 - POLL_S <= stale < 2.0 and trip - stale >= 0.5 - 2 * POLL_S - 0.05, (stale, trip)
-    assert rec["mode_during_cut"] == "HOLD" and 1.0 - POLL_S <= rec["vehicle_failsafe_t"] - rec["last_setpoint_t"] <= 1.15
+    _assert_app_failsafes(rec, flight.cfg.failsafe.position_max_age_s, flight.cfg.failsafe.stale_zero_s, 2.0, 4.0)
+    _assert_vehicle_held_once_during_the_cut(sitl, rec, 2.0)
     st = sitl.state()
     assert st.mode == "HOLD" and st.armed and st.alt_m > 0.3       # left hovering in HOLD, not commanded
     last_setpoint_t = sitl.call(lambda s: s.t_s - s.vehicle.last_setpoint_age_s(s.t_s))
@@ -135,15 +146,15 @@ def test_app_sends_zero_velocity_within_its_configured_position_age_of_a_cut(sit
             return s.vehicle.boot_time_s(s.t_s)
         rec["cut_boot"] = await asyncio.to_thread(sitl.call, cut)
         await until(lambda: flight.log.samples[-1].phase == "stale", what="zero-velocity setpoints")
-        rec["app_stale_boot"] = (await asyncio.to_thread(sitl.state)).boot_s
+        assert flight.link.position is not None and flight.stale_since_s is not None
+        rec["last_position_t"], rec["stale_since"] = flight.link.position.t_s, flight.stale_since_s
 
     _, flight, _ = fly(sitl, ["mission.points=[{x_m=0.0, y_m=0.0, alt_m=0.8, hold_s=2.5}]",
                               "failsafe.stale_zero_s=2.0"], scenario)
-    delay = rec["app_stale_boot"] - rec["cut_boot"]
     age = flight.cfg.failsafe.position_max_age_s
-    # never later than the configured age (+ the poll); earlier when the last position that got through was
-    # already older than the cut (the SITL's stream is bursty under load), never before the cut
-    assert 0.0 < delay <= age + 0.05, delay
+    assert rec["last_position_t"] <= rec["cut_boot"] + 1e-3, rec    # time_boot_ms rounds down to the ms
+    waited = rec["stale_since"] - rec["last_position_t"]
+    assert age < waited <= age + STALL_S, waited                    # see _assert_app_failsafes
 
 
 def _restart_scenario(sitl, rec: dict):

@@ -127,7 +127,7 @@ class FailsafeConfig:
     resume_on_mode_return: bool = _opt(False, doc="resume when the pilot hands the mode back")
     mode_return_wait_s: float = _opt(10.0, 0.0, 3600.0, doc="how long to wait for that, s")
     on_vehicle_restart: str = _opt("exit", choices=("exit", "wait"), doc="vehicle rebooted mid-flight")
-    restart_wait_s: float = _opt(30.0, 0.0, 3600.0, doc="with wait: how long, s")
+    restart_wait_s: float = _opt(30.0, 0.0, 3600.0, doc="with wait: how long for the pilot to hand it back, s")
 
 
 @dataclass(frozen=True)

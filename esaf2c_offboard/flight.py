@@ -47,7 +47,8 @@ class _Interrupted(Exception):
 
 @dataclass(frozen=True)
 class Failsafe:
-    """Why the mission stopped and what to do: ``land``, ``hold``, ``release`` (stop commanding) or ``exit``."""
+    """Why the mission stopped and what to do: ``land``, ``hold``, ``release`` (stop commanding), ``exit``, or
+    ``wait`` (a rebooted vehicle: command nothing until the pilot hands it back)."""
 
     reason: str
     action: str
@@ -147,6 +148,7 @@ class Flight:
         self._ticker: asyncio.Task[None] | None = None
         self._t0: float | None = None
         self._last_t: float | None = None
+        self._resume_mission_t_s = 0.0   # mission time the next first step starts at (after a reboot)
         self.missed_deadlines = 0
         #: vehicle-clock s at which the position went stale (None while it is fresh)
         self.stale_since_s: float | None = None
@@ -290,9 +292,6 @@ class Flight:
         if fs.action == "hold":
             return self.link.on_ground
         self.phase = "released"
-        if fs.action == "exit" and self.cfg.failsafe.on_vehicle_restart == "wait":
-            await self._wait_until(lambda: self.link.heartbeat_age_s() < 1.0, self.cfg.failsafe.restart_wait_s,
-                                   interruptible=False)
         return self.link.on_ground
 
     # -- the pieces ----------------------------------------------------------------------
@@ -302,6 +301,8 @@ class Flight:
         assert autopilot is not None
         if fs.action in ("land", "exit"):
             return False
+        if fs.action == "wait":
+            return await self._wait_for_restarted_vehicle()
         if fs.action == "hold":
             self.phase = "hold"
             await self.link.set_mode(autopilot.hold_mode)
@@ -310,9 +311,38 @@ class Flight:
             self.phase = "released"
         if not self.cfg.failsafe.resume_on_mode_return or self.signal is not None:
             return False
+        return await self._wait_for_hand_back(self.cfg.failsafe.mode_return_wait_s)
+
+    async def _wait_for_restarted_vehicle(self) -> bool:
+        """``on_vehicle_restart = "wait"``: command nothing until the pilot hands the rebooted vehicle back.
+
+        The reboot reset the autopilot's message intervals, so they are asked for again. Control
+        resumes only when the pilot has armed it and handed OFFBOARD / GUIDED back; the app never
+        arms a vehicle that rebooted. Mission time resumes where the reboot stopped it, in the local
+        frame the autopilot reports now (an EKF that reset its origin moves the points with it).
+        """
+        autopilot = self.link.autopilot
+        assert autopilot is not None
+        self.phase = "released"
+        self._restarts0 = self.link.restarts
+        mission_t_s = self._last_t - self._t0 if self._last_t is not None and self._t0 is not None else 0.0
+        log.warning("vehicle rebooted: commanding nothing until it is armed and %s is handed back",
+                    autopilot.offboard_mode)
+        await self.link.request_rates(self.cfg.loop.rate_hz)
+        if self.signal is not None or not await self._wait_for_hand_back(self.cfg.failsafe.restart_wait_s):
+            return False
+        self._t0, self._resume_mission_t_s = None, mission_t_s
+        return True
+
+    async def _wait_for_hand_back(self, timeout_s: float) -> bool:
+        """Stream zero velocity (phase ``wait_mode``) until OFFBOARD / GUIDED is handed back, armed, with a fresh
+        position, in a HEARTBEAT newer than the wait's start; True then (phase ``control``), False after
+        ``timeout_s`` of vehicle time. PX4 accepts OFFBOARD only while setpoints stream; zero ones move nothing
+        in any other mode."""
+        autopilot = self.link.autopilot
+        assert autopilot is not None
         self.phase = "wait_mode"
-        log.info("waiting up to %g s for %s to be handed back", self.cfg.failsafe.mode_return_wait_s,
-                 autopilot.offboard_mode)
+        log.info("waiting up to %g s for %s to be handed back", timeout_s, autopilot.offboard_mode)
         mark = self.link.heartbeat_wall_s
         away = [self.link.mode != autopilot.offboard_mode]  # already out of it (our HOLD, the pilot's mode)
 
@@ -322,14 +352,16 @@ class Flight:
             if self.link.mode != autopilot.offboard_mode:
                 away[0] = True
                 return False
-            return away[0] and self._position_fresh()
+            return away[0] and self.link.armed and self._position_fresh()
 
-        back = await self._wait_until(handed_back, self.cfg.failsafe.mode_return_wait_s)
+        back = await self._wait_until(handed_back, timeout_s)
         if back:
             log.info("%s handed back: resuming control", autopilot.offboard_mode)
             self.stale_since_s = None
             self._mode_lost_since = None
             self._last_t = None
+            self.edot_filter = EdotFilter(self.cfg.loop.edot_filter_hz)   # e moved while away: no derivative kick
+            self.shaper.last = ZERO                                       # it was hovering under the autopilot
             self.phase = "control"
         return back
 
@@ -466,7 +498,7 @@ class Flight:
         assert autopilot is not None and self.mission is not None
         now_v = self.link.vehicle_time_s() if not fresh else max(pos.t_s, self.link.vehicle_time_s())
         if self.link.restarts != self._restarts0:
-            self._trip("vehicle_restart", "exit")
+            self._trip("vehicle_restart", self.cfg.failsafe.on_vehicle_restart)
             return
         if self.link.mode != autopilot.offboard_mode:
             if self._mode_lost_since is None:
@@ -492,7 +524,7 @@ class Flight:
             self.link.send_velocity_ned(self.shaper.last)
             return
         if self._t0 is None:
-            self._t0 = tick_s
+            self._t0 = tick_s - self._resume_mission_t_s
         dt = self.period_s if self._last_t is None else tick_s - self._last_t
         if dt <= 0.0:
             return

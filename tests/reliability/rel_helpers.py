@@ -266,6 +266,12 @@ def mode_command(sitl: Any, mode: str, system: int = 255, key: bytes | None = No
                                              *FLAVOURS[sitl.config.autopilot].mode_params(mode), 0, 0, 0, 0))
 
 
+def arm_command(system: int = 255, key: bytes | None = None) -> bytes:
+    """A COMPONENT_ARM_DISARM (arm) frame for vehicle 1/1, from ``system`` (a pilot's GCS)."""
+    e = Encoder(system, 190, key)
+    return e.frame(e.mav.command_long_encode(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0))
+
+
 def send_to_vehicle(sitl: Any, *frames: bytes) -> None:
     """Send frames to the SITL's offboard port from a fresh socket (another user of the same port)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

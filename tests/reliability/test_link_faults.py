@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 
 import pytest
 
 from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link.telemetry import LinkCounters, SequenceTracker
 from esaf2c_offboard.log import format_summary
-from rel_helpers import fly, mode_command, send_to_vehicle, until, until_mission_time
+from rel_helpers import arm_command, fly, mode_command, send_to_vehicle, until, until_mission_time
 from sim_bridge.environment import load_environment
 from sim_bridge.sitl import LinkFaults
 
@@ -157,24 +158,25 @@ def test_app_sends_zero_velocity_within_its_configured_position_age_of_a_cut(sit
     assert age < waited <= age + STALL_S, waited                    # see _assert_app_failsafes
 
 
+def _reboot(s) -> tuple[float, dict]:
+    s.reboot()
+    return s.t_s, dict(s.counters)
+
+
 def _restart_scenario(sitl, rec: dict):
     async def scenario(flight: Flight) -> None:
         await until_mission_time(flight, 1.5)
-
-        def reboot(s) -> dict:
-            s.reboot()
-            return dict(s.counters)
-        rec["at_restart"] = await asyncio.to_thread(sitl.call, reboot)
+        rec["restart_t"], rec["at_restart"] = await asyncio.to_thread(sitl.call, _reboot)
     return scenario
 
 
-@pytest.mark.parametrize("policy", ["exit", "wait"])
-def test_vehicle_restart_mid_flight_is_noticed_and_never_commanded_blindly(sitl_vehicle, policy: str):
+RESTART_FLIGHT = ["mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=4.0}]", "failsafe.restart_wait_s=3.0"]
+
+
+def test_vehicle_restart_mid_flight_with_exit_stops_commanding_at_once(sitl_vehicle):
     sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules=NO_PREARM)
     rec: dict = {}
-    result, _, _ = fly(sitl, ["mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=4.0}]",
-                              f'failsafe.on_vehicle_restart="{policy}"', "failsafe.restart_wait_s=3.0"],
-                       _restart_scenario(sitl, rec))
+    result, _, _ = fly(sitl, RESTART_FLIGHT + ['failsafe.on_vehicle_restart="exit"'], _restart_scenario(sitl, rec))
     after = sitl.counters
     assert result.failsafe == "vehicle_restart" and result.exit_code == 1, result.summary.get("failsafes")
     assert result.summary["counters"]["vehicle_restarts"] == 1
@@ -183,6 +185,48 @@ def test_vehicle_restart_mid_flight_is_noticed_and_never_commanded_blindly(sitl_
     # SITL catches up several steps at once, so allow 0.1 s of the app's 100 Hz stream
     assert accepted_after <= 10
     assert not sitl.state().armed                                # nobody re-armed the rebooted vehicle
+
+
+def test_vehicle_restart_with_wait_leaves_it_alone_and_exits_when_nobody_hands_it_back(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules=NO_PREARM)
+    rec: dict = {}
+    result, _, _ = fly(sitl, RESTART_FLIGHT + ['failsafe.on_vehicle_restart="wait"'], _restart_scenario(sitl, rec))
+    st = sitl.state()
+    assert result.failsafe == "vehicle_restart" and result.exit_code == 1, result.summary.get("failsafes")
+    assert st.t_s - rec["restart_t"] >= 3.0                     # it waited restart_wait_s
+    # only zero-velocity setpoints went out, which PX4 ignores outside OFFBOARD: the vehicle lies where it fell
+    assert not st.armed and st.mode == "HOLD" and st.landed
+    assert all(smp.u == (0.0, 0.0, 0.0) for smp in result.samples if smp.phase != "control")
+
+
+def test_vehicle_restart_with_wait_resumes_the_mission_once_the_pilot_arms_and_hands_offboard_back(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules={**NO_PREARM, "takeoff_alt_m": 1.0})
+    rec: dict = {}
+
+    async def scenario(flight: Flight) -> None:
+        await until_mission_time(flight, 1.5)
+        rec["restart_t"], _ = await asyncio.to_thread(sitl.call, _reboot)
+        # the rebooted autopilot (disarmed, HOLD) lets the vehicle fall; the app must not touch it
+        down = await asyncio.to_thread(sitl.wait_until, lambda st: st.landed, 10.0)
+        idle = await asyncio.to_thread(sitl.wait_until, lambda st: st.t_s > down.t_s + 0.5, 10.0)
+        rec["before_pilot"] = (idle.mode, idle.armed, flight.phase)
+        send_to_vehicle(sitl, mode_command(sitl, "TAKEOFF"), arm_command())     # the pilot takes off again
+        up = await asyncio.to_thread(sitl.wait_until, lambda st: st.alt_m > 0.7 and st.mode != "TAKEOFF", 20.0)
+        rec["pilot_alt_m"] = up.alt_m
+        send_to_vehicle(sitl, mode_command(sitl, "OFFBOARD"))                   # and hands it back
+        await until(lambda: flight.phase == "control", what="control resumed")
+        rec["resumed_t"] = (await asyncio.to_thread(sitl.state)).t_s
+
+    result, _, _ = fly(sitl, RESTART_FLIGHT + ['failsafe.on_vehicle_restart="wait"', "failsafe.restart_wait_s=30"],
+                       scenario)
+    assert rec["before_pilot"] == ("HOLD", False, "wait_mode"), rec
+    assert result.exit_code == 0 and result.landed and result.summary["failsafes"] == ["vehicle_restart"]
+    control = [smp for smp in result.samples if smp.phase == "control"]
+    gap = max(range(1, len(control)), key=lambda i: control[i].wall_s - control[i - 1].wall_s)   # the outage
+    stopped, resumed, final = control[gap - 1].t_s, control[gap].t_s, control[-1]
+    # mission time resumed where the reboot stopped it (1.5 s) and the remaining 2.5 s of the hold were flown
+    assert 1.45 <= stopped <= 1.6 and stopped <= resumed <= stopped + 0.05 and final.t_s >= 3.9, (stopped, resumed)
+    assert math.dist(final.pos, final.ref) < 0.3, (final.pos, final.ref)
 
 
 def test_a_late_packet_is_counted_as_reordered_not_as_lost():

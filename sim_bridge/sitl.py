@@ -41,6 +41,11 @@ from sim_bridge.vehicle import (
 
 log = logging.getLogger(__name__)
 
+#: sim s the real-time loop steps before it reads its sockets again when it is behind
+CATCH_UP_BATCH_S = 0.02
+#: sim s behind ``speed`` x wall time beyond which the backlog is dropped, not replayed (an ``overrun``)
+MAX_LAG_S = 0.25
+
 #: default config shipped with the repository (``configs/sitl.toml``); the built-in defaults equal it.
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sitl.toml"
 
@@ -529,28 +534,40 @@ class Sitl:
         log.info("autopilot rebooted at t=%.2f s", self.t_s)
 
     async def run(self, stop: asyncio.Event, until_s: float | None = None) -> None:
-        """Advance the sim against the wall clock scaled by ``speed`` until ``stop`` is set or sim time ``until_s``."""
+        """Advance the sim against the wall clock scaled by ``speed`` until ``stop`` is set or sim time ``until_s``.
+
+        Behind the wall clock (the thread was descheduled, or a step costs too much) it catches up
+        in batches of ``CATCH_UP_BATCH_S``, reading its sockets between them, and drops a backlog
+        beyond ``MAX_LAG_S`` (counted in ``overruns``): replaying a long stall at once would age
+        every peer's stream by it in no wall time at all, and trip the offboard-loss failsafe on
+        setpoints that were sent on time.
+        """
         loop = asyncio.get_running_loop()
         dt = self.config.control_dt_s
+        batch = max(1, round(CATCH_UP_BATCH_S / dt))
         wall0 = sim0 = 0.0
         while not stop.is_set() and (until_s is None or self.t_s < until_s - 0.5 * dt):
             if self._rebase:
                 wall0, sim0, self._rebase = loop.time(), self.t_s, False
             target = sim0 + (loop.time() - wall0) * self._speed
-            n = 0
             if until_s is not None:
                 target = min(target, until_s)
-            while self.t_s + 0.5 * dt <= target and n < 200:
+            n = 0
+            while self.t_s + 0.5 * dt <= target and n < batch:
                 self.step()
                 n += 1
-            if n == 200:
+            if target - self.t_s > MAX_LAG_S:
                 if not self.counters["overruns"]:
-                    log.warning("the sim cannot keep up with speed x%g; it runs slower", self._speed)
+                    log.warning("the sim fell %.2f s behind speed x%g; it drops the backlog and runs slower",
+                                target - self.t_s, self._speed)
                 self.counters["overruns"] += 1
                 self._rebase = True
             wait = (self.t_s + dt - target) / self._speed
+            if wait <= 0.0:
+                await asyncio.sleep(0)          # still behind: read the sockets, then the next batch
+                continue
             try:
-                await asyncio.wait_for(stop.wait(), timeout=max(wait, 0.0005))
+                await asyncio.wait_for(stop.wait(), timeout=wait)
             except TimeoutError:
                 pass
 

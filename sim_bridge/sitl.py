@@ -558,8 +558,8 @@ class Sitl:
                 n += 1
             if target - self.t_s > MAX_LAG_S:
                 if not self.counters["overruns"]:
-                    log.warning("the sim fell %.2f s behind speed x%g; it drops the backlog and runs slower",
-                                target - self.t_s, self._speed)
+                    log.info("the sim fell %.2f s behind speed x%g: backlog dropped (each time counted in overruns)",
+                             target - self.t_s, self._speed)
                 self.counters["overruns"] += 1
                 self._rebase = True
             wait = (self.t_s + dt - target) / self._speed

@@ -106,8 +106,11 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
 
 
 def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, env: Any,
-         start: Mapping[str, Mapping[str, Any]] | None = None, progress: bool = False) -> dict[str, Any]:
+         start: Mapping[str, Mapping[str, Any]] | None = None, progress: bool = False,
+         fixed: tuple[str, ...] = ()) -> dict[str, Any]:
     """Tune controller ``name`` per axis with ``budget`` parameter sets per axis; the result dict.
+
+    ``fixed``: parameters left out of the search, kept at their ``start`` (or shipped default) values.
 
     Result keys: ``best`` (axis -> parameters), ``cost`` and ``rmse`` (axis -> training cost and RMSE, m), ``on_bound``
     (axis -> parameters within ``bound_margin`` of a range end), ``spread`` (axis -> percentiles of
@@ -121,6 +124,12 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
     ranges = dict(cfg.tune.ranges.get(name, {}))
     if not ranges:
         raise ValueError(f"no search ranges for {name!r} in the study config ([tune.ranges.{name}])")
+    unknown = [p for p in fixed if p not in ranges]
+    if unknown:
+        raise ValueError(f"--fix {','.join(unknown)}: not searched for {name}; searched: {', '.join(ranges)}")
+    ranges = {p: r for p, r in ranges.items() if p not in fixed}
+    if not ranges:
+        raise ValueError(f"--fix leaves nothing to search for {name}")
     for pname, r in ranges.items():
         controller_config(name, "x", **{pname: r.low})
         controller_config(name, "x", **{pname: r.high})
@@ -215,6 +224,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--environment", default=None, help="environment TOML (default: the plant's)")
     parser.add_argument("--out", default=None, help="tuned TOML to write (default tuned-NAME.toml)")
     parser.add_argument("--json", default=None, help="write the search result (best, spread, bounds) as JSON")
+    parser.add_argument("--fix", default="", help="comma-separated parameters kept at their starting values, "
+                                                  "e.g. delta (the paper's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -226,11 +237,17 @@ def main(args: argparse.Namespace) -> int:
         start = load_controller_params(args.params).get(args.controller, {})
         params = plant_mod.load_vehicle_params(args.vehicle)
         env = load_environment(args.environment)
-        result = tune(cfg, args.controller, args.budget, case, params, env, start, progress=not args.no_progress)
+        fixed = tuple(p.strip() for p in args.fix.split(",") if p.strip())
+        result = tune(cfg, args.controller, args.budget, case, params, env, start, progress=not args.no_progress,
+                      fixed=fixed)
     except ValueError as exc:
         print(f"esaf2c-study tune: {exc}", file=sys.stderr)
         return 2
     command = f"esaf2c-study tune --controller {args.controller} --budget {args.budget} --case {case}"
+    if args.vehicle:
+        command += f" --vehicle {args.vehicle}"
+    if fixed:
+        command += f" --fix {','.join(fixed)}"
     out = Path(args.out or f"tuned-{args.controller}.toml")
     try:
         out.write_text(tuned_toml(result, command))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,11 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 def test_vehicle_toml_equals_the_dataclass_defaults():
     assert load_vehicle_params(CONFIGS / "vehicle-ardrone.toml") == VehicleParams()
     assert load_vehicle_params() == VehicleParams()
+
+
+def test_app_loop_vehicle_is_the_nominal_one_with_the_app_loops_20_ms():
+    assert load_vehicle_params(CONFIGS / "vehicle-app-loop.toml") == dataclasses.replace(
+        VehicleParams(), cmd_latency_s=0.02)
 
 
 def test_environment_toml_equals_the_dataclass_defaults():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -108,3 +109,34 @@ def test_tune_rejects_bad_input_with_exit_2(argv, needle, capsys):
     tune.add_arguments(parser)
     assert tune.main(parser.parse_args(argv + ["--no-progress"])) == 2
     assert needle in capsys.readouterr().err
+
+
+def test_fixed_parameters_stay_at_their_start_and_the_command_line_says_so(tmp_path: Path):
+    cfg_path = tmp_path / "study.toml"
+    cfg_path.write_text(TINY_TOML)
+    out = tmp_path / "tuned.toml"
+    parser = argparse.ArgumentParser()
+    tune.add_arguments(parser)
+    rc = tune.main(parser.parse_args(["--controller", "esaf2c", "--budget", "4", "--config", str(cfg_path),
+                                      "--fix", "beta", "--out", str(out), "--json", str(tmp_path / "t.json"),
+                                      "--no-progress"]))
+    assert rc == 0
+    result = json.loads((tmp_path / "t.json").read_text())
+    assert set(result["ranges"]) == {"lam", "set_plateau"}
+    loaded = load_controller_params(out)["esaf2c"]
+    assert all("beta" not in loaded[a] and "lam" in loaded[a] for a in AXES)   # beta: the shipped default
+    assert out.read_text().startswith("# Tuned by `esaf2c-study tune --controller esaf2c --budget 4 "
+                                      "--case disturbance --fix beta`")
+
+
+@pytest.mark.parametrize("fix, message", [("delta", r"--fix delta: not searched for esaf2c"),
+                                          ("lam,beta,set_plateau", r"--fix leaves nothing to search")])
+def test_fixing_an_unsearched_or_every_parameter_is_refused_with_exit_2(tmp_path: Path, capsys, fix, message):
+    cfg_path = tmp_path / "study.toml"
+    cfg_path.write_text(TINY_TOML)
+    parser = argparse.ArgumentParser()
+    tune.add_arguments(parser)
+    rc = tune.main(parser.parse_args(["--controller", "esaf2c", "--budget", "4", "--config", str(cfg_path),
+                                      "--fix", fix, "--out", str(tmp_path / "o.toml"), "--no-progress"]))
+    assert rc == 2
+    assert re.search(message, capsys.readouterr().err)

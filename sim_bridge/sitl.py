@@ -43,8 +43,9 @@ log = logging.getLogger(__name__)
 
 #: sim s the real-time loop steps before it reads its sockets again when it is behind
 CATCH_UP_BATCH_S = 0.02
-#: sim s behind ``speed`` x wall time beyond which the backlog is dropped, not replayed (an ``overrun``)
-MAX_LAG_S = 0.25
+#: sim s behind ``speed`` x wall time beyond which the backlog is dropped, not replayed (an ``overrun``): half
+#: PX4's COM_OF_LOSS_T, so a replay never ages a setpoint stream past it; a drop makes the sim's clock pause
+MAX_LAG_S = 0.5
 
 #: default config shipped with the repository (``configs/sitl.toml``); the built-in defaults equal it.
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sitl.toml"

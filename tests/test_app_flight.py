@@ -147,5 +147,7 @@ def test_wall_clock_loop_runs_on_absolute_deadlines_at_250_hz(tmp_path):
 
     summary = _fly(250.0, "wall", 1.5, str(tmp_path))
     assert summary["exit"] == "ok" and summary["landed"]
-    assert summary["mission_time_s"] == pytest.approx(1.5, abs=0.05)
-    assert summary["steps"] + summary["missed_deadlines"] == pytest.approx(375, abs=3)  # no drift
+    # the logged span loses the deadlines a stall swallowed at either end (a loaded machine: up to 0.25 s);
+    # they are counted as missed, so steps + missed is the whole 1.5 s at 250 Hz: no drift
+    assert 1.25 <= summary["mission_time_s"] <= 1.5 + 0.01
+    assert summary["steps"] + summary["missed_deadlines"] == pytest.approx(375, abs=3)

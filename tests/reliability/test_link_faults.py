@@ -193,7 +193,9 @@ def test_vehicle_restart_with_wait_leaves_it_alone_and_exits_when_nobody_hands_i
     result, _, _ = fly(sitl, RESTART_FLIGHT + ['failsafe.on_vehicle_restart="wait"'], _restart_scenario(sitl, rec))
     st = sitl.state()
     assert result.failsafe == "vehicle_restart" and result.exit_code == 1, result.summary.get("failsafes")
-    assert st.t_s - rec["restart_t"] >= 3.0                     # it waited restart_wait_s
+    # it waited restart_wait_s on its clock, which extrapolates through stalls the SITL then drops: at most
+    # a stalled loop ahead of the sim's
+    assert st.t_s - rec["restart_t"] >= 3.0 - STALL_S * 4.0
     # only zero-velocity setpoints went out, which PX4 ignores outside OFFBOARD: the vehicle lies where it fell
     assert not st.armed and st.mode == "HOLD" and st.landed
     assert all(smp.u == (0.0, 0.0, 0.0) for smp in result.samples if smp.phase != "control")

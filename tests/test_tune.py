@@ -61,17 +61,23 @@ def test_local_hypercube_stays_in_its_box_and_the_cube():
     assert np.all(pts[:, 2] <= 1.0) and np.all(pts[:, 2] >= 0.88)
 
 
-def test_tiny_budget_tune_returns_parameters_in_range_and_a_toml_that_loads(tmp_path: Path):
+def _tune_cli(tmp_path: Path, *extra: str) -> tuple[int, Path]:
+    """``esaf2c-study tune`` on the tiny study config for esaf2c, budget 4: (exit code, output TOML)."""
     cfg_path = tmp_path / "study.toml"
     cfg_path.write_text(TINY_TOML)
     out = tmp_path / "tuned.toml"
     parser = argparse.ArgumentParser()
     tune.add_arguments(parser)
-    rc = tune.main(parser.parse_args(["--controller", "esaf2c", "--budget", "4", "--config", str(cfg_path),
-                                      "--out", str(out), "--json", str(tmp_path / "t.json"), "--no-progress"]))
+    args = ["--controller", "esaf2c", "--budget", "4", "--config", str(cfg_path), "--out", str(out),
+            "--json", str(tmp_path / "t.json"), "--no-progress", *extra]
+    return tune.main(parser.parse_args(args)), out
+
+
+def test_tiny_budget_tune_returns_parameters_in_range_and_a_toml_that_loads(tmp_path: Path):
+    rc, out = _tune_cli(tmp_path)
     assert rc == 0
     result = json.loads((tmp_path / "t.json").read_text())
-    ranges = load_study_config(cfg_path).tune.ranges["esaf2c"]
+    ranges = load_study_config(tmp_path / "study.toml").tune.ranges["esaf2c"]
     assert result["seeds"] == [50000, 50001]
     for axis in AXES:
         for name, r in ranges.items():
@@ -112,14 +118,7 @@ def test_tune_rejects_bad_input_with_exit_2(argv, needle, capsys):
 
 
 def test_fixed_parameters_stay_at_their_start_and_the_command_line_says_so(tmp_path: Path):
-    cfg_path = tmp_path / "study.toml"
-    cfg_path.write_text(TINY_TOML)
-    out = tmp_path / "tuned.toml"
-    parser = argparse.ArgumentParser()
-    tune.add_arguments(parser)
-    rc = tune.main(parser.parse_args(["--controller", "esaf2c", "--budget", "4", "--config", str(cfg_path),
-                                      "--fix", "beta", "--out", str(out), "--json", str(tmp_path / "t.json"),
-                                      "--no-progress"]))
+    rc, out = _tune_cli(tmp_path, "--fix", "beta")
     assert rc == 0
     result = json.loads((tmp_path / "t.json").read_text())
     assert set(result["ranges"]) == {"lam", "set_plateau"}
@@ -132,11 +131,6 @@ def test_fixed_parameters_stay_at_their_start_and_the_command_line_says_so(tmp_p
 @pytest.mark.parametrize("fix, message", [("delta", r"--fix delta: not searched for esaf2c"),
                                           ("lam,beta,set_plateau", r"--fix leaves nothing to search")])
 def test_fixing_an_unsearched_or_every_parameter_is_refused_with_exit_2(tmp_path: Path, capsys, fix, message):
-    cfg_path = tmp_path / "study.toml"
-    cfg_path.write_text(TINY_TOML)
-    parser = argparse.ArgumentParser()
-    tune.add_arguments(parser)
-    rc = tune.main(parser.parse_args(["--controller", "esaf2c", "--budget", "4", "--config", str(cfg_path),
-                                      "--fix", fix, "--out", str(tmp_path / "o.toml"), "--no-progress"]))
+    rc, _ = _tune_cli(tmp_path, "--fix", fix)
     assert rc == 2
     assert re.search(message, capsys.readouterr().err)

@@ -463,14 +463,23 @@ class Flight:
                 elif -delay > self.period_s:
                     behind = int(-delay / self.period_s)
                     if self.phase == "control":
-                        self.missed_deadlines += behind
-                        log.debug("%d deadlines missed (%.2f ms late)", behind, -delay * 1e3)
+                        missed = self._deadlines_in_mission(deadline, behind)
+                        self.missed_deadlines += missed
+                        log.debug("%d deadlines missed (%.2f ms late)", missed, -delay * 1e3)
                     k += behind
                     deadline = start + k * self.period_s
                 pos = self.link.position
                 self._on_tick(pos, pos is not None and pos is not last_seen, deadline)
                 last_seen = pos
                 self._tick.set()
+
+    def _deadlines_in_mission(self, first_s: float, n: int) -> int:
+        """How many of the ``n`` deadlines from ``first_s`` (one period apart) fall inside the mission (it starts
+        at its first control step, so none before that)."""
+        if self._t0 is None or self.mission is None:
+            return 0
+        end_s = self._t0 + self.mission.duration_s
+        return max(0, min(n, math.ceil((end_s - first_s) / self.period_s)))
 
     def _on_tick(self, pos: Position | None, fresh: bool, tick_s: float) -> None:
         phase = self.phase

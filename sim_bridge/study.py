@@ -321,9 +321,9 @@ def load_study_config(path: str | Path | None = None) -> StudyConfig:
 
 
 #: the tuner's output (``esaf2c-study tune``, same budget for every controller): what ``run`` flies by default.
-#: Tuned on this direct loop, delta searched. The app's ``make_controller`` defaults are the same tuner's output
-#: on the plant with the app loop's latency and the paper's delta (``configs/vehicle-app-loop.toml``): tuned
-#: here, the x axis limit-cycles behind that latency (settled x RMSE 0.05-0.06 m in the SITL hover).
+#: It is not the app's ``make_controller`` default: tuned on this zero-latency loop for step RMSE, its x axis
+#: falls into a limit cycle behind the app's extra control step of latency and setpoint slew limit (settled
+#: RMSE 0.05-0.12 m in the SITL against 0.01-0.03 m with the hand-picked defaults).
 TUNED_PARAMS = Path(__file__).with_name("data") / "tuned.toml"
 
 

@@ -151,3 +151,15 @@ def test_wall_clock_loop_runs_on_absolute_deadlines_at_250_hz(tmp_path):
     # they are counted as missed, so steps + missed is the whole 1.5 s at 250 Hz: no drift
     assert 1.25 <= summary["mission_time_s"] <= 1.5 + 0.01
     assert summary["steps"] + summary["missed_deadlines"] == pytest.approx(375, abs=3)
+
+
+def test_deadlines_a_stall_swallows_after_the_mission_end_are_not_counted_as_missed():
+    from esaf2c_offboard.mission import Mission
+
+    flight = Flight(load_config(None, ["loop.rate_hz=250", HOVER_6S]), link=None)  # type: ignore[arg-type]
+    flight.mission = Mission(flight.cfg.mission, (0.0, 0.0, 0.0))
+    assert flight._deadlines_in_mission(100.0, 7) == 0                 # before the first control step: none
+    flight._t0 = 100.0                                                  # mission runs 100.0 .. 106.0 s
+    assert flight._deadlines_in_mission(103.0, 7) == 7
+    assert flight._deadlines_in_mission(105.990, 10) == 3               # 105.990, .994, .998 before the 106 s end
+    assert flight._deadlines_in_mission(106.5, 10) == 0

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import time
 from collections import deque
 from typing import Any
@@ -39,8 +38,6 @@ MAV_FRAME_LOCAL_NED = 1
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
-MSG_ID_LOCAL_POSITION_NED = 32
-MSG_ID_EXTENDED_SYS_STATE = 245
 #: Seconds between 1970 and 2015-01-01, the MAVLink signing epoch.
 SIGNING_EPOCH_S = 1420070400
 _HEADER_RESET_LEN = mavlink2.HEADER_LEN_V1 + 2
@@ -238,32 +235,6 @@ class MavlinkLink(VehicleStateView):
         finally:
             self._acks.pop(command, None)
 
-    async def set_mode(self, mode: str) -> bool:
-        """Ask for ``mode``; True once the vehicle ACKs it (the HEARTBEAT is checked by the caller)."""
-        assert self.autopilot is not None
-        result = await self.command(mavlink2.MAV_CMD_DO_SET_MODE, *self.autopilot.mode_params(mode))
-        return result == mavlink2.MAV_RESULT_ACCEPTED
-
-    async def arm(self) -> bool:
-        """Ask to arm; True when accepted."""
-        return await self.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == mavlink2.MAV_RESULT_ACCEPTED
-
-    async def disarm(self) -> bool:
-        """Ask to disarm; True when accepted."""
-        return await self.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0) == mavlink2.MAV_RESULT_ACCEPTED
-
-    async def takeoff(self, alt_m: float) -> bool:
-        """MAV_CMD_NAV_TAKEOFF to ``alt_m`` above home (ArduCopter in GUIDED); True when accepted."""
-        result = await self.command(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt_m)
-        return result == mavlink2.MAV_RESULT_ACCEPTED
-
-    async def request_rates(self, position_hz: float) -> None:
-        """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``position_hz``, EXTENDED_SYS_STATE at 5 Hz."""
-        for msg_id, hz in ((MSG_ID_LOCAL_POSITION_NED, position_hz), (MSG_ID_EXTENDED_SYS_STATE, 5.0)):
-            result = await self.command(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
-            if result != mavlink2.MAV_RESULT_ACCEPTED:
-                log.warning("vehicle did not accept message %d at %g Hz (result %s)", msg_id, hz, result)
-
     # -- receiving ---------------------------------------------------------------------
     def _reset_parser(self) -> None:
         mav = self.mav
@@ -377,13 +348,5 @@ class MavlinkLink(VehicleStateView):
         self.clock.observe(t_s, time.monotonic())
 
     def _on_local_position_ned(self, msg: Any, rx_ns: int) -> None:
-        pos = Position(msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), rx_ns)
-        verdict = self.validator.check(pos, self.counters)
-        if verdict == "restart":
-            self.restarts += 1
-            log.warning("vehicle restarted (time_boot_ms went back to %.3f s)", pos.t_s)
-        elif verdict != "ok":
-            return
-        self.clock.observe(pos.t_s, time.monotonic())
-        self.position = pos
-        self._position_event.set()
+        self._accept_position(Position(msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
+                                       rx_ns))

@@ -37,8 +37,6 @@ from esaf2c_offboard.link.url import LinkUrl, parse_url
 log = logging.getLogger(__name__)
 vehicle_log = logging.getLogger("esaf2c_offboard.vehicle")
 
-MAV_RESULT_ACCEPTED = 0
-_CMD_DO_SET_MODE, _CMD_ARM_DISARM, _CMD_NAV_TAKEOFF, _CMD_SET_MESSAGE_INTERVAL = 176, 400, 22, 511
 
 
 def _mavsdk_log(level: Any, message: str, file: str | None, line: int) -> bool:
@@ -154,29 +152,6 @@ class MavsdkLink(VehicleStateView):
         except (ValueError, KeyError, TypeError):
             return None
 
-    async def set_mode(self, mode: str) -> bool:
-        """Ask for ``mode`` with MAV_CMD_DO_SET_MODE; True once ACKed."""
-        assert self.autopilot is not None
-        return await self.command(_CMD_DO_SET_MODE, *self.autopilot.mode_params(mode)) == MAV_RESULT_ACCEPTED
-
-    async def arm(self) -> bool:
-        """Ask to arm; True when accepted."""
-        return await self.command(_CMD_ARM_DISARM, 1.0) == MAV_RESULT_ACCEPTED
-
-    async def disarm(self) -> bool:
-        """Ask to disarm; True when accepted."""
-        return await self.command(_CMD_ARM_DISARM, 0.0) == MAV_RESULT_ACCEPTED
-
-    async def takeoff(self, alt_m: float) -> bool:
-        """MAV_CMD_NAV_TAKEOFF to ``alt_m``; True when accepted."""
-        return await self.command(_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m) == MAV_RESULT_ACCEPTED
-
-    async def request_rates(self, position_hz: float) -> None:
-        """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``position_hz``, EXTENDED_SYS_STATE at 5 Hz."""
-        for msg_id, hz in ((32, position_hz), (245, 5.0)):
-            if await self.command(_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz) != MAV_RESULT_ACCEPTED:
-                log.warning("vehicle did not accept message %d at %g Hz", msg_id, hz)
-
     # -- receiving -----------------------------------------------------------------------
     async def _subscribe(self, name: str, handler: Any) -> None:
         assert self._direct is not None
@@ -219,14 +194,5 @@ class MavsdkLink(VehicleStateView):
             self.yaw_deg = math.degrees(float(f["yaw"]))
 
     def _on_position(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
-        pos = Position(int(f["time_boot_ms"]) / 1000.0, (float(f["x"]), float(f["y"]), float(f["z"])),
-                       (float(f["vx"]), float(f["vy"]), float(f["vz"])), rx_ns)
-        verdict = self.validator.check(pos, self.counters)
-        if verdict == "restart":
-            self.restarts += 1
-            log.warning("vehicle restarted (time_boot_ms went back to %.3f s)", pos.t_s)
-        elif verdict != "ok":
-            return
-        self.clock.observe(pos.t_s, time.monotonic())
-        self.position = pos
-        self._position_event.set()
+        self._accept_position(Position(int(f["time_boot_ms"]) / 1000.0, (float(f["x"]), float(f["y"]), float(f["z"])),
+                                       (float(f["vx"]), float(f["vy"]), float(f["vz"])), rx_ns))

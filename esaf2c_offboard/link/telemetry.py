@@ -7,10 +7,13 @@ times are the vehicle's ``time_boot_ms`` in seconds. Every rejection is counted.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -179,11 +182,18 @@ MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_LANDED_STATE_ON_GROUND = 1
 
 
+MAV_RESULT_ACCEPTED = 0
+MAV_CMD_NAV_TAKEOFF, MAV_CMD_DO_SET_MODE, MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_SET_MESSAGE_INTERVAL = 22, 176, 400, 511
+MSG_ID_LOCAL_POSITION_NED, MSG_ID_EXTENDED_SYS_STATE = 32, 245
+
+
 class VehicleStateView:
-    """What both link backends derive the same way from the vehicle's HEARTBEAT, EXTENDED_SYS_STATE and clock.
+    """What both link backends do the same way: the state from HEARTBEAT, EXTENDED_SYS_STATE and the clock,
+    accepting a position, and the commands built on the backend's ``command``.
 
     The backend sets ``autopilot``, ``custom_mode`` (-1 before a HEARTBEAT), ``base_mode``,
-    ``landed_state``, ``clock``, ``heartbeat_wall_s``, ``position`` and ``_position_event``.
+    ``landed_state``, ``clock``, ``heartbeat_wall_s``, ``position``, ``_position_event``,
+    ``validator``, ``counters`` and ``restarts``, and implements ``command``.
     """
 
     autopilot: Any
@@ -194,6 +204,50 @@ class VehicleStateView:
     heartbeat_wall_s: float
     position: Position | None
     _position_event: asyncio.Event
+    validator: PositionValidator
+    counters: LinkCounters
+    restarts: int
+
+    async def command(self, command: int, *params: float) -> int | None:
+        """COMMAND_LONG to the vehicle; its MAV_RESULT, or None without an ACK (the backend's)."""
+        raise NotImplementedError
+
+    async def set_mode(self, mode: str) -> bool:
+        """Ask for ``mode`` with MAV_CMD_DO_SET_MODE; True once ACKed (the HEARTBEAT is checked by the caller)."""
+        assert self.autopilot is not None
+        return await self.command(MAV_CMD_DO_SET_MODE, *self.autopilot.mode_params(mode)) == MAV_RESULT_ACCEPTED
+
+    async def arm(self) -> bool:
+        """Ask to arm; True when accepted."""
+        return await self.command(MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == MAV_RESULT_ACCEPTED
+
+    async def disarm(self) -> bool:
+        """Ask to disarm; True when accepted."""
+        return await self.command(MAV_CMD_COMPONENT_ARM_DISARM, 0.0) == MAV_RESULT_ACCEPTED
+
+    async def takeoff(self, alt_m: float) -> bool:
+        """MAV_CMD_NAV_TAKEOFF to ``alt_m`` above home (ArduCopter in GUIDED), yaw and place unchanged (NaN)."""
+        nan = math.nan
+        return await self.command(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, alt_m) == MAV_RESULT_ACCEPTED
+
+    async def request_rates(self, position_hz: float) -> None:
+        """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``position_hz``, EXTENDED_SYS_STATE at 5 Hz."""
+        for msg_id, hz in ((MSG_ID_LOCAL_POSITION_NED, position_hz), (MSG_ID_EXTENDED_SYS_STATE, 5.0)):
+            result = await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            if result != MAV_RESULT_ACCEPTED:
+                log.warning("vehicle did not accept message %d at %g Hz (result %s)", msg_id, hz, result)
+
+    def _accept_position(self, pos: Position) -> None:
+        """Validate a LOCAL_POSITION_NED; an accepted one (a restart's too) sets the clock and the position."""
+        verdict = self.validator.check(pos, self.counters)
+        if verdict == "restart":
+            self.restarts += 1
+            log.warning("vehicle restarted (time_boot_ms went back to %.3f s)", pos.t_s)
+        elif verdict != "ok":
+            return
+        self.clock.observe(pos.t_s, time.monotonic())
+        self.position = pos
+        self._position_event.set()
 
     @property
     def mode(self) -> str:

@@ -9,8 +9,6 @@ import asyncio
 import logging
 import math
 
-import pytest
-
 from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link.telemetry import LinkCounters, SequenceTracker
 from esaf2c_offboard.log import format_summary

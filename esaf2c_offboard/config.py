@@ -9,8 +9,6 @@ Defaults are the paper's values where it gives one (Case 1 hover points, 100 Hz 
 from __future__ import annotations
 
 import dataclasses
-import math
-import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,20 +18,12 @@ import tomli_w
 
 from esaf2c_offboard.control import controller_config
 from esaf2c_offboard.link.url import DEFAULT_URL, parse_url
+from esaf2c_offboard.tomlconfig import ConfigError, build, merge, option, parse_override, read_toml
+
+__all__ = ["AppConfig", "ConfigError", "config_from_dict", "dump_config", "load_config", "parse_override"]
 
 
-class ConfigError(ValueError):
-    """A config file, key or ``--set`` override that is not valid; the message names the key."""
-
-
-def _opt(default: Any, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
-         choices: tuple[str, ...] | None = None, doc: str = "") -> Any:
-    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices, "doc": doc}
-    if isinstance(default, dict):
-        return field(default_factory=lambda: dict(default), metadata=meta)
-    if isinstance(default, tuple):
-        return field(default_factory=lambda: default, metadata=meta)
-    return field(default=default, metadata=meta)
+_opt = option
 
 
 @dataclass(frozen=True)
@@ -101,7 +91,7 @@ class MissionConfig:
     """What to fly: hover steps (default: the paper's Case 1), a sine, or waypoints."""
 
     kind: str = _opt("hover", choices=("hover", "sine", "waypoints"), doc="reference type")
-    points: tuple[Waypoint, ...] = _opt(CASE1_POINTS, doc="hover points / waypoints")
+    points: tuple[Waypoint, ...] = _opt(CASE1_POINTS, min_len=1, doc="hover points / waypoints")
     cruise_mps: float = _opt(0.5, 0.0, 20.0, lo_open=True, doc="waypoints: reference speed between points, m/s")
     sine_center_m: tuple[float, float, float] = _opt((0.0, 0.0, 1.0), doc="sine: centre x, y, alt (m)")
     sine_amplitude_m: tuple[float, float, float] = _opt((0.7, 0.8, 0.2), doc="sine: amplitude x, y, alt (m)")
@@ -162,78 +152,6 @@ class AppConfig:
     log: LogConfig = field(default_factory=LogConfig)
 
 
-def _type_name(tp: Any) -> str:
-    return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(tp, str(tp))
-
-
-def _scalar(path: str, value: Any, tp: Any, meta: dict[str, Any]) -> Any:
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{path}: expected a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(f"{path}: expected a finite number, got {value!r}")
-    elif tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{path}: expected an integer, got {value!r}")
-    elif tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{path}: expected true or false, got {value!r}")
-        return value
-    elif tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{path}: expected a string, got {value!r}")
-        choices = meta.get("choices")
-        if choices and value not in choices:
-            raise ConfigError(f"{path}: expected one of {', '.join(choices)}, got {value!r}")
-        return value
-    lo, hi = meta.get("lo"), meta.get("hi")
-    if lo is not None and (value < lo or (meta.get("lo_open") and value == lo)):
-        op = ">" if meta.get("lo_open") else ">="
-        raise ConfigError(f"{path}: expected a value {op} {lo:g}, got {value!r}")
-    if hi is not None and value > hi:
-        raise ConfigError(f"{path}: expected a value <= {hi:g}, got {value!r}")
-    return value
-
-
-def _build(cls: type, data: Any, path: str) -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path or 'config'}: expected a table, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(names))
-    if unknown:
-        where = f"{path}.{unknown[0]}" if path else unknown[0]
-        raise ConfigError(f"{where}: unknown key (known: {', '.join(names)})")
-    kwargs: dict[str, Any] = {}
-    for name, value in data.items():
-        key = f"{path}.{name}" if path else name
-        kwargs[name] = _value(key, value, hints[name], dict(names[name].metadata))
-    return cls(**kwargs)
-
-
-def _value(path: str, value: Any, tp: Any, meta: dict[str, Any]) -> Any:
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, value, path)
-    origin = typing.get_origin(tp)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, list):
-            raise ConfigError(f"{path}: expected a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            if not value:
-                raise ConfigError(f"{path}: expected at least one entry")
-            return tuple(_value(f"{path}[{i}]", v, args[0], {}) for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ConfigError(f"{path}: expected {len(args)} numbers, got {len(value)}")
-        return tuple(_scalar(f"{path}[{i}]", v, a, {}) for i, (v, a) in enumerate(zip(value, args)))
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{path}: expected a table, got {value!r}")
-        return dict(value)
-    return _scalar(path, value, tp, meta)
-
-
 def _check(cfg: AppConfig) -> None:
     try:
         parse_url(cfg.link.url)
@@ -270,48 +188,17 @@ def controller_params(cfg: AppConfig, axis: str) -> Any:
 
 def config_from_dict(data: dict[str, Any]) -> AppConfig:
     """Build and validate an AppConfig from a parsed TOML table."""
-    cfg = _build(AppConfig, data, "")
+    cfg = build(AppConfig, data)
     _check(cfg)
     return cfg
 
 
-def parse_override(text: str) -> tuple[list[str], Any]:
-    """``"section.key=value"`` -> (key path, value); the value is TOML, else a bare string."""
-    key, sep, raw = text.partition("=")
-    key = key.strip()
-    if not sep or not key or any(not part for part in key.split(".")):
-        raise ConfigError(f"--set {text!r}: expected section.key=value")
-    try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return key.split("."), value
-
-
-def _merge(data: dict[str, Any], path: list[str], value: Any) -> None:
-    node = data
-    for part in path[:-1]:
-        child = node.setdefault(part, {})
-        if not isinstance(child, dict):
-            raise ConfigError(f"{'.'.join(path)}: {part} is not a table")
-        node = child
-    node[path[-1]] = value
-
-
 def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = ()) -> AppConfig:
     """Read ``path`` (None: the built-in defaults), apply ``--set`` overrides, validate."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        try:
-            with open(path, "rb") as fh:
-                data = tomllib.load(fh)
-        except OSError as exc:
-            raise ConfigError(f"config file {str(path)!r}: {exc.strerror}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {str(path)!r}: not valid TOML ({exc})") from None
+    data: dict[str, Any] = read_toml(path) if path is not None else {}
     for text in overrides:
         key_path, value = parse_override(text)
-        _merge(data, key_path, value)
+        merge(data, key_path, value)
     return config_from_dict(data)
 
 

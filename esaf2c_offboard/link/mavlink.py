@@ -28,6 +28,7 @@ from esaf2c_offboard.link.telemetry import (
     VelocityLimits,
 )
 from esaf2c_offboard.link.url import LinkUrl, parse_url
+from esaf2c_offboard.link.wire import reset_parser, setup_signing
 
 log = logging.getLogger(__name__)
 vehicle_log = logging.getLogger("esaf2c_offboard.vehicle")
@@ -38,9 +39,6 @@ MAV_FRAME_LOCAL_NED = 1
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
-#: Seconds between 1970 and 2015-01-01, the MAVLink signing epoch.
-SIGNING_EPOCH_S = 1420070400
-_HEADER_RESET_LEN = mavlink2.HEADER_LEN_V1 + 2
 
 
 class _Writer:
@@ -98,12 +96,8 @@ class MavlinkLink(VehicleStateView):
         if signing_key is not None:
             if len(signing_key) != 32:
                 raise ValueError(f"signing_key must be 32 bytes, got {len(signing_key)}")
-            self.mav.signing.secret_key = signing_key
-            self.mav.signing.sign_outgoing = True
-            self.mav.signing.link_id = 1
-            self.mav.signing.timestamp = int((max(time.time(), SIGNING_EPOCH_S) - SIGNING_EPOCH_S) * 100_000)
-            if accept_unsigned:
-                self.mav.signing.allow_unsigned_callback = lambda _mav, _msg_id: True
+            setup_signing(self.mav, signing_key, link_id=1,
+                          allow_unsigned=(lambda _mav, _msg_id: True) if accept_unsigned else None)
         self.limits = limits if limits is not None else VelocityLimits()
         self.heartbeat_hz = heartbeat_hz
         self.command_timeout_s = command_timeout_s
@@ -236,17 +230,10 @@ class MavlinkLink(VehicleStateView):
             self._acks.pop(command, None)
 
     # -- receiving ---------------------------------------------------------------------
-    def _reset_parser(self) -> None:
-        mav = self.mav
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = _HEADER_RESET_LEN
-        mav.have_prefix_error = False
-
     def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         """One UDP datagram, parsed on its own; one that ends mid-frame is a truncated frame, counted as bad data."""
         self.counters.datagrams += 1
-        self._reset_parser()
+        reset_parser(self.mav)
         self._parse(data, addr)
         if self.mav.buf_len() > 0:
             self.counters.bad_data += 1

@@ -20,7 +20,6 @@ from typing import Any, NoReturn
 
 from esaf2c_offboard.config import AppConfig, ConfigError, dump_config, load_config
 from esaf2c_offboard.flight import Flight, FlightResult
-from esaf2c_offboard.link.telemetry import VelocityLimits
 from esaf2c_offboard.link.url import parse_url
 from esaf2c_offboard.log import (
     FlightLog,
@@ -82,8 +81,7 @@ def _free_udp_port() -> int:
 def make_link(cfg: AppConfig) -> Any:
     """The link backend the config names, not yet connected."""
     key = bytes.fromhex(cfg.link.signing_key) if cfg.link.signing_key else None
-    limits = VelocityLimits(cfg.vehicle.max_vel_xy_mps, cfg.vehicle.max_vel_up_mps, cfg.vehicle.max_vel_down_mps)
-    common: dict[str, Any] = {"source_system": cfg.link.source_system, "limits": limits,
+    common: dict[str, Any] = {"source_system": cfg.link.source_system, "limits": cfg.vehicle.velocity_limits(),
                               "autopilot": cfg.link.autopilot, "target_system": cfg.link.target_system,
                               "max_jump_m": cfg.failsafe.max_jump_m}
     if cfg.link.backend == "mavsdk":

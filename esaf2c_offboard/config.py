@@ -17,6 +17,7 @@ from typing import Any
 import tomli_w
 
 from esaf2c_offboard.control import controller_config
+from esaf2c_offboard.link.telemetry import VelocityLimits
 from esaf2c_offboard.link.url import DEFAULT_URL, parse_url
 from esaf2c_offboard.tomlconfig import ConfigError, build, merge, option, parse_override, read_toml
 
@@ -60,10 +61,11 @@ class LoopConfig:
 class VehicleConfig:
     """Limits on what we command and how long we wait for the autopilot."""
 
-    max_vel_xy_mps: float = _opt(1.0, 0.0, 20.0, lo_open=True, doc="horizontal velocity limit per axis, m/s")
+    max_vel_xy_mps: float = _opt(1.0, 0.0, 20.0, lo_open=True,
+                                 doc="horizontal speed limit, m/s: the norm of (vx, vy), direction kept (MPC_XY_VEL_MAX)")
     max_vel_up_mps: float = _opt(1.0, 0.0, 10.0, lo_open=True, doc="climb limit, m/s")
     max_vel_down_mps: float = _opt(0.7, 0.0, 10.0, lo_open=True, doc="descent limit, m/s")
-    max_accel_mps2: float = _opt(4.0, 0.0, 100.0, lo_open=True, doc="slew limit of the setpoint, m/s^2")
+    max_accel_mps2: float = _opt(4.0, 0.0, 100.0, lo_open=True, doc="slew limit of the setpoint per axis, m/s^2")
     prestream_s: float = _opt(1.0, 0.0, 10.0, doc="setpoints streamed before OFFBOARD, s")
     ready_timeout_s: float = _opt(90.0, 0.0, 3600.0, lo_open=True, doc="bounded wait for mode + arm, s")
     arm_retry_s: float = _opt(2.0, 0.0, 60.0, lo_open=True, doc="time between arming tries, s")
@@ -71,6 +73,10 @@ class VehicleConfig:
     takeoff_timeout_s: float = _opt(30.0, 0.0, 600.0, lo_open=True, doc="NAV_TAKEOFF climb wait, s")
     takeoff_tolerance_m: float = _opt(0.15, 0.0, 5.0, lo_open=True, doc="takeoff done within this of alt, m")
     land_timeout_s: float = _opt(60.0, 0.0, 600.0, lo_open=True, doc="wait for touchdown + disarm, s")
+
+    def velocity_limits(self) -> VelocityLimits:
+        """The setpoint limits these fields declare: the flight's shaper and the link's final guard both hold them."""
+        return VelocityLimits(self.max_vel_xy_mps, self.max_vel_up_mps, self.max_vel_down_mps)
 
 
 @dataclass(frozen=True)

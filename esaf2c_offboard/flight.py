@@ -4,8 +4,9 @@ connect -> wait for a valid position -> pre-stream setpoints (PX4) -> OFFBOARD /
 checked in the HEARTBEAT -> arm (retried within a bounded wait) -> take off (ArduCopter:
 MAV_CMD_NAV_TAKEOFF; PX4: the controllers fly the first step from the ground) -> fly the
 mission -> land -> disarm. One ESAF2C (or PID, T1-FSMC, IT2-FSMC) per NED axis turns
-e = x_d - x and edot = v_d - v into a velocity setpoint (m/s), clamped per axis and
-slew-limited, sent velocity-only with yaw held.
+e = x_d - x and edot = v_d - v into a velocity setpoint (m/s), slew-limited per axis and
+held to the velocity limits (the horizontal ones on the norm of (vx, vy)), sent velocity-only
+with yaw held.
 
 Clock: in ``vehicle`` mode the loop steps on each LOCAL_POSITION_NED and takes dt from its
 time_boot_ms, so a SITL running K times faster than real time flies a 30 s mission in
@@ -25,7 +26,7 @@ from dataclasses import dataclass
 from esaf2c_offboard.config import AppConfig, controller_params
 from esaf2c_offboard.control import AxisController, controller_from_config
 from esaf2c_offboard.link import VehicleLink
-from esaf2c_offboard.link.telemetry import Position
+from esaf2c_offboard.link.telemetry import Position, VelocityLimits
 from esaf2c_offboard.log import AXES, FlightLog, Sample, link_columns, summarize
 from esaf2c_offboard.mission import Mission
 
@@ -69,23 +70,17 @@ class FlightResult:
 
 @dataclass
 class SetpointShaper:
-    """Per-axis clamp and slew limit of the velocity setpoint (NED, m/s; slew m/s^2)."""
+    """The velocity setpoint (NED, m/s) slew-limited per axis to ``accel_mps2`` (m/s^2), then held to ``limits``."""
 
-    xy_mps: float
-    up_mps: float
-    down_mps: float
+    limits: VelocityLimits
     accel_mps2: float
     last: Vec3 = ZERO
 
     def step(self, u: Vec3, dt_s: float) -> Vec3:
-        """The next setpoint: ``u`` clamped to the limits and to ``accel_mps2 * dt_s`` from the last one."""
-        bounds = ((-self.xy_mps, self.xy_mps), (-self.xy_mps, self.xy_mps), (-self.up_mps, self.down_mps))
+        """The next setpoint: ``u`` within ``accel_mps2 * dt_s`` of the last one per axis, then within the limits."""
         dv = self.accel_mps2 * dt_s
-        out = []
-        for ui, prev, (lo, hi) in zip(u, self.last, bounds):
-            v = min(max(ui, prev - dv), prev + dv)
-            out.append(min(max(v, lo), hi))
-        self.last = (out[0], out[1], out[2])
+        slewed = [min(max(ui, prev - dv), prev + dv) for ui, prev in zip(u, self.last)]
+        self.last = self.limits.clamp((slewed[0], slewed[1], slewed[2]))
         return self.last
 
 
@@ -134,8 +129,7 @@ class Flight:
         self.log = flight_log if flight_log is not None else FlightLog()
         self.controllers: list[AxisController] = [
             controller_from_config(controller_params(cfg, a), a) for a in AXES]
-        v = cfg.vehicle
-        self.shaper = SetpointShaper(v.max_vel_xy_mps, v.max_vel_up_mps, v.max_vel_down_mps, v.max_accel_mps2)
+        self.shaper = SetpointShaper(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2)
         self.edot_filter = EdotFilter(cfg.loop.edot_filter_hz)
         self.period_s = 1.0 / cfg.loop.rate_hz
         self.phase = "connect"

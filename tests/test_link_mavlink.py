@@ -242,7 +242,7 @@ def test_vehicle_restart_is_noticed_when_time_boot_goes_back_to_zero():
     asyncio.run(go())
 
 
-def test_every_setpoint_on_the_wire_is_finite_clamped_and_velocity_only():
+def test_every_setpoint_on_the_wire_is_finite_limited_and_velocity_only():
     async def go():
         peer = Peer()
         link = await _locked(peer, limits=VelocityLimits(1.0, 0.8, 0.5))
@@ -258,7 +258,7 @@ def test_every_setpoint_on_the_wire_is_finite_clamped_and_velocity_only():
 
     got, masks, frames, guarded = asyncio.run(go())
     assert got[0] == pytest.approx((0.0, 0.2, 0.1))
-    assert got[1] == pytest.approx((1.0, -1.0, -0.8))
+    assert got[1] == pytest.approx((math.sqrt(0.5), -math.sqrt(0.5), -0.8))  # the horizontal norm, direction kept
     assert got[2] == pytest.approx((0.1, 0.2, 0.5))
     assert got[3] == pytest.approx((0.3, -0.4, 0.2))
     assert masks == {TYPE_MASK_VELOCITY_ONLY} and frames == {1} and guarded == 3

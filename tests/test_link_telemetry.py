@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -20,12 +21,18 @@ anything = st.floats(allow_nan=True, allow_infinity=True)
 
 
 @given(anything, anything, anything)
-def test_guard_never_lets_a_nonfinite_or_unclamped_value_through(vx, vy, vz):
+def test_guard_never_lets_a_nonfinite_or_unlimited_value_through(vx, vy, vz):
     lim = VelocityLimits(xy_mps=1.5, up_mps=1.0, down_mps=0.5)
     (gx, gy, gz), changed = lim.guard((vx, vy, vz))
     assert all(math.isfinite(v) for v in (gx, gy, gz))
-    assert -1.5 <= gx <= 1.5 and -1.5 <= gy <= 1.5 and -1.0 <= gz <= 0.5
+    assert math.hypot(gx, gy) <= 1.5 * (1.0 + 1e-12) and -1.0 <= gz <= 0.5
     assert changed == ((gx, gy, gz) != (vx, vy, vz) or any(math.isnan(v) for v in (vx, vy, vz)))
+
+
+def test_guard_limits_a_diagonal_command_to_max_vel_xy_horizontally_keeping_its_direction():
+    (gx, gy, gz), changed = VelocityLimits(xy_mps=1.0).guard((1.0, 1.0, 0.2))
+    assert changed and math.hypot(gx, gy) == pytest.approx(1.0) and gx == pytest.approx(gy) and gz == 0.2
+    assert VelocityLimits(xy_mps=1.0).guard((0.6, -0.8, 0.0)) == ((0.6, -0.8, 0.0), False)  # 1.0 m/s: untouched
 
 
 @given(st.lists(st.integers(0, 255), min_size=1, max_size=60))

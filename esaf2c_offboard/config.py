@@ -19,6 +19,7 @@ import tomli_w
 from esaf2c_offboard.control import controller_config
 from esaf2c_offboard.link.telemetry import VelocityLimits
 from esaf2c_offboard.link.url import DEFAULT_URL, parse_url
+from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.tomlconfig import ConfigError, build, merge, option, parse_override, read_toml
 
 __all__ = ["AppConfig", "ConfigError", "config_from_dict", "dump_config", "load_config", "parse_override"]
@@ -35,7 +36,8 @@ class LinkConfig:
     backend: str = _opt("pymavlink", choices=("pymavlink", "mavsdk"), doc="link implementation")
     autopilot: str = _opt("auto", choices=("auto", "px4", "ardupilot"), doc="flavour; auto = from HEARTBEAT")
     source_system: int = _opt(1, 1, 255, doc="our MAVLink system id")
-    source_component: int = _opt(191, 1, 255, doc="our component id (191 = onboard computer)")
+    source_component: int = _opt(DIALECT.MAV_COMP_ID_ONBOARD_COMPUTER, 1, 255,
+                                 doc="our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)")
     target_system: int = _opt(0, 0, 255, doc="vehicle system id; 0 = first autopilot heard")
     signing_key: str = _opt("", doc="MAVLink 2 signing key, 64 hex digits; empty = unsigned")
     accept_unsigned: bool = _opt(False, doc="with a key: still accept unsigned packets")

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
 
 import pytest
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from esaf2c_offboard.link.autopilot import ARDUPILOT, PX4
-from esaf2c_offboard.link.mavlink import TYPE_MASK_VELOCITY_ONLY, MavlinkLink
+from esaf2c_offboard.link.mavlink import MavlinkLink
 from esaf2c_offboard.link.telemetry import VelocityLimits
+from esaf2c_offboard.link.wire import DIALECT, setup_signing
 
 PX4_OFFBOARD = PX4.custom_mode("OFFBOARD")
 
@@ -27,16 +26,14 @@ class _Buf:
 class Peer(asyncio.DatagramProtocol):
     """A vehicle-side MAVLink endpoint: encodes with its own system id, decodes what the app sends."""
 
-    def __init__(self, system: int = 1, autopilot: int = mavlink2.MAV_AUTOPILOT_PX4, key: bytes | None = None) -> None:
+    def __init__(self, system: int = 1, autopilot: int = DIALECT.MAV_AUTOPILOT_PX4, key: bytes | None = None) -> None:
         self.buf = _Buf()
-        self.mav = mavlink2.MAVLink(self.buf, srcSystem=system, srcComponent=1)
-        self.rx = mavlink2.MAVLink(None, 0, 0)
+        self.mav = DIALECT.MAVLink(self.buf, srcSystem=system, srcComponent=1)
+        self.rx = DIALECT.MAVLink(None, 0, 0)
         self.rx.robust_parsing = True
         if key is not None:
             for m in (self.mav, self.rx):
-                m.signing.secret_key = key
-                m.signing.sign_outgoing = m is self.mav
-                m.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+                setup_signing(m, key, sign_outgoing=m is self.mav)
         self.autopilot = autopilot
         self.received: list = []
         self.transport: asyncio.DatagramTransport | None = None
@@ -50,7 +47,7 @@ class Peer(asyncio.DatagramProtocol):
         for m in self.rx.parse_buffer(data) or []:
             self.received.append(m)
             if m.get_type() == "COMMAND_LONG" and self.auto_ack:
-                self.send(self.mav.command_ack_encode(m.command, mavlink2.MAV_RESULT_ACCEPTED))
+                self.send(self.mav.command_ack_encode(m.command, DIALECT.MAV_RESULT_ACCEPTED))
 
     def encode(self, msg) -> bytes:
         self.mav.send(msg)
@@ -71,10 +68,11 @@ class Peer(asyncio.DatagramProtocol):
     def _system(self) -> int:
         return self.rx_system
 
-    def heartbeat(self, custom_mode: int = PX4_OFFBOARD, base_mode: int = 1) -> mavlink2.MAVLink_message:
-        return self.mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, self.autopilot, base_mode, custom_mode, 4)
+    def heartbeat(self, custom_mode: int = PX4_OFFBOARD, base_mode: int = 1) -> DIALECT.MAVLink_message:
+        return self.mav.heartbeat_encode(DIALECT.MAV_TYPE_QUADROTOR, self.autopilot, base_mode, custom_mode,
+                                     DIALECT.MAV_STATE_ACTIVE)
 
-    def position(self, t_ms: int, pos=(0.0, 0.0, -1.0), vel=(0.0, 0.0, 0.0)) -> mavlink2.MAVLink_message:
+    def position(self, t_ms: int, pos=(0.0, 0.0, -1.0), vel=(0.0, 0.0, 0.0)) -> DIALECT.MAVLink_message:
         return self.mav.local_position_ned_encode(t_ms, *pos, *vel)
 
     def of_type(self, kind: str) -> list:
@@ -118,7 +116,7 @@ def test_link_identifies_px4_and_its_system_and_answers_the_source_address():
         assert link.mode == "OFFBOARD"
         assert await _settle(lambda: len(peer.of_type("HEARTBEAT")) >= 3)
         hb = peer.of_type("HEARTBEAT")[0]
-        assert hb.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER and hb.autopilot == mavlink2.MAV_AUTOPILOT_INVALID
+        assert hb.type == DIALECT.MAV_TYPE_ONBOARD_CONTROLLER and hb.autopilot == DIALECT.MAV_AUTOPILOT_INVALID
         assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 191
         await link.close()
 
@@ -127,7 +125,7 @@ def test_link_identifies_px4_and_its_system_and_answers_the_source_address():
 
 def test_link_identifies_ardupilot_from_its_heartbeat():
     async def go():
-        peer = Peer(system=1, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
+        peer = Peer(system=1, autopilot=DIALECT.MAV_AUTOPILOT_ARDUPILOTMEGA)
         link = await _pair(peer)
         peer.send(peer.heartbeat(custom_mode=4))
         assert await link.connect(2.0) is ARDUPILOT
@@ -155,7 +153,7 @@ def test_gcs_heartbeats_do_not_lock_and_other_systems_are_ignored_and_counted():
     async def go():
         peer = Peer(system=1)
         link = await _pair(peer)
-        gcs = peer.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+        gcs = peer.mav.heartbeat_encode(DIALECT.MAV_TYPE_GCS, DIALECT.MAV_AUTOPILOT_INVALID, 0, 0, DIALECT.MAV_STATE_ACTIVE)
         peer.send(gcs, system=255)
         await asyncio.sleep(0.05)
         assert link.autopilot is None
@@ -261,7 +259,12 @@ def test_every_setpoint_on_the_wire_is_finite_limited_and_velocity_only():
     assert got[1] == pytest.approx((math.sqrt(0.5), -math.sqrt(0.5), -0.8))  # the horizontal norm, direction kept
     assert got[2] == pytest.approx((0.1, 0.2, 0.5))
     assert got[3] == pytest.approx((0.3, -0.4, 0.2))
-    assert masks == {TYPE_MASK_VELOCITY_ONLY} and frames == {1} and guarded == 3
+    (mask,) = masks
+    ignored = {e.name.removeprefix("POSITION_TARGET_TYPEMASK_")
+               for bit, e in DIALECT.enums["POSITION_TARGET_TYPEMASK"].items() if mask & bit and bit & (bit - 1) == 0}
+    assert ignored == {"X_IGNORE", "Y_IGNORE", "Z_IGNORE", "AX_IGNORE", "AY_IGNORE", "AZ_IGNORE", "YAW_IGNORE",
+                       "YAW_RATE_IGNORE"}  # velocity only, yaw held
+    assert frames == {DIALECT.MAV_FRAME_LOCAL_NED} and guarded == 3
 
 
 def test_set_mode_sends_do_set_mode_with_the_flavours_numbers_and_reads_the_ack():
@@ -279,8 +282,9 @@ def test_set_mode_sends_do_set_mode_with_the_flavours_numbers_and_reads_the_ack(
     ok, no_ack, cmds = asyncio.run(go())
     assert ok is True and no_ack is False
     mode = cmds[0]
-    assert mode.command == mavlink2.MAV_CMD_DO_SET_MODE and (mode.param1, mode.param2, mode.param3) == (1, 4, 3)
-    arms = [c for c in cmds if c.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM]
+    assert mode.command == DIALECT.MAV_CMD_DO_SET_MODE and mode.param1 == DIALECT.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert (mode.param2, mode.param3) == (4, 3)  # PX4's HOLD: main mode AUTO, sub mode LOITER
+    arms = [c for c in cmds if c.command == DIALECT.MAV_CMD_COMPONENT_ARM_DISARM]
     assert len(arms) == 2 and [c.confirmation for c in arms] == [0, 1]
 
 
@@ -292,7 +296,7 @@ def test_signed_link_signs_what_it_sends_and_rejects_unsigned_packets():
         link = await _pair(peer, signing_key=key)
         peer.send(peer.heartbeat())
         await link.connect(2.0)
-        unsigned = mavlink2.MAVLink(_Buf(), srcSystem=1, srcComponent=1)
+        unsigned = DIALECT.MAVLink(_Buf(), srcSystem=1, srcComponent=1)
         unsigned.send(unsigned.local_position_ned_encode(5000, 9.0, 0.0, -1.0, 0, 0, 0))
         peer.raw(unsigned.file.data)
         peer.send(peer.position(5010, pos=(0.2, 0.0, -1.0)))
@@ -335,7 +339,7 @@ def test_tcp_link_reads_a_byte_stream_split_anywhere():
 
     pos, sent = asyncio.run(go())
     assert pos.pos_ned_m == pytest.approx((0.7, 0.8, -1.0))
-    rx = mavlink2.MAVLink(None)
+    rx = DIALECT.MAVLink(None)
     assert any(m.get_type() == "HEARTBEAT" for m in rx.parse_buffer(sent) or [])
 
 
@@ -362,5 +366,5 @@ def test_serial_link_reads_and_writes_a_uart_here_a_pty():
 
     pos, out = asyncio.run(go())
     assert pos.pos_ned_m == pytest.approx((0.1, 0.2, -0.3))
-    rx = mavlink2.MAVLink(None)
+    rx = DIALECT.MAVLink(None)
     assert any(m.get_type() == "HEARTBEAT" for m in rx.parse_buffer(out) or [])

@@ -3,16 +3,16 @@
 Modes are carried as names (``"OFFBOARD"``, ``"GUIDED"``, ``"HOLD"``, ...); each flavour
 encodes a name into MAV_CMD_DO_SET_MODE parameters and decodes HEARTBEAT.custom_mode.
 Sources: PX4 ``px4_custom_mode.h`` (custom_mode = main << 16 | sub << 24) and ArduCopter's
-mode numbers (GUIDED 4, LOITER 5, RTL 6, LAND 9).
+mode numbers from pymavlink's ``COPTER_MODE`` enum (GUIDED 4, LOITER 5, RTL 6, LAND 9).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-MAV_AUTOPILOT_PX4 = 12
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+from esaf2c_offboard.link.wire import DIALECT
+
+_CUSTOM_MODE = float(DIALECT.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)  # MAV_CMD_DO_SET_MODE param1: custom_mode follows
 
 _PX4_MODES: dict[str, tuple[int, int]] = {
     "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "ACRO": (5, 0),
@@ -22,11 +22,8 @@ _PX4_MODES: dict[str, tuple[int, int]] = {
 }
 _PX4_BY_NUMBER = {v: k for k, v in _PX4_MODES.items()}
 
-_APM_MODES: dict[str, int] = {
-    "STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5,
-    "RTL": 6, "CIRCLE": 7, "LAND": 9, "DRIFT": 11, "SPORT": 13, "POSHOLD": 16,
-    "BRAKE": 17, "SMART_RTL": 21,
-}
+_APM_MODES: dict[str, int] = {e.name.removeprefix("COPTER_MODE_"): number
+                              for number, e in DIALECT.enums["COPTER_MODE"].items() if e.name != "COPTER_MODE_ENUM_END"}
 _APM_BY_NUMBER = {v: k for k, v in _APM_MODES.items()}
 
 
@@ -52,10 +49,10 @@ class Autopilot:
             if mode not in _PX4_MODES:
                 raise ValueError(f"px4 has no mode {mode!r}; known: {', '.join(sorted(_PX4_MODES))}")
             main, sub = _PX4_MODES[mode]
-            return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
+            return _CUSTOM_MODE, float(main), float(sub)
         if mode not in _APM_MODES:
             raise ValueError(f"ardupilot has no mode {mode!r}; known: {', '.join(sorted(_APM_MODES))}")
-        return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(_APM_MODES[mode]), 0.0
+        return _CUSTOM_MODE, float(_APM_MODES[mode]), 0.0
 
     def custom_mode(self, mode: str) -> int:
         """HEARTBEAT.custom_mode that the vehicle reports while in ``mode``."""
@@ -74,17 +71,13 @@ class Autopilot:
         return name if name is not None else f"UNKNOWN({custom_mode})"
 
 
-PX4 = Autopilot("px4", MAV_AUTOPILOT_PX4, offboard_mode="OFFBOARD", hold_mode="HOLD",
+PX4 = Autopilot("px4", DIALECT.MAV_AUTOPILOT_PX4, offboard_mode="OFFBOARD", hold_mode="HOLD",
                 land_mode="LAND", takeoff_command=False)
-ARDUPILOT = Autopilot("ardupilot", MAV_AUTOPILOT_ARDUPILOTMEGA, offboard_mode="GUIDED",
+ARDUPILOT = Autopilot("ardupilot", DIALECT.MAV_AUTOPILOT_ARDUPILOTMEGA, offboard_mode="GUIDED",
                       hold_mode="LOITER", land_mode="LAND", takeoff_command=True)
 FLAVOURS = {"px4": PX4, "ardupilot": ARDUPILOT}
 
 
 def autopilot_from_heartbeat(mav_autopilot: int) -> Autopilot | None:
     """The flavour named by HEARTBEAT.autopilot, or None for anything else (GCS, companion, ...)."""
-    if mav_autopilot == MAV_AUTOPILOT_PX4:
-        return PX4
-    if mav_autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA:
-        return ARDUPILOT
-    return None
+    return next((f for f in FLAVOURS.values() if f.mav_autopilot == mav_autopilot), None)

@@ -15,8 +15,6 @@ import time
 from collections import deque
 from typing import Any
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
 from esaf2c_offboard.link.autopilot import FLAVOURS, Autopilot, autopilot_from_heartbeat
 from esaf2c_offboard.link.telemetry import (
     LinkCounters,
@@ -28,17 +26,19 @@ from esaf2c_offboard.link.telemetry import (
     VelocityLimits,
 )
 from esaf2c_offboard.link.url import LinkUrl, parse_url
-from esaf2c_offboard.link.wire import reset_parser, setup_signing
+from esaf2c_offboard.link.wire import DIALECT, reset_parser, setup_signing
 
 log = logging.getLogger(__name__)
 vehicle_log = logging.getLogger("esaf2c_offboard.vehicle")
 
-#: SET_POSITION_TARGET_LOCAL_NED type_mask: velocity only, yaw and yaw rate ignored (yaw held).
-TYPE_MASK_VELOCITY_ONLY = 3527
-MAV_FRAME_LOCAL_NED = 1
-MAV_TYPE_ONBOARD_CONTROLLER = 18
-MAV_TYPE_GCS = 6
-MAV_AUTOPILOT_INVALID = 8
+#: SET_POSITION_TARGET_LOCAL_NED type_mask: velocity only; position, acceleration, yaw and yaw rate ignored (yaw held).
+TYPE_MASK_VELOCITY_ONLY = (
+    DIALECT.POSITION_TARGET_TYPEMASK_X_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | DIALECT.POSITION_TARGET_TYPEMASK_Z_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | DIALECT.POSITION_TARGET_TYPEMASK_AY_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    | DIALECT.POSITION_TARGET_TYPEMASK_YAW_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+#: HEARTBEATs from these are other clients (ground stations, companions like us), never the vehicle.
+_NOT_VEHICLES = (DIALECT.MAV_TYPE_GCS, DIALECT.MAV_TYPE_ONBOARD_CONTROLLER)
 
 
 class _Writer:
@@ -82,7 +82,8 @@ class MavlinkLink(VehicleStateView):
     ``"ardupilot"``.
     """
 
-    def __init__(self, url: str | LinkUrl, *, source_system: int = 1, source_component: int = 191,
+    def __init__(self, url: str | LinkUrl, *, source_system: int = 1,
+                 source_component: int = DIALECT.MAV_COMP_ID_ONBOARD_COMPUTER,
                  target_system: int = 0, signing_key: bytes | None = None, accept_unsigned: bool = False,
                  limits: VelocityLimits | None = None, max_jump_m: float = 1.0,
                  heartbeat_hz: float = 1.0, command_timeout_s: float = 0.5, command_retries: int = 3,
@@ -91,7 +92,7 @@ class MavlinkLink(VehicleStateView):
         if autopilot != "auto" and autopilot not in FLAVOURS:
             raise ValueError(f"autopilot {autopilot!r}: expected auto, px4 or ardupilot")
         self._forced_autopilot = FLAVOURS.get(autopilot)
-        self.mav = mavlink2.MAVLink(_Writer(self), srcSystem=source_system, srcComponent=source_component)
+        self.mav = DIALECT.MAVLink(_Writer(self), srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
         if signing_key is not None:
             if len(signing_key) != 32:
@@ -202,14 +203,15 @@ class MavlinkLink(VehicleStateView):
             self.counters.setpoints_guarded += 1
         boot_ms = int(self.vehicle_time_s() * 1000) & 0xFFFFFFFF
         self.mav.set_position_target_local_ned_send(
-            boot_ms, self.target_system, self.target_component, MAV_FRAME_LOCAL_NED,
+            boot_ms, self.target_system, self.target_component, DIALECT.MAV_FRAME_LOCAL_NED,
             TYPE_MASK_VELOCITY_ONLY, 0.0, 0.0, 0.0, v[0], v[1], v[2], 0.0, 0.0, 0.0, 0.0, 0.0)
         self.counters.setpoints_sent += 1
         return v, time.perf_counter_ns()
 
     async def _heartbeat_loop(self) -> None:
         while True:
-            self.mav.heartbeat_send(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, 4)
+            self.mav.heartbeat_send(DIALECT.MAV_TYPE_ONBOARD_CONTROLLER, DIALECT.MAV_AUTOPILOT_INVALID, 0, 0,
+                                    DIALECT.MAV_STATE_ACTIVE)
             await asyncio.sleep(1.0 / (self.heartbeat_hz * self.clock.speed))
 
     async def command(self, command: int, *params: float, timeout_s: float | None = None) -> int | None:
@@ -246,7 +248,7 @@ class MavlinkLink(VehicleStateView):
         rx_ns = time.perf_counter_ns()
         try:
             msgs = self.mav.parse_buffer(data) or []
-        except mavlink2.MAVError as exc:
+        except DIALECT.MAVError as exc:
             self.counters.bad_data += 1
             log.debug("undecodable data: %s", exc)
             return
@@ -288,7 +290,7 @@ class MavlinkLink(VehicleStateView):
 
     def _try_lock(self, msg: Any, src_sys: int, src_comp: int, addr: tuple[str, int] | None) -> None:
         flavour = autopilot_from_heartbeat(msg.autopilot)
-        if msg.type in (MAV_TYPE_GCS, MAV_TYPE_ONBOARD_CONTROLLER) or msg.autopilot == MAV_AUTOPILOT_INVALID:
+        if msg.type in _NOT_VEHICLES or msg.autopilot == DIALECT.MAV_AUTOPILOT_INVALID:
             return
         if self.want_system and src_sys != self.want_system:
             return
@@ -315,12 +317,12 @@ class MavlinkLink(VehicleStateView):
     def _on_statustext(self, msg: Any, rx_ns: int) -> None:
         text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else str(msg.text)
         self.statustexts.append(text)
-        level = logging.WARNING if msg.severity <= mavlink2.MAV_SEVERITY_WARNING else logging.INFO
+        level = logging.WARNING if msg.severity <= DIALECT.MAV_SEVERITY_WARNING else logging.INFO
         vehicle_log.log(level, "%s", text)
 
     def _on_command_ack(self, msg: Any, rx_ns: int) -> None:
         fut = self._acks.get(int(msg.command))
-        if fut is not None and not fut.done() and msg.result != mavlink2.MAV_RESULT_IN_PROGRESS:
+        if fut is not None and not fut.done() and msg.result != DIALECT.MAV_RESULT_IN_PROGRESS:
             fut.set_result(int(msg.result))
 
     def _on_system_time(self, msg: Any, rx_ns: int) -> None:

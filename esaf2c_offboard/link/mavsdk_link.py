@@ -33,10 +33,11 @@ from esaf2c_offboard.link.telemetry import (
     VelocityLimits,
 )
 from esaf2c_offboard.link.url import LinkUrl, parse_url
+from esaf2c_offboard.link.wire import DIALECT
 
 log = logging.getLogger(__name__)
 vehicle_log = logging.getLogger("esaf2c_offboard.vehicle")
-
+_AUTOPILOT = DIALECT.MAV_COMP_ID_AUTOPILOT1  # the component MAVSDK's commands go to
 
 
 def _mavsdk_log(level: Any, message: str, file: str | None, line: int) -> bool:
@@ -138,10 +139,11 @@ class MavsdkLink(VehicleStateView):
         """COMMAND_LONG through MAVSDK (it retries and waits); MAV_RESULT or None without an ACK."""
         assert self._direct is not None
         p = list(params) + [0.0] * (7 - len(params))
-        fields = {"target_system": self.target_system, "target_component": 1, "command": command,
+        fields = {"target_system": self.target_system, "target_component": _AUTOPILOT, "command": command,
                   "confirmation": 0, **{f"param{i + 1}": (None if math.isnan(x) else x) for i, x in enumerate(p)}}
         fields = {k: (0.0 if v is None else v) for k, v in fields.items()}
-        msg = MavlinkMessage("COMMAND_LONG", self.source_system, 191, self.target_system, 1, json.dumps(fields))
+        msg = MavlinkMessage("COMMAND_LONG", self.source_system, DIALECT.MAV_COMP_ID_ONBOARD_COMPUTER, self.target_system,
+                             _AUTOPILOT, json.dumps(fields))
         try:
             ack = await self._direct.send_command(msg)
         except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own error types for "no ACK"
@@ -187,7 +189,8 @@ class MavsdkLink(VehicleStateView):
     def _on_statustext(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
         text = str(f.get("text", ""))
         self.statustexts.append(text)
-        vehicle_log.log(logging.WARNING if int(f.get("severity", 6)) <= 4 else logging.INFO, "%s", text)
+        severity = int(f.get("severity", DIALECT.MAV_SEVERITY_INFO))
+        vehicle_log.log(logging.WARNING if severity <= DIALECT.MAV_SEVERITY_WARNING else logging.INFO, "%s", text)
 
     def _on_attitude(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
         if self.position is None:

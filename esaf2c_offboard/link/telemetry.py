@@ -13,7 +13,10 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from esaf2c_offboard.link.wire import DIALECT
+
 log = logging.getLogger(__name__)
+_ACCEPTED = DIALECT.MAV_RESULT_ACCEPTED
 
 
 @dataclass(frozen=True)
@@ -186,15 +189,6 @@ class VelocityLimits:
         return out, out != tuple(v_ned_mps)
 
 
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-MAV_LANDED_STATE_ON_GROUND = 1
-
-
-MAV_RESULT_ACCEPTED = 0
-MAV_CMD_NAV_TAKEOFF, MAV_CMD_DO_SET_MODE, MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_SET_MESSAGE_INTERVAL = 22, 176, 400, 511
-MSG_ID_LOCAL_POSITION_NED, MSG_ID_EXTENDED_SYS_STATE = 32, 245
-
-
 class VehicleStateView:
     """What both link backends do the same way: the state from HEARTBEAT, EXTENDED_SYS_STATE and the clock,
     accepting a position, and the commands built on the backend's ``command``.
@@ -223,26 +217,27 @@ class VehicleStateView:
     async def set_mode(self, mode: str) -> bool:
         """Ask for ``mode`` with MAV_CMD_DO_SET_MODE; True once ACKed (the HEARTBEAT is checked by the caller)."""
         assert self.autopilot is not None
-        return await self.command(MAV_CMD_DO_SET_MODE, *self.autopilot.mode_params(mode)) == MAV_RESULT_ACCEPTED
+        return await self.command(DIALECT.MAV_CMD_DO_SET_MODE, *self.autopilot.mode_params(mode)) == _ACCEPTED
 
     async def arm(self) -> bool:
         """Ask to arm; True when accepted."""
-        return await self.command(MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == MAV_RESULT_ACCEPTED
+        return await self.command(DIALECT.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == _ACCEPTED
 
     async def disarm(self) -> bool:
         """Ask to disarm; True when accepted."""
-        return await self.command(MAV_CMD_COMPONENT_ARM_DISARM, 0.0) == MAV_RESULT_ACCEPTED
+        return await self.command(DIALECT.MAV_CMD_COMPONENT_ARM_DISARM, 0.0) == _ACCEPTED
 
     async def takeoff(self, alt_m: float) -> bool:
         """MAV_CMD_NAV_TAKEOFF to ``alt_m`` above home (ArduCopter in GUIDED), yaw and place unchanged (NaN)."""
         nan = math.nan
-        return await self.command(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, alt_m) == MAV_RESULT_ACCEPTED
+        return await self.command(DIALECT.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, alt_m) == _ACCEPTED
 
     async def request_rates(self, position_hz: float) -> None:
         """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``position_hz``, EXTENDED_SYS_STATE at 5 Hz."""
-        for msg_id, hz in ((MSG_ID_LOCAL_POSITION_NED, position_hz), (MSG_ID_EXTENDED_SYS_STATE, 5.0)):
-            result = await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
-            if result != MAV_RESULT_ACCEPTED:
+        for msg_id, hz in ((DIALECT.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_hz),
+                           (DIALECT.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0)):
+            result = await self.command(DIALECT.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            if result != _ACCEPTED:
                 log.warning("vehicle did not accept message %d at %g Hz (result %s)", msg_id, hz, result)
 
     def _accept_position(self, pos: Position) -> None:
@@ -267,12 +262,12 @@ class VehicleStateView:
     @property
     def armed(self) -> bool:
         """True while the last HEARTBEAT says armed."""
-        return bool(self.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        return bool(self.base_mode & DIALECT.MAV_MODE_FLAG_SAFETY_ARMED)
 
     @property
     def on_ground(self) -> bool:
         """True when EXTENDED_SYS_STATE says landed, or when disarmed."""
-        return self.landed_state == MAV_LANDED_STATE_ON_GROUND or not self.armed
+        return self.landed_state == DIALECT.MAV_LANDED_STATE_ON_GROUND or not self.armed
 
     def vehicle_time_s(self) -> float:
         """The vehicle's clock now, s (extrapolated between its timestamps)."""

@@ -19,7 +19,9 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from esaf2c_offboard.config import AppConfig, ConfigError, dump_config, load_config
+from esaf2c_offboard.control import NAMES
 from esaf2c_offboard.flight import Flight, FlightResult
+from esaf2c_offboard.link import BACKENDS, FLAVOURS, PX4
 from esaf2c_offboard.link.url import parse_url
 from esaf2c_offboard.log import (
     FlightLog,
@@ -56,14 +58,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", metavar="SECTION.KEY=VALUE", action="append", default=[],
                    help="override one config value (repeatable), e.g. --set failsafe.position_max_age_s=0.5")
     p.add_argument("--print-config", action="store_true", help="print the merged config as TOML and exit")
-    p.add_argument("--controller", choices=("pid", "t1fsmc", "it2fsmc", "esaf2c"), help="controller to fly")
+    p.add_argument("--controller", choices=NAMES, help="controller to fly")
     p.add_argument("--url", help="connection string (link.url), e.g. udpin://0.0.0.0:14540, tcp://127.0.0.1:5760")
-    p.add_argument("--backend", choices=("pymavlink", "mavsdk"), help="link backend (link.backend)")
+    p.add_argument("--backend", choices=BACKENDS, help="link backend (link.backend)")
     p.add_argument("--summary-json", metavar="PATH", help="write the flight summary as JSON")
     p.add_argument("--plot", metavar="PNG", help="write a plot of the flight")
     p.add_argument("--sitl", action="store_true",
                    help="start the bundled simulator (esaf2c-sitl) as a child process on loopback and fly it")
-    p.add_argument("--sitl-autopilot", choices=("px4", "ardupilot"), default="px4",
+    p.add_argument("--sitl-autopilot", choices=tuple(FLAVOURS), default=PX4.name,
                    help="flavour of the simulated autopilot (with --sitl)")
     p.add_argument("--speed", type=float, default=5.0, help="--sitl: simulation speed-up factor (default 5)")
     p.add_argument("--no-gusts", action="store_true", help="--sitl: no wind gusts")

@@ -16,7 +16,8 @@ from typing import Any
 
 import tomli_w
 
-from esaf2c_offboard.control import controller_config
+from esaf2c_offboard.control import AXES, NAMES, controller_config
+from esaf2c_offboard.link import BACKENDS, FLAVOURS
 from esaf2c_offboard.link.telemetry import VelocityLimits
 from esaf2c_offboard.link.url import DEFAULT_URL, parse_url
 from esaf2c_offboard.link.wire import DIALECT
@@ -33,8 +34,8 @@ class LinkConfig:
     """How to reach the vehicle (see ``link.url`` for the connection strings)."""
 
     url: str = _opt(DEFAULT_URL, doc="connection string")
-    backend: str = _opt("pymavlink", choices=("pymavlink", "mavsdk"), doc="link implementation")
-    autopilot: str = _opt("auto", choices=("auto", "px4", "ardupilot"), doc="flavour; auto = from HEARTBEAT")
+    backend: str = _opt(BACKENDS[0], choices=BACKENDS, doc="link implementation")
+    autopilot: str = _opt("auto", choices=("auto", *FLAVOURS), doc="flavour; auto = from HEARTBEAT")
     source_system: int = _opt(1, 1, 255, doc="our MAVLink system id")
     source_component: int = _opt(DIALECT.MAV_COMP_ID_ONBOARD_COMPUTER, 1, 255,
                                  doc="our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)")
@@ -132,7 +133,7 @@ class FailsafeConfig:
 class ControllerConfig:
     """Which controller flies and the per-axis parameter overrides (paper values by default)."""
 
-    name: str = _opt("esaf2c", choices=("pid", "t1fsmc", "it2fsmc", "esaf2c"), doc="controller")
+    name: str = _opt("esaf2c", choices=NAMES, doc="controller")
     x: dict[str, Any] = _opt({}, doc="overrides of the x (north) controller")  # noqa: RUF009 - a field()
     y: dict[str, Any] = _opt({}, doc="overrides of the y (east) controller")  # noqa: RUF009 - a field()
     z: dict[str, Any] = _opt({}, doc="overrides of the z (down) controller")  # noqa: RUF009 - a field()
@@ -181,7 +182,7 @@ def _check(cfg: AppConfig) -> None:
                   and p.alt_m < f.fence_alt_max_m)
         if not inside and cfg.mission.kind != "sine":
             raise ConfigError(f"mission.points[{i}]: outside the geofence (failsafe.fence_*)")
-    for axis in ("x", "y", "z"):
+    for axis in AXES:
         controller_params(cfg, axis)
 
 
@@ -218,7 +219,7 @@ def config_to_dict(cfg: AppConfig, with_controller_defaults: bool = True) -> dic
             if isinstance(value, tuple):
                 section[key] = list(value)
     if with_controller_defaults:
-        for axis in ("x", "y", "z"):
+        for axis in AXES:
             out["controller"][axis] = dataclasses.asdict(controller_params(cfg, axis))
     return out
 

@@ -24,10 +24,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from esaf2c_offboard.config import AppConfig, controller_params
-from esaf2c_offboard.control import AxisController, controller_from_config
+from esaf2c_offboard.control import AXES, AxisController, controller_from_config
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.telemetry import Position, VelocityLimits
-from esaf2c_offboard.log import AXES, FlightLog, Sample, link_columns, summarize
+from esaf2c_offboard.log import FlightLog, Sample, link_columns, summarize
 from esaf2c_offboard.mission import Mission
 
 log = logging.getLogger(__name__)

@@ -22,9 +22,9 @@ from typing import IO, Any
 import numpy as np
 
 from esaf2c_offboard import metrics
+from esaf2c_offboard.control import AXES
 
 log = logging.getLogger(__name__)
-AXES = ("x", "y", "z")
 #: link counters in each CSV row (see :func:`link_columns`).
 LINK_COLUMNS = ("lost", "dup_or_late", "malformed", "foreign", "rejected")
 

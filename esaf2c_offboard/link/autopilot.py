@@ -75,7 +75,7 @@ PX4 = Autopilot("px4", DIALECT.MAV_AUTOPILOT_PX4, offboard_mode="OFFBOARD", hold
                 land_mode="LAND", takeoff_command=False)
 ARDUPILOT = Autopilot("ardupilot", DIALECT.MAV_AUTOPILOT_ARDUPILOTMEGA, offboard_mode="GUIDED",
                       hold_mode="LOITER", land_mode="LAND", takeoff_command=True)
-FLAVOURS = {"px4": PX4, "ardupilot": ARDUPILOT}
+FLAVOURS = {f.name: f for f in (PX4, ARDUPILOT)}
 
 
 def autopilot_from_heartbeat(mav_autopilot: int) -> Autopilot | None:

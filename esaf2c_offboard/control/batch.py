@@ -16,7 +16,7 @@ import numpy as np
 from ..fuzzy.batch import clamp, consequents_rm, firing_rm, type_reduce_rm
 from ..fuzzy.rules import N_PARAMS, N_RULES
 from .base import check_batch_step
-from .esaf2c import FuzzyConfig, setup_variant
+from .esaf2c import FuzzyConfig, FuzzyVariant
 
 
 class BatchFuzzySlidingModeController:
@@ -25,9 +25,11 @@ class BatchFuzzySlidingModeController:
     def __init__(self, config: FuzzyConfig, n: int, axis: str = "x") -> None:
         if n < 1:
             raise ValueError(f"batch size n must be >= 1, got {n}")
+        self.config = config
+        self.variant = FuzzyVariant.of(config)
+        self.name = self.variant.name
         self.axis = axis
         self.n = n
-        setup_variant(self, config)
         self.reset()
 
     @property
@@ -60,32 +62,33 @@ class BatchFuzzySlidingModeController:
         """One step for N systems, eqs. (19), (7), (9)-(11), (23)-(30): e (m), edot (m/s), dt (s) -> u (m/s)."""
         e, edot = check_batch_step(e, edot, dt, self.n)
         c = self.config
+        v = self.variant
         n = self.n
         s = c.delta * e
         s += edot
         phi = self._phi
         clamp(e, -c.universe, c.universe, out=phi[1])
         clamp(edot, -c.universe, c.universe, out=phi[2])
-        fl, fu = firing_rm(self.rule_base, phi[1:])
+        fl, fu = firing_rm(v.rule_base, phi[1:])
         p = self._params_rm
         yl, yr = consequents_rm(p, phi)
         y_l, y_r = type_reduce_rm(yl, yr, fl, fu)
         y = y_l + y_r
         y *= 0.5
-        if self._smooth:
-            robust = s / self._iota
+        if v.smooth:
+            robust = s / v.iota
             clamp(robust, -1.0, 1.0, out=robust)
         else:
             robust = np.sign(s)
         robust *= c.beta
         u_raw = y + robust
         u = clamp(u_raw, -c.u_max, c.u_max)
-        dz = self._deadzone
+        dz = v.deadzone
         s_dz = s - clamp(s, -dz, dz)
         frozen = ((u_raw >= c.u_max) & (s > 0.0)) | ((u_raw <= -c.u_max) & (s < 0.0))
         s_dz[frozen] = 0.0
         x = np.abs(s_dz)
-        x *= self._kappa
+        x *= v.kappa
         x *= dt
         with np.errstate(invalid="ignore", divide="ignore"):
             step = np.where(x > 0.0, -np.expm1(-x) / x * dt, dt)

@@ -126,27 +126,41 @@ def rule_base_for(config: FuzzyConfig) -> RuleBase:
                               type1=isinstance(config, T1FSMCConfig)), config.t_norm)
 
 
-def setup_variant(ctrl: object, config: FuzzyConfig) -> None:
-    """What the scalar and batch controllers read from their config: name, rule base, robust-term shape, gains.
+@dataclass(frozen=True, slots=True)
+class FuzzyVariant:
+    """What makes a fuzzy sliding-mode controller ESAF2C, IT2-FSMC or T1-FSMC, read once from its config.
 
-    IT2-FSMC has no ``kappa``, ``deadzone`` or ``iota``: leakage and dead zone 0, and sgn(S) instead of sat.
+    ``rule_base``: type-1 sets for T1-FSMC; ``product``: its t-norm is the product (eq. 7), else the minimum.
+    ``smooth``: the robust term is beta sat(S / iota) (eq. 25), else beta sgn(S) (eqs. 23-24, IT2-FSMC).
+    ``iota`` (m/s), ``deadzone`` (m/s, on S) and the leakage ``kappa`` (s/m) come from the config; IT2-FSMC has
+    none of them: no boundary layer (iota 1, unused), no dead zone and no leakage (both 0).
     """
-    ctrl.config = config  # type: ignore[attr-defined]
-    ctrl.name = FUZZY_NAMES[type(config)]  # type: ignore[attr-defined]
-    ctrl.rule_base = rule_base_for(config)  # type: ignore[attr-defined]
-    ctrl._smooth = not isinstance(config, IT2FSMCConfig)  # type: ignore[attr-defined]
-    ctrl._kappa = float(getattr(config, "kappa", 0.0))  # type: ignore[attr-defined]
-    ctrl._deadzone = float(getattr(config, "deadzone", 0.0))  # type: ignore[attr-defined]
-    ctrl._iota = float(getattr(config, "iota", 1.0))  # type: ignore[attr-defined]
+
+    name: str
+    rule_base: RuleBase
+    smooth: bool
+    iota: float
+    deadzone: float
+    kappa: float
+    product: bool
+
+    @classmethod
+    def of(cls, config: FuzzyConfig) -> FuzzyVariant:
+        """The variant ``config``'s type names, with its rule base and robust-term, dead-zone and leakage values."""
+        return cls(name=FUZZY_NAMES[type(config)], rule_base=rule_base_for(config),
+                   smooth=not isinstance(config, IT2FSMCConfig), iota=float(getattr(config, "iota", 1.0)),
+                   deadzone=float(getattr(config, "deadzone", 0.0)), kappa=float(getattr(config, "kappa", 0.0)),
+                   product=config.t_norm == "product")
 
 
 class FuzzySlidingModeController:
     """One axis of ESAF2C, IT2-FSMC or T1-FSMC (chosen by the config's type); see the module docstring."""
 
     def __init__(self, config: FuzzyConfig = ESAF2CConfig(), axis: str = "x") -> None:
+        self.config = config
+        self.variant = FuzzyVariant.of(config)
+        self.name = self.variant.name
         self.axis = axis
-        setup_variant(self, config)
-        self._product = config.t_norm == "product"
         self.reset()
 
     def reset(self) -> None:
@@ -176,9 +190,11 @@ class FuzzySlidingModeController:
         lim = c.universe
         ec = -lim if e < -lim else (lim if e > lim else e)
         dc = -lim if edot < -lim else (lim if edot > lim else edot)
-        le0, le1, le2, ue0, ue1, ue2 = self.rule_base.memberships(ec)
-        ld0, ld1, ld2, ud0, ud1, ud2 = self.rule_base.memberships(dc)
-        if self._product:
+        v = self.variant
+        rb = v.rule_base
+        le0, le1, le2, ue0, ue1, ue2 = rb.memberships(ec)
+        ld0, ld1, ld2, ud0, ud1, ud2 = rb.memberships(dc)
+        if v.product:
             fl = [le0 * ld0, le0 * ld1, le0 * ld2, le1 * ld0, le1 * ld1, le1 * ld2, le2 * ld0, le2 * ld1, le2 * ld2]
             fu = [ue0 * ud0, ue0 * ud1, ue0 * ud2, ue1 * ud0, ue1 * ud1, ue1 * ud2, ue2 * ud0, ue2 * ud1, ue2 * ud2]
         else:
@@ -198,20 +214,20 @@ class FuzzySlidingModeController:
                 yr.append(a)
         y_l, y_r = eiasc(fl, fu, yl, yr)
         y = 0.5 * (y_l + y_r)
-        if self._smooth:
-            r = s / self._iota
+        if v.smooth:
+            r = s / v.iota
             robust = c.beta * (-1.0 if r < -1.0 else (1.0 if r > 1.0 else r))
         else:
             robust = c.beta if s > 0.0 else (-c.beta if s < 0.0 else 0.0)
         u_raw = y + robust
         u_max = c.u_max
         u = -u_max if u_raw < -u_max else (u_max if u_raw > u_max else u_raw)
-        dz = self._deadzone
+        dz = v.deadzone
         s_dz = s - dz if s > dz else (s + dz if s < -dz else 0.0)
         adapting = s_dz != 0.0 and not ((u_raw >= u_max and s > 0.0) or (u_raw <= -u_max and s < 0.0))
         if adapting:
-            if self._kappa > 0.0:
-                x = self._kappa * abs(s_dz) * dt
+            if v.kappa > 0.0:
+                x = v.kappa * abs(s_dz) * dt
                 leak = math.exp(-x)
                 step = -math.expm1(-x) / x * dt
             else:

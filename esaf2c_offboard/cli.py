@@ -21,8 +21,7 @@ from typing import Any, NoReturn
 from esaf2c_offboard.config import AppConfig, ConfigError, dump_config, load_config
 from esaf2c_offboard.control import NAMES
 from esaf2c_offboard.flight import Flight, FlightResult
-from esaf2c_offboard.link import BACKENDS, FLAVOURS, PX4
-from esaf2c_offboard.link.url import parse_url
+from esaf2c_offboard.link import BACKENDS, FLAVOURS, PX4, VehicleLink
 from esaf2c_offboard.log import (
     FlightLog,
     format_summary,
@@ -80,8 +79,8 @@ def _free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def make_link(cfg: AppConfig) -> Any:
-    """The link backend the config names, not yet connected."""
+def make_link(cfg: AppConfig) -> VehicleLink:
+    """The link backend the config names, not yet opened; ConfigError for signing with MAVSDK."""
     key = bytes.fromhex(cfg.link.signing_key) if cfg.link.signing_key else None
     common: dict[str, Any] = {"source_system": cfg.link.source_system, "limits": cfg.vehicle.velocity_limits(),
                               "autopilot": cfg.link.autopilot, "target_system": cfg.link.target_system,
@@ -122,11 +121,9 @@ async def fly(cfg: AppConfig, args: argparse.Namespace) -> FlightResult:
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, flight.request_stop, sig.name)
     try:
-        if hasattr(link, "open"):
-            await link.open()
+        await link.open()
         if args.sitl:
-            port = parse_url(cfg.link.url).port or link.local_port
-            cmd = sitl_command(port, args)
+            cmd = sitl_command(link.local_port, args)
             log.info("starting the simulator: %s", " ".join(cmd[1:]))
             child = await asyncio.create_subprocess_exec(*cmd, stdin=asyncio.subprocess.DEVNULL,
                                                          start_new_session=True)

@@ -126,6 +126,7 @@ class Flight:
     def __init__(self, cfg: AppConfig, link: VehicleLink, flight_log: FlightLog | None = None) -> None:
         self.cfg = cfg
         self.link = link
+        self.vehicle = link.state
         self.log = flight_log if flight_log is not None else FlightLog()
         self.controllers: list[AxisController] = [
             controller_from_config(controller_params(cfg, a), a) for a in AXES]
@@ -193,65 +194,65 @@ class Flight:
             autopilot = await self.link.connect(self.cfg.link.connect_timeout_s)
         except TimeoutError as exc:
             raise FlightError(str(exc)) from None
-        log.info("connected to %s, mode %s", autopilot.name, self.link.mode or "?")
-        await self.link.request_rates(self.cfg.loop.rate_hz)
-        self._restarts0 = self.link.restarts
+        log.info("connected to %s, mode %s", autopilot.name, self.vehicle.mode or "?")
+        await self.link.commands.request_rates(self.cfg.loop.rate_hz)
+        self._restarts0 = self.vehicle.restarts
 
     async def _wait_for_position(self) -> None:
         self.phase = "wait_position"
-        ok = await self._wait_until(lambda: self.link.position is not None, self.cfg.vehicle.position_timeout_s,
+        ok = await self._wait_until(lambda: self.vehicle.position is not None, self.cfg.vehicle.position_timeout_s,
                                     wall_fallback=True)
         if not ok:
             raise FlightError(f"no valid LOCAL_POSITION_NED within {self.cfg.vehicle.position_timeout_s:g} s")
-        p = self.link.position
+        p = self.vehicle.position
         assert p is not None
         self.mission = Mission(self.cfg.mission, p.pos_ned_m)
         log.info("position valid: NED %.2f %.2f %.2f m", *p.pos_ned_m)
 
     async def _prestream(self) -> None:
-        assert self.link.autopilot is not None
-        if self.link.autopilot.takeoff_command:
+        assert self.vehicle.autopilot is not None
+        if self.vehicle.autopilot.takeoff_command:
             return
         self.phase = "prestream"
         await self._sleep_vehicle(self.cfg.vehicle.prestream_s)
 
     async def _enter_offboard_and_arm(self) -> None:
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None
         want = autopilot.offboard_mode
         self.phase = "arming_quiet" if autopilot.takeoff_command else "arming"
         timeout = self.cfg.vehicle.ready_timeout_s
-        deadline = self.link.vehicle_time_s() + timeout
+        deadline = self.vehicle.now_s() + timeout
         while True:
-            if self.link.mode != want:
-                await self.link.set_mode(want)
-                await self._wait_until(lambda: self.link.mode == want, 1.0)
-            if self.link.mode == want and not self.link.armed:
-                await self.link.arm()
-                await self._wait_until(lambda: self.link.armed, 1.0)
-            if self.link.mode == want and self.link.armed:
+            if self.vehicle.mode != want:
+                await self.link.commands.set_mode(want)
+                await self._wait_until(lambda: self.vehicle.mode == want, 1.0)
+            if self.vehicle.mode == want and not self.vehicle.armed:
+                await self.link.commands.arm()
+                await self._wait_until(lambda: self.vehicle.armed, 1.0)
+            if self.vehicle.mode == want and self.vehicle.armed:
                 log.info("%s and armed", want)
                 return
-            if self.link.vehicle_time_s() > deadline:
-                last = self.link.statustexts[-1] if self.link.statustexts else "none"
+            if self.vehicle.now_s() > deadline:
+                last = self.vehicle.statustexts[-1] if self.vehicle.statustexts else "none"
                 raise FlightError(f"vehicle not ready within vehicle.ready_timeout_s = {timeout:g} s "
-                                  f"(mode {self.link.mode or '?'}, armed {self.link.armed}; "
+                                  f"(mode {self.vehicle.mode or '?'}, armed {self.vehicle.armed}; "
                                   f"last autopilot message: {last})")
             await self._sleep_vehicle(self.cfg.vehicle.arm_retry_s)
 
     async def _take_off(self) -> None:
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None and self.mission is not None
         if autopilot.takeoff_command:
             self.phase = "takeoff"
             alt = -self.mission.first_target_ned_m[2]
             log.info("taking off to %.2f m with MAV_CMD_NAV_TAKEOFF", alt)
-            if not await self.link.takeoff(alt):
+            if not await self.link.commands.takeoff(alt):
                 raise FlightError(f"MAV_CMD_NAV_TAKEOFF to {alt:.2f} m refused")
             tol = self.cfg.vehicle.takeoff_tolerance_m
 
             def high_enough() -> bool:
-                p = self.link.position
+                p = self.vehicle.position
                 return p is not None and -p.pos_ned_m[2] >= alt - tol
 
             if not await self._wait_until(high_enough, self.cfg.vehicle.takeoff_timeout_s):
@@ -268,7 +269,7 @@ class Flight:
                 return
             if self.signal is not None and self.failsafe is None:
                 self.failsafe = Failsafe(f"signal:{self.signal}", self.cfg.failsafe.signal_action,
-                                         self.link.vehicle_time_s())
+                                         self.vehicle.now_s())
                 self.failsafe_history.append(self.failsafe.reason)
             fs = self.failsafe
             if fs is None:
@@ -284,14 +285,14 @@ class Flight:
         if fs is None or fs.action == "land":
             return await self._land()
         if fs.action == "hold":
-            return self.link.on_ground
+            return self.vehicle.on_ground
         self.phase = "released"
-        return self.link.on_ground
+        return self.vehicle.on_ground
 
     # -- the pieces ----------------------------------------------------------------------
     async def _recover(self, fs: Failsafe) -> bool:
         """Act on a failsafe; True when control resumes (the pilot handed the mode back)."""
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None
         if fs.action in ("land", "exit"):
             return False
@@ -299,9 +300,9 @@ class Flight:
             return await self._wait_for_restarted_vehicle()
         if fs.action == "hold":
             self.phase = "hold"
-            await self.link.set_mode(autopilot.hold_mode)
+            await self.link.commands.set_mode(autopilot.hold_mode)
         else:
-            log.warning("pilot took the vehicle (mode %s): no more setpoints", self.link.mode)
+            log.warning("pilot took the vehicle (mode %s): no more setpoints", self.vehicle.mode)
             self.phase = "released"
         if not self.cfg.failsafe.resume_on_mode_return or self.signal is not None:
             return False
@@ -315,14 +316,14 @@ class Flight:
         arms a vehicle that rebooted. Mission time resumes where the reboot stopped it, in the local
         frame the autopilot reports now (an EKF that reset its origin moves the points with it).
         """
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None
         self.phase = "released"
-        self._restarts0 = self.link.restarts
+        self._restarts0 = self.vehicle.restarts
         mission_t_s = self._last_t - self._t0 if self._last_t is not None and self._t0 is not None else 0.0
         log.warning("vehicle rebooted: commanding nothing until it is armed and %s is handed back",
                     autopilot.offboard_mode)
-        await self.link.request_rates(self.cfg.loop.rate_hz)
+        await self.link.commands.request_rates(self.cfg.loop.rate_hz)
         if self.signal is not None or not await self._wait_for_hand_back(self.cfg.failsafe.restart_wait_s):
             return False
         self._t0, self._resume_mission_t_s = None, mission_t_s
@@ -333,20 +334,20 @@ class Flight:
         position, in a HEARTBEAT newer than the wait's start; True then (phase ``control``), False after
         ``timeout_s`` of vehicle time. PX4 accepts OFFBOARD only while setpoints stream; zero ones move nothing
         in any other mode."""
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None
         self.phase = "wait_mode"
         log.info("waiting up to %g s for %s to be handed back", timeout_s, autopilot.offboard_mode)
-        mark = self.link.heartbeat_wall_s
-        away = [self.link.mode != autopilot.offboard_mode]  # already out of it (our HOLD, the pilot's mode)
+        mark = self.vehicle.heartbeat_wall_s
+        away = [self.vehicle.mode != autopilot.offboard_mode]  # already out of it (our HOLD, the pilot's mode)
 
         def handed_back() -> bool:
-            if self.link.heartbeat_wall_s <= mark:
+            if self.vehicle.heartbeat_wall_s <= mark:
                 return False
-            if self.link.mode != autopilot.offboard_mode:
+            if self.vehicle.mode != autopilot.offboard_mode:
                 away[0] = True
                 return False
-            return away[0] and self.link.armed and self._position_fresh()
+            return away[0] and self.vehicle.armed and self._position_fresh()
 
         back = await self._wait_until(handed_back, timeout_s)
         if back:
@@ -360,37 +361,37 @@ class Flight:
         return back
 
     async def _land(self) -> bool:
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None
         self.phase = "land"
-        deadline = self.link.vehicle_time_s() + self.cfg.vehicle.land_timeout_s
-        while self.link.mode != autopilot.land_mode and not self.link.on_ground:
-            await self.link.set_mode(autopilot.land_mode)
-            if await self._wait_until(lambda: self.link.mode == autopilot.land_mode or self.link.on_ground, 1.0,
+        deadline = self.vehicle.now_s() + self.cfg.vehicle.land_timeout_s
+        while self.vehicle.mode != autopilot.land_mode and not self.vehicle.on_ground:
+            await self.link.commands.set_mode(autopilot.land_mode)
+            if await self._wait_until(lambda: self.vehicle.mode == autopilot.land_mode or self.vehicle.on_ground, 1.0,
                                       interruptible=False):
                 break
-            if self.link.vehicle_time_s() > deadline:
+            if self.vehicle.now_s() > deadline:
                 log.error("vehicle did not accept %s", autopilot.land_mode)
                 return False
         log.info("landing")
-        remaining = max(deadline - self.link.vehicle_time_s(), 0.0)
-        if not await self._wait_until(lambda: self.link.on_ground, remaining, interruptible=False):
+        remaining = max(deadline - self.vehicle.now_s(), 0.0)
+        if not await self._wait_until(lambda: self.vehicle.on_ground, remaining, interruptible=False):
             log.error("not landed within vehicle.land_timeout_s = %g s", self.cfg.vehicle.land_timeout_s)
             return False
-        if self.link.armed and not await self._wait_until(lambda: not self.link.armed, 3.0, interruptible=False):
-            await self.link.disarm()
-            await self._wait_until(lambda: not self.link.armed, 2.0, interruptible=False)
-        log.info("landed%s", "" if not self.link.armed else " (still armed)")
+        if self.vehicle.armed and not await self._wait_until(lambda: not self.vehicle.armed, 3.0, interruptible=False):
+            await self.link.commands.disarm()
+            await self._wait_until(lambda: not self.vehicle.armed, 2.0, interruptible=False)
+        log.info("landed%s", "" if not self.vehicle.armed else " (still armed)")
         return True
 
     async def _abort_on_ground_or_land(self) -> bool:
-        if not self.link.armed or self.link.autopilot is None:
+        if not self.vehicle.armed or self.vehicle.autopilot is None:
             self.phase = "released"
-            return self.link.on_ground
+            return self.vehicle.on_ground
         if self.signal is not None and self.cfg.failsafe.signal_action == "hold":
             self.phase = "hold"
-            await self.link.set_mode(self.link.autopilot.hold_mode)
-            return self.link.on_ground
+            await self.link.commands.set_mode(self.vehicle.autopilot.hold_mode)
+            return self.vehicle.on_ground
         return await self._land()
 
     def request_stop(self, name: str) -> None:
@@ -406,8 +407,8 @@ class Flight:
         self._tick.set()
 
     def _position_fresh(self) -> bool:
-        p = self.link.position
-        return p is not None and self.link.vehicle_time_s() - p.t_s <= self.cfg.failsafe.position_max_age_s
+        p = self.vehicle.position
+        return p is not None and self.vehicle.now_s() - p.t_s <= self.cfg.failsafe.position_max_age_s
 
     async def _wait_until(self, pred: Callable[[], bool], timeout_s: float, *, interruptible: bool = True,
                           wall_fallback: bool = False) -> bool:
@@ -415,14 +416,14 @@ class Flight:
 
         ``wall_fallback``: before the vehicle has sent a timestamp, the timeout runs on the wall clock.
         """
-        start_v, start_w = self.link.vehicle_time_s(), time.monotonic()
+        start_v, start_w = self.vehicle.now_s(), time.monotonic()
         while True:
             if pred():
                 return True
             if interruptible and self.signal is not None:
                 raise _Interrupted()
-            elapsed = self.link.vehicle_time_s() - start_v
-            if wall_fallback and not self.link.clock.started:
+            elapsed = self.vehicle.now_s() - start_v
+            if wall_fallback and not self.vehicle.clock.started:
                 elapsed = time.monotonic() - start_w
             if elapsed >= timeout_s:
                 return False
@@ -439,9 +440,9 @@ class Flight:
     async def _tick_loop(self) -> None:
         if self.cfg.loop.clock == "vehicle":
             while self._running:
-                timeout = 2.0 * self.period_s / self.link.clock.speed
-                pos = await self.link.next_position(timeout)
-                latest = pos if pos is not None else self.link.position
+                timeout = 2.0 * self.period_s / self.vehicle.clock.speed
+                pos = await self.vehicle.next_position(timeout)
+                latest = pos if pos is not None else self.vehicle.position
                 self._on_tick(latest, pos is not None, latest.t_s if latest is not None else 0.0)
                 self._tick.set()
         else:
@@ -462,7 +463,7 @@ class Flight:
                         log.debug("%d deadlines missed (%.2f ms late)", missed, -delay * 1e3)
                     k += behind
                     deadline = start + k * self.period_s
-                pos = self.link.position
+                pos = self.vehicle.position
                 self._on_tick(pos, pos is not None and pos is not last_seen, deadline)
                 last_seen = pos
                 self._tick.set()
@@ -484,7 +485,7 @@ class Flight:
 
     def _trip(self, reason: str, action: str) -> None:
         if self.failsafe is None:
-            self.failsafe = Failsafe(reason, action, self.link.vehicle_time_s())
+            self.failsafe = Failsafe(reason, action, self.vehicle.now_s())
             self.failsafe_history.append(reason)
             self.phase = "failsafe"
             self._event.set()
@@ -497,17 +498,17 @@ class Flight:
         ``failsafe.position_max_age_s`` so a gap never reaches the controllers as one huge step.
         """
         fs_cfg = self.cfg.failsafe
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None and self.mission is not None
-        now_v = self.link.vehicle_time_s() if not fresh else max(pos.t_s, self.link.vehicle_time_s())
-        if self.link.restarts != self._restarts0:
+        now_v = self.vehicle.now_s() if not fresh else max(pos.t_s, self.vehicle.now_s())
+        if self.vehicle.restarts != self._restarts0:
             self._trip("vehicle_restart", self.cfg.failsafe.on_vehicle_restart)
             return
-        if self.link.mode != autopilot.offboard_mode:
+        if self.vehicle.mode != autopilot.offboard_mode:
             if self._mode_lost_since is None:
                 self._mode_lost_since = now_v
             if now_v - self._mode_lost_since >= MODE_CONFIRM_S:
-                self._trip(f"mode_taken:{self.link.mode}", "release")
+                self._trip(f"mode_taken:{self.vehicle.mode}", "release")
             return
         self._mode_lost_since = None
         if now_v - pos.t_s > fs_cfg.position_max_age_s:
@@ -568,7 +569,7 @@ class Flight:
             ref=ref if ref is not None else pos.pos_ned_m, e=e, edot=edot,
             s=(states[0].s, states[1].s, states[2].s), u_raw=u_raw, u=sent,
             params=(states[0].params, states[1].params, states[2].params),
-            failsafe=failsafe, latency_us=latency_us, link=link_columns(self.link.counters.as_dict())))
+            failsafe=failsafe, latency_us=latency_us, link=link_columns(self.vehicle.counters.as_dict())))
 
     def _summary(self, failsafe: str | None, landed: bool, reason: str) -> dict:
         m = self.mission
@@ -578,6 +579,6 @@ class Flight:
             self.log.samples, change_times_s=m.change_times_s if m else [0.0],
             first_target_ned_m=m.first_target_ned_m if m else ZERO, first_segment_end_s=first_end,
             settle_s=self.cfg.log.settle_s, rate_hz=self.cfg.loop.rate_hz,
-            counters=self.link.counters.as_dict(), failsafe=failsafe, landed=landed, exit_reason=reason,
+            counters=self.vehicle.counters.as_dict(), failsafe=failsafe, landed=landed, exit_reason=reason,
             controller=self.cfg.controller.name,
-            autopilot=self.link.autopilot.name if self.link.autopilot else "none")
+            autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot else "none")

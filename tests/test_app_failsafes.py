@@ -56,7 +56,7 @@ def test_pilot_taking_the_mode_stops_the_setpoints(sitl_vehicle, caplog):
         result, flight = fly(sitl, [HOVER_6S], scenario)
     assert result.exit_code == 1 and result.failsafe == "mode_taken:POSCTL"
     assert any("pilot took the vehicle" in r.getMessage() for r in caplog.records)
-    sent = flight.link.counters.setpoints_sent
+    sent = flight.vehicle.counters.setpoints_sent
     assert sitl.counters["setpoints_accepted"] <= sent
     assert sitl.state().mode == "POSCTL" and sitl.state().armed  # the app left it to the pilot
 

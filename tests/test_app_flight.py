@@ -53,7 +53,7 @@ async def until_mission_time(flight: Flight, t_s: float, timeout_s: float = 20.0
     """Wait (wall-bounded) until the flight's mission clock reaches ``t_s`` (vehicle seconds)."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
-        p = flight.link.position
+        p = flight.vehicle.position
         if flight._t0 is not None and p is not None and p.t_s - flight._t0 >= t_s:
             return
         await asyncio.sleep(0.005)
@@ -156,7 +156,8 @@ def test_wall_clock_loop_runs_on_absolute_deadlines_at_250_hz(tmp_path):
 def test_deadlines_a_stall_swallows_after_the_mission_end_are_not_counted_as_missed():
     from esaf2c_offboard.mission import Mission
 
-    flight = Flight(load_config(None, ["loop.rate_hz=250", HOVER_6S]), link=None)  # type: ignore[arg-type]
+    cfg = load_config(None, ["loop.rate_hz=250", HOVER_6S])
+    flight = Flight(cfg, make_link(cfg))
     flight.mission = Mission(flight.cfg.mission, (0.0, 0.0, 0.0))
     assert flight._deadlines_in_mission(100.0, 7) == 0                 # before the first control step: none
     flight._t0 = 100.0                                                  # mission runs 100.0 .. 106.0 s

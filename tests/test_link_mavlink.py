@@ -113,7 +113,7 @@ def test_link_identifies_px4_and_its_system_and_answers_the_source_address():
         peer.send(peer.heartbeat())
         autopilot = await link.connect(2.0)
         assert autopilot is PX4 and link.target_system == 7 and link.target_component == 1
-        assert link.mode == "OFFBOARD"
+        assert link.state.mode == "OFFBOARD"
         assert await _settle(lambda: len(peer.of_type("HEARTBEAT")) >= 3)
         hb = peer.of_type("HEARTBEAT")[0]
         assert hb.type == DIALECT.MAV_TYPE_ONBOARD_CONTROLLER and hb.autopilot == DIALECT.MAV_AUTOPILOT_INVALID
@@ -129,7 +129,7 @@ def test_link_identifies_ardupilot_from_its_heartbeat():
         link = await _pair(peer)
         peer.send(peer.heartbeat(custom_mode=4))
         assert await link.connect(2.0) is ARDUPILOT
-        assert link.mode == "GUIDED"
+        assert link.state.mode == "GUIDED"
         await link.close()
 
     asyncio.run(go())
@@ -156,16 +156,16 @@ def test_gcs_heartbeats_do_not_lock_and_other_systems_are_ignored_and_counted():
         gcs = peer.mav.heartbeat_encode(DIALECT.MAV_TYPE_GCS, DIALECT.MAV_AUTOPILOT_INVALID, 0, 0, DIALECT.MAV_STATE_ACTIVE)
         peer.send(gcs, system=255)
         await asyncio.sleep(0.05)
-        assert link.autopilot is None
+        assert link.state.autopilot is None
         peer.send(peer.heartbeat())
         await link.connect(2.0)
         peer.send(peer.position(1000, pos=(5.0, 5.0, -5.0)), system=2)
         peer.send(peer.heartbeat(custom_mode=PX4.custom_mode("LAND")), system=2)
         peer.send(peer.position(1010, pos=(0.1, 0.2, -1.0)))
-        assert await _settle(lambda: link.position is not None)
-        assert link.position.pos_ned_m == pytest.approx((0.1, 0.2, -1.0))
-        assert link.counters.foreign_system == 2
-        assert link.mode == "OFFBOARD"
+        assert await _settle(lambda: link.state.position is not None)
+        assert link.state.position.pos_ned_m == pytest.approx((0.1, 0.2, -1.0))
+        assert link.state.counters.foreign_system == 2
+        assert link.state.mode == "OFFBOARD"
         await link.close()
 
     asyncio.run(go())
@@ -178,14 +178,14 @@ def test_garbage_datagram_does_not_swallow_the_next_valid_one_and_bad_crc_is_cou
         good = peer.encode(peer.position(2000, pos=(0.3, 0.0, -1.0)))
         peer.raw(b"\xfd\x40" + b"\x00" * 5)  # a v2 start byte announcing 64 bytes that never come
         peer.raw(good)
-        assert await _settle(lambda: link.position is not None)
+        assert await _settle(lambda: link.state.position is not None)
         corrupt = bytearray(peer.encode(peer.position(2010, pos=(0.4, 0.0, -1.0))))
         corrupt[-1] ^= 0xFF
         peer.raw(bytes(corrupt))
         peer.raw(peer.encode(peer.position(2020, pos=(0.5, 0.0, -1.0))))
-        assert await _settle(lambda: link.position.t_s == pytest.approx(2.02))
-        assert link.counters.bad_crc == 1
-        assert link.position.pos_ned_m[0] == pytest.approx(0.5)
+        assert await _settle(lambda: link.state.position.t_s == pytest.approx(2.02))
+        assert link.state.counters.bad_crc == 1
+        assert link.state.position.pos_ned_m[0] == pytest.approx(0.5)
         await link.close()
 
     asyncio.run(go())
@@ -198,8 +198,8 @@ def test_lost_duplicate_and_reordered_packets_are_counted():
         frames = [peer.encode(peer.position(3000 + 10 * i, pos=(0.01 * i, 0.0, -1.0))) for i in range(8)]
         for i in (0, 1, 4, 4, 3, 5, 6, 7):  # 2 skipped at 4, one duplicate, 3 late: 1 lost, 1 reordered
             peer.raw(frames[i])
-        await _settle(lambda: link.counters.messages >= 9)
-        c = link.counters
+        await _settle(lambda: link.state.counters.messages >= 9)
+        c = link.state.counters
         await link.close()
         return c
 
@@ -217,8 +217,8 @@ def test_nonfinite_jumping_and_backwards_positions_are_rejected_and_counted():
         peer.send(peer.position(4030, pos=(2.0, 0.0, -1.0)))
         peer.send(peer.position(3990, pos=(0.0, 0.0, -1.0)))
         peer.send(peer.position(4050, pos=(0.1, 0.0, -1.0)))
-        assert await _settle(lambda: link.position is not None and link.position.t_s == pytest.approx(4.05))
-        c = link.counters
+        assert await _settle(lambda: link.state.position is not None and link.state.position.t_s == pytest.approx(4.05))
+        c = link.state.counters
         await link.close()
         return c
 
@@ -233,8 +233,8 @@ def test_vehicle_restart_is_noticed_when_time_boot_goes_back_to_zero():
         peer.send(peer.position(60_000))
         peer.send(peer.position(60_010))
         peer.send(peer.position(150, pos=(0.0, 0.0, 0.0)))
-        assert await _settle(lambda: link.restarts == 1)
-        assert link.position.t_s == pytest.approx(0.15)
+        assert await _settle(lambda: link.state.restarts == 1)
+        assert link.state.position.t_s == pytest.approx(0.15)
         await link.close()
 
     asyncio.run(go())
@@ -250,7 +250,7 @@ def test_every_setpoint_on_the_wire_is_finite_limited_and_velocity_only():
         got = [(m.vx, m.vy, m.vz) for m in peer.of_type("SET_POSITION_TARGET_LOCAL_NED")]
         masks = {m.type_mask for m in peer.of_type("SET_POSITION_TARGET_LOCAL_NED")}
         frames = {m.coordinate_frame for m in peer.of_type("SET_POSITION_TARGET_LOCAL_NED")}
-        guarded = link.counters.setpoints_guarded
+        guarded = link.state.counters.setpoints_guarded
         await link.close()
         return got, masks, frames, guarded
 
@@ -271,10 +271,10 @@ def test_set_mode_sends_do_set_mode_with_the_flavours_numbers_and_reads_the_ack(
     async def go():
         peer = Peer()
         link = await _locked(peer)
-        ok = await link.set_mode("HOLD")
+        ok = await link.commands.set_mode("HOLD")
         peer.auto_ack = False
         link.command_retries, link.command_timeout_s = 2, 0.05
-        no_ack = await link.arm()
+        no_ack = await link.commands.arm()
         cmds = peer.of_type("COMMAND_LONG")
         await link.close()
         return ok, no_ack, cmds
@@ -301,9 +301,9 @@ def test_signed_link_signs_what_it_sends_and_rejects_unsigned_packets():
         peer.raw(unsigned.file.data)
         peer.send(peer.position(5010, pos=(0.2, 0.0, -1.0)))
         link.send_velocity_ned((0.1, 0.0, 0.0))
-        assert await _settle(lambda: peer.of_type("SET_POSITION_TARGET_LOCAL_NED") and link.position is not None)
+        assert await _settle(lambda: peer.of_type("SET_POSITION_TARGET_LOCAL_NED") and link.state.position is not None)
         sp = peer.of_type("SET_POSITION_TARGET_LOCAL_NED")[0]
-        pos, bad = link.position, link.counters.bad_signature
+        pos, bad = link.state.position, link.state.counters.bad_signature
         await link.close()
         return sp, pos, bad, peer.rx.signing.goodsig_count
 
@@ -332,10 +332,10 @@ def test_tcp_link_reads_a_byte_stream_split_anywhere():
         port = server.sockets[0].getsockname()[1]
         link = MavlinkLink(f"tcp://127.0.0.1:{port}", heartbeat_hz=50.0)
         assert await link.connect(2.0) is PX4
-        assert await _settle(lambda: link.position is not None and bool(sent))
+        assert await _settle(lambda: link.state.position is not None and bool(sent))
         await link.close()
         server.close()
-        return link.position, sent[0]
+        return link.state.position, sent[0]
 
     pos, sent = asyncio.run(go())
     assert pos.pos_ned_m == pytest.approx((0.7, 0.8, -1.0))
@@ -355,10 +355,10 @@ def test_serial_link_reads_and_writes_a_uart_here_a_pty():
         await link.open()
         os.write(master, peer.encode(peer.heartbeat()) + peer.encode(peer.position(8000, pos=(0.1, 0.2, -0.3))))
         assert await link.connect(2.0) is PX4
-        assert await _settle(lambda: link.position is not None)
+        assert await _settle(lambda: link.state.position is not None)
         await asyncio.sleep(0.1)
         out = os.read(master, 4096)
-        pos = link.position
+        pos = link.state.position
         await link.close()
         os.close(master)
         os.close(slave)

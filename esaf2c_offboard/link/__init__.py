@@ -16,40 +16,48 @@ from esaf2c_offboard.link.telemetry import (
     VelocityLimits,
 )
 from esaf2c_offboard.link.url import DEFAULT_URL, LinkUrl, parse_url
+from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 
 BACKENDS = ("pymavlink", "mavsdk")
 
 
 class VehicleLink(Protocol):
-    """What the flight needs from a link; both backends implement exactly this."""
+    """What the flight and the CLI need from a link; both backends implement exactly this.
 
-    autopilot: Autopilot | None
-    counters: LinkCounters
-    clock: VehicleClock
-    position: Position | None
-    restarts: int
-    statustexts: object
+    ``state`` is what the vehicle reports, checked (mode, arming, clock, position, counters);
+    ``commands`` what it is asked (mode, arming, take-off, message rates). The link itself opens
+    its transport, waits for the vehicle, streams velocity setpoints through its final guard
+    (``VelocityLimits``) and closes.
+    """
 
-    async def connect(self, timeout_s: float) -> Autopilot: ...
-    async def close(self) -> None: ...
+    state: VehicleState
+    commands: VehicleCommands
+
+    async def open(self) -> None:
+        """Bind or dial the transport, so the vehicle can be started against ``local_port``."""
+        ...
+
     @property
-    def mode(self) -> str: ...
-    @property
-    def armed(self) -> bool: ...
-    @property
-    def on_ground(self) -> bool: ...
-    def vehicle_time_s(self) -> float: ...
-    def heartbeat_age_s(self) -> float: ...
-    async def next_position(self, timeout_s: float) -> Position | None: ...
-    def send_velocity_ned(self, v_ned_mps: tuple[float, float, float]) -> tuple[tuple[float, float, float], int]: ...
-    async def set_mode(self, mode: str) -> bool: ...
-    async def arm(self) -> bool: ...
-    async def disarm(self) -> bool: ...
-    async def takeoff(self, alt_m: float) -> bool: ...
-    async def request_rates(self, position_hz: float) -> None: ...
+    def local_port(self) -> int:
+        """The local port the link listens on (0 when it has none or cannot tell)."""
+        ...
+
+    async def connect(self, timeout_s: float) -> Autopilot:
+        """Open if needed and wait up to ``timeout_s`` (wall) for the vehicle's HEARTBEAT; TimeoutError if none."""
+        ...
+
+    async def close(self) -> None:
+        """Stop everything the link started."""
+        ...
+
+    def send_velocity_ned(self, v_ned_mps: tuple[float, float, float]) -> tuple[tuple[float, float, float], int]:
+        """Send one velocity-only setpoint (NED, m/s, yaw held) through the final guard: (what was sent, its
+        ``perf_counter_ns``)."""
+        ...
 
 
 __all__ = [
     "ARDUPILOT", "BACKENDS", "DEFAULT_URL", "FLAVOURS", "PX4", "Autopilot", "LinkCounters",
-    "LinkUrl", "Position", "VehicleClock", "VehicleLink", "VelocityLimits", "parse_url",
+    "LinkUrl", "Position", "VehicleClock", "VehicleCommands", "VehicleLink", "VehicleState", "VelocityLimits",
+    "parse_url",
 ]

@@ -81,3 +81,12 @@ FLAVOURS = {f.name: f for f in (PX4, ARDUPILOT)}
 def autopilot_from_heartbeat(mav_autopilot: int) -> Autopilot | None:
     """The flavour named by HEARTBEAT.autopilot, or None for anything else (GCS, companion, ...)."""
     return next((f for f in FLAVOURS.values() if f.mav_autopilot == mav_autopilot), None)
+
+
+def forced_flavour(name: str) -> Autopilot | None:
+    """The flavour a ``link.autopilot`` setting forces: None for ``"auto"`` (from the HEARTBEAT); ValueError otherwise."""
+    if name == "auto":
+        return None
+    if name not in FLAVOURS:
+        raise ValueError(f"autopilot {name!r}: expected auto, {', '.join(FLAVOURS)}")
+    return FLAVOURS[name]

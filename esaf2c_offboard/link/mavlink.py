@@ -12,24 +12,15 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections import deque
 from typing import Any
 
-from esaf2c_offboard.link.autopilot import FLAVOURS, Autopilot, autopilot_from_heartbeat
-from esaf2c_offboard.link.telemetry import (
-    LinkCounters,
-    Position,
-    PositionValidator,
-    SequenceTracker,
-    VehicleClock,
-    VehicleStateView,
-    VelocityLimits,
-)
+from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, forced_flavour
+from esaf2c_offboard.link.telemetry import Position, PositionValidator, SequenceTracker, VelocityLimits
 from esaf2c_offboard.link.url import LinkUrl, parse_url
+from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 from esaf2c_offboard.link.wire import DIALECT, reset_parser, setup_signing
 
 log = logging.getLogger(__name__)
-vehicle_log = logging.getLogger("esaf2c_offboard.vehicle")
 
 #: SET_POSITION_TARGET_LOCAL_NED type_mask: velocity only; position, acceleration, yaw and yaw rate ignored (yaw held).
 TYPE_MASK_VELOCITY_ONLY = (
@@ -73,7 +64,7 @@ class _Stream(asyncio.Protocol):
         log.warning("link closed by the other end%s", f": {exc}" if exc else "")
 
 
-class MavlinkLink(VehicleStateView):
+class MavlinkLink:
     """A VehicleLink over pymavlink: heartbeat, vehicle lock, telemetry checks, commands.
 
     ``signing_key`` (32 bytes) signs everything sent (MAVLink 2 signing) and rejects
@@ -89,14 +80,10 @@ class MavlinkLink(VehicleStateView):
                  heartbeat_hz: float = 1.0, command_timeout_s: float = 0.5, command_retries: int = 3,
                  autopilot: str = "auto") -> None:
         self.url = parse_url(url) if isinstance(url, str) else url
-        if autopilot != "auto" and autopilot not in FLAVOURS:
-            raise ValueError(f"autopilot {autopilot!r}: expected auto, px4 or ardupilot")
-        self._forced_autopilot = FLAVOURS.get(autopilot)
+        self._forced_autopilot = forced_flavour(autopilot)
         self.mav = DIALECT.MAVLink(_Writer(self), srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
         if signing_key is not None:
-            if len(signing_key) != 32:
-                raise ValueError(f"signing_key must be 32 bytes, got {len(signing_key)}")
             setup_signing(self.mav, signing_key, link_id=1,
                           allow_unsigned=(lambda _mav, _msg_id: True) if accept_unsigned else None)
         self.limits = limits if limits is not None else VelocityLimits()
@@ -104,24 +91,14 @@ class MavlinkLink(VehicleStateView):
         self.command_timeout_s = command_timeout_s
         self.command_retries = command_retries
         self.want_system = target_system
-        self.counters = LinkCounters()
-        self.clock = VehicleClock()
-        self.validator = PositionValidator(max_jump_m=max_jump_m)
-        self.autopilot: Autopilot | None = None
+        self.state = VehicleState(validator=PositionValidator(max_jump_m=max_jump_m))
+        self.commands = VehicleCommands(self.command, self.state)
         self.target_system = 0
         self.target_component = 0
-        self.custom_mode = -1
-        self.base_mode = 0
-        self.landed_state = 0
-        self.heartbeat_wall_s = 0.0
-        self.position: Position | None = None
-        self.restarts = 0
-        self.statustexts: deque[str] = deque(maxlen=50)
         self._seq = SequenceTracker()
         self._transport: asyncio.BaseTransport | None = None
         self._peer: tuple[str, int] | None = None
         self._locked = asyncio.Event()
-        self._position_event = asyncio.Event()
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._heartbeat_task: asyncio.Task[None] | None = None
 
@@ -150,7 +127,7 @@ class MavlinkLink(VehicleStateView):
 
     @property
     def local_port(self) -> int:
-        """The UDP port we listen on (useful with ``udpin://127.0.0.1:0``)."""
+        """Our local port (the one we listen on with ``udpin://127.0.0.1:0``); 0 before ``open`` and on serial."""
         if self._transport is None:
             return 0
         sock = self._transport.get_extra_info("sockname")
@@ -164,8 +141,8 @@ class MavlinkLink(VehicleStateView):
             await asyncio.wait_for(self._locked.wait(), timeout_s)
         except TimeoutError:
             raise TimeoutError(f"no autopilot HEARTBEAT on {self.url} within {timeout_s:g} s") from None
-        assert self.autopilot is not None
-        return self.autopilot
+        assert self.state.autopilot is not None
+        return self.state.autopilot
 
     async def close(self) -> None:
         """Stop the heartbeat and close the transport."""
@@ -199,20 +176,21 @@ class MavlinkLink(VehicleStateView):
         Returns the setpoint actually sent and ``perf_counter_ns()`` after sending.
         """
         v, changed = self.limits.guard(v_ned_mps)
+        counters = self.state.counters
         if changed:
-            self.counters.setpoints_guarded += 1
-        boot_ms = int(self.vehicle_time_s() * 1000) & 0xFFFFFFFF
+            counters.setpoints_guarded += 1
+        boot_ms = int(self.state.now_s() * 1000) & 0xFFFFFFFF
         self.mav.set_position_target_local_ned_send(
             boot_ms, self.target_system, self.target_component, DIALECT.MAV_FRAME_LOCAL_NED,
             TYPE_MASK_VELOCITY_ONLY, 0.0, 0.0, 0.0, v[0], v[1], v[2], 0.0, 0.0, 0.0, 0.0, 0.0)
-        self.counters.setpoints_sent += 1
+        counters.setpoints_sent += 1
         return v, time.perf_counter_ns()
 
     async def _heartbeat_loop(self) -> None:
         while True:
             self.mav.heartbeat_send(DIALECT.MAV_TYPE_ONBOARD_CONTROLLER, DIALECT.MAV_AUTOPILOT_INVALID, 0, 0,
                                     DIALECT.MAV_STATE_ACTIVE)
-            await asyncio.sleep(1.0 / (self.heartbeat_hz * self.clock.speed))
+            await asyncio.sleep(1.0 / (self.heartbeat_hz * self.state.clock.speed))
 
     async def command(self, command: int, *params: float, timeout_s: float | None = None) -> int | None:
         """Send COMMAND_LONG and wait for its COMMAND_ACK; returns MAV_RESULT or None (no ACK)."""
@@ -234,14 +212,14 @@ class MavlinkLink(VehicleStateView):
     # -- receiving ---------------------------------------------------------------------
     def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         """One UDP datagram, parsed on its own; one that ends mid-frame is a truncated frame, counted as bad data."""
-        self.counters.datagrams += 1
+        self.state.counters.datagrams += 1
         reset_parser(self.mav)
         self._parse(data, addr)
         if self.mav.buf_len() > 0:
-            self.counters.bad_data += 1
+            self.state.counters.bad_data += 1
 
     def _on_bytes(self, data: bytes) -> None:
-        self.counters.datagrams += 1
+        self.state.counters.datagrams += 1
         self._parse(data, None)
 
     def _parse(self, data: bytes, addr: tuple[str, int] | None) -> None:
@@ -249,7 +227,7 @@ class MavlinkLink(VehicleStateView):
         try:
             msgs = self.mav.parse_buffer(data) or []
         except DIALECT.MAVError as exc:
-            self.counters.bad_data += 1
+            self.state.counters.bad_data += 1
             log.debug("undecodable data: %s", exc)
             return
         for msg in msgs:
@@ -257,17 +235,18 @@ class MavlinkLink(VehicleStateView):
 
     def _dispatch(self, msg: Any, addr: tuple[str, int] | None, rx_ns: int) -> None:
         kind = msg.get_type()
+        counters = self.state.counters
         if kind == "BAD_DATA":
             reason = str(getattr(msg, "reason", ""))
             if "CRC" in reason:
-                self.counters.bad_crc += 1
+                counters.bad_crc += 1
             elif "signature" in reason:
-                self.counters.bad_signature += 1
+                counters.bad_signature += 1
             else:
-                self.counters.bad_data += 1
+                counters.bad_data += 1
             return
         if kind == "UNKNOWN" or kind.startswith("UNKNOWN_"):
-            self.counters.bad_data += 1
+            counters.bad_data += 1
             return
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
         if not self._locked.is_set():
@@ -276,12 +255,12 @@ class MavlinkLink(VehicleStateView):
             if not self._locked.is_set():
                 return
         if src_sys != self.target_system:
-            self.counters.foreign_system += 1
+            counters.foreign_system += 1
             return
         if src_comp != self.target_component:
             return
-        self.counters.messages += 1
-        self._seq.observe(msg.get_seq(), self.counters)
+        counters.messages += 1
+        self._seq.observe(msg.get_seq(), counters)
         if addr is not None and self.url.kind == "udpin":
             self._peer = addr
         handler = getattr(self, f"_on_{kind.lower()}", None)
@@ -297,28 +276,24 @@ class MavlinkLink(VehicleStateView):
         if flavour is None and self._forced_autopilot is None:
             log.warning("system %d autopilot %d is neither PX4 nor ArduPilot; ignored", src_sys, msg.autopilot)
             return
-        self.autopilot = self._forced_autopilot or flavour
+        autopilot = self._forced_autopilot or flavour
+        assert autopilot is not None
+        self.state.autopilot = autopilot
         self.target_system, self.target_component = src_sys, src_comp
         if addr is not None and self.url.kind == "udpin":
             self._peer = addr
-        log.info("vehicle: system %d component %d, %s", src_sys, src_comp, self.autopilot.name)
+        log.info("vehicle: system %d component %d, %s", src_sys, src_comp, autopilot.name)
         self._locked.set()
 
     def _on_heartbeat(self, msg: Any, rx_ns: int) -> None:
-        if int(msg.custom_mode) != self.custom_mode and self.autopilot is not None and self.custom_mode >= 0:
-            log.info("vehicle mode %s -> %s", self.mode, self.autopilot.mode_name(int(msg.custom_mode)))
-        self.custom_mode = int(msg.custom_mode)
-        self.base_mode = int(msg.base_mode)
-        self.heartbeat_wall_s = time.monotonic()
+        self.state.on_heartbeat(int(msg.custom_mode), int(msg.base_mode))
 
     def _on_extended_sys_state(self, msg: Any, rx_ns: int) -> None:
-        self.landed_state = int(msg.landed_state)
+        self.state.landed_state = int(msg.landed_state)
 
     def _on_statustext(self, msg: Any, rx_ns: int) -> None:
         text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else str(msg.text)
-        self.statustexts.append(text)
-        level = logging.WARNING if msg.severity <= DIALECT.MAV_SEVERITY_WARNING else logging.INFO
-        vehicle_log.log(level, "%s", text)
+        self.state.on_statustext(text, int(msg.severity))
 
     def _on_command_ack(self, msg: Any, rx_ns: int) -> None:
         fut = self._acks.get(int(msg.command))
@@ -326,16 +301,11 @@ class MavlinkLink(VehicleStateView):
             fut.set_result(int(msg.result))
 
     def _on_system_time(self, msg: Any, rx_ns: int) -> None:
-        self._observe_time(msg.time_boot_ms / 1000.0)
+        self.state.observe_time(msg.time_boot_ms / 1000.0)
 
     def _on_attitude(self, msg: Any, rx_ns: int) -> None:
-        self._observe_time(msg.time_boot_ms / 1000.0)
-
-    def _observe_time(self, t_s: float) -> None:
-        if self.clock.started and t_s < self.clock.now(time.monotonic()) - 5.0:
-            return
-        self.clock.observe(t_s, time.monotonic())
+        self.state.observe_time(msg.time_boot_ms / 1000.0)
 
     def _on_local_position_ned(self, msg: Any, rx_ns: int) -> None:
-        self._accept_position(Position(msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
-                                       rx_ns))
+        self.state.accept_position(Position(msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z),
+                                            (msg.vx, msg.vy, msg.vz), rx_ns))

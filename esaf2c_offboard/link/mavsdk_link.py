@@ -15,7 +15,6 @@ import json
 import logging
 import math
 import time
-from collections import deque
 from typing import Any
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
@@ -23,20 +22,13 @@ from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkMes
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
 from mavsdk.logging import log_subscribe
 
-from esaf2c_offboard.link.autopilot import FLAVOURS, Autopilot, autopilot_from_heartbeat
-from esaf2c_offboard.link.telemetry import (
-    LinkCounters,
-    Position,
-    PositionValidator,
-    VehicleClock,
-    VehicleStateView,
-    VelocityLimits,
-)
+from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, forced_flavour
+from esaf2c_offboard.link.telemetry import Position, PositionValidator, VelocityLimits
 from esaf2c_offboard.link.url import LinkUrl, parse_url
+from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 from esaf2c_offboard.link.wire import DIALECT
 
 log = logging.getLogger(__name__)
-vehicle_log = logging.getLogger("esaf2c_offboard.vehicle")
 _AUTOPILOT = DIALECT.MAV_COMP_ID_AUTOPILOT1  # the component MAVSDK's commands go to
 
 
@@ -52,7 +44,7 @@ def mavsdk_url(url: LinkUrl) -> str:
     return f"{url.kind}://{url.host}:{url.port}"
 
 
-class MavsdkLink(VehicleStateView):
+class MavsdkLink:
     """A VehicleLink over MAVSDK 4 (``mavsdk.asyncio``); see the module docstring."""
 
     def __init__(self, url: str | LinkUrl, *, source_system: int = 1, target_system: int = 0,
@@ -61,24 +53,13 @@ class MavsdkLink(VehicleStateView):
         self.url = parse_url(url) if isinstance(url, str) else url
         if self.url.kind == "udpin" and self.url.port == 0:
             raise ValueError("the mavsdk backend needs a fixed UDP port (udpin://HOST:PORT with PORT > 0)")
-        if autopilot != "auto" and autopilot not in FLAVOURS:
-            raise ValueError(f"autopilot {autopilot!r}: expected auto, px4 or ardupilot")
-        self._forced_autopilot = FLAVOURS.get(autopilot)
+        self._forced_autopilot = forced_flavour(autopilot)
         self.source_system = source_system
         self.want_system = target_system
         self.limits = limits if limits is not None else VelocityLimits()
-        self.counters = LinkCounters()
-        self.clock = VehicleClock()
-        self.validator = PositionValidator(max_jump_m=max_jump_m)
-        self.autopilot: Autopilot | None = None
+        self.state = VehicleState(validator=PositionValidator(max_jump_m=max_jump_m))
+        self.commands = VehicleCommands(self.command, self.state)
         self.target_system = 0
-        self.custom_mode = -1
-        self.base_mode = 0
-        self.landed_state = 0
-        self.heartbeat_wall_s = 0.0
-        self.position: Position | None = None
-        self.restarts = 0
-        self.statustexts: deque[str] = deque(maxlen=50)
         self.yaw_deg = 0.0
         self._mavsdk: Mavsdk | None = None
         self._system: Any = None
@@ -87,13 +68,23 @@ class MavsdkLink(VehicleStateView):
         self._tasks: list[asyncio.Task[None]] = []
         self._pending: set[asyncio.Task[Any]] = set()
         self._locked = asyncio.Event()
-        self._position_event = asyncio.Event()
 
-    async def connect(self, timeout_s: float) -> Autopilot:
-        """Start MAVSDK on the URL, wait for the first autopilot and its HEARTBEAT."""
+    async def open(self) -> None:
+        """Start MAVSDK (its mavsdk_server) on the URL, so that a ``udpin`` port listens before the vehicle talks."""
         log_subscribe(_mavsdk_log)
         self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
         await self._mavsdk.add_any_connection(mavsdk_url(self.url))
+
+    @property
+    def local_port(self) -> int:
+        """The UDP port MAVSDK listens on: the URL's with ``udpin`` (a fixed one), else 0 (MAVSDK does not say)."""
+        return self.url.port if self.url.kind == "udpin" else 0
+
+    async def connect(self, timeout_s: float) -> Autopilot:
+        """Open if needed, wait for the first autopilot and its HEARTBEAT; returns its flavour."""
+        if self._mavsdk is None:
+            await self.open()
+        assert self._mavsdk is not None
         self._system = await self._mavsdk.first_autopilot(timeout_s=timeout_s)
         if self._system is None:
             raise TimeoutError(f"no autopilot on {self.url} within {timeout_s:g} s (mavsdk)")
@@ -107,8 +98,8 @@ class MavsdkLink(VehicleStateView):
             await asyncio.wait_for(self._locked.wait(), timeout_s)
         except TimeoutError:
             raise TimeoutError(f"no autopilot HEARTBEAT on {self.url} within {timeout_s:g} s (mavsdk)") from None
-        assert self.autopilot is not None
-        return self.autopilot
+        assert self.state.autopilot is not None
+        return self.state.autopilot
 
     async def close(self) -> None:
         """Stop the subscriptions and MAVSDK."""
@@ -126,13 +117,14 @@ class MavsdkLink(VehicleStateView):
     def send_velocity_ned(self, v_ned_mps: tuple[float, float, float]) -> tuple[tuple[float, float, float], int]:
         """Hand one velocity setpoint (final guard applied, yaw held) to MAVSDK's Offboard plugin."""
         v, changed = self.limits.guard(v_ned_mps)
+        counters = self.state.counters
         if changed:
-            self.counters.setpoints_guarded += 1
+            counters.setpoints_guarded += 1
         if self._offboard is not None:
             task = asyncio.ensure_future(self._offboard.set_velocity_ned(VelocityNedYaw(v[0], v[1], v[2], self.yaw_deg)))
             self._pending.add(task)
             task.add_done_callback(self._pending.discard)
-            self.counters.setpoints_sent += 1
+            counters.setpoints_sent += 1
         return v, time.perf_counter_ns()
 
     async def command(self, command: int, *params: float) -> int | None:
@@ -157,45 +149,42 @@ class MavsdkLink(VehicleStateView):
     # -- receiving -----------------------------------------------------------------------
     async def _subscribe(self, name: str, handler: Any) -> None:
         assert self._direct is not None
+        counters = self.state.counters
         async for msg in self._direct.subscribe_message(name):
             rx_ns = time.perf_counter_ns()
-            self.counters.datagrams += 1
-            if self.autopilot is not None and msg.system_id != self.target_system:
-                self.counters.foreign_system += 1
+            counters.datagrams += 1
+            if self.state.autopilot is not None and msg.system_id != self.target_system:
+                counters.foreign_system += 1
                 continue
             try:
                 fields = json.loads(msg.fields_json)
             except ValueError:
-                self.counters.bad_data += 1
+                counters.bad_data += 1
                 continue
-            self.counters.messages += 1
+            counters.messages += 1
             handler(msg, fields, rx_ns)
 
     def _on_heartbeat(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
-        if self.autopilot is None:
+        if self.state.autopilot is None:
             flavour = self._forced_autopilot or autopilot_from_heartbeat(int(f["autopilot"]))
             if flavour is None or (self.want_system and msg.system_id != self.want_system):
                 return
-            self.autopilot, self.target_system = flavour, msg.system_id
+            self.state.autopilot, self.target_system = flavour, msg.system_id
             log.info("vehicle (mavsdk): system %d, %s", msg.system_id, flavour.name)
             self._locked.set()
-        self.custom_mode = int(f["custom_mode"])
-        self.base_mode = int(f["base_mode"])
-        self.heartbeat_wall_s = time.monotonic()
+        self.state.on_heartbeat(int(f["custom_mode"]), int(f["base_mode"]))
 
     def _on_extended_sys_state(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
-        self.landed_state = int(f["landed_state"])
+        self.state.landed_state = int(f["landed_state"])
 
     def _on_statustext(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
-        text = str(f.get("text", ""))
-        self.statustexts.append(text)
-        severity = int(f.get("severity", DIALECT.MAV_SEVERITY_INFO))
-        vehicle_log.log(logging.WARNING if severity <= DIALECT.MAV_SEVERITY_WARNING else logging.INFO, "%s", text)
+        self.state.on_statustext(str(f.get("text", "")), int(f.get("severity", DIALECT.MAV_SEVERITY_INFO)))
 
     def _on_attitude(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
-        if self.position is None:
+        if self.state.position is None:
             self.yaw_deg = math.degrees(float(f["yaw"]))
 
     def _on_position(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
-        self._accept_position(Position(int(f["time_boot_ms"]) / 1000.0, (float(f["x"]), float(f["y"]), float(f["z"])),
-                                       (float(f["vx"]), float(f["vy"]), float(f["vz"])), rx_ns))
+        self.state.accept_position(Position(int(f["time_boot_ms"]) / 1000.0,
+                                            (float(f["x"]), float(f["y"]), float(f["z"])),
+                                            (float(f["vx"]), float(f["vy"]), float(f["vz"])), rx_ns))

@@ -6,17 +6,8 @@ times are the vehicle's ``time_boot_ms`` in seconds. Every rejection is counted.
 
 from __future__ import annotations
 
-import asyncio
-import logging
 import math
-import time
 from dataclasses import dataclass, field
-from typing import Any
-
-from esaf2c_offboard.link.wire import DIALECT
-
-log = logging.getLogger(__name__)
-_ACCEPTED = DIALECT.MAV_RESULT_ACCEPTED
 
 
 @dataclass(frozen=True)
@@ -187,102 +178,3 @@ class VelocityLimits:
         vx, vy, vz = (float(v) if math.isfinite(v) else 0.0 for v in v_ned_mps)
         out = self.clamp((vx, vy, vz))
         return out, out != tuple(v_ned_mps)
-
-
-class VehicleStateView:
-    """What both link backends do the same way: the state from HEARTBEAT, EXTENDED_SYS_STATE and the clock,
-    accepting a position, and the commands built on the backend's ``command``.
-
-    The backend sets ``autopilot``, ``custom_mode`` (-1 before a HEARTBEAT), ``base_mode``,
-    ``landed_state``, ``clock``, ``heartbeat_wall_s``, ``position``, ``_position_event``,
-    ``validator``, ``counters`` and ``restarts``, and implements ``command``.
-    """
-
-    autopilot: Any
-    custom_mode: int
-    base_mode: int
-    landed_state: int
-    clock: VehicleClock
-    heartbeat_wall_s: float
-    position: Position | None
-    _position_event: asyncio.Event
-    validator: PositionValidator
-    counters: LinkCounters
-    restarts: int
-
-    async def command(self, command: int, *params: float) -> int | None:
-        """COMMAND_LONG to the vehicle; its MAV_RESULT, or None without an ACK (the backend's)."""
-        raise NotImplementedError
-
-    async def set_mode(self, mode: str) -> bool:
-        """Ask for ``mode`` with MAV_CMD_DO_SET_MODE; True once ACKed (the HEARTBEAT is checked by the caller)."""
-        assert self.autopilot is not None
-        return await self.command(DIALECT.MAV_CMD_DO_SET_MODE, *self.autopilot.mode_params(mode)) == _ACCEPTED
-
-    async def arm(self) -> bool:
-        """Ask to arm; True when accepted."""
-        return await self.command(DIALECT.MAV_CMD_COMPONENT_ARM_DISARM, 1.0) == _ACCEPTED
-
-    async def disarm(self) -> bool:
-        """Ask to disarm; True when accepted."""
-        return await self.command(DIALECT.MAV_CMD_COMPONENT_ARM_DISARM, 0.0) == _ACCEPTED
-
-    async def takeoff(self, alt_m: float) -> bool:
-        """MAV_CMD_NAV_TAKEOFF to ``alt_m`` above home (ArduCopter in GUIDED), yaw and place unchanged (NaN)."""
-        nan = math.nan
-        return await self.command(DIALECT.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, alt_m) == _ACCEPTED
-
-    async def request_rates(self, position_hz: float) -> None:
-        """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``position_hz``, EXTENDED_SYS_STATE at 5 Hz."""
-        for msg_id, hz in ((DIALECT.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_hz),
-                           (DIALECT.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0)):
-            result = await self.command(DIALECT.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
-            if result != _ACCEPTED:
-                log.warning("vehicle did not accept message %d at %g Hz (result %s)", msg_id, hz, result)
-
-    def _accept_position(self, pos: Position) -> None:
-        """Validate a LOCAL_POSITION_NED; an accepted one (a restart's too) sets the clock and the position."""
-        verdict = self.validator.check(pos, self.counters)
-        if verdict == "restart":
-            self.restarts += 1
-            log.warning("vehicle restarted (time_boot_ms went back to %.3f s)", pos.t_s)
-        elif verdict != "ok":
-            return
-        self.clock.observe(pos.t_s, time.monotonic())
-        self.position = pos
-        self._position_event.set()
-
-    @property
-    def mode(self) -> str:
-        """The vehicle's current mode name from its last HEARTBEAT ("" before one)."""
-        if self.autopilot is None or self.custom_mode < 0:
-            return ""
-        return self.autopilot.mode_name(self.custom_mode)
-
-    @property
-    def armed(self) -> bool:
-        """True while the last HEARTBEAT says armed."""
-        return bool(self.base_mode & DIALECT.MAV_MODE_FLAG_SAFETY_ARMED)
-
-    @property
-    def on_ground(self) -> bool:
-        """True when EXTENDED_SYS_STATE says landed, or when disarmed."""
-        return self.landed_state == DIALECT.MAV_LANDED_STATE_ON_GROUND or not self.armed
-
-    def vehicle_time_s(self) -> float:
-        """The vehicle's clock now, s (extrapolated between its timestamps)."""
-        return self.clock.now(time.monotonic())
-
-    def heartbeat_age_s(self) -> float:
-        """Wall seconds since the vehicle's last HEARTBEAT (inf before one)."""
-        return time.monotonic() - self.heartbeat_wall_s if self.heartbeat_wall_s else math.inf
-
-    async def next_position(self, timeout_s: float) -> Position | None:
-        """Wait up to ``timeout_s`` wall seconds for a new accepted position."""
-        if not self._position_event.is_set():
-            try:
-                await asyncio.wait_for(self._position_event.wait(), timeout_s)
-            except TimeoutError:
-                return None
-        self._position_event.clear()
-        return self.position

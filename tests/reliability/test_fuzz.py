@@ -236,17 +236,17 @@ def test_app_parser_understands_the_next_valid_position_after_any_junk(junk: lis
         link._on_datagram(data, ("127.0.0.1", 9))
     good = _VEHICLE.frame(_VEHICLE.mav.local_position_ned_encode(t_ms, 0.1, 0.2, -1.0, 0.0, 0.0, 0.0))
     link._on_datagram(good, ("127.0.0.1", 9))
-    assert link.position is not None and link.position.t_s == pytest.approx(t_ms / 1000.0)
-    assert link.position.pos_ned_m == pytest.approx((0.1, 0.2, -1.0))
+    assert link.state.position is not None and link.state.position.t_s == pytest.approx(t_ms / 1000.0)
+    assert link.state.position.pos_ned_m == pytest.approx((0.1, 0.2, -1.0))
 
 
 def test_app_parser_counts_a_truncated_datagram() -> None:
     link = _locked_link()
     frame = _VEHICLE.frame(_VEHICLE.mav.local_position_ned_encode(5000, 0.1, 0.2, -1.0, 0.0, 0.0, 0.0))
     for data in (frame[:12], b"\xfd" * 40):
-        before = sum(getattr(link.counters, k) for k in _APP_DROPS)
+        before = sum(getattr(link.state.counters, k) for k in _APP_DROPS)
         link._on_datagram(data, ("127.0.0.1", 9))
-        assert sum(getattr(link.counters, k) for k in _APP_DROPS) > before, data
+        assert sum(getattr(link.state.counters, k) for k in _APP_DROPS) > before, data
 
 
 @pytest.mark.parametrize("value", [1e38, -1e38, math.inf, 61.0])

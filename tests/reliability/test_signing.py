@@ -70,7 +70,7 @@ def test_intruder_cannot_arm_switch_mode_move_or_spoof_while_the_signed_app_flie
             n = 0
             while flight.phase == "control":                  # in flight: every 25 ms until the app lands
                 attack()
-                t_ms = int((flight.link.position.t_s + 0.005) * 1000)   # and to the app: "I am at 3 m east, LAND"
+                t_ms = int((flight.vehicle.position.t_s + 0.005) * 1000)   # and to the app: "I am at 3 m east, LAND"
                 for msg in (spoof.mav.local_position_ned_encode(t_ms, 0.0, 3.0, -1.0, 0, 0, 0),
                             spoof.mav.heartbeat_encode(2, 12, 129, PX4_LAND[0] << 16 | PX4_LAND[1] << 24, 4)):
                     sock.sendto(spoof.frame(msg), ("127.0.0.1", sitl.config.remote_port))

@@ -33,13 +33,13 @@ def test_app_locks_onto_its_target_and_rejects_other_systems_jumps_and_backward_
                 s.sendto(stranger.frame(stranger.mav.heartbeat_encode(2, 12, 129, 6 << 24 | 4 << 16, 4)), app_addr)
                 s.sendto(stranger.frame(stranger.mav.local_position_ned_encode(10 * i, 5.0, 5.0, -3.0, 0, 0, 0)),
                          app_addr)
-                if flight.link.autopilot is not None:
+                if flight.vehicle.autopilot is not None:
                     sent["stranger"] += 2
                 i += 1
                 await asyncio.sleep(0.005)
             await until_mission_time(flight, 1.0)
             for _ in range(30):
-                p = flight.link.position
+                p = flight.vehicle.position
                 t_ms = int(p.t_s * 1000)
                 x, y, z = p.pos_ned_m
                 frames = {

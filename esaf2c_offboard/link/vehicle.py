@@ -1,0 +1,155 @@
+"""The vehicle as a link sees it: the state its messages report, checked, and the commands it takes.
+
+Each backend owns one :class:`VehicleState`, which it feeds with HEARTBEAT, EXTENDED_SYS_STATE,
+STATUSTEXT, time stamps and LOCAL_POSITION_NED however it receives them, and one
+:class:`VehicleCommands`, built on its own COMMAND_LONG primitive. Frames: MAVLink local NED
+(m, m/s); times: the vehicle's clock (s) unless a name says wall.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+
+from esaf2c_offboard.link.autopilot import Autopilot
+from esaf2c_offboard.link.telemetry import LinkCounters, Position, PositionValidator, VehicleClock
+from esaf2c_offboard.link.wire import DIALECT
+
+log = logging.getLogger(__name__)
+vehicle_log = logging.getLogger("esaf2c_offboard.vehicle")
+
+#: A backend's COMMAND_LONG: ``await send(command, *params)`` -> the vehicle's MAV_RESULT, or None without an ACK.
+CommandSender = Callable[..., Awaitable[int | None]]
+#: A time stamp this far behind the clock (vehicle s) is a late message, not the clock (a restart shows in positions).
+_LATE_STAMP_S = 5.0
+
+
+@dataclass
+class VehicleState:
+    """What the locked vehicle reported, checked: flavour, mode, arming, landed state, clock, position, texts.
+
+    ``custom_mode`` is -1 before the first HEARTBEAT; ``heartbeat_wall_s`` is the wall time (monotonic s) of
+    the last one (0 before it). ``counters`` count what arrived and what was thrown away, ``restarts`` the
+    reboots noticed (time_boot_ms going back).
+    """
+
+    validator: PositionValidator = field(default_factory=PositionValidator)
+    autopilot: Autopilot | None = None
+    custom_mode: int = -1
+    base_mode: int = 0
+    landed_state: int = DIALECT.MAV_LANDED_STATE_UNDEFINED
+    heartbeat_wall_s: float = 0.0
+    clock: VehicleClock = field(default_factory=VehicleClock)
+    position: Position | None = None
+    restarts: int = 0
+    counters: LinkCounters = field(default_factory=LinkCounters)
+    statustexts: deque[str] = field(default_factory=lambda: deque(maxlen=50))
+    _position_event: asyncio.Event = field(default_factory=asyncio.Event, repr=False)
+
+    # -- fed by the backend ------------------------------------------------------------------
+    def on_heartbeat(self, custom_mode: int, base_mode: int) -> None:
+        """The vehicle's HEARTBEAT: its mode (logged when it changes) and base mode flags."""
+        if custom_mode != self.custom_mode and self.autopilot is not None and self.custom_mode >= 0:
+            log.info("vehicle mode %s -> %s", self.mode, self.autopilot.mode_name(custom_mode))
+        self.custom_mode = custom_mode
+        self.base_mode = base_mode
+        self.heartbeat_wall_s = time.monotonic()
+
+    def on_statustext(self, text: str, severity: int) -> None:
+        """A STATUSTEXT: kept (the last 50) and logged, as a warning from MAV_SEVERITY_WARNING up."""
+        self.statustexts.append(text)
+        vehicle_log.log(logging.WARNING if severity <= DIALECT.MAV_SEVERITY_WARNING else logging.INFO, "%s", text)
+
+    def observe_time(self, t_s: float) -> None:
+        """A time_boot_ms of another message (SYSTEM_TIME, ATTITUDE) for the clock; a stale one is ignored."""
+        now = time.monotonic()
+        if self.clock.started and t_s < self.clock.now(now) - _LATE_STAMP_S:
+            return
+        self.clock.observe(t_s, now)
+
+    def accept_position(self, pos: Position) -> None:
+        """Validate a LOCAL_POSITION_NED; an accepted one (a restart's too) sets the clock and the position."""
+        verdict = self.validator.check(pos, self.counters)
+        if verdict == "restart":
+            self.restarts += 1
+            log.warning("vehicle restarted (time_boot_ms went back to %.3f s)", pos.t_s)
+        elif verdict != "ok":
+            return
+        self.clock.observe(pos.t_s, time.monotonic())
+        self.position = pos
+        self._position_event.set()
+
+    # -- read by the flight ------------------------------------------------------------------
+    @property
+    def mode(self) -> str:
+        """The vehicle's current mode name from its last HEARTBEAT ("" before one)."""
+        if self.autopilot is None or self.custom_mode < 0:
+            return ""
+        return self.autopilot.mode_name(self.custom_mode)
+
+    @property
+    def armed(self) -> bool:
+        """True while the last HEARTBEAT says armed."""
+        return bool(self.base_mode & DIALECT.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def on_ground(self) -> bool:
+        """True when EXTENDED_SYS_STATE says landed, or when disarmed."""
+        return self.landed_state == DIALECT.MAV_LANDED_STATE_ON_GROUND or not self.armed
+
+    def now_s(self) -> float:
+        """The vehicle's clock now, s (extrapolated between its timestamps)."""
+        return self.clock.now(time.monotonic())
+
+    async def next_position(self, timeout_s: float) -> Position | None:
+        """Wait up to ``timeout_s`` wall seconds for a new accepted position (None if none came)."""
+        if not self._position_event.is_set():
+            try:
+                await asyncio.wait_for(self._position_event.wait(), timeout_s)
+            except TimeoutError:
+                return None
+        self._position_event.clear()
+        return self.position
+
+
+class VehicleCommands:
+    """The commands both backends send the same way, on the backend's ``send`` (COMMAND_LONG -> MAV_RESULT)."""
+
+    def __init__(self, send: CommandSender, state: VehicleState) -> None:
+        self._send = send
+        self._state = state
+
+    async def _accepted(self, command: int, *params: float) -> bool:
+        return await self._send(command, *params) == DIALECT.MAV_RESULT_ACCEPTED
+
+    async def set_mode(self, mode: str) -> bool:
+        """Ask for ``mode`` with MAV_CMD_DO_SET_MODE; True once ACKed (the HEARTBEAT is checked by the caller)."""
+        autopilot = self._state.autopilot
+        assert autopilot is not None
+        return await self._accepted(DIALECT.MAV_CMD_DO_SET_MODE, *autopilot.mode_params(mode))
+
+    async def arm(self) -> bool:
+        """Ask to arm; True when accepted."""
+        return await self._accepted(DIALECT.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+
+    async def disarm(self) -> bool:
+        """Ask to disarm; True when accepted."""
+        return await self._accepted(DIALECT.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+
+    async def takeoff(self, alt_m: float) -> bool:
+        """MAV_CMD_NAV_TAKEOFF to ``alt_m`` above home (ArduCopter in GUIDED), yaw and place unchanged (NaN)."""
+        nan = math.nan
+        return await self._accepted(DIALECT.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, alt_m)
+
+    async def request_rates(self, position_hz: float) -> None:
+        """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``position_hz``, EXTENDED_SYS_STATE at 5 Hz."""
+        for msg_id, hz in ((DIALECT.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_hz),
+                           (DIALECT.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0)):
+            result = await self._send(DIALECT.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+            if result != DIALECT.MAV_RESULT_ACCEPTED:
+                log.warning("vehicle did not accept message %d at %g Hz (result %s)", msg_id, hz, result)

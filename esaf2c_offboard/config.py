@@ -21,6 +21,7 @@ from esaf2c_offboard.link import BACKENDS, FLAVOURS
 from esaf2c_offboard.link.telemetry import VelocityLimits
 from esaf2c_offboard.link.url import DEFAULT_URL, parse_url
 from esaf2c_offboard.link.wire import DIALECT
+from esaf2c_offboard.phases import Action
 from esaf2c_offboard.tomlconfig import ConfigError, build, merge, option, parse_override, read_toml
 
 __all__ = ["AppConfig", "ConfigError", "config_from_dict", "dump_config", "load_config", "parse_override"]
@@ -65,7 +66,7 @@ class VehicleConfig:
     """Limits on what we command and how long we wait for the autopilot."""
 
     max_vel_xy_mps: float = _opt(1.0, 0.0, 20.0, lo_open=True,
-                                 doc="horizontal speed limit, m/s: the norm of (vx, vy), direction kept (MPC_XY_VEL_MAX)")
+                                 doc="horizontal speed limit, m/s: on the norm of (vx, vy), as MPC_XY_VEL_MAX")
     max_vel_up_mps: float = _opt(1.0, 0.0, 10.0, lo_open=True, doc="climb limit, m/s")
     max_vel_down_mps: float = _opt(0.7, 0.0, 10.0, lo_open=True, doc="descent limit, m/s")
     max_accel_mps2: float = _opt(4.0, 0.0, 100.0, lo_open=True, doc="slew limit of the setpoint per axis, m/s^2")
@@ -108,24 +109,27 @@ class MissionConfig:
     sine_duration_s: float = _opt(30.0, 0.0, 1e5, lo_open=True, doc="sine: duration, s")
 
 
+_HOLD_OR_LAND = (Action.HOLD, Action.LAND)
+
+
 @dataclass(frozen=True)
 class FailsafeConfig:
     """When the app stops flying the mission and what it does then."""
 
     position_max_age_s: float = _opt(0.3, 0.0, 10.0, lo_open=True, doc="older position = stale, s")
     stale_zero_s: float = _opt(0.5, 0.0, 10.0, doc="zero-velocity setpoints before the mode switch, s")
-    stale_action: str = _opt("hold", choices=("hold", "land"), doc="after a stale position")
+    stale_action: str = _opt(Action.HOLD, choices=_HOLD_OR_LAND, doc="after a stale position")
     max_jump_m: float = _opt(1.0, 0.0, 100.0, lo_open=True, doc="reject positions jumping more, m")
     runaway_u_mps: float = _opt(10.0, 0.0, 1000.0, lo_open=True, doc="|controller output| above = runaway, m/s")
     max_error_m: float = _opt(5.0, 0.0, 1000.0, lo_open=True, doc="|tracking error| above = runaway, m")
     fence_north_m: tuple[float, float] = _opt((-10.0, 10.0), doc="geofence north min, max (m)")
     fence_east_m: tuple[float, float] = _opt((-10.0, 10.0), doc="geofence east min, max (m)")
     fence_alt_max_m: float = _opt(5.0, 0.0, 1e4, lo_open=True, doc="geofence ceiling, m")
-    fence_action: str = _opt("land", choices=("hold", "land"), doc="outside the geofence")
-    signal_action: str = _opt("land", choices=("hold", "land"), doc="on Ctrl-C / SIGTERM")
+    fence_action: str = _opt(Action.LAND, choices=_HOLD_OR_LAND, doc="outside the geofence")
+    signal_action: str = _opt(Action.LAND, choices=_HOLD_OR_LAND, doc="on Ctrl-C / SIGTERM")
     resume_on_mode_return: bool = _opt(False, doc="resume when the pilot hands the mode back")
     mode_return_wait_s: float = _opt(10.0, 0.0, 3600.0, doc="how long to wait for that, s")
-    on_vehicle_restart: str = _opt("exit", choices=("exit", "wait"), doc="vehicle rebooted mid-flight")
+    on_vehicle_restart: str = _opt(Action.EXIT, choices=(Action.EXIT, Action.WAIT), doc="vehicle rebooted mid-flight")
     restart_wait_s: float = _opt(30.0, 0.0, 3600.0, doc="with wait: how long for the pilot to hand it back, s")
 
 

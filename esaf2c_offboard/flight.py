@@ -29,6 +29,7 @@ from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.telemetry import Position, VelocityLimits
 from esaf2c_offboard.log import FlightLog, Sample, link_columns, summarize
 from esaf2c_offboard.mission import Mission
+from esaf2c_offboard.phases import Action, Phase
 
 log = logging.getLogger(__name__)
 Vec3 = tuple[float, float, float]
@@ -48,11 +49,10 @@ class _Interrupted(Exception):
 
 @dataclass(frozen=True)
 class Failsafe:
-    """Why the mission stopped and what to do: ``land``, ``hold``, ``release`` (stop commanding), ``exit``, or
-    ``wait`` (a rebooted vehicle: command nothing until the pilot hands it back)."""
+    """Why the mission stopped (``stale_position``, ``geofence``, ...) and what to do about it."""
 
     reason: str
-    action: str
+    action: Action
     vehicle_t_s: float  # when it tripped, on the vehicle's clock (s since its boot, extrapolated)
 
 
@@ -133,7 +133,7 @@ class Flight:
         self.shaper = SetpointShaper(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2)
         self.edot_filter = EdotFilter(cfg.loop.edot_filter_hz)
         self.period_s = 1.0 / cfg.loop.rate_hz
-        self.phase = "connect"
+        self.phase = Phase.CONNECT
         self.mission: Mission | None = None
         self.failsafe: Failsafe | None = None
         self.failsafe_history: list[str] = []
@@ -189,7 +189,7 @@ class Flight:
         return FlightResult(code, reason, fs, landed, summary, self.log.samples)
 
     async def _connect(self) -> None:
-        self.phase = "connect"
+        self.phase = Phase.CONNECT
         try:
             autopilot = await self.link.connect(self.cfg.link.connect_timeout_s)
         except TimeoutError as exc:
@@ -199,7 +199,7 @@ class Flight:
         self._restarts0 = self.vehicle.restarts
 
     async def _wait_for_position(self) -> None:
-        self.phase = "wait_position"
+        self.phase = Phase.WAIT_POSITION
         ok = await self._wait_until(lambda: self.vehicle.position is not None, self.cfg.vehicle.position_timeout_s,
                                     wall_fallback=True)
         if not ok:
@@ -213,14 +213,14 @@ class Flight:
         assert self.vehicle.autopilot is not None
         if self.vehicle.autopilot.takeoff_command:
             return
-        self.phase = "prestream"
+        self.phase = Phase.PRESTREAM
         await self._sleep_vehicle(self.cfg.vehicle.prestream_s)
 
     async def _enter_offboard_and_arm(self) -> None:
         autopilot = self.vehicle.autopilot
         assert autopilot is not None
         want = autopilot.offboard_mode
-        self.phase = "arming_quiet" if autopilot.takeoff_command else "arming"
+        self.phase = Phase.ARMING_QUIET if autopilot.takeoff_command else Phase.ARMING
         timeout = self.cfg.vehicle.ready_timeout_s
         deadline = self.vehicle.now_s() + timeout
         while True:
@@ -244,7 +244,7 @@ class Flight:
         autopilot = self.vehicle.autopilot
         assert autopilot is not None and self.mission is not None
         if autopilot.takeoff_command:
-            self.phase = "takeoff"
+            self.phase = Phase.TAKEOFF
             alt = -self.mission.first_target_ned_m[2]
             log.info("taking off to %.2f m with MAV_CMD_NAV_TAKEOFF", alt)
             if not await self.link.commands.takeoff(alt):
@@ -258,7 +258,7 @@ class Flight:
             if not await self._wait_until(high_enough, self.cfg.vehicle.takeoff_timeout_s):
                 raise FlightError(f"take-off to {alt:.2f} m not reached within {self.cfg.vehicle.takeoff_timeout_s:g} s")
         self._mission_done = False
-        self.phase = "control"
+        self.phase = Phase.CONTROL
 
     async def _fly_mission(self) -> None:
         while True:
@@ -268,7 +268,7 @@ class Flight:
                 log.info("mission complete")
                 return
             if self.signal is not None and self.failsafe is None:
-                self.failsafe = Failsafe(f"signal:{self.signal}", self.cfg.failsafe.signal_action,
+                self.failsafe = Failsafe(f"signal:{self.signal}", Action(self.cfg.failsafe.signal_action),
                                          self.vehicle.now_s())
                 self.failsafe_history.append(self.failsafe.reason)
             fs = self.failsafe
@@ -282,11 +282,11 @@ class Flight:
 
     async def _finish(self) -> bool:
         fs = self.failsafe
-        if fs is None or fs.action == "land":
+        if fs is None or fs.action == Action.LAND:
             return await self._land()
-        if fs.action == "hold":
+        if fs.action == Action.HOLD:
             return self.vehicle.on_ground
-        self.phase = "released"
+        self.phase = Phase.RELEASED
         return self.vehicle.on_ground
 
     # -- the pieces ----------------------------------------------------------------------
@@ -294,16 +294,16 @@ class Flight:
         """Act on a failsafe; True when control resumes (the pilot handed the mode back)."""
         autopilot = self.vehicle.autopilot
         assert autopilot is not None
-        if fs.action in ("land", "exit"):
+        if fs.action in (Action.LAND, Action.EXIT):
             return False
-        if fs.action == "wait":
+        if fs.action == Action.WAIT:
             return await self._wait_for_restarted_vehicle()
-        if fs.action == "hold":
-            self.phase = "hold"
+        if fs.action == Action.HOLD:
+            self.phase = Phase.HOLD
             await self.link.commands.set_mode(autopilot.hold_mode)
         else:
             log.warning("pilot took the vehicle (mode %s): no more setpoints", self.vehicle.mode)
-            self.phase = "released"
+            self.phase = Phase.RELEASED
         if not self.cfg.failsafe.resume_on_mode_return or self.signal is not None:
             return False
         return await self._wait_for_hand_back(self.cfg.failsafe.mode_return_wait_s)
@@ -318,7 +318,7 @@ class Flight:
         """
         autopilot = self.vehicle.autopilot
         assert autopilot is not None
-        self.phase = "released"
+        self.phase = Phase.RELEASED
         self._restarts0 = self.vehicle.restarts
         mission_t_s = self._last_t - self._t0 if self._last_t is not None and self._t0 is not None else 0.0
         log.warning("vehicle rebooted: commanding nothing until it is armed and %s is handed back",
@@ -336,7 +336,7 @@ class Flight:
         in any other mode."""
         autopilot = self.vehicle.autopilot
         assert autopilot is not None
-        self.phase = "wait_mode"
+        self.phase = Phase.WAIT_MODE
         log.info("waiting up to %g s for %s to be handed back", timeout_s, autopilot.offboard_mode)
         mark = self.vehicle.heartbeat_wall_s
         away = [self.vehicle.mode != autopilot.offboard_mode]  # already out of it (our HOLD, the pilot's mode)
@@ -357,13 +357,13 @@ class Flight:
             self._last_t = None
             self.edot_filter = EdotFilter(self.cfg.loop.edot_filter_hz)   # e moved while away: no derivative kick
             self.shaper.last = ZERO                                       # it was hovering under the autopilot
-            self.phase = "control"
+            self.phase = Phase.CONTROL
         return back
 
     async def _land(self) -> bool:
         autopilot = self.vehicle.autopilot
         assert autopilot is not None
-        self.phase = "land"
+        self.phase = Phase.LAND
         deadline = self.vehicle.now_s() + self.cfg.vehicle.land_timeout_s
         while self.vehicle.mode != autopilot.land_mode and not self.vehicle.on_ground:
             await self.link.commands.set_mode(autopilot.land_mode)
@@ -386,10 +386,10 @@ class Flight:
 
     async def _abort_on_ground_or_land(self) -> bool:
         if not self.vehicle.armed or self.vehicle.autopilot is None:
-            self.phase = "released"
+            self.phase = Phase.RELEASED
             return self.vehicle.on_ground
-        if self.signal is not None and self.cfg.failsafe.signal_action == "hold":
-            self.phase = "hold"
+        if self.signal is not None and self.cfg.failsafe.signal_action == Action.HOLD:
+            self.phase = Phase.HOLD
             await self.link.commands.set_mode(self.vehicle.autopilot.hold_mode)
             return self.vehicle.on_ground
         return await self._land()
@@ -399,9 +399,9 @@ class Flight:
         if self.signal is not None:
             log.warning("%s again: still landing, please wait", name)
             return
-        log.warning("%s: %s", name, "landing" if self.cfg.failsafe.signal_action == "land" else "holding")
+        log.warning("%s: %s", name, "landing" if self.cfg.failsafe.signal_action == Action.LAND else "holding")
         self.signal = name
-        if self.phase == "control":
+        if self.phase == Phase.CONTROL:
             self._trip(f"signal:{name}", self.cfg.failsafe.signal_action)
         self._event.set()
         self._tick.set()
@@ -457,7 +457,7 @@ class Flight:
                     await asyncio.sleep(delay)
                 elif -delay > self.period_s:
                     behind = int(-delay / self.period_s)
-                    if self.phase == "control":
+                    if self.phase == Phase.CONTROL:
                         missed = self._deadlines_in_mission(deadline, behind)
                         self.missed_deadlines += missed
                         log.debug("%d deadlines missed (%.2f ms late)", missed, -delay * 1e3)
@@ -478,16 +478,17 @@ class Flight:
 
     def _on_tick(self, pos: Position | None, fresh: bool, tick_s: float) -> None:
         phase = self.phase
-        if phase in ("prestream", "arming", "wait_mode"):
+        if phase in (Phase.PRESTREAM, Phase.ARMING, Phase.WAIT_MODE):
             self.link.send_velocity_ned(ZERO)
-        elif phase == "control" and pos is not None:
+        elif phase == Phase.CONTROL and pos is not None:
             self._control_step(pos, fresh, tick_s)
 
     def _trip(self, reason: str, action: str) -> None:
+        """Trip the failsafe ``reason`` with ``action`` (an Action or the config's word for one), unless one has."""
         if self.failsafe is None:
-            self.failsafe = Failsafe(reason, action, self.vehicle.now_s())
+            self.failsafe = Failsafe(reason, Action(action), self.vehicle.now_s())
             self.failsafe_history.append(reason)
-            self.phase = "failsafe"
+            self.phase = Phase.FAILSAFE
             self._event.set()
 
     def _control_step(self, pos: Position, fresh: bool, tick_s: float) -> None:
@@ -508,7 +509,7 @@ class Flight:
             if self._mode_lost_since is None:
                 self._mode_lost_since = now_v
             if now_v - self._mode_lost_since >= MODE_CONFIRM_S:
-                self._trip(f"mode_taken:{self.vehicle.mode}", "release")
+                self._trip(f"mode_taken:{self.vehicle.mode}", Action.RELEASE)
             return
         self._mode_lost_since = None
         if now_v - pos.t_s > fs_cfg.position_max_age_s:
@@ -517,7 +518,7 @@ class Flight:
                 log.warning("position %.2f s old: zero velocity", now_v - pos.t_s)
             self.shaper.last = ZERO
             sent, _ = self.link.send_velocity_ned(ZERO)
-            self._record(tick_s - (self._t0 if self._t0 is not None else tick_s), pos, sent, sent, None, "stale")
+            self._record(tick_s - (self._t0 if self._t0 is not None else tick_s), pos, sent, sent, None, Phase.STALE)
             if now_v - self.stale_since_s >= fs_cfg.stale_zero_s:
                 self._trip("stale_position", fs_cfg.stale_action)
             return
@@ -553,23 +554,24 @@ class Flight:
         bad = runaway(u_raw, e, fs_cfg.runaway_u_mps, fs_cfg.max_error_m)
         if bad is not None:
             self.link.send_velocity_ned(ZERO)
-            self._trip(bad, "land")
+            self._trip(bad, Action.LAND)
             return
         u = self.shaper.step(u_raw, dt)
         sent, tx_ns = self.link.send_velocity_ned(u)
         latency = (tx_ns - pos.rx_ns) / 1000.0 if fresh and pos.rx_ns else None
-        self._record(t_m, pos, u_raw, sent, latency, "", ref, e, edot)
+        self._record(t_m, pos, u_raw, sent, latency, Phase.CONTROL, ref, e, edot)
 
-    def _record(self, t_s: float, pos: Position, u_raw: Vec3, sent: Vec3, latency_us: float | None, failsafe: str,
+    def _record(self, t_s: float, pos: Position, u_raw: Vec3, sent: Vec3, latency_us: float | None, phase: Phase,
                 ref: Vec3 | None = None, e: Vec3 = ZERO, edot: Vec3 = ZERO) -> None:
+        """Log one step: ``phase`` CONTROL, or STALE (its failsafe column says ``stale`` too)."""
         states = [c.state for c in self.controllers]
-        phase = "control" if failsafe == "" else failsafe
         self.log.add(Sample(
             t_s=t_s, wall_s=time.monotonic(), phase=phase, pos=pos.pos_ned_m, vel=pos.vel_ned_mps,
             ref=ref if ref is not None else pos.pos_ned_m, e=e, edot=edot,
             s=(states[0].s, states[1].s, states[2].s), u_raw=u_raw, u=sent,
             params=(states[0].params, states[1].params, states[2].params),
-            failsafe=failsafe, latency_us=latency_us, link=link_columns(self.vehicle.counters.as_dict())))
+            failsafe="" if phase == Phase.CONTROL else phase, latency_us=latency_us,
+            link=link_columns(self.vehicle.counters.as_dict())))
 
     def _summary(self, failsafe: str | None, landed: bool, reason: str) -> dict:
         m = self.mission

@@ -23,6 +23,7 @@ import numpy as np
 
 from esaf2c_offboard import metrics
 from esaf2c_offboard.control import AXES
+from esaf2c_offboard.phases import Phase
 
 log = logging.getLogger(__name__)
 #: link counters in each CSV row (see :func:`link_columns`).
@@ -129,7 +130,7 @@ def summarize(samples: Sequence[Sample], *, change_times_s: Sequence[float], fir
     ``rmse_m`` covers every controlled step; ``rmse_settled_m`` skips ``settle_s`` after each
     reference change; t_r and t_s are measured on the first step (start -> first point).
     """
-    ctl = [s for s in samples if s.phase == "control"]
+    ctl = [s for s in samples if s.phase == Phase.CONTROL]
     out: dict[str, Any] = {
         "controller": controller, "autopilot": autopilot,
         "rmse_m": {a: None for a in AXES}, "rmse_settled_m": {a: None for a in AXES},
@@ -207,7 +208,7 @@ def plot_flight(samples: Sequence[Sample], path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ctl = [s for s in samples if s.phase == "control"]
+    ctl = [s for s in samples if s.phase == Phase.CONTROL]
     if not ctl:
         log.warning("no controlled steps to plot")
         return

@@ -84,7 +84,7 @@ def autopilot_from_heartbeat(mav_autopilot: int) -> Autopilot | None:
 
 
 def forced_flavour(name: str) -> Autopilot | None:
-    """The flavour a ``link.autopilot`` setting forces: None for ``"auto"`` (from the HEARTBEAT); ValueError otherwise."""
+    """The flavour the ``link.autopilot`` setting ``name`` forces: None for ``"auto"`` (from the HEARTBEAT)."""
     if name == "auto":
         return None
     if name not in FLAVOURS:

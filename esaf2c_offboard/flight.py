@@ -109,6 +109,17 @@ def outside_fence(pos_ned_m: Vec3, north: tuple[float, float], east: tuple[float
     return not (north[0] <= x <= north[1] and east[0] <= y <= east[1] and -z <= alt_max_m)
 
 
+def missed_deadlines(last_s: float, now_s: float, period_s: float) -> int:
+    """How many control periods passed with no control step between steps at ``last_s`` and ``now_s`` (s).
+
+    A deadline is missed when its period passed with no step: the gap less one period, in whole periods,
+    rounded to the nearest (a step up to half a period late is on time), so 0 up to 1.5 periods, 1 up to 2.5.
+    The flight counts them on the loop's clock (vehicle time_boot_ms, or the wall clock's deadlines) over the
+    mission, up to its end; never across a wait for the pilot (no deadlines then).
+    """
+    return max(math.ceil((now_s - last_s) / period_s - 1.5), 0)
+
+
 def runaway(u_raw: Vec3, e: Vec3, runaway_u_mps: float, max_error_m: float) -> str | None:
     """Why a control output is unusable: non-finite, beyond ``runaway_u_mps`` or error beyond ``max_error_m``."""
     if not all(math.isfinite(v) for v in u_raw):
@@ -144,6 +155,7 @@ class Flight:
         self._t0: float | None = None
         self._last_t: float | None = None
         self._resume_mission_t_s = 0.0   # mission time the next first step starts at (after a reboot)
+        #: control periods of the mission that passed with no control step (see :func:`missed_deadlines`)
         self.missed_deadlines = 0
         #: vehicle-clock s at which the position went stale (None while it is fresh)
         self.stale_since_s: float | None = None
@@ -184,8 +196,6 @@ class Flight:
         code = 0 if reason == "ok" else 1
         summary = self._summary(fs, landed, reason)
         summary["failsafes"] = list(self.failsafe_history)
-        if self.cfg.loop.clock == "wall":
-            summary["missed_deadlines"] = self.missed_deadlines
         return FlightResult(code, reason, fs, landed, summary, self.log.samples)
 
     async def _connect(self) -> None:
@@ -457,24 +467,13 @@ class Flight:
                     await asyncio.sleep(delay)
                 elif -delay > self.period_s:
                     behind = int(-delay / self.period_s)
-                    if self.phase == Phase.CONTROL:
-                        missed = self._deadlines_in_mission(deadline, behind)
-                        self.missed_deadlines += missed
-                        log.debug("%d deadlines missed (%.2f ms late)", missed, -delay * 1e3)
+                    log.debug("%d deadlines skipped (%.2f ms late)", behind, -delay * 1e3)
                     k += behind
                     deadline = start + k * self.period_s
                 pos = self.vehicle.position
                 self._on_tick(pos, pos is not None and pos is not last_seen, deadline)
                 last_seen = pos
                 self._tick.set()
-
-    def _deadlines_in_mission(self, first_s: float, n: int) -> int:
-        """How many of the ``n`` deadlines from ``first_s`` (one period apart) fall inside the mission (it starts
-        at its first control step, so none before that)."""
-        if self._t0 is None or self.mission is None:
-            return 0
-        end_s = self._t0 + self.mission.duration_s
-        return max(0, min(n, math.ceil((end_s - first_s) / self.period_s)))
 
     def _on_tick(self, pos: Position | None, fresh: bool, tick_s: float) -> None:
         phase = self.phase
@@ -534,6 +533,9 @@ class Flight:
         if dt <= 0.0:
             return
         dt = min(dt, fs_cfg.position_max_age_s)
+        if self._last_t is not None:
+            end_s = self._t0 + self.mission.duration_s
+            self.missed_deadlines += missed_deadlines(self._last_t, min(tick_s, end_s), self.period_s)
         self._last_t = tick_s
         t_m = tick_s - self._t0
         if t_m >= self.mission.duration_s:
@@ -582,5 +584,5 @@ class Flight:
             first_target_ned_m=m.first_target_ned_m if m else ZERO, first_segment_end_s=first_end,
             settle_s=self.cfg.log.settle_s, rate_hz=self.cfg.loop.rate_hz,
             counters=self.vehicle.counters.as_dict(), failsafe=failsafe, landed=landed, exit_reason=reason,
-            controller=self.cfg.controller.name,
+            missed_deadlines=self.missed_deadlines, controller=self.cfg.controller.name,
             autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot else "none")

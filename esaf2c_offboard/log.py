@@ -123,19 +123,20 @@ def _finite_or_none(x: float | None) -> float | None:
 
 def summarize(samples: Sequence[Sample], *, change_times_s: Sequence[float], first_target_ned_m: Sequence[float],
               first_segment_end_s: float, settle_s: float, rate_hz: float, counters: dict[str, int],
-              failsafe: str | None, landed: bool, exit_reason: str, controller: str,
+              missed_deadlines: int, failsafe: str | None, landed: bool, exit_reason: str, controller: str,
               autopilot: str) -> dict[str, Any]:
     """The flight summary: RMSE (eq. 35), t_r (10-90 %) and t_s (2 %) per axis, loop rate, latency.
 
     ``rmse_m`` covers every controlled step; ``rmse_settled_m`` skips ``settle_s`` after each
     reference change; t_r and t_s are measured on the first step (start -> first point).
+    ``missed_deadlines`` (control periods with no control step) is the flight's count, reported as given.
     """
     ctl = [s for s in samples if s.phase == Phase.CONTROL]
     out: dict[str, Any] = {
         "controller": controller, "autopilot": autopilot,
         "rmse_m": {a: None for a in AXES}, "rmse_settled_m": {a: None for a in AXES},
         "t_r_s": {a: None for a in AXES}, "t_s_s": {a: None for a in AXES},
-        "loop_rate_hz": None, "loop_rate_target_hz": rate_hz, "missed_deadlines": 0, "steps": len(ctl),
+        "loop_rate_hz": None, "loop_rate_target_hz": rate_hz, "missed_deadlines": missed_deadlines, "steps": len(ctl),
         "latency_us": {"p50": None, "p99": None, "max": None},
         "counters": dict(counters), "failsafe": failsafe, "landed": landed, "exit": exit_reason,
         "mission_time_s": 0.0,
@@ -161,8 +162,6 @@ def summarize(samples: Sequence[Sample], *, change_times_s: Sequence[float], fir
     out["mission_time_s"] = span
     if span > 0.0:
         out["loop_rate_hz"] = (len(ctl) - 1) / span
-    period = 1.0 / rate_hz
-    out["missed_deadlines"] = int(np.count_nonzero(np.diff(t) > 1.5 * period))
     lat = [s.latency_us for s in ctl if s.latency_us is not None]
     if lat:
         out["latency_us"] = {"p50": metrics.percentile(lat, 50), "p99": metrics.percentile(lat, 99),

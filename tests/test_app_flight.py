@@ -17,8 +17,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from esaf2c_offboard.cli import make_link
 from esaf2c_offboard.config import load_config
-from esaf2c_offboard.flight import Flight, FlightResult
-from esaf2c_offboard.link.autopilot import FLAVOURS
+from esaf2c_offboard.flight import Flight, FlightResult, missed_deadlines
+from esaf2c_offboard.link.autopilot import FLAVOURS, PX4
+from esaf2c_offboard.link.telemetry import Position
+from esaf2c_offboard.link.wire import DIALECT
+from esaf2c_offboard.mission import Mission
+from esaf2c_offboard.phases import Phase
 
 SHORT_CASE1 = "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=5.0}, {x_m=0.7, y_m=0.8, alt_m=1.2, hold_s=7.0}]"
 HOVER_6S = "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=6.0}]"
@@ -153,14 +157,19 @@ def test_wall_clock_loop_runs_on_absolute_deadlines_at_250_hz(tmp_path):
     assert summary["steps"] + summary["missed_deadlines"] == pytest.approx(375, abs=3)
 
 
-def test_deadlines_a_stall_swallows_after_the_mission_end_are_not_counted_as_missed():
-    from esaf2c_offboard.mission import Mission
+def test_a_deadline_is_missed_when_its_control_period_passes_with_no_step():
+    assert [missed_deadlines(0.0, gap, 0.01) for gap in (0.01, 0.015, 0.016, 0.02, 0.025, 0.03)] == [0, 0, 1, 1, 1, 2]
 
-    cfg = load_config(None, ["loop.rate_hz=250", HOVER_6S])
-    flight = Flight(cfg, make_link(cfg))
-    flight.mission = Mission(flight.cfg.mission, (0.0, 0.0, 0.0))
-    assert flight._deadlines_in_mission(100.0, 7) == 0                 # before the first control step: none
-    flight._t0 = 100.0                                                  # mission runs 100.0 .. 106.0 s
-    assert flight._deadlines_in_mission(103.0, 7) == 7
-    assert flight._deadlines_in_mission(105.990, 10) == 3               # 105.990, .994, .998 before the 106 s end
-    assert flight._deadlines_in_mission(106.5, 10) == 0
+
+def test_the_flight_counts_missed_deadlines_on_its_clock_up_to_the_mission_end():
+    cfg = load_config(None, ["loop.rate_hz=100", "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=1.0}]"])
+    link = make_link(cfg)   # not opened: what it sends goes nowhere
+    link.state.autopilot = PX4
+    link.state.on_heartbeat(PX4.custom_mode("OFFBOARD"), DIALECT.MAV_MODE_FLAG_SAFETY_ARMED)
+    flight = Flight(cfg, link)
+    flight.mission = Mission(cfg.mission, (0.0, 0.0, -1.0))
+    flight.phase = Phase.CONTROL
+    for k in [*range(10), *range(13, 96), 130]:   # mission 10.00 .. 11.00 s: 10.10-10.12 missed, a stall from
+        t_s = 10.0 + 0.01 * k                     # 10.95 past the end: 10.96-10.99 missed, none after it
+        flight._on_tick(Position(t_s, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)), True, t_s)
+    assert flight._mission_done and flight.missed_deadlines == 3 + 4

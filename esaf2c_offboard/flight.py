@@ -6,7 +6,9 @@ MAV_CMD_NAV_TAKEOFF; PX4: the controllers fly the first step from the ground) ->
 mission -> land -> disarm. One ESAF2C (or PID, T1-FSMC, IT2-FSMC) per NED axis turns
 e = x_d - x and edot = v_d - v into a velocity setpoint (m/s), slew-limited per axis and
 held to the velocity limits (the horizontal ones on the norm of (vx, vy)), sent velocity-only
-with yaw held.
+with yaw held. Each control step runs ``Flight.STEP`` in order: the failsafe checks in their
+priority (vehicle reboot, mode taken, stale position, geofence, runaway) between the stages
+that compute what the next ones need.
 
 Clock: in ``vehicle`` mode the loop steps on each LOCAL_POSITION_NED and takes dt from its
 time_boot_ms, so a SITL running K times faster than real time flies a 30 s mission in
@@ -129,6 +131,23 @@ def runaway(u_raw: Vec3, e: Vec3, runaway_u_mps: float, max_error_m: float) -> s
     if max(abs(v) for v in e) > max_error_m:
         return "runaway_error"
     return None
+
+
+@dataclass(slots=True)
+class _Step:
+    """One control step as it passes through :attr:`Flight.STEP`: its position, its time (the loop's clock, s)
+    and the vehicle's clock now (s), then what the stages compute (dt, mission time, reference, errors, output)."""
+
+    pos: Position
+    fresh: bool
+    tick_s: float
+    now_v: float
+    dt: float = 0.0
+    t_m: float = 0.0
+    ref: Vec3 = ZERO
+    e: Vec3 = ZERO
+    edot: Vec3 = ZERO
+    u_raw: Vec3 = ZERO
 
 
 class Flight:
@@ -491,77 +510,135 @@ class Flight:
             self._event.set()
 
     def _control_step(self, pos: Position, fresh: bool, tick_s: float) -> None:
-        """One step: failsafe checks, e and edot, three controllers, shaping, send, log.
+        """One step on a position: the stages of :attr:`STEP` in order, until one ends the step.
 
         ``tick_s`` is the step's time: the position's time_boot_ms (vehicle clock) or the
         monotonic deadline (wall clock); dt is the difference of consecutive ones, capped at
         ``failsafe.position_max_age_s`` so a gap never reaches the controllers as one huge step.
         """
-        fs_cfg = self.cfg.failsafe
-        autopilot = self.vehicle.autopilot
-        assert autopilot is not None and self.mission is not None
         now_v = self.vehicle.now_s() if not fresh else max(pos.t_s, self.vehicle.now_s())
-        if self.vehicle.restarts != self._restarts0:
-            self._trip("vehicle_restart", self.cfg.failsafe.on_vehicle_restart)
-            return
-        if self.vehicle.mode != autopilot.offboard_mode:
-            if self._mode_lost_since is None:
-                self._mode_lost_since = now_v
-            if now_v - self._mode_lost_since >= MODE_CONFIRM_S:
-                self._trip(f"mode_taken:{self.vehicle.mode}", Action.RELEASE)
-            return
-        self._mode_lost_since = None
-        if now_v - pos.t_s > fs_cfg.position_max_age_s:
-            if self.stale_since_s is None:
-                self.stale_since_s = now_v
-                log.warning("position %.2f s old: zero velocity", now_v - pos.t_s)
-            self.shaper.last = ZERO
-            sent, _ = self.link.send_velocity_ned(ZERO)
-            self._record(tick_s - (self._t0 if self._t0 is not None else tick_s), pos, sent, sent, None, Phase.STALE)
-            if now_v - self.stale_since_s >= fs_cfg.stale_zero_s:
-                self._trip("stale_position", fs_cfg.stale_action)
-            return
-        if self.stale_since_s is not None:
-            log.info("position fresh again after %.2f s", max(now_v - self.stale_since_s, 0.0))
-            self.stale_since_s = None
-        if not fresh and self._last_t is not None and self.cfg.loop.clock == "vehicle":
-            self.link.send_velocity_ned(self.shaper.last)
-            return
+        step = _Step(pos, fresh, tick_s, now_v)
+        for stage in self.STEP:
+            if stage(self, step):
+                return
+
+    def _check_restart(self, step: _Step) -> bool:
+        """Failsafe: the vehicle rebooted (its time_boot_ms went back): ``failsafe.on_vehicle_restart``."""
+        if self.vehicle.restarts == self._restarts0:
+            return False
+        self._trip("vehicle_restart", self.cfg.failsafe.on_vehicle_restart)
+        return True
+
+    def _check_mode(self, step: _Step) -> bool:
+        """Failsafe: out of OFFBOARD / GUIDED: no setpoint at once; release once it lasted ``MODE_CONFIRM_S``."""
+        autopilot = self.vehicle.autopilot
+        assert autopilot is not None
+        if self.vehicle.mode == autopilot.offboard_mode:
+            self._mode_lost_since = None
+            return False
+        if self._mode_lost_since is None:
+            self._mode_lost_since = step.now_v
+        if step.now_v - self._mode_lost_since >= MODE_CONFIRM_S:
+            self._trip(f"mode_taken:{self.vehicle.mode}", Action.RELEASE)
+        return True
+
+    def _check_stale(self, step: _Step) -> bool:
+        """Failsafe: a position older than ``position_max_age_s``: zero velocity (logged as stale), then
+        ``stale_action`` once it lasted ``stale_zero_s``."""
+        fs_cfg = self.cfg.failsafe
+        pos, now_v = step.pos, step.now_v
+        if now_v - pos.t_s <= fs_cfg.position_max_age_s:
+            if self.stale_since_s is not None:
+                log.info("position fresh again after %.2f s", max(now_v - self.stale_since_s, 0.0))
+                self.stale_since_s = None
+            return False
+        if self.stale_since_s is None:
+            self.stale_since_s = now_v
+            log.warning("position %.2f s old: zero velocity", now_v - pos.t_s)
+        self.shaper.last = ZERO
+        sent, _ = self.link.send_velocity_ned(ZERO)
+        self._record(step.tick_s - (self._t0 if self._t0 is not None else step.tick_s), pos, sent, sent, None,
+                     Phase.STALE)
+        if now_v - self.stale_since_s >= fs_cfg.stale_zero_s:
+            self._trip("stale_position", fs_cfg.stale_action)
+        return True
+
+    def _hold_between_positions(self, step: _Step) -> bool:
+        """Vehicle clock, no new position since the last step: the last setpoint again, nothing to step."""
+        if step.fresh or self._last_t is None or self.cfg.loop.clock != "vehicle":
+            return False
+        self.link.send_velocity_ned(self.shaper.last)
+        return True
+
+    def _advance_clock(self, step: _Step) -> bool:
+        """The step's dt and mission time, and the deadlines missed since the last step; ends the step on a
+        time that did not advance, and at the mission's end (the mission is done)."""
+        assert self.mission is not None
+        tick_s = step.tick_s
         if self._t0 is None:
             self._t0 = tick_s - self._resume_mission_t_s
         dt = self.period_s if self._last_t is None else tick_s - self._last_t
         if dt <= 0.0:
-            return
-        dt = min(dt, fs_cfg.position_max_age_s)
+            return True
+        step.dt = min(dt, self.cfg.failsafe.position_max_age_s)
         if self._last_t is not None:
             end_s = self._t0 + self.mission.duration_s
             self.missed_deadlines += missed_deadlines(self._last_t, min(tick_s, end_s), self.period_s)
         self._last_t = tick_s
-        t_m = tick_s - self._t0
-        if t_m >= self.mission.duration_s:
+        step.t_m = tick_s - self._t0
+        if step.t_m >= self.mission.duration_s:
             self._mission_done = True
             self._event.set()
-            return
-        ref, ref_vel = self.mission.reference(t_m)
+            return True
+        return False
+
+    def _check_fence(self, step: _Step) -> bool:
+        """Failsafe: the position is outside the geofence box: ``failsafe.fence_action``."""
+        fs_cfg = self.cfg.failsafe
+        if not outside_fence(step.pos.pos_ned_m, fs_cfg.fence_north_m, fs_cfg.fence_east_m, fs_cfg.fence_alt_max_m):
+            return False
+        self._trip("geofence", fs_cfg.fence_action)
+        return True
+
+    def _control_output(self, step: _Step) -> bool:
+        """The mission's reference, e and edot (reported velocity or filtered difference) and the three
+        controllers' output ``u_raw``."""
+        assert self.mission is not None
+        pos = step.pos
+        ref, ref_vel = self.mission.reference(step.t_m)
         e = (ref[0] - pos.pos_ned_m[0], ref[1] - pos.pos_ned_m[1], ref[2] - pos.pos_ned_m[2])
         if self.cfg.loop.edot == "velocity":
             edot = (ref_vel[0] - pos.vel_ned_mps[0], ref_vel[1] - pos.vel_ned_mps[1], ref_vel[2] - pos.vel_ned_mps[2])
         else:
-            edot = self.edot_filter.step(e, dt)
-        if outside_fence(pos.pos_ned_m, fs_cfg.fence_north_m, fs_cfg.fence_east_m, fs_cfg.fence_alt_max_m):
-            self._trip("geofence", fs_cfg.fence_action)
-            return
-        u_raw = (self.controllers[0].update(e[0], edot[0], dt), self.controllers[1].update(e[1], edot[1], dt),
-                 self.controllers[2].update(e[2], edot[2], dt))
-        bad = runaway(u_raw, e, fs_cfg.runaway_u_mps, fs_cfg.max_error_m)
-        if bad is not None:
-            self.link.send_velocity_ned(ZERO)
-            self._trip(bad, Action.LAND)
-            return
-        u = self.shaper.step(u_raw, dt)
+            edot = self.edot_filter.step(e, step.dt)
+        dt = step.dt
+        step.ref, step.e, step.edot = ref, e, edot
+        step.u_raw = (self.controllers[0].update(e[0], edot[0], dt), self.controllers[1].update(e[1], edot[1], dt),
+                      self.controllers[2].update(e[2], edot[2], dt))
+        return False
+
+    def _check_runaway(self, step: _Step) -> bool:
+        """Failsafe: a non-finite or runaway output, or a runaway error: zero velocity and land."""
+        fs_cfg = self.cfg.failsafe
+        bad = runaway(step.u_raw, step.e, fs_cfg.runaway_u_mps, fs_cfg.max_error_m)
+        if bad is None:
+            return False
+        self.link.send_velocity_ned(ZERO)
+        self._trip(bad, Action.LAND)
+        return True
+
+    def _send(self, step: _Step) -> bool:
+        """The output slew-limited and held to the velocity limits, sent, and the step logged."""
+        u = self.shaper.step(step.u_raw, step.dt)
         sent, tx_ns = self.link.send_velocity_ned(u)
-        latency = (tx_ns - pos.rx_ns) / 1000.0 if fresh and pos.rx_ns else None
-        self._record(t_m, pos, u_raw, sent, latency, Phase.CONTROL, ref, e, edot)
+        latency = (tx_ns - step.pos.rx_ns) / 1000.0 if step.fresh and step.pos.rx_ns else None
+        self._record(step.t_m, step.pos, step.u_raw, sent, latency, Phase.CONTROL, step.ref, step.e, step.edot)
+        return True
+
+    #: One control step, in order: the failsafe checks (``_check_*``, in their priority) between the stages that
+    #: compute what the next ones need. Each returns True when the step ends there.
+    STEP = (_check_restart, _check_mode, _check_stale, _hold_between_positions, _advance_clock, _check_fence,
+            _control_output, _check_runaway, _send)
 
     def _record(self, t_s: float, pos: Position, u_raw: Vec3, sent: Vec3, latency_us: float | None, phase: Phase,
                 ref: Vec3 | None = None, e: Vec3 = ZERO, edot: Vec3 = ZERO) -> None:

@@ -424,7 +424,7 @@ class Flight:
         return await self._land()
 
     def request_stop(self, name: str) -> None:
-        """Ctrl-C / SIGTERM: land (or hold) and wait until landed; a second request is ignored."""
+        """Ctrl-C / SIGTERM: land and wait until landed (or hold); a second request is ignored."""
         if self.signal is not None:
             log.warning("%s again: still landing, please wait", name)
             return

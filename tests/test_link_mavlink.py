@@ -7,6 +7,7 @@ import math
 
 import pytest
 
+from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.autopilot import ARDUPILOT, PX4
 from esaf2c_offboard.link.mavlink import MavlinkLink
 from esaf2c_offboard.link.telemetry import VelocityLimits
@@ -106,6 +107,13 @@ async def _locked(peer: Peer, **kw) -> MavlinkLink:
     return link
 
 
+def test_both_backends_are_what_the_flight_and_the_cli_need():
+    from esaf2c_offboard.link.mavsdk_link import MavsdkLink
+
+    for link in (MavlinkLink("udpin://127.0.0.1:0"), MavsdkLink("udpin://127.0.0.1:14599")):  # neither opened
+        assert isinstance(link, VehicleLink)
+
+
 def test_link_identifies_px4_and_its_system_and_answers_the_source_address():
     async def go():
         peer = Peer(system=7)
@@ -153,7 +161,8 @@ def test_gcs_heartbeats_do_not_lock_and_other_systems_are_ignored_and_counted():
     async def go():
         peer = Peer(system=1)
         link = await _pair(peer)
-        gcs = peer.mav.heartbeat_encode(DIALECT.MAV_TYPE_GCS, DIALECT.MAV_AUTOPILOT_INVALID, 0, 0, DIALECT.MAV_STATE_ACTIVE)
+        gcs = peer.mav.heartbeat_encode(DIALECT.MAV_TYPE_GCS, DIALECT.MAV_AUTOPILOT_INVALID, 0, 0,
+                                        DIALECT.MAV_STATE_ACTIVE)
         peer.send(gcs, system=255)
         await asyncio.sleep(0.05)
         assert link.state.autopilot is None

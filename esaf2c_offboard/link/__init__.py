@@ -6,7 +6,7 @@ native binding). Frames: MAVLink local NED (m, m/s); times: the vehicle's clock 
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 from esaf2c_offboard.link.autopilot import ARDUPILOT, FLAVOURS, PX4, Autopilot
 from esaf2c_offboard.link.telemetry import (
@@ -21,6 +21,7 @@ from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 BACKENDS = ("pymavlink", "mavsdk")
 
 
+@runtime_checkable
 class VehicleLink(Protocol):
     """What the flight and the CLI need from a link; both backends implement exactly this.
 

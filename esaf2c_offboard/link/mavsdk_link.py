@@ -134,8 +134,8 @@ class MavsdkLink:
         fields = {"target_system": self.target_system, "target_component": _AUTOPILOT, "command": command,
                   "confirmation": 0, **{f"param{i + 1}": (None if math.isnan(x) else x) for i, x in enumerate(p)}}
         fields = {k: (0.0 if v is None else v) for k, v in fields.items()}
-        msg = MavlinkMessage("COMMAND_LONG", self.source_system, DIALECT.MAV_COMP_ID_ONBOARD_COMPUTER, self.target_system,
-                             _AUTOPILOT, json.dumps(fields))
+        msg = MavlinkMessage("COMMAND_LONG", self.source_system, DIALECT.MAV_COMP_ID_ONBOARD_COMPUTER,
+                             self.target_system, _AUTOPILOT, json.dumps(fields))
         try:
             ack = await self._direct.send_command(msg)
         except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own error types for "no ACK"

@@ -17,8 +17,11 @@ from typing import Any
 import tomli_w
 
 from esaf2c_offboard.control import AXES, NAMES, controller_config
+from esaf2c_offboard.control.estimator import EstimatorSettings
+from esaf2c_offboard.control.limits import VelocityLimits
+from esaf2c_offboard.control.path import PathSettings
+from esaf2c_offboard.control.response import ResponseModel
 from esaf2c_offboard.link import BACKENDS, FLAVOURS
-from esaf2c_offboard.link.telemetry import VelocityLimits
 from esaf2c_offboard.link.url import DEFAULT_URL, parse_url
 from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.phases import Action
@@ -49,6 +52,15 @@ class LinkConfig:
     command_retries: int = _opt(3, 1, 20, doc="tries per command")
 
 
+def _dead_time(value: Any) -> float | str:
+    """``loop.predict_s``: the word "auto" or a dead time in [0, 1] s."""
+    if value == "auto":
+        return "auto"
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        raise ValueError(f'expected "auto" or a dead time in s within [0, 1], got {value!r}')
+    return float(value)
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     """The control loop: rate, clock and how edot is obtained."""
@@ -59,6 +71,27 @@ class LoopConfig:
     edot: str = _opt("velocity", choices=("velocity", "difference"),
                      doc="edot from the reported velocity or a filtered difference of e")
     edot_filter_hz: float = _opt(20.0, 0.0, 500.0, lo_open=True, doc="low-pass cut-off of the difference, Hz")
+    predict_s: float | str = _opt(0.0, parse=_dead_time,
+                                  doc='delay compensation: "auto" (estimated online), a dead time in s, 0 = off')
+    predict_max_s: float = _opt(0.5, 0.0, 1.0, lo_open=True, doc="the longest dead time estimated or compensated, s")
+    response_gain: tuple[float, float, float] = _opt((1.0, 1.0, 1.0), 0.0, 10.0, lo_open=True,
+                                                     doc="the vehicle's velocity response (prior): gain x, y, z")
+    response_tau_s: tuple[float, float, float] = _opt((0.3, 0.3, 0.3), 0.0, 10.0, lo_open=True,
+                                                      doc="the velocity response (prior): time constant x, y, z, s")
+    response_delay_s: tuple[float, float, float] = _opt((0.0, 0.0, 0.0), 0.0, 1.0,
+                                                        doc="the velocity response (prior): dead time x, y, z, s")
+    estimate_window_s: float = _opt(4.0, 0.5, 60.0, doc='"auto": the span of setpoints and velocities fitted, s')
+    estimate_min_fit_pct: float = _opt(80.0, 0.0, 100.0, doc='"auto": a fit is used when it explains this much, %')
+
+    def path_settings(self, limits: VelocityLimits, max_accel_mps2: float) -> PathSettings:
+        """What the control path flies with: these fields and the vehicle's setpoint limits."""
+        return PathSettings(
+            limits=limits, max_accel_mps2=max_accel_mps2, edot=self.edot, edot_filter_hz=self.edot_filter_hz,
+            predict_s=None if self.predict_s == "auto" else float(self.predict_s),
+            model=ResponseModel(self.response_gain, self.response_tau_s, self.response_delay_s),
+            estimator=EstimatorSettings(window_s=self.estimate_window_s, min_fit_pct=self.estimate_min_fit_pct,
+                                        max_delay_s=self.predict_max_s),
+            period_s=1.0 / self.rate_hz)
 
 
 @dataclass(frozen=True)
@@ -69,7 +102,7 @@ class VehicleConfig:
                                  doc="horizontal speed limit, m/s: on the norm of (vx, vy), as MPC_XY_VEL_MAX")
     max_vel_up_mps: float = _opt(1.0, 0.0, 10.0, lo_open=True, doc="climb limit, m/s")
     max_vel_down_mps: float = _opt(0.7, 0.0, 10.0, lo_open=True, doc="descent limit, m/s")
-    max_accel_mps2: float = _opt(4.0, 0.0, 100.0, lo_open=True, doc="slew limit of the setpoint per axis, m/s^2")
+    max_accel_mps2: float = _opt(4.0, 0.0, 100.0, lo_open=True, doc="slew limit of the setpoint, m/s^2: horizontal in norm (MPC_ACC_HOR), vertical")
     prestream_s: float = _opt(1.0, 0.0, 10.0, doc="setpoints streamed before OFFBOARD, s")
     ready_timeout_s: float = _opt(90.0, 0.0, 3600.0, lo_open=True, doc="bounded wait for mode + arm, s")
     arm_retry_s: float = _opt(2.0, 0.0, 60.0, lo_open=True, doc="time between arming tries, s")
@@ -79,7 +112,7 @@ class VehicleConfig:
     land_timeout_s: float = _opt(60.0, 0.0, 600.0, lo_open=True, doc="wait for touchdown + disarm, s")
 
     def velocity_limits(self) -> VelocityLimits:
-        """The setpoint limits these fields declare: the flight's shaper and the link's final guard both hold them."""
+        """The setpoint limits these fields declare: the control path and the link's final guard both hold them."""
         return VelocityLimits(self.max_vel_xy_mps, self.max_vel_up_mps, self.max_vel_down_mps)
 
 

@@ -27,8 +27,9 @@ from dataclasses import dataclass
 
 from esaf2c_offboard.config import AppConfig, controller_params
 from esaf2c_offboard.control import AXES, AxisController, controller_from_config
+from esaf2c_offboard.control.path import ControlPath
 from esaf2c_offboard.link import VehicleLink
-from esaf2c_offboard.link.telemetry import Position, VelocityLimits
+from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.log import FlightLog, Sample, link_columns, summarize
 from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.phases import Action, Phase
@@ -68,41 +69,6 @@ class FlightResult:
     landed: bool
     summary: dict
     samples: list[Sample]
-
-
-@dataclass
-class SetpointShaper:
-    """The velocity setpoint (NED, m/s) slew-limited per axis to ``accel_mps2`` (m/s^2), then held to ``limits``."""
-
-    limits: VelocityLimits
-    accel_mps2: float
-    last: Vec3 = ZERO
-
-    def step(self, u: Vec3, dt_s: float) -> Vec3:
-        """The next setpoint: ``u`` within ``accel_mps2 * dt_s`` of the last one per axis, then within the limits."""
-        dv = self.accel_mps2 * dt_s
-        slewed = [min(max(ui, prev - dv), prev + dv) for ui, prev in zip(u, self.last)]
-        self.last = self.limits.clamp((slewed[0], slewed[1], slewed[2]))
-        return self.last
-
-
-@dataclass
-class EdotFilter:
-    """edot as a first-order low-pass filtered difference of e (m/s), cut-off ``cutoff_hz``."""
-
-    cutoff_hz: float
-    _e: Vec3 | None = None
-    _d: Vec3 = ZERO
-
-    def step(self, e: Vec3, dt_s: float) -> Vec3:
-        """Filtered (e - e_prev) / dt per axis; 0 on the first call."""
-        if self._e is None:
-            self._e = e
-            return ZERO
-        alpha = dt_s / (dt_s + 1.0 / (2.0 * math.pi * self.cutoff_hz))
-        self._d = tuple(d + alpha * ((a - b) / dt_s - d) for a, b, d in zip(e, self._e, self._d))  # type: ignore[assignment]
-        self._e = e
-        return self._d
 
 
 def outside_fence(pos_ned_m: Vec3, north: tuple[float, float], east: tuple[float, float], alt_max_m: float) -> bool:
@@ -148,6 +114,7 @@ class _Step:
     e: Vec3 = ZERO
     edot: Vec3 = ZERO
     u_raw: Vec3 = ZERO
+    u: Vec3 = ZERO
 
 
 class Flight:
@@ -160,8 +127,9 @@ class Flight:
         self.log = flight_log if flight_log is not None else FlightLog()
         self.controllers: list[AxisController] = [
             controller_from_config(controller_params(cfg, a), a) for a in AXES]
-        self.shaper = SetpointShaper(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2)
-        self.edot_filter = EdotFilter(cfg.loop.edot_filter_hz)
+        self.path = ControlPath(cfg.loop.path_settings(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2),
+                                self.controllers)
+        self._model_logged = self.path.model
         self.period_s = 1.0 / cfg.loop.rate_hz
         self.phase = Phase.CONNECT
         self.mission: Mission | None = None
@@ -384,8 +352,7 @@ class Flight:
             self.stale_since_s = None
             self._mode_lost_since = None
             self._last_t = None
-            self.edot_filter = EdotFilter(self.cfg.loop.edot_filter_hz)   # e moved while away: no derivative kick
-            self.shaper.last = ZERO                                       # it was hovering under the autopilot
+            self.path.reset()   # it hovered under the autopilot: nothing in flight, no derivative kick
             self.phase = Phase.CONTROL
         return back
 
@@ -555,7 +522,7 @@ class Flight:
         if self.stale_since_s is None:
             self.stale_since_s = now_v
             log.warning("position %.2f s old: zero velocity", now_v - pos.t_s)
-        self.shaper.last = ZERO
+        self.path.hold(ZERO)
         sent, _ = self.link.send_velocity_ned(ZERO)
         self._record(step.tick_s - (self._t0 if self._t0 is not None else step.tick_s), pos, sent, sent, None,
                      Phase.STALE)
@@ -567,7 +534,7 @@ class Flight:
         """Vehicle clock, no new position since the last step: the last setpoint again, nothing to step."""
         if step.fresh or self._last_t is None or self.cfg.loop.clock != "vehicle":
             return False
-        self.link.send_velocity_ned(self.shaper.last)
+        self.link.send_velocity_ned(self.path.last)
         return True
 
     def _advance_clock(self, step: _Step) -> bool:
@@ -601,20 +568,17 @@ class Flight:
         return True
 
     def _control_output(self, step: _Step) -> bool:
-        """The mission's reference, e and edot (reported velocity or filtered difference) and the three
-        controllers' output ``u_raw``."""
+        """The control path on the step's position: the reference, e and edot on the state predicted over
+        the loop's dead time, the three controllers' output ``u_raw`` and the shaped setpoint ``u``."""
         assert self.mission is not None
         pos = step.pos
-        ref, ref_vel = self.mission.reference(step.t_m)
-        e = (ref[0] - pos.pos_ned_m[0], ref[1] - pos.pos_ned_m[1], ref[2] - pos.pos_ned_m[2])
-        if self.cfg.loop.edot == "velocity":
-            edot = (ref_vel[0] - pos.vel_ned_mps[0], ref_vel[1] - pos.vel_ned_mps[1], ref_vel[2] - pos.vel_ned_mps[2])
-        else:
-            edot = self.edot_filter.step(e, step.dt)
-        dt = step.dt
-        step.ref, step.e, step.edot = ref, e, edot
-        step.u_raw = (self.controllers[0].update(e[0], edot[0], dt), self.controllers[1].update(e[1], edot[1], dt),
-                      self.controllers[2].update(e[2], edot[2], dt))
+        out = self.path.step(pos.t_s, pos.pos_ned_m, pos.vel_ned_mps, step.t_m, self.mission.reference, step.dt)
+        step.ref, step.e, step.edot, step.u_raw, step.u = out.ref, out.e, out.edot, out.u_raw, out.u
+        if self.path.model is not self._model_logged:
+            self._model_logged = m = self.path.model
+            log.info("velocity response: dead time x/y/z %s ms, tau %s s, gain %s",
+                     "/".join(f"{d * 1e3:.0f}" for d in m.delay_s), "/".join(f"{t:.2f}" for t in m.tau_s),
+                     "/".join(f"{g:.2f}" for g in m.gain))
         return False
 
     def _check_runaway(self, step: _Step) -> bool:
@@ -628,9 +592,8 @@ class Flight:
         return True
 
     def _send(self, step: _Step) -> bool:
-        """The output slew-limited and held to the velocity limits, sent, and the step logged."""
-        u = self.shaper.step(step.u_raw, step.dt)
-        sent, tx_ns = self.link.send_velocity_ned(u)
+        """The shaped setpoint sent, and the step logged."""
+        sent, tx_ns = self.link.send_velocity_ned(step.u)
         latency = (tx_ns - step.pos.rx_ns) / 1000.0 if step.fresh and step.pos.rx_ns else None
         self._record(step.t_m, step.pos, step.u_raw, sent, latency, Phase.CONTROL, step.ref, step.e, step.edot)
         return True

@@ -15,8 +15,9 @@ from pathlib import Path
 import pytest
 from test_app_flight import HOVER_6S, fly, pilot_sets_mode, until_mission_time
 
-from esaf2c_offboard.flight import Flight, SetpointShaper, outside_fence, runaway
-from esaf2c_offboard.link.telemetry import VelocityLimits
+from esaf2c_offboard.control.limits import VelocityLimits
+from esaf2c_offboard.control.path import PathSettings, shape_setpoint
+from esaf2c_offboard.flight import Flight, outside_fence, runaway
 
 
 def test_stale_position_sends_zero_velocity_then_switches_to_hold(sitl_vehicle):
@@ -156,18 +157,19 @@ def test_geofence_box_includes_its_faces_and_uses_altitude_up():
     assert outside_fence((0.0, 0.0, -3.2), *box)
 
 
-def test_setpoint_shaper_limits_the_slew_per_axis_and_the_horizontal_speed_as_a_norm():
-    sh = SetpointShaper(VelocityLimits(xy_mps=1.0, up_mps=0.8, down_mps=0.5), accel_mps2=2.0)
-    assert sh.step((5.0, -5.0, -5.0), 0.01) == pytest.approx((0.02, -0.02, -0.02))
+def test_the_path_limits_the_slew_and_the_horizontal_speed_as_norms():
+    s = PathSettings(limits=VelocityLimits(xy_mps=1.0, up_mps=0.8, down_mps=0.5), max_accel_mps2=2.0)
+    out = shape_setpoint((5.0, -5.0, -5.0), (0.0, 0.0, 0.0), 0.01, s)
+    assert out == pytest.approx((0.02 / math.sqrt(2), -0.02 / math.sqrt(2), -0.02))   # the change, in norm
     for _ in range(200):
-        out = sh.step((5.0, -5.0, -5.0), 0.01)
+        out = shape_setpoint((5.0, -5.0, -5.0), out, 0.01, s)
     assert out == pytest.approx((math.sqrt(0.5), -math.sqrt(0.5), -0.8))
     for _ in range(200):
-        out = sh.step((0.0, 0.0, 3.0), 0.01)
+        out = shape_setpoint((0.0, 0.0, 3.0), out, 0.01, s)
     assert out == pytest.approx((0.0, 0.0, 0.5))
 
 
-def test_a_diagonal_command_leaves_the_shaper_at_most_max_vel_xy_horizontally_in_its_direction():
-    sh = SetpointShaper(VelocityLimits(xy_mps=1.0), accel_mps2=100.0)
-    vx, vy, _ = sh.step((1.0, 1.0, 0.0), 1.0)
+def test_a_diagonal_command_leaves_the_path_at_most_max_vel_xy_horizontally_in_its_direction():
+    s = PathSettings(limits=VelocityLimits(xy_mps=1.0), max_accel_mps2=100.0)
+    vx, vy, _ = shape_setpoint((1.0, 1.0, 0.0), (0.0, 0.0, 0.0), 1.0, s)
     assert math.hypot(vx, vy) == pytest.approx(1.0) and vx == pytest.approx(vy)

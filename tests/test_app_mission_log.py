@@ -11,7 +11,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from esaf2c_offboard.config import MissionConfig, Waypoint, load_config
-from esaf2c_offboard.flight import EdotFilter
+from esaf2c_offboard.control import AXES, make_controller
+from esaf2c_offboard.control.path import ControlPath, PathSettings
 from esaf2c_offboard.log import FlightLog, Sample, summarize
 from esaf2c_offboard.mission import Mission
 
@@ -47,11 +48,14 @@ def test_sine_velocity_reference_is_the_derivative_of_the_position_reference(t):
     assert -p0[2] == pytest.approx(1.0 + 0.2 * math.sin(2 * math.pi * t / 7.0))
 
 
-def test_edot_filter_converges_to_the_slope_of_a_ramp():
-    f = EdotFilter(cutoff_hz=20.0)
-    for k in range(200):
-        d = f.step((0.5 * 0.01 * k, -0.01 * k, 0.0), 0.01)
-    assert d == pytest.approx((0.5, -1.0, 0.0), rel=1e-6)
+def test_edot_as_a_filtered_difference_converges_to_the_slope_of_a_ramp():
+    path = ControlPath(PathSettings(edot="difference", edot_filter_hz=20.0, predict_s=0.0),
+                       [make_controller("pid", a) for a in AXES])
+    def hold(t_s: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        return (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+    for k in range(200):                          # e = 0 - x: the vehicle moves at (-0.5, 1, 0) m/s
+        out = path.step(0.01 * k, (-0.5 * 0.01 * k, 0.01 * k, 0.0), (0.0, 0.0, 0.0), 0.01 * k, hold, 0.01)
+    assert out.edot == pytest.approx((0.5, -1.0, 0.0), rel=1e-6)
 
 
 def _sample(t: float, x: float) -> Sample:

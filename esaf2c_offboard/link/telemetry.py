@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from esaf2c_offboard.control.limits import VelocityLimits  # noqa: F401 - the link's last guard holds these
+
 
 @dataclass(frozen=True)
 class Position:
@@ -149,32 +151,3 @@ class VehicleClock:
             return 0.0
         gap_s = wall_s - self._wall_s
         return self._vehicle_s if gap_s <= self.grace_s else self._vehicle_s + gap_s * self.speed
-
-
-@dataclass(frozen=True)
-class VelocityLimits:
-    """Limits of a velocity setpoint, NED, m/s (all positive): the horizontal speed ``xy_mps`` is the norm of
-    (vx, vy), as PX4's MPC_XY_VEL_MAX, so a diagonal command is not faster than a straight one; ``up_mps``
-    bounds the climb (-vz), ``down_mps`` the descent (vz)."""
-
-    xy_mps: float = 1.0
-    up_mps: float = 1.0
-    down_mps: float = 0.7
-
-    def clamp(self, v_ned_mps: tuple[float, float, float]) -> tuple[float, float, float]:
-        """``v`` within the limits: (vx, vy) scaled down to ``xy_mps`` keeping its direction, vz clamped."""
-        vx, vy, vz = v_ned_mps
-        speed = math.hypot(vx, vy)
-        if speed > self.xy_mps:
-            scale = self.xy_mps / speed
-            vx, vy = vx * scale, vy * scale
-        return vx, vy, min(max(vz, -self.up_mps), self.down_mps)
-
-    def guard(self, v_ned_mps: tuple[float, float, float]) -> tuple[tuple[float, float, float], bool]:
-        """The last guard before the wire: a non-finite component becomes 0, then :meth:`clamp`.
-
-        Returns (setpoint, changed).
-        """
-        vx, vy, vz = (float(v) if math.isfinite(v) else 0.0 for v in v_ned_mps)
-        out = self.clamp((vx, vy, vz))
-        return out, out != tuple(v_ned_mps)

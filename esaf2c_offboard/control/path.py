@@ -1,0 +1,263 @@
+"""The control path: one step from a position sample to a shaped velocity setpoint (pure).
+
+The app, the study, the tuner and a swarm all fly this, in its scalar form (:class:`ControlPath`,
+one vehicle, plain floats, the app's 100-250 Hz loop) or its batch form (:class:`BatchControlPath`,
+N vehicles as (N, 3) arrays, stepped every ``period_s``); the two agree to 1e-9 on the same inputs.
+One step, per NED axis:
+
+1. delay compensation: the sampled state is advanced over the loop's dead time through the
+   vehicle's velocity response, driven by the setpoints still in flight (:mod:`.predictor`); the
+   dead time and the response are fixed (``predict_s`` a number) or estimated online
+   (``predict_s = "auto"``, :mod:`.estimator`), 0 turns it off;
+2. e = x_d - x and edot = v_d - v on the predicted state, with the reference taken one dead time
+   ahead (the mission is known in advance, so the response does not lag it by the dead time);
+   edot from the reported velocity or a low-pass filtered difference of e (``edot``);
+3. the axis controllers (ESAF2C, IT2-FSMC, T1-FSMC or PID): u_raw = controller.update(e, edot, dt);
+4. shaping (:mod:`.limits`): each step's change limited to ``max_accel_mps2 * dt`` (the horizontal
+   change in norm, as PX4's MPC_ACC_HOR), then the setpoint to the velocity limits (the horizontal
+   speed in norm, as MPC_XY_VEL_MAX).
+
+Frames: NED (z down); positions m, velocities m/s, times s (the vehicle clock of the samples).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .base import AxisController, BatchAxisController
+from .estimator import EstimatorSettings, ResponseEstimator, UniformSampler
+from .limits import VelocityLimits, slew, slew_batch
+from .predictor import BatchPredictor, Predictor
+from .response import ResponseModel
+
+Vec3 = tuple[float, float, float]
+ZERO: Vec3 = (0.0, 0.0, 0.0)
+EDOT_SOURCES = ("velocity", "difference")
+
+
+@dataclass(frozen=True)
+class PathSettings:
+    """What the path needs beyond the controllers: limits, edot source, delay compensation.
+
+    ``predict_s``: the dead time to compensate (s), 0 = off, None = estimated online ("auto"),
+    starting from ``model``'s dead time. ``model``: the velocity response the prediction flies
+    through (with a fixed ``predict_s`` its dead time is replaced by ``predict_s``). ``period_s``:
+    the nominal control period (the batch form's step, the online estimator's grid).
+    """
+
+    limits: VelocityLimits = field(default_factory=VelocityLimits)
+    max_accel_mps2: float = 4.0
+    edot: str = "velocity"
+    edot_filter_hz: float = 20.0
+    predict_s: float | None = None
+    model: ResponseModel = field(default_factory=ResponseModel)
+    estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
+    period_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.edot not in EDOT_SOURCES:
+            raise ValueError(f"PathSettings.edot must be one of {EDOT_SOURCES}, got {self.edot!r}")
+        if self.predict_s is not None and not (math.isfinite(self.predict_s) and 0.0 <= self.predict_s <= 1.0):
+            raise ValueError(f"PathSettings.predict_s must be in [0, 1] s or None (auto), got {self.predict_s!r}")
+
+    @property
+    def auto(self) -> bool:
+        """True when the dead time and the response are estimated online."""
+        return self.predict_s is None
+
+    def initial_model(self) -> ResponseModel:
+        """The model the prediction starts with (the fixed one, or the prior of the online estimate)."""
+        if self.predict_s is None:
+            return self.model
+        return ResponseModel(self.model.gain, self.model.tau_s, (self.predict_s,) * 3)
+
+
+def shape_setpoint(u: Vec3, last: Vec3, dt_s: float, s: PathSettings) -> Vec3:
+    """``u`` within the slew limit from ``last`` over ``dt_s``, then within the velocity limits (NED, m/s)."""
+    return s.limits.clamp(slew(u, last, s.max_accel_mps2 * dt_s))
+
+
+def shape_setpoints(u: np.ndarray, last: np.ndarray, dt_s: float, s: PathSettings) -> np.ndarray:
+    """:func:`shape_setpoint` for (N, 3) arrays."""
+    return s.limits.clamp_batch(slew_batch(u, last, s.max_accel_mps2 * dt_s))
+
+
+@dataclass(frozen=True)
+class PathStep:
+    """What one step of the path computed (NED): the controllers' inputs and outputs and the prediction.
+
+    ``ref``/``ref_vel`` the reference one dead time ahead (m, m/s), ``pos_hat``/``vel_hat`` the predicted
+    state, ``e``/``edot`` the controller inputs, ``u_raw`` the controller outputs and ``u`` the shaped
+    setpoint (m/s).
+    """
+
+    ref: Vec3
+    ref_vel: Vec3
+    pos_hat: Vec3
+    vel_hat: Vec3
+    e: Vec3
+    edot: Vec3
+    u_raw: Vec3
+    u: Vec3
+
+
+class ControlPath:
+    """The scalar control path of one vehicle; see the module docstring."""
+
+    def __init__(self, settings: PathSettings, controllers: Sequence[AxisController]) -> None:
+        if len(controllers) != 3:
+            raise ValueError(f"ControlPath needs 3 axis controllers (x, y, z), got {len(controllers)}")
+        self.settings = settings
+        self.controllers = list(controllers)
+        self.predictor = Predictor(settings.initial_model(), settings.estimator.max_delay_s)
+        self.estimator = (ResponseEstimator(1, settings.period_s, settings.model, settings.estimator)
+                          if settings.auto else None)
+        self._sampler = UniformSampler(settings.period_s)
+        self.last: Vec3 = ZERO
+        self._e_prev: Vec3 | None = None
+        self._d: Vec3 = ZERO
+
+    @property
+    def model(self) -> ResponseModel:
+        """The response model the prediction uses now."""
+        return self.predictor.model
+
+    def reset(self) -> None:
+        """After a pause in control (the vehicle flew itself): no setpoint in flight, no derivative kick, from rest."""
+        self.predictor.reset()
+        self._sampler.reset()
+        if self.estimator is not None:
+            self.estimator.reset()
+        self.last = ZERO
+        self._e_prev = None
+        self._d = ZERO
+
+    def step(self, t_s: float, pos_ned_m: Vec3, vel_ned_mps: Vec3, mission_t_s: float,
+             reference: Callable[[float], tuple[Vec3, Vec3]], dt_s: float) -> PathStep:
+        """One step from the sample taken at vehicle time ``t_s`` (mission time ``mission_t_s``), ``dt_s`` after the last."""
+        s = self.settings
+        pos_hat, vel_hat = self.predictor.predict(t_s, pos_ned_m, vel_ned_mps)
+        delay = self.predictor.delay_s
+        refs = {d: reference(mission_t_s + d) for d in set(delay)}
+        ref = (refs[delay[0]][0][0], refs[delay[1]][0][1], refs[delay[2]][0][2])
+        ref_vel = (refs[delay[0]][1][0], refs[delay[1]][1][1], refs[delay[2]][1][2])
+        e = (ref[0] - pos_hat[0], ref[1] - pos_hat[1], ref[2] - pos_hat[2])
+        if s.edot == "velocity":
+            edot = (ref_vel[0] - vel_hat[0], ref_vel[1] - vel_hat[1], ref_vel[2] - vel_hat[2])
+        else:
+            edot = self._difference(e, dt_s)
+        cx, cy, cz = self.controllers
+        u_raw = (cx.update(e[0], edot[0], dt_s), cy.update(e[1], edot[1], dt_s), cz.update(e[2], edot[2], dt_s))
+        if not all(math.isfinite(v) for v in u_raw):
+            return PathStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, self.last)
+        u = shape_setpoint(u_raw, self.last, dt_s, s)
+        self.last = u
+        self.predictor.record(t_s, u)
+        if self.estimator is not None:
+            self._estimate(t_s, u, vel_ned_mps)
+        return PathStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u)
+
+    def hold(self, u_ned_mps: Vec3) -> None:
+        """A setpoint was sent outside :meth:`step` (zero velocity while the position is stale)."""
+        self.last = u_ned_mps
+
+    def _difference(self, e: Vec3, dt_s: float) -> Vec3:
+        if self._e_prev is None:
+            self._e_prev = e
+            return ZERO
+        alpha = dt_s / (dt_s + 1.0 / (2.0 * math.pi * self.settings.edot_filter_hz))
+        prev, d = self._e_prev, self._d
+        self._d = (d[0] + alpha * ((e[0] - prev[0]) / dt_s - d[0]), d[1] + alpha * ((e[1] - prev[1]) / dt_s - d[1]),
+                   d[2] + alpha * ((e[2] - prev[2]) / dt_s - d[2]))
+        self._e_prev = e
+        return self._d
+
+    def _estimate(self, t_s: float, u: Vec3, v: Vec3) -> None:
+        est = self.estimator
+        assert est is not None
+        points, restarted = self._sampler.add(t_s, u, v)
+        if restarted:
+            est.reset()
+        changed = False
+        for up, vp in points:
+            changed |= est.record(np.asarray([up]), np.asarray([vp]))
+        if changed:
+            self.predictor.set_model(est.model(0))
+
+
+@dataclass(frozen=True)
+class BatchStep:
+    """One batch step's arrays (N, 3): as :class:`PathStep`."""
+
+    ref: np.ndarray
+    ref_vel: np.ndarray
+    pos_hat: np.ndarray
+    vel_hat: np.ndarray
+    e: np.ndarray
+    edot: np.ndarray
+    u_raw: np.ndarray
+    u: np.ndarray
+
+
+#: which vehicles each batch controller of one axis flies: (index into the N vehicles, controller)
+AxisPlan = Sequence[tuple[slice | np.ndarray, BatchAxisController]]
+#: the batch reference: (mission time s, look-ahead (N, 3) s) -> reference position and velocity (N, 3)
+BatchReference = Callable[[float, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+class BatchControlPath:
+    """The control path of N vehicles stepped together every ``settings.period_s``; see the module docstring.
+
+    ``plans[a]`` lists, for axis a (x, y, z), which vehicles each batch controller flies (one
+    controller type and parameter set each), so vehicles with different controllers share a step.
+    """
+
+    def __init__(self, settings: PathSettings, plans: Sequence[AxisPlan], n: int) -> None:
+        if len(plans) != 3:
+            raise ValueError(f"BatchControlPath needs a plan per axis (x, y, z), got {len(plans)}")
+        self.settings = settings
+        self.plans = [list(p) for p in plans]
+        self.n = n
+        self.predictor = BatchPredictor(n, settings.initial_model(), settings.period_s,
+                                        settings.estimator.max_delay_s)
+        self.estimator = (ResponseEstimator(n, settings.period_s, settings.model, settings.estimator)
+                          if settings.auto else None)
+        self.last = np.zeros((n, 3))
+        self._e_prev: np.ndarray | None = None
+        self._d = np.zeros((n, 3))
+
+    def step(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, mission_t_s: float,
+             reference: BatchReference) -> BatchStep:
+        """One period for all N vehicles from their samples (N, 3) at mission time ``mission_t_s``."""
+        s = self.settings
+        dt = s.period_s
+        pred = self.predictor
+        pos_hat, vel_hat = pred.predict(pos_ned_m, vel_ned_mps)
+        ref, ref_vel = reference(mission_t_s, pred.delay_s)
+        e = ref - pos_hat
+        if s.edot == "velocity":
+            edot = ref_vel - vel_hat
+        elif self._e_prev is None:
+            edot = np.zeros_like(e)
+            self._e_prev = e
+        else:
+            alpha = dt / (dt + 1.0 / (2.0 * math.pi * s.edot_filter_hz))
+            self._d = self._d + alpha * ((e - self._e_prev) / dt - self._d)
+            self._e_prev = e
+            edot = self._d
+        u_raw = np.empty((self.n, 3))
+        for a, plan in enumerate(self.plans):
+            ea, eda = e[:, a], edot[:, a]
+            for idx, ctrl in plan:
+                u_raw[idx, a] = ctrl.update(ea[idx], eda[idx], dt)
+        u = shape_setpoints(u_raw, self.last, dt, s)
+        self.last = u
+        pred.record(u)
+        if self.estimator is not None and self.estimator.record(u, vel_ned_mps):
+            est = self.estimator
+            pred.set_model(est.gain, est.tau_s, est.delay_s)
+        return BatchStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u)

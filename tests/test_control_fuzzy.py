@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from esaf2c_offboard.fuzzy.sets import Partition
 from esaf2c_offboard.control import (
     ESAF2CConfig,
     FuzzySlidingModeController,
@@ -228,3 +229,36 @@ def test_configs_validate_fields_by_name():
         IT2FSMCConfig(t_norm="lukasiewicz")
     with pytest.raises(ValueError, match=r"set_half_width"):
         ESAF2CConfig(set_half_width=1.0)
+
+
+def test_the_lower_plateau_narrows_the_footprint_and_closes_it_at_the_upper_one() -> None:
+    """c = d: lower = upper membership everywhere (no footprint); 0 < c < d: between the paper's c = 0 and that."""
+    xs = np.linspace(-5.0, 5.0, 201)
+    def gap(c: float) -> float:
+        sets = Partition(5.0, 5.0, 1.0, lower_plateau=c).sets()
+        return max(s.upper(x) - s.lower(x) for s in sets for x in xs)
+    assert gap(1.0) == 0.0
+    assert 0.0 < gap(0.5) < gap(0.0)
+    a = make_controller("esaf2c", "x", set_plateau=0.8, set_lower_plateau=0.8)
+    b = make_controller("esaf2c", "x", set_plateau=0.8)
+    rng = np.random.default_rng(3)
+    diff = max(abs(a.update(e, d, 0.01) - b.update(e, d, 0.01)) for e, d in rng.uniform(-2.0, 2.0, (300, 2)))
+    assert diff > 1e-3
+
+
+def test_a_lower_plateau_above_the_upper_one_or_on_type1_is_refused() -> None:
+    with pytest.raises(ValueError, match="set_lower_plateau must be <= set_plateau"):
+        make_controller("esaf2c", "x", set_plateau=0.5, set_lower_plateau=0.6)
+    with pytest.raises(ValueError, match="type-1 set has no footprint"):
+        make_controller("t1fsmc", "x", set_lower_plateau=0.1)
+
+
+def test_batch_controller_with_a_lower_plateau_equals_the_scalar_one() -> None:
+    n = 5
+    batch = make_batch_controller("it2fsmc", "y", n, set_plateau=1.2, set_lower_plateau=0.4)
+    scalars = [make_controller("it2fsmc", "y", set_plateau=1.2, set_lower_plateau=0.4) for _ in range(n)]
+    rng = np.random.default_rng(4)
+    for _ in range(100):
+        e, edot = rng.uniform(-3.0, 3.0, (2, n))
+        u = batch.update(e, edot, 0.01)
+        np.testing.assert_allclose(u, [c.update(a, b, 0.01) for c, a, b in zip(scalars, e, edot)], atol=1e-9)

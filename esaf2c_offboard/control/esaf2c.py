@@ -48,11 +48,14 @@ def _check_fuzzy(cfg: FuzzyConfig) -> None:
     names = {f.name for f in fields(cfg)}
     positive = tuple(n for n in ("delta", "lam", "beta", "u_max", "theta_max", "universe", "set_half_width",
                                  "iota") if n in names)
-    non_negative = tuple(n for n in ("set_plateau", "kappa", "deadzone") if n in names)
+    non_negative = tuple(n for n in ("set_plateau", "set_lower_plateau", "kappa", "deadzone") if n in names)
     validate_config(cfg, positive=positive, non_negative=non_negative)
     kind = type(cfg).__name__
     if cfg.t_norm not in T_NORMS:
         raise ValueError(f"{kind}.t_norm must be one of {T_NORMS}, got {cfg.t_norm!r}")
+    if cfg.set_lower_plateau > cfg.set_plateau:
+        raise ValueError(f"{kind}.set_lower_plateau must be <= set_plateau = {cfg.set_plateau}, "
+                         f"got {cfg.set_lower_plateau}")
     if cfg.set_half_width <= cfg.set_plateau:
         raise ValueError(f"{kind}.set_half_width must be > set_plateau = {cfg.set_plateau}, got {cfg.set_half_width}")
     if cfg.set_half_width <= 0.5 * cfg.universe:
@@ -64,7 +67,8 @@ def _check_fuzzy(cfg: FuzzyConfig) -> None:
 class ESAF2CConfig:
     """ESAF2C tunables: delta (1/s, eq. 19), lam (1/s, eq. 29), kappa (s/m, eq. 30), iota (m/s, eq. 25),
     beta (m/s, eq. 23), deadzone (m/s, on S), u_max (m/s), theta_max (ball radius of the 54 parameters),
-    universe / set_half_width / set_plateau (input range and N/Z/P breakpoints, m or m/s), t_norm.
+    universe / set_half_width / set_plateau / set_lower_plateau (input range and N/Z/P breakpoints, m or
+    m/s: the upper and lower plateaus bound the footprint of uncertainty), t_norm.
 
     The paper gives delta (x 0.8, y 0.7, z 1.1) and the universe [-5, 5]; the other defaults are ours.
     """
@@ -80,6 +84,7 @@ class ESAF2CConfig:
     universe: float = 5.0
     set_half_width: float = 5.0
     set_plateau: float = 1.0
+    set_lower_plateau: float = 0.0
     t_norm: str = "product"
 
     def __post_init__(self) -> None:
@@ -98,6 +103,7 @@ class IT2FSMCConfig:
     universe: float = 5.0
     set_half_width: float = 5.0
     set_plateau: float = 1.0
+    set_lower_plateau: float = 0.0
     t_norm: str = "product"
 
     def __post_init__(self) -> None:
@@ -109,9 +115,16 @@ class T1FSMCConfig(ESAF2CConfig):
     """T1-FSMC tunables: ESAF2C's fields with type-1 sets; ``set_plateau`` is the type-1 plateau.
 
     Default plateau 0.5: the middle of the IT2 sets' footprint (lower plateau 0, upper plateau 1).
+    A type-1 set has no footprint, so ``set_lower_plateau`` must stay 0 (it is inherited, not used).
     """
 
     set_plateau: float = 0.5
+
+    def __post_init__(self) -> None:
+        _check_fuzzy(self)
+        if self.set_lower_plateau != 0.0:
+            raise ValueError("T1FSMCConfig.set_lower_plateau: a type-1 set has no footprint of uncertainty "
+                             f"(lower = upper = set_plateau); leave it 0, got {self.set_lower_plateau}")
 
 
 FuzzyConfig = ESAF2CConfig | IT2FSMCConfig | T1FSMCConfig
@@ -123,7 +136,8 @@ FUZZY_NAMES: dict[type, str] = {ESAF2CConfig: "esaf2c", IT2FSMCConfig: "it2fsmc"
 def rule_base_for(config: FuzzyConfig) -> RuleBase:
     """The rule base a config describes (type-1 sets for T1-FSMC)."""
     return RuleBase(Partition(config.universe, config.set_half_width, config.set_plateau,
-                              type1=isinstance(config, T1FSMCConfig)), config.t_norm)
+                              type1=isinstance(config, T1FSMCConfig), lower_plateau=config.set_lower_plateau),
+                    config.t_norm)
 
 
 @dataclass(frozen=True, slots=True)

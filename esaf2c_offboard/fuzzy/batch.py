@@ -28,7 +28,7 @@ def memberships_rm(rule_base: RuleBase, x: np.ndarray) -> tuple[np.ndarray, np.n
     x = clamp(x, -u, u)
     b = p.half_width
     d = p.plateau
-    c = d if p.type1 else 0.0
+    c = d if p.type1 else p.lower_plateau
     # the distance to each set's centre, then the symmetric unit-height trapezoid of eqs. (3)-(4)
     t = np.empty((3,) + x.shape)
     np.add(x, u, out=t[0])

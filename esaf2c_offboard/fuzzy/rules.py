@@ -54,7 +54,7 @@ class RuleBase:
         x = -u if x < -u else (u if x > u else x)
         b = p.half_width
         d = p.plateau
-        c = d if p.type1 else 0.0
+        c = d if p.type1 else p.lower_plateau
         dn = x + u
         dp = u - x
         az = -x if x < 0.0 else x

@@ -72,9 +72,10 @@ class IT2Trapezoid:
             raise ValueError(f"IT2Trapezoid parameter w (lower height) must be in (0, 1], got {self.w}")
 
     @classmethod
-    def simplified(cls, m: float, b: float, d: float, side: str = "none") -> IT2Trapezoid:
-        """The paper's simplified set (a = b, c = 0, w = 1): a triangular lower MF under a trapezoidal upper MF."""
-        return cls(m=m, a=b, b=b, c=0.0, d=d, w=1.0, side=side)
+    def simplified(cls, m: float, b: float, d: float, side: str = "none", c: float = 0.0) -> IT2Trapezoid:
+        """The paper's simplified set (a = b, w = 1; c = 0 in the paper, a triangular lower MF) under a
+        trapezoidal upper MF; ``c`` > 0 gives the lower MF a plateau, narrowing the footprint."""
+        return cls(m=m, a=b, b=b, c=c, d=d, w=1.0, side=side)
 
     @classmethod
     def type1(cls, m: float, b: float, d: float, side: str = "none") -> IT2Trapezoid:
@@ -106,18 +107,21 @@ class Partition:
     """The three sets N, Z, P of one input over the universe ``[-universe, universe]``.
 
     N is a left shoulder centred at ``-universe``, Z a set centred at 0, P a right
-    shoulder at ``+universe``, all with the same (half-width, plateau) pair, as in the
-    paper's Fig. 3 with its simplification a = b, c = 0, w = 1. ``type1`` makes lower = upper
-    (the upper MF's shape) for the T1-FSMC comparison.
+    shoulder at ``+universe``, all with the same half-width and plateaus, as in the
+    paper's Fig. 3 with its simplification a = b, w = 1. The footprint of uncertainty lies
+    between the upper plateau ``plateau`` (d) and the lower one ``lower_plateau`` (c; the paper's
+    0, a triangle): both are tunable, so a study can ask what a tuned footprint buys over type-1
+    (c = d). ``type1`` makes lower = upper (the upper MF's shape) for the T1-FSMC comparison.
     """
 
     universe: float = 5.0
     half_width: float = 5.0
     plateau: float = 1.0
     type1: bool = False
+    lower_plateau: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("universe", "half_width", "plateau"):
+        for name in ("universe", "half_width", "plateau", "lower_plateau"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"Partition parameter {name} must be a finite number, got {value!r}")
@@ -125,6 +129,9 @@ class Partition:
             raise ValueError(f"Partition parameter universe must be > 0, got {self.universe}")
         if self.plateau < 0.0:
             raise ValueError(f"Partition parameter plateau must be >= 0, got {self.plateau}")
+        if not 0.0 <= self.lower_plateau <= self.plateau:
+            raise ValueError(f"Partition parameter lower_plateau must be in [0, plateau = {self.plateau}], "
+                             f"got {self.lower_plateau}")
         if self.half_width <= self.plateau:
             raise ValueError(f"Partition parameter half_width must be > plateau = {self.plateau}, got {self.half_width}")
         if self.half_width <= 0.5 * self.universe:
@@ -133,9 +140,13 @@ class Partition:
 
     def sets(self) -> tuple[IT2Trapezoid, IT2Trapezoid, IT2Trapezoid]:
         """The sets (N, Z, P)."""
-        make = IT2Trapezoid.type1 if self.type1 else IT2Trapezoid.simplified
         u, b, d = float(self.universe), float(self.half_width), float(self.plateau)
-        return make(-u, b, d, "left"), make(0.0, b, d), make(u, b, d, "right")
+        if self.type1:
+            make = IT2Trapezoid.type1
+            return make(-u, b, d, "left"), make(0.0, b, d), make(u, b, d, "right")
+        c = float(self.lower_plateau)
+        make = IT2Trapezoid.simplified
+        return make(-u, b, d, "left", c), make(0.0, b, d, c=c), make(u, b, d, "right", c)
 
     def clamp(self, x: float) -> float:
         """``x`` clamped to the universe of discourse."""

@@ -10,12 +10,16 @@ dataclass (a TOML table), ``tuple[T, ...]`` and fixed ``tuple[A, B, ...]`` (TOML
 ``dict[str, T]`` (a table of T; ``dict[str, Any]`` is kept as given), ``T | None`` (absent or the
 empty string means None) and ``Any`` (kept as given). A field whose metadata has ``parse`` gets
 the raw value through that function first (a ValueError there names the key too). Errors raised
-by a dataclass's own ``__post_init__`` are reported with the table's path.
+by a dataclass's own ``__post_init__`` are reported with the table's path. A field whose metadata has
+``table`` is written inside that sub-table of its dataclass's table (``[sitl] speed`` for a top-level
+``speed``). A dataclass made in code, not read from TOML, checks its fields the same way by calling
+:func:`validate` in its ``__post_init__``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 import types
@@ -33,16 +37,18 @@ class ConfigError(ValueError):
 
 
 def option(default: Any = dataclasses.MISSING, lo: float | None = None, hi: float | None = None, *,
-           lo_open: bool = False, choices: tuple[str, ...] | None = None, doc: str = "", min_len: int = 0,
-           parse: Callable[[Any], Any] | None = None, default_factory: Callable[[], Any] | None = None) -> Any:
-    """A dataclass field with its limits (``lo``/``hi``, ``lo_open``: strictly above ``lo``), ``choices``, ``doc``.
+           lo_open: bool = False, hi_open: bool = False, choices: tuple[str, ...] | None = None, doc: str = "",
+           min_len: int = 0, parse: Callable[[Any], Any] | None = None, table: str | None = None,
+           default_factory: Callable[[], Any] | None = None) -> Any:
+    """A dataclass field with its limits (``lo``/``hi``, ``lo_open``/``hi_open``: strict), ``choices``, ``doc``.
 
-    ``min_len``: the fewest entries a list field may have; ``parse``: a converter of the raw TOML value.
+    ``min_len``: the fewest entries a list field may have; ``parse``: a converter of the raw TOML value;
+    ``table``: the sub-table the key is written in.
 
     Mutable defaults (dicts, lists) are copied per instance; tuples and frozen dataclasses are shared.
     """
-    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices, "doc": doc, "parse": parse,
-            "min_len": min_len}
+    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "hi_open": hi_open, "choices": choices, "doc": doc,
+            "parse": parse, "min_len": min_len, "table": table}
     if default_factory is not None:
         return field(default_factory=default_factory, metadata=meta)
     if isinstance(default, dict):
@@ -64,8 +70,9 @@ def check_range(path: str, value: float, meta: Mapping[str, Any]) -> None:
     if lo is not None and (value < lo or (meta.get("lo_open") and value == lo)):
         op = ">" if meta.get("lo_open") else ">="
         raise ConfigError(f"{path}: expected a value {op} {lo:g}, got {value!r}")
-    if hi is not None and value > hi:
-        raise ConfigError(f"{path}: expected a value <= {hi:g}, got {value!r}")
+    if hi is not None and (value > hi or (meta.get("hi_open") and value == hi)):
+        op = "<" if meta.get("hi_open") else "<="
+        raise ConfigError(f"{path}: expected a value {op} {hi:g}, got {value!r}")
 
 
 def _scalar(path: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Any:
@@ -107,7 +114,7 @@ def _value(path: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Any:
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{path}: {exc}") from None
     if dataclasses.is_dataclass(tp):
-        return build(tp, value, path)
+        return value if isinstance(value, tp) else build(tp, value, path)
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
@@ -159,19 +166,57 @@ def build(cls: type[T], data: Any, path: str = "") -> T:
     """
     if not isinstance(data, Mapping):
         raise ConfigError(f"{path or 'config'}: expected a table, got {data!r}")
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     names = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
-    unknown = sorted(set(data) - set(names))
-    if unknown:
-        raise ConfigError(f"{_join(path, unknown[0])}: unknown key (known: {', '.join(names)})")
-    kwargs = {name: _value(_join(path, name), value, hints[name], names[name].metadata)
-              for name, value in data.items()}
+    kwargs = {name: _value(key_path, value, hints[name], names[name].metadata)
+              for name, key_path, value in _keys(names, data, path)}
     try:
         return cls(**kwargs)
     except ConfigError:
         raise
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{path or cls.__name__}: {exc}") from None
+
+
+def _keys(names: Mapping[str, dataclasses.Field], data: Mapping[str, Any],
+          path: str) -> list[tuple[str, str, Any]]:
+    """(field, key path, raw value) of each key of ``data``, looking inside the fields' ``table`` sub-tables."""
+    def known(table: str | None) -> list[str]:
+        return [n for n, f in names.items() if f.metadata.get("table") == table]
+    tables = sorted({f.metadata.get("table") for f in names.values()} - {None})
+    top = known(None)
+    unknown = sorted(set(data) - set(top) - set(tables))
+    if unknown:
+        raise ConfigError(f"{_join(path, unknown[0])}: unknown key (known: {', '.join(top + tables)})")
+    out = [(key, _join(path, key), value) for key, value in data.items() if key not in tables]
+    for table in tables:
+        sub = data.get(table, {})
+        where = _join(path, table)
+        if not isinstance(sub, Mapping):
+            raise ConfigError(f"{where}: expected a table, got {sub!r}")
+        inner = known(table)
+        unknown = sorted(set(sub) - set(inner))
+        if unknown:
+            raise ConfigError(f"{_join(where, unknown[0])}: unknown key (known: {', '.join(inner)})")
+        out += [(key, _join(where, key), value) for key, value in sub.items()]
+    return out
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def validate(obj: Any) -> None:
+    """Check the fields of dataclass ``obj`` made in code against their metadata, as :func:`build` checks TOML.
+
+    For a ``__post_init__``: ConfigError naming the field; ints become floats and lists tuples in place
+    (on a frozen instance too). Fields with ``parse`` are left to it (it reads TOML, not code's values).
+    """
+    hints = _hints(type(obj))
+    for f in dataclasses.fields(obj):
+        if f.metadata.get("parse") is None:
+            object.__setattr__(obj, f.name, _value(f.name, getattr(obj, f.name), hints[f.name], f.metadata))
 
 
 def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:

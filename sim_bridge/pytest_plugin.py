@@ -18,8 +18,9 @@ from typing import TYPE_CHECKING, Any
 import pytest
 
 if TYPE_CHECKING:
-    from sim_bridge.plant import EnvironmentConfig, VehicleParams
     from sim_bridge.sitl import LinkFaults, SitlConfig, SitlHandle
+    from sim_bridge.world.environment import EnvironmentConfig
+    from sim_bridge.world.params import VehicleParams
 
 # sim_bridge.sitl (plant, numpy, scipy, pymavlink dialects) is imported when a fixture is first
 # used, not when pytest loads the plugin, so test sessions that never fly pay nothing.
@@ -39,8 +40,8 @@ def make_sitl_config(autopilot: str = "px4", speed: float = 10.0, lockstep: bool
                      **overrides: Any) -> SitlConfig:
     """A SITL config on free 127.0.0.1 ports; ``env``/``vehicle`` are TOML paths or config objects,
     ``rules`` overrides autopilot timings (e.g. prearm_delay_s)."""
+    from sim_bridge.autopilot.rules import VehicleRules
     from sim_bridge.sitl import LinkFaults, SitlConfig
-    from sim_bridge.vehicle import VehicleRules
 
     cfg = SitlConfig(autopilot=autopilot, bind_host="127.0.0.1", local_port=0, remote_host="127.0.0.1",
                      remote_port=free_udp_port(), gcs_local_port=0, gcs_remote_port=free_udp_port(),

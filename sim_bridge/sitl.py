@@ -28,16 +28,19 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega, common
 
-from sim_bridge import plant as plant_mod
-from sim_bridge.vehicle import (
+from sim_bridge.autopilot.modes import px4_custom_mode
+from sim_bridge.autopilot.plant import Quadrotor
+from sim_bridge.autopilot.rules import (
     FORCE_MAGIC,
     MavResult,
     PlantSample,
     Setpoint,
     Vehicle,
     VehicleRules,
-    px4_custom_mode,
+    rules_within_plant,
 )
+from sim_bridge.world.environment import EnvironmentConfig, load_environment
+from sim_bridge.world.params import VehicleParams, load_vehicle_params
 
 log = logging.getLogger(__name__)
 
@@ -158,8 +161,8 @@ class SitlConfig:
     lockstep: bool = False
     control_dt_s: float = 0.01
     seed: int = 0
-    environment: str | plant_mod.EnvironmentConfig = ""
-    vehicle: str | plant_mod.VehicleParams = ""
+    environment: str | EnvironmentConfig = ""
+    vehicle: str | VehicleParams = ""
     signing_key: bytes | None = None
     home_lat_deg: float = 47.397742
     home_lon_deg: float = 8.545594
@@ -460,11 +463,11 @@ class Sitl:
         self.config = config
         self.dialect = ardupilotmega if config.autopilot == "ardupilot" else common
         self.counters: Counter[str] = Counter()
-        self.params = (config.vehicle if isinstance(config.vehicle, plant_mod.VehicleParams)
-                       else plant_mod.load_vehicle_params(config.vehicle or None))
-        self.environment = (config.environment if isinstance(config.environment, plant_mod.EnvironmentConfig)
-                            else plant_mod.load_environment(config.environment or None))
-        self.plant = plant_mod.Quadrotor(self.params, self.environment, seed=config.seed)
+        self.params = (config.vehicle if isinstance(config.vehicle, VehicleParams)
+                       else load_vehicle_params(config.vehicle or None))
+        self.environment = (config.environment if isinstance(config.environment, EnvironmentConfig)
+                            else load_environment(config.environment or None))
+        self.plant = Quadrotor(self.params, self.environment, seed=config.seed)
         self.t_s = float(self.plant.t_s)
         self._sample = self._read_plant()
         self.rules = rules_within_plant(config.vehicle_rules, self.params)
@@ -956,19 +959,6 @@ class Sitl:
         return MavResult.ACCEPTED
 
 
-def rules_within_plant(rules: VehicleRules, params: plant_mod.VehicleParams) -> VehicleRules:
-    """The autopilot's speed limits capped by the plant's onboard loop limits (m/s), so clamping is honest."""
-    return replace(
-        rules,
-        vel_max_xy_mps=min(rules.vel_max_xy_mps, params.vel_xy_max_mps),
-        vel_max_up_mps=min(rules.vel_max_up_mps, params.climb_max_mps),
-        vel_max_down_mps=min(rules.vel_max_down_mps, params.descent_max_mps),
-        cruise_speed_mps=min(rules.cruise_speed_mps, params.vel_xy_max_mps),
-        takeoff_speed_mps=min(rules.takeoff_speed_mps, params.climb_max_mps),
-        land_speed_mps=min(rules.land_speed_mps, params.descent_max_mps),
-    )
-
-
 def _clamp_i16(x: float) -> int:
     return int(max(-32768, min(32767, round(x))))
 
@@ -1094,7 +1084,7 @@ class SitlHandle:
         return (self.config.bind_host, self.ports[0])
 
     @property
-    def environment(self) -> plant_mod.EnvironmentConfig:
+    def environment(self) -> EnvironmentConfig:
         """The disturbances the plant flies in (wind, ground effect, noise)."""
         return self.call(lambda s: s.environment)
 

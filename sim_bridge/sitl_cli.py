@@ -10,8 +10,8 @@ import sys
 from dataclasses import fields, replace
 from typing import Any, NoReturn
 
-from sim_bridge.plant import EnvironmentConfig, load_environment
 from sim_bridge.sitl import STREAMS, LinkFaults, Sitl, SitlConfig, load_sitl_config, parse_signing_key
+from sim_bridge.world.environment import EnvironmentConfig, load_environment
 
 PROG = "esaf2c-sitl"
 

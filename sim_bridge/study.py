@@ -5,7 +5,7 @@ One control step (Ts = 0.01 s): measured position (noisy in Case 3) and true vel
 -> ``plant.step(u)`` (velocity set-point, NED, m/s). The vehicle starts landed at the origin, as the
 paper's take-off; altitude is ``-z``. Every controller learns from zero in every run. The Monte-Carlo
 path (:func:`simulate`) flies every case, plant, controller and seed in lockstep in one
-:class:`~sim_bridge.plant.QuadrotorBatch` (wind switched per vehicle), each controller type is one batched
+:class:`~sim_bridge.autopilot.plant.QuadrotorBatch` (wind switched per vehicle), each controller type is one batched
 controller per axis; the scalar path (:func:`simulate_scalar`) is the one the SITL uses, and the two
 agree to 1e-9. Tracking metrics use the true position (the noise is a sensor error, not a tracking
 error). Every metric is smaller-is-better.
@@ -33,8 +33,9 @@ import numpy as np
 
 from esaf2c_offboard import metrics
 from esaf2c_offboard.control import controller_config, make_batch_controller, make_controller
-from sim_bridge import plant as plant_mod
-from sim_bridge.environment import EnvironmentConfig, load_environment
+from sim_bridge.autopilot.plant import Quadrotor, QuadrotorBatch
+from sim_bridge.world.environment import EnvironmentConfig, load_environment
+from sim_bridge.world.params import load_vehicle_params
 
 log = logging.getLogger(__name__)
 
@@ -470,7 +471,7 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
              progress: bool = False, desc: str = "") -> list[Trace]:
     """Fly every segment in lockstep; one :class:`Trace` per segment (views into shared arrays).
 
-    All segments share one :class:`~sim_bridge.plant.QuadrotorBatch` (plant parameters, noise power
+    All segments share one :class:`~sim_bridge.autopilot.plant.QuadrotorBatch` (plant parameters, noise power
     and the wind switch per vehicle; zero noise power is exactly no noise), and every axis
     controller type with the same overrides is one batched controller across all segments: this is
     what makes the 4-case, 4-controller, 100-seed study fast. ``record_first`` keeps the controller
@@ -497,7 +498,7 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
     windy = [s.case.wind for s in segments for _ in s.seeds]
     penv = environment_for(CaseSpec("", "step", any(windy), ()), env)
     same = all(p is plist[0] for p in plist)
-    quad = plant_mod.QuadrotorBatch(plist[0] if same else plist, penv, seeds, noise_power=powers,
+    quad = QuadrotorBatch(plist[0] if same else plist, penv, seeds, noise_power=powers,
                                     wind_on=None if all(windy) or not any(windy) else windy)
     plants = [(slice(0, n), quad)]
     plans: list[list[tuple[slice | np.ndarray, Any]]] = []
@@ -565,7 +566,7 @@ def simulate_scalar(cfg: StudyConfig, case: CaseSpec, group: ControllerGroup, se
     ``noise_power`` (m^2 s) sets the position noise when the case has noise.
     """
     t, ref, vref = reference_ned(cfg, case.reference)
-    quad = plant_mod.Quadrotor(params, environment_for(case, env, noise_power), seed)
+    quad = Quadrotor(params, environment_for(case, env, noise_power), seed)
     cx, cy, cz = group.make_scalar()
     ref_l, vref_l = ref.tolist(), vref.tolist()
     pos: list[tuple[float, float, float]] = []
@@ -1122,7 +1123,7 @@ def main(args: argparse.Namespace) -> int:
                 raise ValueError(f"unknown plant {p!r}; known: nominal, {', '.join(cfg.perturbations)}")
         cfg.eval_seeds(args.seeds)
         overrides = load_controller_params(args.params)
-        base = plant_mod.load_vehicle_params(args.vehicle)
+        base = load_vehicle_params(args.vehicle)
         env = load_environment(args.environment)
         plant_params = {p: base if p == "nominal" else cfg.perturbations[p].apply(base) for p in plants}
     except ValueError as exc:

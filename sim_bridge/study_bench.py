@@ -13,9 +13,9 @@ import dataclasses
 import statistics
 import time
 
-from sim_bridge import plant as plant_mod
-from sim_bridge.environment import load_environment
 from sim_bridge.study import CONTROLLERS, ControllerGroup, load_study_config, run_study, simulate_scalar
+from sim_bridge.world.environment import load_environment
+from sim_bridge.world.params import load_vehicle_params
 
 #: the figures :func:`suite` returns (``esaf2c-study bench --only`` matches their names)
 FIGURES = ("study_full_s", "sim_realtime_factor")
@@ -28,7 +28,7 @@ def suite(quick: bool) -> dict[str, float]:
     if quick:
         cfg = dataclasses.replace(cfg, duration_s=2.0, split_s=1.0)
         seeds = 4
-    params = plant_mod.load_vehicle_params()
+    params = load_vehicle_params()
     env = load_environment()
     t0 = time.perf_counter()
     run_study(cfg, ["nominal", "sine", "disturbance", "noise"], CONTROLLERS, seeds, {"nominal": params}, env)

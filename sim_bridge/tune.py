@@ -27,8 +27,6 @@ import numpy as np
 import tomli_w
 
 from esaf2c_offboard.control import controller_config
-from sim_bridge import plant as plant_mod
-from sim_bridge.environment import load_environment
 from sim_bridge.study import (
     AXES,
     CONTROLLERS,
@@ -40,6 +38,8 @@ from sim_bridge.study import (
     load_study_config,
     simulate,
 )
+from sim_bridge.world.environment import load_environment
+from sim_bridge.world.params import load_vehicle_params
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +235,7 @@ def main(args: argparse.Namespace) -> int:
         cfg = load_study_config(args.config)
         case = args.case or cfg.tune.case
         start = load_controller_params(args.params).get(args.controller, {})
-        params = plant_mod.load_vehicle_params(args.vehicle)
+        params = load_vehicle_params(args.vehicle)
         env = load_environment(args.environment)
         fixed = tuple(p.strip() for p in args.fix.split(",") if p.strip())
         result = tune(cfg, args.controller, args.budget, case, params, env, start, progress=not args.no_progress,

@@ -7,8 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim_bridge.ground import GroundEffectConfig, ground_effect_ratio, ground_effect_ratio_array
-from sim_bridge.plant import EnvironmentConfig, Quadrotor, VehicleParams
+from sim_bridge.autopilot.plant import Quadrotor
+from sim_bridge.world.environment import EnvironmentConfig
+from sim_bridge.world.ground import GroundEffectConfig, ground_effect_ratio, ground_effect_ratio_array
+from sim_bridge.world.params import VehicleParams
 
 
 @settings(max_examples=200, deadline=None)

@@ -7,8 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sim_bridge.noise import BLOCK_ROWS, NoiseConfig, NormalStream, noise_std_m
-from sim_bridge.plant import EnvironmentConfig, Quadrotor, QuadrotorBatch, VehicleParams
+from sim_bridge.autopilot.plant import Quadrotor, QuadrotorBatch
+from sim_bridge.world.environment import EnvironmentConfig
+from sim_bridge.world.noise import BLOCK_ROWS, NoiseConfig, NormalStream, noise_std_m
+from sim_bridge.world.params import VehicleParams
 
 NOISY = EnvironmentConfig(noise=NoiseConfig(enabled=True))
 

@@ -7,7 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sim_bridge.plant import Quadrotor, QuadrotorBatch, VehicleParams, load_environment
+from sim_bridge.autopilot.plant import Quadrotor, QuadrotorBatch
+from sim_bridge.world.environment import load_environment
+from sim_bridge.world.params import VehicleParams
 
 P = VehicleParams()
 STORMY = load_environment(None, wind={"dryden_enabled": True, "gusts_enabled": True, "gust_mean_interval_s": 2.0},

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.environment import EnvironmentConfig
-from sim_bridge.plant import VehicleParams, load_environment, load_vehicle_params
+from sim_bridge.world.environment import EnvironmentConfig, load_environment
+from sim_bridge.world.params import VehicleParams, load_vehicle_params
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -79,7 +79,7 @@ def test_bad_environment_values_raise_value_errors_naming_the_key(kwargs, messag
 
 
 def test_missing_or_broken_files_raise_value_errors(tmp_path):
-    with pytest.raises(ValueError, match="not found"):
+    with pytest.raises(ValueError, match="nope.toml': No such file"):
         load_vehicle_params(tmp_path / "nope.toml")
     broken = tmp_path / "broken.toml"
     broken.write_text("mass_kg = = 1\n")

@@ -9,17 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim_bridge.plant import (
-    EnvironmentConfig,
-    GroundEffectConfig,
-    Quadrotor,
-    VehicleParams,
-    WindConfig,
-    load_environment,
-    load_vehicle_params,
-    mix,
-    rotor_wrench,
-)
+from sim_bridge.autopilot.loops import mix
+from sim_bridge.autopilot.plant import Quadrotor
+from sim_bridge.world.body import rotor_wrench
+from sim_bridge.world.environment import EnvironmentConfig, load_environment
+from sim_bridge.world.ground import GroundEffectConfig
+from sim_bridge.world.params import VehicleParams, load_vehicle_params
+from sim_bridge.world.wind import WindConfig
 
 P = VehicleParams()
 QUIET = EnvironmentConfig()

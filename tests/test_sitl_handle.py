@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.plant import load_environment
 from sim_bridge.pytest_plugin import MavlinkClient
 from sim_bridge.sitl import SitlConfig, config_from_mapping, load_sitl_config
+from sim_bridge.world.environment import load_environment
 
 
 def test_fixture_vehicles_run_side_by_side_on_their_own_ports(sitl_vehicle) -> None:

@@ -7,8 +7,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sim_bridge import plant as plant_mod
-from sim_bridge.environment import load_environment
 from sim_bridge.study import (
     AXES,
     CONTROLLERS,
@@ -22,11 +20,13 @@ from sim_bridge.study import (
     simulate,
     simulate_scalar,
 )
+from sim_bridge.world.environment import load_environment
+from sim_bridge.world.params import load_vehicle_params
 
 
 @pytest.fixture(scope="module")
 def world():
-    return plant_mod.load_vehicle_params(), load_environment()
+    return load_vehicle_params(), load_environment()
 
 
 def short(duration_s: float, split_s: float = 1.0):

@@ -26,6 +26,7 @@ from sim_bridge.study import (
     reference_ned,
     study_config_from_mapping,
 )
+from sim_bridge.world.params import load_vehicle_params
 
 SHORT_TOML = """
 [timing]
@@ -161,8 +162,7 @@ def test_winner_is_the_lowest_mean_and_settling_needs_the_most_settled_seeds():
 
 
 def test_perturbation_changes_only_the_named_fields():
-    from sim_bridge import plant as plant_mod
-    base = plant_mod.load_vehicle_params()
+    base = load_vehicle_params()
     cfg = load_study_config()
     heavy = cfg.perturbations["mass"].apply(base)
     assert heavy.mass_kg == pytest.approx(1.15 * base.mass_kg)

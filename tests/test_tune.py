@@ -16,6 +16,8 @@ from hypothesis import strategies as st
 from esaf2c_offboard.control import make_controller
 from sim_bridge import tune
 from sim_bridge.study import AXES, TuneRange, load_controller_params, load_study_config
+from sim_bridge.world.environment import load_environment
+from sim_bridge.world.params import load_vehicle_params
 
 TINY_TOML = """
 [timing]
@@ -95,10 +97,8 @@ def test_tiny_budget_tune_returns_parameters_in_range_and_a_toml_that_loads(tmp_
 def test_without_the_chattering_weight_the_best_rmse_beats_every_random_set(tmp_path: Path):
     cfg_path = tmp_path / "study.toml"
     cfg_path.write_text(TINY_TOML.replace('local_fraction = 0.5', 'local_fraction = 0.5\ntv_weight_s = 0.0'))
-    from sim_bridge import plant as plant_mod
-    from sim_bridge.environment import load_environment
     cfg = load_study_config(cfg_path)
-    result = tune.tune(cfg, "pid", 4, "disturbance", plant_mod.load_vehicle_params(), load_environment())
+    result = tune.tune(cfg, "pid", 4, "disturbance", load_vehicle_params(), load_environment())
     for axis in AXES:
         assert result["cost"][axis] == result["rmse"][axis]
         assert result["rmse"][axis] <= result["spread"][axis]["p10"] + 1e-12

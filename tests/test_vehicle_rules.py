@@ -1,4 +1,4 @@
-"""The autopilot rules of sim_bridge.vehicle, driven in-process with the real plant (no UDP)."""
+"""The autopilot rules of sim_bridge.autopilot, driven in-process with the real plant (no UDP)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim_bridge.plant import Quadrotor, load_vehicle_params
-from sim_bridge.sitl import rules_within_plant
-from sim_bridge.vehicle import (
+from sim_bridge.autopilot.modes import px4_custom_mode
+from sim_bridge.autopilot.plant import Quadrotor
+from sim_bridge.autopilot.rules import (
     FORCE_MAGIC,
     FRAME_BODY_NED,
     FRAME_LOCAL_NED,
@@ -20,8 +20,9 @@ from sim_bridge.vehicle import (
     SetpointResult,
     Vehicle,
     VehicleRules,
-    px4_custom_mode,
+    rules_within_plant,
 )
+from sim_bridge.world.params import load_vehicle_params
 
 DT = 0.01
 VEL_ONLY = 3527        # velocity only, yaw and yaw rate ignored

@@ -7,9 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from sim_bridge.noise import NormalStream
-from sim_bridge.plant import EnvironmentConfig, Quadrotor, VehicleParams
-from sim_bridge.wind import FT_M, DrydenDiscrete, GustTrain, WindConfig, dryden_scales, gust_shape
+from sim_bridge.autopilot.plant import Quadrotor
+from sim_bridge.world.environment import EnvironmentConfig
+from sim_bridge.world.noise import NormalStream
+from sim_bridge.world.params import VehicleParams
+from sim_bridge.world.wind import FT_M, DrydenDiscrete, GustTrain, WindConfig, dryden_scales, gust_shape
 
 CFG = WindConfig(dryden_enabled=True, gusts_enabled=True)
 

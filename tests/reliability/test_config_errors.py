@@ -132,7 +132,7 @@ SITL_FLAGS = [
     (["--home", "a,b,c"], "--home", "LAT,LON,ALT"),
     (["--home", "100,0,0"], "home.lat_deg", "[-90, 90]"),
     (["--local-port", "70000"], "local_port", "[0, 65535]"),
-    (["--vehicle", "/nonexistent/vehicle.toml"], "vehicle.toml", "not found"),
+    (["--vehicle", "/nonexistent/vehicle.toml"], "vehicle.toml", "No such file"),
 ]
 SITL_FILES = [
     ('[sitl]\nspeed = "fast"\n', "sitl.speed", "must be float"),

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import cholesky, expm, solve_continuous_lyapunov
 
-from sim_bridge.noise import STREAM_DRYDEN, STREAM_GUSTS, UniformStream, _check_nonneg, _check_pos, _check_seed
+from esaf2c_offboard.tomlconfig import option, validate
+from sim_bridge.world.noise import STREAM_DRYDEN, STREAM_GUSTS, UniformStream, _check_nonneg
 
 FT_M = 0.3048
 """One foot in metres (MIL-F-8785C is written in feet)."""
@@ -32,38 +33,22 @@ class WindConfig:
     ``w20_mps`` (wind speed at 20 ft, MIL-F-8785C's intensity) is our choice; the paper gives none.
     """
 
-    dryden_enabled: bool = False
-    w20_mps: float = 2.0
-    dryden_airspeed_mps: float = 2.0
-    dryden_height_m: float = 1.0
-    gusts_enabled: bool = False
-    gust_velocity_mps: float = 2.0
-    gust_velocity_z_mps: float = 2.0
-    gust_duration_s: float = 5.0
-    gust_mean_interval_s: float = 10.0
-    mean_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    sample_time_s: float = 0.01
-    dryden_seed: int = STREAM_DRYDEN
-    gust_seed: int = STREAM_GUSTS
+    dryden_enabled: bool = option(False, doc="Dryden turbulence on")
+    w20_mps: float = option(2.0, 0.0, doc="wind speed at 20 ft, m/s (the turbulence intensity)")
+    dryden_airspeed_mps: float = option(2.0, 0.0, lo_open=True, doc="speed the frozen field passes at, m/s")
+    dryden_height_m: float = option(1.0, 0.0, doc="height of the Dryden scales, m")
+    gusts_enabled: bool = option(False, doc="1-cos gusts on")
+    gust_velocity_mps: float = option(2.0, 0.0, doc="horizontal gust peak, m/s")
+    gust_velocity_z_mps: float = option(2.0, 0.0, doc="vertical gust peak, m/s")
+    gust_duration_s: float = option(5.0, 0.0, lo_open=True, doc="one gust, rise and fall, s")
+    gust_mean_interval_s: float = option(10.0, 0.0, lo_open=True, doc="mean gap between gusts, s")
+    mean_ned_mps: tuple[float, float, float] = option((0.0, 0.0, 0.0), doc="steady wind NED, m/s")
+    sample_time_s: float = option(0.01, 0.0, lo_open=True, doc="a wind sample is held this long, s")
+    dryden_seed: int = option(STREAM_DRYDEN, 0, doc="turbulence stream seed")
+    gust_seed: int = option(STREAM_GUSTS, 0, doc="gust stream seed")
 
     def __post_init__(self) -> None:
-        for name in ("dryden_enabled", "gusts_enabled"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"wind.{name} must be true or false, got {getattr(self, name)!r}")
-        _check_nonneg("wind.w20_mps", self.w20_mps)
-        _check_pos("wind.dryden_airspeed_mps", self.dryden_airspeed_mps)
-        _check_nonneg("wind.dryden_height_m", self.dryden_height_m)
-        _check_nonneg("wind.gust_velocity_mps", self.gust_velocity_mps)
-        _check_nonneg("wind.gust_velocity_z_mps", self.gust_velocity_z_mps)
-        _check_pos("wind.gust_duration_s", self.gust_duration_s)
-        _check_pos("wind.gust_mean_interval_s", self.gust_mean_interval_s)
-        _check_pos("wind.sample_time_s", self.sample_time_s)
-        _check_seed("wind.dryden_seed", self.dryden_seed)
-        _check_seed("wind.gust_seed", self.gust_seed)
-        mean = tuple(self.mean_ned_mps)
-        if len(mean) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in mean):
-            raise ValueError(f"wind.mean_ned_mps must be three finite numbers, got {self.mean_ned_mps!r}")
-        object.__setattr__(self, "mean_ned_mps", tuple(float(v) for v in mean))
+        validate(self)
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,9 @@ import math
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
+from sim_bridge.autopilot.modes import ModeSpec, modes_for
+from sim_bridge.world.params import VehicleParams
+
 #: ``param2`` of MAV_CMD_COMPONENT_ARM_DISARM that forces arming/disarming (both autopilots).
 FORCE_MAGIC = 21196
 
@@ -55,74 +58,6 @@ class Severity(IntEnum):
     WARNING = 4
     NOTICE = 5
     INFO = 6
-
-
-#: behaviours a mode can have; ``None`` marks a mode that exists but cannot be flown here.
-BEHAVIOURS = ("hold", "takeoff", "land", "rtl", "offboard", "guided")
-
-
-@dataclass(frozen=True)
-class ModeSpec:
-    """One flight mode: its name, its HEARTBEAT custom_mode, what it does here."""
-
-    name: str
-    custom_mode: int
-    behaviour: str | None
-    unavailable_reason: str = ""
-
-    def __post_init__(self) -> None:
-        if self.behaviour is not None and self.behaviour not in BEHAVIOURS:
-            raise ValueError(f"mode {self.name}: behaviour must be one of {BEHAVIOURS}, got {self.behaviour!r}")
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    """PX4 custom_mode encoding ``main << 16 | sub << 24`` (px4_custom_mode.h)."""
-    return (main << 16) | (sub << 24)
-
-
-#: PX4 modes. No RC exists here, so the manual modes are refused like PX4 does without
-#: RC; POSCTL with centred sticks is a position hold.
-PX4_MODES: tuple[ModeSpec, ...] = (
-    ModeSpec("MANUAL", px4_custom_mode(1), None, "no manual control input"),
-    ModeSpec("ALTCTL", px4_custom_mode(2), None, "no manual control input"),
-    ModeSpec("POSCTL", px4_custom_mode(3), "hold"),
-    ModeSpec("READY", px4_custom_mode(4, 1), "hold"),
-    ModeSpec("TAKEOFF", px4_custom_mode(4, 2), "takeoff"),
-    ModeSpec("HOLD", px4_custom_mode(4, 3), "hold"),
-    ModeSpec("MISSION", px4_custom_mode(4, 4), None, "no mission"),
-    ModeSpec("RTL", px4_custom_mode(4, 5), "rtl"),
-    ModeSpec("LAND", px4_custom_mode(4, 6), "land"),
-    ModeSpec("ACRO", px4_custom_mode(5), None, "no manual control input"),
-    ModeSpec("OFFBOARD", px4_custom_mode(6), "offboard"),
-    ModeSpec("STABILIZED", px4_custom_mode(7), None, "no manual control input"),
-)
-
-#: ArduCopter modes (mode numbers are the custom_mode). With no RC the sticks count as
-#: centred, so STABILIZE/ALT_HOLD/LOITER/POSHOLD/BRAKE hold position once airborne.
-ARDUPILOT_MODES: tuple[ModeSpec, ...] = (
-    ModeSpec("STABILIZE", 0, "hold"),
-    ModeSpec("ACRO", 1, None, "no manual control input"),
-    ModeSpec("ALT_HOLD", 2, "hold"),
-    ModeSpec("AUTO", 3, None, "no mission"),
-    ModeSpec("GUIDED", 4, "guided"),
-    ModeSpec("LOITER", 5, "hold"),
-    ModeSpec("RTL", 6, "rtl"),
-    ModeSpec("CIRCLE", 7, None, "no circle centre"),
-    ModeSpec("LAND", 9, "land"),
-    ModeSpec("POSHOLD", 16, "hold"),
-    ModeSpec("BRAKE", 17, "hold"),
-)
-
-AUTOPILOTS = ("px4", "ardupilot")
-
-
-def modes_for(autopilot: str) -> tuple[ModeSpec, ...]:
-    """The mode table of an autopilot flavour ("px4" or "ardupilot")."""
-    if autopilot == "px4":
-        return PX4_MODES
-    if autopilot == "ardupilot":
-        return ARDUPILOT_MODES
-    raise ValueError(f"autopilot must be one of {AUTOPILOTS}, got {autopilot!r}")
 
 
 @dataclass(frozen=True)
@@ -192,6 +127,19 @@ class VehicleRules:
             modes_for(autopilot)
             base = cls()
         return replace(base, **overrides)
+
+
+def rules_within_plant(rules: VehicleRules, params: VehicleParams) -> VehicleRules:
+    """The autopilot's speed limits capped by the plant's onboard loop limits (m/s), so clamping is honest."""
+    return replace(
+        rules,
+        vel_max_xy_mps=min(rules.vel_max_xy_mps, params.vel_xy_max_mps),
+        vel_max_up_mps=min(rules.vel_max_up_mps, params.climb_max_mps),
+        vel_max_down_mps=min(rules.vel_max_down_mps, params.descent_max_mps),
+        cruise_speed_mps=min(rules.cruise_speed_mps, params.vel_xy_max_mps),
+        takeoff_speed_mps=min(rules.takeoff_speed_mps, params.climb_max_mps),
+        land_speed_mps=min(rules.land_speed_mps, params.descent_max_mps),
+    )
 
 
 @dataclass(frozen=True)

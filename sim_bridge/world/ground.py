@@ -12,21 +12,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from esaf2c_offboard.tomlconfig import option, validate
+
 
 @dataclass(frozen=True)
 class GroundEffectConfig:
     """Ground-effect switch and clamp; the rotor radius and height are vehicle parameters."""
 
-    enabled: bool = True
-    min_height_over_radius: float = 0.5
+    enabled: bool = option(True, doc="ground effect on")
+    min_height_over_radius: float = option(0.5, 0.25, lo_open=True,
+                                           doc="clamp height over R (the formula diverges at R/4)")
 
     def __post_init__(self) -> None:
-        if not isinstance(self.enabled, bool):
-            raise ValueError(f"ground_effect.enabled must be true or false, got {self.enabled!r}")
-        if not (isinstance(self.min_height_over_radius, (int, float))
-                and self.min_height_over_radius > 0.25 and np.isfinite(self.min_height_over_radius)):
-            raise ValueError("ground_effect.min_height_over_radius must be a finite number > 0.25 "
-                             f"(the formula diverges at R/4), got {self.min_height_over_radius!r}")
+        validate(self)
 
 
 def ground_effect_ratio(height_m: float, rotor_radius_m: float, min_height_over_radius: float = 0.5) -> float:

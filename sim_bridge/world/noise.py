@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from esaf2c_offboard.tomlconfig import option, validate
+
 BLOCK_ROWS = 1024
 """Rows drawn at a time by a :class:`NormalStream`; scalar and batch paths use the same value."""
 
@@ -24,17 +26,13 @@ STREAM_NOISE = 3
 class NoiseConfig:
     """Position measurement noise: on/off, power per axis (m^2 s), sample time (s), stream seed."""
 
-    enabled: bool = False
-    power_m2s: float = 1e-5
-    sample_time_s: float = 0.01
-    seed: int = STREAM_NOISE
+    enabled: bool = option(False, doc="position noise on")
+    power_m2s: float = option(1e-5, 0.0, doc="noise power per axis, m^2 s")
+    sample_time_s: float = option(0.01, 0.0, lo_open=True, doc="a sample is held this long, s")
+    seed: int = option(STREAM_NOISE, 0, doc="stream seed, combined with the run's seed")
 
     def __post_init__(self) -> None:
-        if not isinstance(self.enabled, bool):
-            raise ValueError(f"noise.enabled must be true or false, got {self.enabled!r}")
-        _check_nonneg("noise.power_m2s", self.power_m2s)
-        _check_pos("noise.sample_time_s", self.sample_time_s)
-        _check_seed("noise.seed", self.seed)
+        validate(self)
 
     @property
     def variance_m2(self) -> float:

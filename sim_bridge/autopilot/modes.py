@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from esaf2c_offboard.link.wire import DIALECT
+
 #: behaviours a mode can have; ``None`` marks a mode that exists but cannot be flown here.
 BEHAVIOURS = ("hold", "takeoff", "land", "rtl", "offboard", "guided")
 
@@ -44,27 +46,32 @@ PX4_MODES: tuple[ModeSpec, ...] = (
     ModeSpec("STABILIZED", px4_custom_mode(7), None, "no manual control input"),
 )
 
-#: ArduCopter modes (mode numbers are the custom_mode). With no RC the sticks count as
-#: centred, so STABILIZE/ALT_HOLD/LOITER/POSHOLD/BRAKE hold position once airborne.
+def _copter(name: str, behaviour: str | None, unavailable_reason: str = "") -> ModeSpec:
+    """An ArduCopter mode; its number (the custom_mode) is pymavlink's ``COPTER_MODE_<name>``."""
+    return ModeSpec(name, getattr(DIALECT, f"COPTER_MODE_{name}"), behaviour, unavailable_reason)
+
+
+#: ArduCopter modes. With no RC the sticks count as centred, so STABILIZE/ALT_HOLD/LOITER/POSHOLD/BRAKE hold
+#: position once airborne.
 ARDUPILOT_MODES: tuple[ModeSpec, ...] = (
-    ModeSpec("STABILIZE", 0, "hold"),
-    ModeSpec("ACRO", 1, None, "no manual control input"),
-    ModeSpec("ALT_HOLD", 2, "hold"),
-    ModeSpec("AUTO", 3, None, "no mission"),
-    ModeSpec("GUIDED", 4, "guided"),
-    ModeSpec("LOITER", 5, "hold"),
-    ModeSpec("RTL", 6, "rtl"),
-    ModeSpec("CIRCLE", 7, None, "no circle centre"),
-    ModeSpec("LAND", 9, "land"),
-    ModeSpec("POSHOLD", 16, "hold"),
-    ModeSpec("BRAKE", 17, "hold"),
+    _copter("STABILIZE", "hold"),
+    _copter("ACRO", None, "no manual control input"),
+    _copter("ALT_HOLD", "hold"),
+    _copter("AUTO", None, "no mission"),
+    _copter("GUIDED", "guided"),
+    _copter("LOITER", "hold"),
+    _copter("RTL", "rtl"),
+    _copter("CIRCLE", None, "no circle centre"),
+    _copter("LAND", "land"),
+    _copter("POSHOLD", "hold"),
+    _copter("BRAKE", "hold"),
 )
 
 AUTOPILOTS = ("px4", "ardupilot")
 
 
 def modes_for(autopilot: str) -> tuple[ModeSpec, ...]:
-    """The mode table of an autopilot flavour ("px4" or "ardupilot")."""
+    """The mode table of an autopilot flavour (one of :data:`AUTOPILOTS`)."""
     if autopilot == "px4":
         return PX4_MODES
     if autopilot == "ardupilot":

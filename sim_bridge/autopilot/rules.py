@@ -14,50 +14,57 @@ import math
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
-from sim_bridge.autopilot.modes import ModeSpec, modes_for
+from esaf2c_offboard.link.wire import DIALECT
+from esaf2c_offboard.tomlconfig import option, validate
+from sim_bridge.autopilot.modes import AUTOPILOTS, ModeSpec, modes_for
 from sim_bridge.world.params import VehicleParams
 
-#: ``param2`` of MAV_CMD_COMPONENT_ARM_DISARM that forces arming/disarming (both autopilots).
+_POS = {"lo": 0.0, "lo_open": True}
+
+#: ``param2`` of MAV_CMD_COMPONENT_ARM_DISARM that forces arming/disarming (both autopilots; pymavlink names no
+#: constant for it).
 FORCE_MAGIC = 21196
 
 #: type_mask ignore bits of SET_POSITION_TARGET_LOCAL_NED.
-MASK_X, MASK_Y, MASK_Z = 1, 2, 4
-MASK_VX, MASK_VY, MASK_VZ = 8, 16, 32
-MASK_YAW, MASK_YAW_RATE = 1024, 2048
+MASK_X, MASK_Y, MASK_Z = (DIALECT.POSITION_TARGET_TYPEMASK_X_IGNORE, DIALECT.POSITION_TARGET_TYPEMASK_Y_IGNORE,
+                          DIALECT.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+MASK_VX, MASK_VY, MASK_VZ = (DIALECT.POSITION_TARGET_TYPEMASK_VX_IGNORE, DIALECT.POSITION_TARGET_TYPEMASK_VY_IGNORE,
+                             DIALECT.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+MASK_YAW, MASK_YAW_RATE = DIALECT.POSITION_TARGET_TYPEMASK_YAW_IGNORE, DIALECT.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
 #: MAV_FRAME values accepted for local setpoints.
-FRAME_LOCAL_NED = 1
-FRAME_BODY_NED = 8
+FRAME_LOCAL_NED = DIALECT.MAV_FRAME_LOCAL_NED
+FRAME_BODY_NED = DIALECT.MAV_FRAME_BODY_NED
 
 
 class MavResult(IntEnum):
     """MAV_RESULT values used in COMMAND_ACK."""
 
-    ACCEPTED = 0
-    TEMPORARILY_REJECTED = 1
-    DENIED = 2
-    UNSUPPORTED = 3
-    FAILED = 4
+    ACCEPTED = DIALECT.MAV_RESULT_ACCEPTED
+    TEMPORARILY_REJECTED = DIALECT.MAV_RESULT_TEMPORARILY_REJECTED
+    DENIED = DIALECT.MAV_RESULT_DENIED
+    UNSUPPORTED = DIALECT.MAV_RESULT_UNSUPPORTED
+    FAILED = DIALECT.MAV_RESULT_FAILED
 
 
 class LandedState(IntEnum):
     """MAV_LANDED_STATE values sent in EXTENDED_SYS_STATE."""
 
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
+    UNDEFINED = DIALECT.MAV_LANDED_STATE_UNDEFINED
+    ON_GROUND = DIALECT.MAV_LANDED_STATE_ON_GROUND
+    IN_AIR = DIALECT.MAV_LANDED_STATE_IN_AIR
+    TAKEOFF = DIALECT.MAV_LANDED_STATE_TAKEOFF
+    LANDING = DIALECT.MAV_LANDED_STATE_LANDING
 
 
 class Severity(IntEnum):
     """MAV_SEVERITY values used in STATUSTEXT."""
 
-    CRITICAL = 2
-    ERROR = 3
-    WARNING = 4
-    NOTICE = 5
-    INFO = 6
+    CRITICAL = DIALECT.MAV_SEVERITY_CRITICAL
+    ERROR = DIALECT.MAV_SEVERITY_ERROR
+    WARNING = DIALECT.MAV_SEVERITY_WARNING
+    NOTICE = DIALECT.MAV_SEVERITY_NOTICE
+    INFO = DIALECT.MAV_SEVERITY_INFO
 
 
 @dataclass(frozen=True)
@@ -67,51 +74,37 @@ class VehicleRules:
     Use :meth:`for_autopilot` for the ArduPilot defaults (GUID_TIMEOUT, DISARM_DELAY, ...).
     """
 
-    autopilot: str = "px4"
-    boot_mode: str = "HOLD"
-    prearm_delay_s: float = 5.0
-    prearm_reason: str = "Need Position Estimate"
-    offboard_min_rate_hz: float = 2.0
-    offboard_loss_timeout_s: float = 1.0      # COM_OF_LOSS_T
-    offboard_loss_action: str = "hold"        # COM_OBL_RC_ACT: "hold" or "land"
-    guided_timeout_s: float = 3.0             # GUID_TIMEOUT (ArduPilot only)
-    disarm_preflight_s: float = 10.0          # COM_DISARM_PRFLT / DISARM_DELAY
-    disarm_land_s: float = 2.0                # COM_DISARM_LAND
-    takeoff_alt_m: float = 2.5                # MIS_TAKEOFF_ALT
-    takeoff_speed_mps: float = 1.5            # MPC_TKO_SPEED
-    land_speed_mps: float = 0.7               # MPC_LAND_SPEED
-    rtl_alt_m: float = 30.0                   # RTL_RETURN_ALT
-    cruise_speed_mps: float = 5.0             # MPC_XY_CRUISE
-    vel_max_xy_mps: float = 12.0              # MPC_XY_VEL_MAX
-    vel_max_up_mps: float = 3.0               # MPC_Z_VEL_MAX_UP
-    vel_max_down_mps: float = 1.5             # MPC_Z_VEL_MAX_DN
-    pos_gain_xy: float = 0.95                 # MPC_XY_P, 1/s
-    pos_gain_z: float = 1.0                   # MPC_Z_P, 1/s
-    max_setpoint_distance_m: float = 1000.0
-    max_yaw_rate_radps: float = math.radians(200.0)
-    land_detect_s: float = 0.5
-    land_detect_vz_mps: float = 0.5           # LNDMC_Z_VEL_MAX
-    land_detect_vxy_mps: float = 1.5          # LNDMC_XY_VEL_MAX
-    target_reached_m: float = 0.15
+    autopilot: str = option("px4", choices=AUTOPILOTS)
+    boot_mode: str = option("HOLD", doc="a flyable mode of the flavour")
+    prearm_delay_s: float = option(5.0, 0.0, doc="arming refused this long after boot, s")
+    prearm_reason: str = option("Need Position Estimate")
+    offboard_min_rate_hz: float = option(2.0, **_POS)
+    offboard_loss_timeout_s: float = option(1.0, doc="COM_OF_LOSS_T", **_POS)
+    offboard_loss_action: str = option("hold", choices=("hold", "land"), doc="COM_OBL_RC_ACT")
+    guided_timeout_s: float = option(3.0, 0.0, doc="GUID_TIMEOUT (ArduPilot only)")
+    disarm_preflight_s: float = option(10.0, 0.0, doc="COM_DISARM_PRFLT / DISARM_DELAY")
+    disarm_land_s: float = option(2.0, 0.0, doc="COM_DISARM_LAND")
+    takeoff_alt_m: float = option(2.5, doc="MIS_TAKEOFF_ALT", **_POS)
+    takeoff_speed_mps: float = option(1.5, doc="MPC_TKO_SPEED", **_POS)
+    land_speed_mps: float = option(0.7, doc="MPC_LAND_SPEED", **_POS)
+    rtl_alt_m: float = option(30.0, 0.0, doc="RTL_RETURN_ALT")
+    cruise_speed_mps: float = option(5.0, doc="MPC_XY_CRUISE", **_POS)
+    vel_max_xy_mps: float = option(12.0, doc="MPC_XY_VEL_MAX", **_POS)
+    vel_max_up_mps: float = option(3.0, doc="MPC_Z_VEL_MAX_UP", **_POS)
+    vel_max_down_mps: float = option(1.5, doc="MPC_Z_VEL_MAX_DN", **_POS)
+    pos_gain_xy: float = option(0.95, doc="MPC_XY_P, 1/s", **_POS)
+    pos_gain_z: float = option(1.0, doc="MPC_Z_P, 1/s", **_POS)
+    max_setpoint_distance_m: float = option(1000.0, **_POS)
+    max_yaw_rate_radps: float = option(math.radians(200.0), **_POS)
+    land_detect_s: float = option(0.5, 0.0)
+    land_detect_vz_mps: float = option(0.5, 0.0, doc="LNDMC_Z_VEL_MAX")
+    land_detect_vxy_mps: float = option(1.5, 0.0, doc="LNDMC_XY_VEL_MAX")
+    target_reached_m: float = option(0.15, **_POS)
 
     def __post_init__(self) -> None:
-        modes = modes_for(self.autopilot)
-        if self.boot_mode not in {m.name for m in modes if m.behaviour is not None}:
+        validate(self)
+        if self.boot_mode not in {m.name for m in modes_for(self.autopilot) if m.behaviour is not None}:
             raise ValueError(f"boot_mode {self.boot_mode!r} is not a flyable {self.autopilot} mode")
-        if self.offboard_loss_action not in ("hold", "land"):
-            raise ValueError(f"offboard_loss_action must be 'hold' or 'land', got {self.offboard_loss_action!r}")
-        for name in ("prearm_delay_s", "guided_timeout_s", "disarm_preflight_s", "disarm_land_s", "land_detect_s",
-                     "rtl_alt_m", "land_detect_vz_mps", "land_detect_vxy_mps"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
-        for name in ("offboard_min_rate_hz", "offboard_loss_timeout_s", "takeoff_alt_m", "takeoff_speed_mps",
-                     "land_speed_mps", "cruise_speed_mps", "vel_max_xy_mps", "vel_max_up_mps",
-                     "vel_max_down_mps", "pos_gain_xy", "pos_gain_z", "max_setpoint_distance_m",
-                     "max_yaw_rate_radps", "target_reached_m"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"{name} must be finite and > 0, got {value!r}")
 
     @classmethod
     def for_autopilot(cls, autopilot: str, **overrides: object) -> VehicleRules:

@@ -140,7 +140,7 @@ SITL_FILES = [
     ("[weird]\n", "weird", "unknown table"),
     ("sitl = 3\n", "[sitl]", "must be a table"),
     ("[faults]\nloss = 2.0\n", "faults.loss", "[0, 1]"),
-    ('[px4]\noffboard_loss_action = "explode"\n', "offboard_loss_action", "'hold' or 'land'"),
+    ('[px4]\noffboard_loss_action = "explode"\n', "offboard_loss_action", "expected one of hold, land"),
     ("[px4]\noffboard_loss_timeout_s = -1.0\n", "offboard_loss_timeout_s", "> 0"),
     ("[ardupilot]\nbogus = 1.0\n", "ardupilot.bogus", "unknown key"),
     ("[streams]\nattitude = 900.0\n", "streams.attitude", "[0, 250]"),

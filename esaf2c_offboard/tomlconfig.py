@@ -10,7 +10,9 @@ dataclass (a TOML table), ``tuple[T, ...]`` and fixed ``tuple[A, B, ...]`` (TOML
 ``dict[str, T]`` (a table of T; ``dict[str, Any]`` is kept as given), ``T | None`` (absent or the
 empty string means None) and ``Any`` (kept as given). A field whose metadata has ``parse`` gets
 the raw value through that function first (a ValueError there names the key too). Errors raised
-by a dataclass's own ``__post_init__`` are reported with the table's path. A field whose metadata has
+by a dataclass's own ``__post_init__`` are reported with the table's path. A table given for a nested
+dataclass overrides that field's default key by key (a field may default to an instance other than
+its class's defaults: each autopilot flavour's rules). A field whose metadata has
 ``table`` is written inside that sub-table of its dataclass's table (``[sitl] speed`` for a top-level
 ``speed``). A dataclass made in code, not read from TOML, checks its fields the same way by calling
 :func:`validate` in its ``__post_init__``.
@@ -104,7 +106,7 @@ def _scalar(path: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Any:
     return value
 
 
-def _value(path: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Any:
+def _value(path: str, value: Any, tp: Any, meta: Mapping[str, Any], default: Any = None) -> Any:
     parse = meta.get("parse")
     if parse is not None:
         try:
@@ -114,7 +116,9 @@ def _value(path: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> Any:
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{path}: {exc}") from None
     if dataclasses.is_dataclass(tp):
-        return value if isinstance(value, tp) else build(tp, value, path)
+        if isinstance(value, tp):
+            return value
+        return build(tp, value, path, default if isinstance(default, tp) else None)
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
@@ -158,8 +162,8 @@ def _type_name(tp: Any) -> str:
     return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(tp, str(tp))
 
 
-def build(cls: type[T], data: Any, path: str = "") -> T:
-    """The dataclass ``cls`` from a TOML table ``data``; fields not given keep their defaults.
+def build(cls: type[T], data: Any, path: str = "", base: T | None = None) -> T:
+    """The dataclass ``cls`` from a TOML table ``data``; fields not given keep their defaults (or ``base``'s).
 
     ConfigError naming the key path on an unknown key, a wrong type, a value out of its limits or an
     error of the dataclass's own checks.
@@ -168,10 +172,10 @@ def build(cls: type[T], data: Any, path: str = "") -> T:
         raise ConfigError(f"{path or 'config'}: expected a table, got {data!r}")
     hints = _hints(cls)
     names = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
-    kwargs = {name: _value(key_path, value, hints[name], names[name].metadata)
+    kwargs = {name: _value(key_path, value, hints[name], names[name].metadata, _default(names[name]))
               for name, key_path, value in _keys(names, data, path)}
     try:
-        return cls(**kwargs)
+        return cls(**kwargs) if base is None else dataclasses.replace(base, **kwargs)  # type: ignore[type-var]
     except ConfigError:
         raise
     except (TypeError, ValueError) as exc:
@@ -200,6 +204,15 @@ def _keys(names: Mapping[str, dataclasses.Field], data: Mapping[str, Any],
             raise ConfigError(f"{_join(where, unknown[0])}: unknown key (known: {', '.join(inner)})")
         out += [(key, _join(where, key), value) for key, value in sub.items()]
     return out
+
+
+def _default(f: dataclasses.Field) -> Any:
+    """The field's default value (made by its factory), or None."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
 
 
 @functools.cache

@@ -24,6 +24,7 @@ class Outer:
     name: str = option("a", choices=("a", "b"), table="main")
     axes: tuple[float, float] = option((0.0, 1.0))
     inner: Inner = field(default_factory=Inner)
+    strong: Inner = field(default_factory=lambda: Inner(5.0))
 
     def __post_init__(self) -> None:
         validate(self)
@@ -36,7 +37,7 @@ def test_keys_of_a_sub_table_fill_top_level_fields():
 
 
 @pytest.mark.parametrize("data, message", [
-    ({"speed": 2.0}, r"^speed: unknown key \(known: axes, inner, main\)"),
+    ({"speed": 2.0}, r"^speed: unknown key \(known: axes, inner, strong, main\)"),
     ({"main": {"sped": 2.0}}, r"^main\.sped: unknown key \(known: speed, name\)"),
     ({"main": 3}, r"^main: expected a table"),
     ({"main": {"speed": 5.0}}, r"^main\.speed: expected a value < 5"),
@@ -60,3 +61,8 @@ def test_an_object_made_in_code_is_checked_like_one_read_from_toml():
 
 def test_a_ready_object_may_stand_for_its_table():
     assert build(Outer, {"inner": Inner(2.0)}).inner == Inner(2.0)
+
+
+def test_a_table_overrides_its_fields_default_key_by_key():
+    assert build(Outer, {"strong": {}}).strong == Inner(5.0)
+    assert build(Inner, {}, base=Inner(7.0)) == Inner(7.0)

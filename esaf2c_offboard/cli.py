@@ -102,7 +102,7 @@ def make_link(cfg: AppConfig) -> Any:
 
 def sitl_command(port: int, args: argparse.Namespace) -> list[str]:
     """The ``esaf2c-sitl`` child process that sends to our UDP ``port`` (as PX4 SITL sends to 14540)."""
-    cmd = [sys.executable, "-m", "sim_bridge.sitl_cli", "--autopilot", args.sitl_autopilot,
+    cmd = [sys.executable, "-m", "sim_bridge.sitl", "--autopilot", args.sitl_autopilot,
            "--speed", f"{args.speed:g}", "--port", str(port), "--local-port", "0", "--seed", str(args.seed)]
     if not args.no_gusts:
         cmd.append("--gusts")

@@ -8,8 +8,8 @@ import sys
 
 import pytest
 
-from sim_bridge.pytest_plugin import free_udp_port
-from sim_bridge.sitl_cli import build_parser, main
+from sim_bridge.sitl.pytest_plugin import free_udp_port
+from sim_bridge.sitl.cli import build_parser, main
 
 FLAGS = ["--config", "--autopilot", "--bind", "--port", "--local-port", "--remote", "--gcs", "--gcs-port",
          "--gcs-local-port", "--speed", "--seed", "--environment", "--gusts", "--turbulence", "--noise",
@@ -39,7 +39,7 @@ def test_help_documents_every_flag(capsys) -> None:
     (["--home", "1,2"], "--home"),
     (["--local-port", "70000"], "local_port"),
     (["--port", "0"], "remote_port"),
-    (["--config", "/nonexistent/sitl.toml"], "cannot read"),
+    (["--config", "/nonexistent/sitl.toml"], "sitl.toml': No such file"),
     (["--environment", "/nonexistent/env.toml"], "env.toml"),
 ])
 def test_bad_flags_exit_2_with_one_line(argv: list[str], match: str, capsys) -> None:
@@ -58,7 +58,7 @@ def test_cli_runs_for_a_duration_and_streams_to_the_remote_port(tmp_path) -> Non
     sock.bind(("127.0.0.1", port))
     sock.settimeout(5.0)
     try:
-        proc = subprocess.run([sys.executable, "-m", "sim_bridge.sitl_cli", "--local-port", "0", "--port", str(port),
+        proc = subprocess.run([sys.executable, "-m", "sim_bridge.sitl", "--local-port", "0", "--port", str(port),
                                "--speed", "20", "--duration", "2", "--autopilot", "ardupilot", "--gusts"],
                               capture_output=True, text=True, timeout=30, cwd=tmp_path)
         assert proc.returncode == 0, proc.stderr
@@ -71,7 +71,7 @@ def test_cli_runs_for_a_duration_and_streams_to_the_remote_port(tmp_path) -> Non
 
 
 def test_disturbance_switches_turn_on_the_environment_sources() -> None:
-    from sim_bridge.sitl_cli import config_from_args
+    from sim_bridge.sitl.cli import config_from_args
 
     cfg = config_from_args(build_parser().parse_args(["--gusts", "--noise"]))
     assert cfg.environment.wind.gusts_enabled and cfg.environment.noise.enabled

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common
 
-from sim_bridge.pytest_plugin import free_udp_port
+from esaf2c_offboard.link.wire import parse_datagram
+from sim_bridge.sitl.pytest_plugin import free_udp_port
 
 
 async def _until(get, pred, timeout_s: float):
@@ -124,8 +125,7 @@ def test_mavproxy_relays_the_vehicle_to_a_second_port(sitl_vehicle, tmp_path: Pa
                 data, relay = sock.recvfrom(65535)
             except TimeoutError:
                 continue
-            parser.buf, parser.buf_index, parser.expected_length = bytearray(), 0, 8
-            for msg in parser.parse_buffer(data) or []:
+            for msg in parse_datagram(parser, data)[0]:
                 if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == 1:
                     heartbeat = msg
         assert heartbeat is not None and heartbeat.autopilot == 12
@@ -139,8 +139,7 @@ def test_mavproxy_relays_the_vehicle_to_a_second_port(sitl_vehicle, tmp_path: Pa
                 data = sock.recv(65535)
             except TimeoutError:
                 continue
-            parser.buf, parser.buf_index, parser.expected_length = bytearray(), 0, 8
-            ack = next((m for m in parser.parse_buffer(data) or [] if m.get_type() == "COMMAND_ACK"), None)
+            ack = next((m for m in parse_datagram(parser, data)[0] if m.get_type() == "COMMAND_ACK"), None)
         assert ack is not None and ack.command == 21 and ack.result == 0
         assert sitl.state().mode == "LAND"
     finally:

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from sim_bridge.autopilot.modes import px4_custom_mode
-from sim_bridge.pytest_plugin import MavlinkClient
+from sim_bridge.sitl.pytest_plugin import MavlinkClient
 
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 ARM, SET_MODE, TAKEOFF, LAND, RTL = 400, 176, 22, 21, 20

@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim_bridge.pytest_plugin import MavlinkClient
-from sim_bridge.sitl import FaultInjector, LinkFaults
+from sim_bridge.sitl.pytest_plugin import MavlinkClient
+from sim_bridge.sitl.faults import FaultInjector, LinkFaults
 
 LAND = 21
 

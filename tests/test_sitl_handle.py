@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.pytest_plugin import MavlinkClient
-from sim_bridge.sitl import SitlConfig, config_from_mapping, load_sitl_config
+from sim_bridge.sitl.pytest_plugin import MavlinkClient
+from sim_bridge.sitl.config import SitlConfig, config_from_mapping, load_sitl_config
 from sim_bridge.world.environment import load_environment
 
 
@@ -81,26 +81,25 @@ def test_counters_survive_stop(sitl_vehicle) -> None:
 
 
 def test_shipped_config_equals_the_defaults() -> None:
-    cfg = load_sitl_config()
-    assert cfg == SitlConfig(rules=cfg.rules)
-    assert cfg.vehicle_rules == SitlConfig().vehicle_rules
-    assert load_sitl_config(autopilot="ardupilot").vehicle_rules == SitlConfig(autopilot="ardupilot").vehicle_rules
+    assert load_sitl_config() == SitlConfig()
+    assert load_sitl_config(autopilot="ardupilot").rules == SitlConfig(autopilot="ardupilot").rules
 
 
 @pytest.mark.parametrize(("doc", "match"), [
-    ({"sitl": {"speed": "fast"}}, "sitl.speed must be float"),
-    ({"sitl": {"sped": 1.0}}, "unknown key sitl.sped"),
+    ({"sitl": {"speed": "fast"}}, "sitl.speed: expected a number"),
+    ({"sitl": {"sped": 1.0}}, "sitl.sped: unknown key"),
     ({"streams": {"local_position_ned": 900.0}}, "streams.local_position_ned"),
     ({"faults": {"loss": 2.0}}, "faults.loss"),
     ({"px4": {"offboard_loss_timeout_s": -1.0}}, "offboard_loss_timeout_s"),
-    ({"ardupilot": {"guid_timeout": 3.0}}, "unknown key ardupilot.guid_timeout"),
+    ({"ardupilot": {"guid_timeout": 3.0}}, "ardupilot.guid_timeout: unknown key"),
+    ({"px4": {"autopilot": "ardupilot", "boot_mode": "LOITER"}}, "px4.autopilot"),
     ({"sitl": {"signing_key": "abcd"}}, "signing key"),
     ({"sitl": {"remote_port": 0}}, "remote_port"),
-    ({"wind": {}}, "unknown table"),
+    ({"wind": {}}, "wind: unknown key"),
 ])
 def test_bad_config_values_raise_naming_the_key(doc: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
-        config_from_mapping(doc, "sitl.toml")
+        config_from_mapping(doc)
 
 
 def test_environment_from_the_study_config_blows_on_the_vehicle(sitl_vehicle) -> None:

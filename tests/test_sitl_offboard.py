@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from sim_bridge.autopilot.modes import px4_custom_mode
-from sim_bridge.pytest_plugin import MavlinkClient
+from sim_bridge.sitl.pytest_plugin import MavlinkClient
 
 ARM, SET_MODE = 400, 176
 ACCEPTED, TEMPORARILY_REJECTED = 0, 1

@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common
 
-from sim_bridge.pytest_plugin import MavlinkClient
+from sim_bridge.sitl.pytest_plugin import MavlinkClient
 
 ARM, LAND, SET_MODE = 400, 21, 176
 VEL_ONLY = 3527

@@ -8,9 +8,12 @@ import logging
 import signal
 import sys
 from dataclasses import fields, replace
-from typing import Any, NoReturn
+from typing import NoReturn
 
-from sim_bridge.sitl import STREAMS, LinkFaults, Sitl, SitlConfig, load_sitl_config, parse_signing_key
+from esaf2c_offboard.tomlconfig import merge
+from sim_bridge.sitl.config import STREAMS, SitlConfig, config_from_mapping, load_sitl_config, sitl_document
+from sim_bridge.sitl.faults import LinkFaults
+from sim_bridge.sitl.server import Sitl
 from sim_bridge.world.environment import EnvironmentConfig, load_environment
 
 PROG = "esaf2c-sitl"
@@ -79,52 +82,55 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: flags that set a key of the [sitl] table
+_SITL_FLAGS = ("autopilot", "bind_host", "local_port", "remote_host", "remote_port", "gcs", "gcs_local_port",
+               "gcs_remote_port", "speed", "seed", "environment", "vehicle", "signing_key")
+#: flags that set a key of the flown flavour's rules table
+_RULE_FLAGS = ("prearm_delay_s", "offboard_loss_timeout_s", "offboard_loss_action", "guided_timeout_s")
+
+
 def config_from_args(args: argparse.Namespace) -> SitlConfig:
-    """The config file with the flags applied on top; ValueError naming the bad value."""
-    cfg = load_sitl_config(args.config, args.autopilot)
-    kw: dict[str, Any] = {}
-    for name in ("bind_host", "local_port", "remote_host", "remote_port", "gcs", "gcs_local_port",
-                 "gcs_remote_port", "speed", "seed", "environment", "vehicle"):
-        value = getattr(args, name)
-        if value is not None:
-            kw[name] = value
-    if args.gusts or args.turbulence or args.noise:
-        path = kw.get("environment", cfg.environment)
-        base = path if isinstance(path, EnvironmentConfig) else load_environment(path or None)
-        kw["environment"] = replace(base, wind=replace(base.wind, gusts_enabled=base.wind.gusts_enabled or args.gusts,
-                                                       dryden_enabled=base.wind.dryden_enabled or args.turbulence),
-                                    noise=replace(base.noise, enabled=base.noise.enabled or args.noise))
-    if args.signing_key is not None:
-        kw["signing_key"] = parse_signing_key(args.signing_key)
+    """The config file with the flags applied on top as its keys; ValueError naming the bad file key or flag.
+
+    The file is checked on its own first, so an error of the merged config is a flag's (named by its key path).
+    """
+    flown = load_sitl_config(args.config, args.autopilot).autopilot
+    doc = sitl_document(args.config)
+    for name in _SITL_FLAGS:
+        if getattr(args, name) is not None:
+            merge(doc, ["sitl", name], getattr(args, name))
     if args.home is not None:
-        parts = args.home.split(",")
         try:
-            lat, lon, alt = (float(x) for x in parts)
+            lat, lon, alt = (float(x) for x in args.home.split(","))
         except ValueError:
             raise ValueError(f"--home must be LAT,LON,ALT, got {args.home!r}") from None
-        kw.update(home_lat_deg=lat, home_lon_deg=lon, home_alt_amsl_m=alt)
-    if args.rate:
-        rates = dict(cfg.stream_hz)
-        for item in args.rate:
-            name, sep, hz = item.partition("=")
-            if not sep or name not in STREAMS:
-                raise ValueError(f"--rate {item!r}: expected STREAM=HZ with STREAM one of {', '.join(STREAMS)}")
-            try:
-                rates[name] = float(hz)
-            except ValueError:
-                raise ValueError(f"--rate {item!r}: {hz!r} is not a number") from None
-        kw["stream_hz"] = rates
-    fault_changes = {f.name: getattr(args, f.name) for f in fields(LinkFaults)
-                     if getattr(args, f.name, None) is not None}
-    if fault_changes:
-        kw["faults"] = replace(cfg.faults, **fault_changes)
-    rule_changes = {n: getattr(args, n) for n in ("prearm_delay_s", "offboard_loss_timeout_s",
-                                                  "offboard_loss_action", "guided_timeout_s")
-                    if getattr(args, n) is not None}
-    kw["rules"] = replace(cfg.vehicle_rules, **rule_changes)
+        for key, value in (("lat_deg", lat), ("lon_deg", lon), ("alt_amsl_m", alt)):
+            merge(doc, ["home", key], value)
+    for item in args.rate:
+        name, sep, hz = item.partition("=")
+        if not sep or name not in STREAMS:
+            raise ValueError(f"--rate {item!r}: expected STREAM=HZ with STREAM one of {', '.join(STREAMS)}")
+        try:
+            merge(doc, ["streams", name], float(hz))
+        except ValueError:
+            raise ValueError(f"--rate {item!r}: {hz!r} is not a number") from None
+    for f in fields(LinkFaults):
+        if getattr(args, f.name, None) is not None:
+            merge(doc, ["faults", f.name], getattr(args, f.name))
+    for name in _RULE_FLAGS:
+        if getattr(args, name) is not None:
+            merge(doc, [flown, name], getattr(args, name))
+    cfg = config_from_mapping(doc)
+    if args.gusts or args.turbulence or args.noise:
+        env = cfg.environment if isinstance(cfg.environment, EnvironmentConfig) else load_environment(
+            cfg.environment or None)
+        cfg = replace(cfg, environment=replace(
+            env, wind=replace(env.wind, gusts_enabled=env.wind.gusts_enabled or args.gusts,
+                              dryden_enabled=env.wind.dryden_enabled or args.turbulence),
+            noise=replace(env.noise, enabled=env.noise.enabled or args.noise)))
     if not (args.duration >= 0.0):
         raise ValueError(f"--duration must be >= 0 s, got {args.duration!r}")
-    return replace(cfg, **kw)
+    return cfg
 
 
 async def _serve(sitl: Sitl, duration_s: float) -> None:
@@ -159,7 +165,3 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: error: cannot open the UDP link: {exc.strerror or exc}", file=sys.stderr)
         return 2
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -3,7 +3,7 @@
 ``sitl_vehicle`` is a factory: ``sitl = sitl_vehicle(autopilot="px4", speed=10.0)`` starts a
 vehicle in its own thread, bound to a free port on 127.0.0.1 and streaming to another free
 port that the client listens on (``sitl.url``, e.g. ``udpin://127.0.0.1:PORT``), and returns a
-:class:`~sim_bridge.sitl.SitlHandle`. Every vehicle the test started is stopped at teardown.
+:class:`~sim_bridge.sitl.handle.SitlHandle`. Every vehicle the test started is stopped at teardown.
 """
 
 from __future__ import annotations
@@ -18,12 +18,14 @@ from typing import TYPE_CHECKING, Any
 import pytest
 
 if TYPE_CHECKING:
-    from sim_bridge.sitl import LinkFaults, SitlConfig, SitlHandle
+    from sim_bridge.sitl.config import SitlConfig
+    from sim_bridge.sitl.faults import LinkFaults
+    from sim_bridge.sitl.handle import SitlHandle
     from sim_bridge.world.environment import EnvironmentConfig
     from sim_bridge.world.params import VehicleParams
 
-# sim_bridge.sitl (plant, numpy, scipy, pymavlink dialects) is imported when a fixture is first
-# used, not when pytest loads the plugin, so test sessions that never fly pay nothing.
+# the SITL (plant, numpy, scipy, pymavlink dialects) is imported when a fixture is first used, not
+# when pytest loads the plugin, so test sessions that never fly pay nothing.
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
@@ -41,13 +43,14 @@ def make_sitl_config(autopilot: str = "px4", speed: float = 10.0, lockstep: bool
     """A SITL config on free 127.0.0.1 ports; ``env``/``vehicle`` are TOML paths or config objects,
     ``rules`` overrides autopilot timings (e.g. prearm_delay_s)."""
     from sim_bridge.autopilot.rules import VehicleRules
-    from sim_bridge.sitl import LinkFaults, SitlConfig
+    from sim_bridge.sitl.config import SitlConfig
+    from sim_bridge.sitl.faults import LinkFaults
 
     cfg = SitlConfig(autopilot=autopilot, bind_host="127.0.0.1", local_port=0, remote_host="127.0.0.1",
                      remote_port=free_udp_port(), gcs_local_port=0, gcs_remote_port=free_udp_port(),
                      speed=speed, lockstep=lockstep, seed=seed, environment=env, vehicle=vehicle,
                      faults=faults or LinkFaults(), signing_key=signing_key,
-                     rules=VehicleRules.for_autopilot(autopilot, **(rules or {})))
+                     **{autopilot: VehicleRules.for_autopilot(autopilot, **(rules or {}))})
     return replace(cfg, **overrides)
 
 
@@ -56,7 +59,7 @@ def sitl_vehicle() -> Iterator[Callable[..., SitlHandle]]:
     """Factory fixture: ``sitl_vehicle(autopilot=, speed=, lockstep=, seed=, env=, faults=, rules=, ...)`` -> handle."""
     handles: list[SitlHandle] = []
 
-    from sim_bridge.sitl import SitlHandle
+    from sim_bridge.sitl.handle import SitlHandle
 
     def start(**kwargs: Any) -> SitlHandle:
         handle = SitlHandle(make_sitl_config(**kwargs)).start()
@@ -79,10 +82,11 @@ class MavlinkClient:
 
     def __init__(self, handle: SitlHandle, source_system: int = 255, source_component: int = 190,
                  signing_key: bytes | None = None, gcs: bool = False) -> None:
-        from pymavlink.dialects.v20 import ardupilotmega, common
+        from esaf2c_offboard.link.wire import setup_signing
+        from sim_bridge.sitl.endpoint import dialect_for
 
         self.handle = handle
-        self.dialect = ardupilotmega if handle.config.autopilot == "ardupilot" else common
+        self.dialect = dialect_for(handle.config.autopilot)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         cfg = handle.config
         self.sock.bind((cfg.remote_host, cfg.gcs_remote_port if gcs else cfg.remote_port))
@@ -92,10 +96,8 @@ class MavlinkClient:
         self.parser.robust_parsing = True
         self._pending: deque[Any] = deque()
         if signing_key is not None:
-            self.mav.signing.secret_key = signing_key
-            self.mav.signing.sign_outgoing = True
-            self.mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
-            self.parser.signing.secret_key = signing_key
+            setup_signing(self.mav, signing_key)
+            setup_signing(self.parser, signing_key, sign_outgoing=False)
 
     def write(self, buf: bytes) -> None:
         """File-like sink of :attr:`mav`: send one frame to the vehicle."""
@@ -111,6 +113,8 @@ class MavlinkClient:
 
     def recv(self, timeout_s: float = 0.0) -> list[Any]:
         """Every message not yet consumed, and those arriving within ``timeout_s`` wall seconds (0: what is queued)."""
+        from esaf2c_offboard.link.wire import parse_datagram
+
         out: list[Any] = list(self._pending)
         self._pending.clear()
         self.sock.settimeout(max(timeout_s, 0.0))
@@ -119,9 +123,7 @@ class MavlinkClient:
                 data = self.sock.recv(65535)
             except (BlockingIOError, TimeoutError):
                 return out
-            p = self.parser
-            p.buf, p.buf_index, p.expected_length, p.have_prefix_error = bytearray(), 0, 8, False
-            out.extend(m for m in (p.parse_buffer(data) or []) if m.get_type() != "BAD_DATA")
+            out.extend(m for m in parse_datagram(self.parser, data)[0] if m.get_type() != "BAD_DATA")
             self.sock.settimeout(0.0)
 
     def wait(self, kind: str, timeout_s: float = 5.0, cond: Callable[[Any], bool] | None = None) -> Any:

@@ -21,6 +21,7 @@ from esaf2c_offboard.cli import make_link
 from esaf2c_offboard.config import load_config
 from esaf2c_offboard.flight import Flight, FlightResult
 from esaf2c_offboard.link.autopilot import FLAVOURS
+from esaf2c_offboard.link.wire import setup_signing
 
 #: SET_POSITION_TARGET_LOCAL_NED type_mask: velocity only, yaw and yaw rate ignored.
 VEL_ONLY = 3527
@@ -40,10 +41,7 @@ class Encoder:
         self.out: list[bytes] = []
         self.mav = mavlink2.MAVLink(self, srcSystem=system, srcComponent=component)
         if key is not None:
-            self.mav.signing.secret_key = key
-            self.mav.signing.sign_outgoing = True
-            self.mav.signing.link_id = 7
-            self.mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+            setup_signing(self.mav, key, link_id=7)
 
     def write(self, buf: bytes) -> None:
         """File-like sink of pymavlink's encoder."""

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from esaf2c_offboard import cli as app_cli
-from sim_bridge import sitl_cli
+from sim_bridge.sitl import cli as sitl_cli
 
 KEY64 = "ab" * 32
 
@@ -115,14 +115,14 @@ SITL_FLAGS = [
     (["--bogus"], "--bogus", "unrecognized"),
     (["--autopilot", "inav"], "--autopilot", "choose from"),
     (["--speed", "abc"], "--speed", "float"),
-    (["--speed", "5000"], "speed", "[0.01, 1000]"),
+    (["--speed", "5000"], "sitl.speed", "<= 1000"),
     (["--seed", "1.5"], "--seed", "int"),
-    (["--loss", "2"], "faults.loss", "[0, 1]"),
-    (["--delay", "-1"], "faults.delay_s", "[0, 60]"),
-    (["--jitter", "nan"], "faults.jitter_s", "[0, 60]"),
+    (["--loss", "2"], "faults.loss", "<= 1"),
+    (["--delay", "-1"], "faults.delay_s", ">= 0"),
+    (["--jitter", "nan"], "faults.jitter_s", "finite"),
     (["--rate", "attitude=fast"], "--rate", "not a number"),
     (["--rate", "bogus=5"], "--rate", "STREAM=HZ"),
-    (["--rate", "attitude=1000"], "streams.attitude", "[0, 250]"),
+    (["--rate", "attitude=1000"], "streams.attitude", "<= 250"),
     (["--offboard-loss-timeout", "0"], "offboard_loss_timeout_s", "> 0"),
     (["--offboard-loss-action", "explode"], "--offboard-loss-action", "choose from"),
     (["--guided-timeout", "-2"], "guided_timeout_s", ">= 0"),
@@ -130,22 +130,22 @@ SITL_FLAGS = [
     (["--duration", "-1"], "--duration", ">= 0"),
     (["--signing-key", "abc"], "signing key", "64 hex digits"),
     (["--home", "a,b,c"], "--home", "LAT,LON,ALT"),
-    (["--home", "100,0,0"], "home.lat_deg", "[-90, 90]"),
-    (["--local-port", "70000"], "local_port", "[0, 65535]"),
+    (["--home", "100,0,0"], "home.lat_deg", "<= 90"),
+    (["--local-port", "70000"], "sitl.local_port", "<= 65535"),
     (["--vehicle", "/nonexistent/vehicle.toml"], "vehicle.toml", "No such file"),
 ]
 SITL_FILES = [
-    ('[sitl]\nspeed = "fast"\n', "sitl.speed", "must be float"),
+    ('[sitl]\nspeed = "fast"\n', "sitl.speed", "expected a number"),
     ("[sitl]\nbogus = 1\n", "sitl.bogus", "unknown key"),
-    ("[weird]\n", "weird", "unknown table"),
-    ("sitl = 3\n", "[sitl]", "must be a table"),
-    ("[faults]\nloss = 2.0\n", "faults.loss", "[0, 1]"),
-    ('[px4]\noffboard_loss_action = "explode"\n', "offboard_loss_action", "expected one of hold, land"),
+    ("[weird]\n", "weird", "unknown key"),
+    ("sitl = 3\n", "sitl", "expected a table"),
+    ("[faults]\nloss = 2.0\n", "faults.loss", "<= 1"),
+    ('[px4]\noffboard_loss_action = "explode"\n', "px4.offboard_loss_action", "expected one of hold, land"),
     ("[px4]\noffboard_loss_timeout_s = -1.0\n", "offboard_loss_timeout_s", "> 0"),
     ("[ardupilot]\nbogus = 1.0\n", "ardupilot.bogus", "unknown key"),
-    ("[streams]\nattitude = 900.0\n", "streams.attitude", "[0, 250]"),
+    ("[streams]\nattitude = 900.0\n", "streams.attitude", "<= 250"),
     ('[sitl]\nsigning_key = "abc"\n', "sitl.signing_key", "64 hex digits"),
-    ("[home]\nlat_deg = 100.0\n", "home.lat_deg", "[-90, 90]"),
+    ("[home]\nlat_deg = 100.0\n", "home.lat_deg", "<= 90"),
     ("[sitl\n", "not valid TOML", "Expected ']'"),
 ]
 
@@ -167,7 +167,7 @@ def test_sitl_bad_config_file_exits_2_naming_the_key(text: str, names: str, expe
     assert code == 2 and out == "" and str(path) in line and names in line and expected in line, line
 
 
-@pytest.mark.parametrize("module", ["esaf2c_offboard", "sim_bridge.sitl_cli"])
+@pytest.mark.parametrize("module", ["esaf2c_offboard", "sim_bridge.sitl"])
 def test_real_process_exits_2_with_nothing_on_stdout(module: str) -> None:
     proc = subprocess.run([sys.executable, "-m", module, "--speed", "-5"], capture_output=True, timeout=60, check=False)
     assert proc.returncode == 2 and proc.stdout == b""

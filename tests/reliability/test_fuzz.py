@@ -28,8 +28,9 @@ from rel_helpers import (
     ARM, SET_MODE, VEL_ONLY, Blaster, Encoder, FuzzGenerator, command_corpus, hostile_telemetry_frames,
     hostile_value_frames, slow_enabled, udp_socket_queue, vehicle_corpus,
 )
-from sim_bridge.pytest_plugin import MavlinkClient, make_sitl_config
-from sim_bridge.sitl import Sitl, _Endpoint
+from sim_bridge.sitl.pytest_plugin import MavlinkClient, make_sitl_config
+from sim_bridge.sitl.endpoint import Endpoint
+from sim_bridge.sitl.server import Sitl
 
 SITL_DROPS = ("rx_bad_crc", "rx_bad_frame", "rx_truncated", "rx_unknown_id")
 BURST = 150
@@ -169,11 +170,9 @@ def test_app_keeps_flying_through_100k_hostile_datagrams_and_counts_them(sitl_ve
 
 
 # ------------------------------------------------------------------ the parsers, directly
-def _bare_sitl() -> tuple[Sitl, _Endpoint]:
+def _bare_sitl() -> tuple[Sitl, Endpoint]:
     sitl = Sitl(make_sitl_config(autopilot="px4", rules={"prearm_delay_s": 0.0}))
-    ep = _Endpoint(sitl, "offboard", 0, ("127.0.0.1", 9))
-    sitl.endpoints.append(ep)
-    return sitl, ep
+    return sitl, sitl.add_endpoint("offboard", ("127.0.0.1", 9))
 
 
 _CMD_FRAMES = command_corpus()

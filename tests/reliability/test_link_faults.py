@@ -13,7 +13,7 @@ from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link.telemetry import LinkCounters, SequenceTracker
 from esaf2c_offboard.log import format_summary
 from rel_helpers import arm_command, fly, mode_command, send_to_vehicle, until, until_mission_time
-from sim_bridge.sitl import LinkFaults
+from sim_bridge.sitl.faults import LinkFaults
 from sim_bridge.world.environment import load_environment
 
 NO_PREARM = {"prearm_delay_s": 0.0}

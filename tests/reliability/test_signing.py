@@ -10,7 +10,7 @@ import pytest
 
 from esaf2c_offboard.flight import Flight
 from rel_helpers import ARM, LAND, REQUEST_MESSAGE, SET_MODE, VEL_ONLY, Encoder, fly, send_to_vehicle, until_mission_time
-from sim_bridge.pytest_plugin import MavlinkClient
+from sim_bridge.sitl.pytest_plugin import MavlinkClient
 
 KEY = bytes(range(101, 133))
 WRONG = bytes(range(32))

@@ -143,7 +143,7 @@ def test_signed_link_flies_against_a_sitl_that_refuses_unsigned(sitl_vehicle):
 
 
 def test_wall_clock_loop_runs_on_absolute_deadlines_at_250_hz(tmp_path):
-    from sim_bridge.app_bench import _fly
+    from sim_bridge.bench.app import _fly
 
     summary = _fly(250.0, "wall", 1.5, str(tmp_path))
     assert summary["exit"] == "ok" and summary["landed"]

@@ -10,7 +10,7 @@ import random
 import pytest
 
 from esaf2c_offboard.fuzzy import N_PARAMS, RuleBase, it2_evaluate
-from sim_bridge import bench
+from sim_bridge.bench import core as bench
 
 CORE_KEYS = {"esaf2c_axis_update_us", "type_reduce_eiasc_us", "type_reduce_km_us", "batch_axis_update_ns_per_system",
              "it2_eval_us", "pyit2fls_eiasc_us", "pyit2fls_it2_eval_us", "eiasc_speedup_vs_pyit2fls",

@@ -7,19 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sim_bridge.study import (
-    AXES,
-    CONTROLLERS,
-    ControllerGroup,
-    Perturbation,
-    Segment,
-    axis_metrics,
-    load_study_config,
-    run_case,
-    run_study,
-    simulate,
-    simulate_scalar,
-)
+from esaf2c_offboard.control import AXES
+from sim_bridge.study.closed_loop import ControllerGroup, Segment, simulate, simulate_scalar
+from sim_bridge.study.config import CONTROLLERS, Perturbation, load_study_config
+from sim_bridge.study.run import run_case, run_study
+from sim_bridge.study.statistics import axis_metrics
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import load_vehicle_params
 
@@ -30,7 +22,8 @@ def world():
 
 
 def short(duration_s: float, split_s: float = 1.0):
-    return dataclasses.replace(load_study_config(), duration_s=duration_s, split_s=split_s)
+    cfg = load_study_config()
+    return dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, duration_s=duration_s, split_s=split_s))
 
 
 @pytest.mark.parametrize("name", CONTROLLERS)
@@ -48,7 +41,7 @@ def test_step_with_each_controller_settles_on_the_nominal_plant(world, name):
         assert m["t_s"] is not None and m["t_s"] < 19.0, f"{name} {axis} never settled"
         assert m["t_r"] is not None and m["t_r"] < 5.0
         final_err = abs(tr.ref_ned_m[-1, i] - tr.pos_ned_m[-1, 0, i])
-        band = 0.02 * (cfg.step.target_m[i] if i < 2 else cfg.step.alt_step_m)
+        band = 0.02 * (cfg.reference.step.target_m[i] if i < 2 else cfg.reference.step.alt_step_m)
         assert final_err < band, f"{name} {axis}: final error {final_err:.4f} m outside the 2 % band"
         assert m["rmse_steady"] < 0.05
 

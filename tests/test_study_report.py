@@ -13,19 +13,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim_bridge import study
-from sim_bridge.study import (
-    AXES,
+from esaf2c_offboard.control import AXES
+from esaf2c_offboard.tomlconfig import build
+from sim_bridge.study import cli
+from sim_bridge.study.config import (
     CONTROLLERS,
-    aggregate,
+    Perturbation,
+    StudyConfig,
+    load_controller_params,
     load_study_config,
-    paper_table2,
-    paper_table3,
-    pick_winners,
-    rate_limited_floor,
-    reference_ned,
-    study_config_from_mapping,
 )
+from sim_bridge.study.references import rate_limited_floor, reference_ned
+from sim_bridge.study.report import paper_table2, paper_table3
+from sim_bridge.study.statistics import aggregate, pick_winners
 from sim_bridge.world.params import load_vehicle_params
 
 SHORT_TOML = """
@@ -47,8 +47,8 @@ reference = "sine"
 
 def run_cli(argv: list[str]) -> int:
     parser = argparse.ArgumentParser()
-    study.add_arguments(parser)
-    return study.main(parser.parse_args(argv))
+    cli.add_run_arguments(parser)
+    return cli.run_main(parser.parse_args(argv))
 
 
 def test_aggregate_gives_mean_std_and_student_t_interval():
@@ -114,7 +114,7 @@ def test_sine_reference_rate_is_the_derivative_of_its_position():
     cfg = load_study_config()
     t, p, v = reference_ned(cfg, "sine")
     np.testing.assert_allclose(np.gradient(p, t, axis=0)[1:-1], v[1:-1], atol=2e-3)
-    assert -p[0, 2] == pytest.approx(cfg.sine.alt_offset_m)
+    assert -p[0, 2] == pytest.approx(cfg.reference.sine.alt_offset_m)
 
 
 def test_paper_tables_come_from_the_package_data():
@@ -125,14 +125,14 @@ def test_paper_tables_come_from_the_package_data():
 
 
 def test_shipped_study_config_equals_the_built_in_defaults():
-    assert load_study_config() == study.StudyConfig()
+    assert load_study_config() == StudyConfig()
 
 
 def test_shipped_study_config_loads_and_keeps_training_seeds_apart():
     cfg = load_study_config()
     assert set(cfg.cases) == {"nominal", "sine", "disturbance", "noise"}
     assert cfg.case("noise").noise_powers == (1e-6, 1e-5, 1e-4)
-    assert not set(cfg.eval_seeds(cfg.eval_max)) & set(cfg.train_seeds())
+    assert not set(cfg.seeds.evaluation(cfg.seeds.eval_max)) & set(cfg.seeds.training())
     assert set(cfg.tune.ranges) == set(CONTROLLERS)
     assert set(cfg.perturbations) == {"mass", "rotor", "battery", "vel_loop", "latency"}
 
@@ -146,7 +146,7 @@ def test_shipped_study_config_loads_and_keeps_training_seeds_apart():
 ])
 def test_bad_study_config_names_the_key(doc, needle):
     with pytest.raises(ValueError, match=needle):
-        study_config_from_mapping(doc)
+        build(StudyConfig, doc)
 
 
 def test_winner_is_the_lowest_mean_and_settling_needs_the_most_settled_seeds():
@@ -171,7 +171,7 @@ def test_perturbation_changes_only_the_named_fields():
     assert late.cmd_latency_s == pytest.approx(base.cmd_latency_s + 0.05)
     assert cfg.perturbations["rotor"].apply(base).rotor_thrust_scale == (0.9, 1.0, 1.0, 1.0)
     with pytest.raises(ValueError, match="no_such_field"):
-        study.Perturbation("bad", scale={"no_such_field": 2.0}).apply(base)
+        Perturbation("bad", scale={"no_such_field": 2.0}).apply(base)
 
 
 def test_run_writes_the_documented_json_csv_and_figures(tmp_path: Path):
@@ -237,4 +237,4 @@ def test_controller_params_file_with_an_unknown_parameter_is_rejected(tmp_path: 
     p = tmp_path / "bad.toml"
     p.write_text("[pid.x]\nkp = 1.0\nkq = 2.0\n")
     with pytest.raises(ValueError, match="kq"):
-        study.load_controller_params(p)
+        load_controller_params(p)

@@ -13,9 +13,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from esaf2c_offboard.control import make_controller
-from sim_bridge import tune
-from sim_bridge.study import AXES, TuneRange, load_controller_params, load_study_config
+from esaf2c_offboard.control import AXES, make_controller
+from sim_bridge.study import cli, tune
+from sim_bridge.study.config import TuneRange, load_controller_params, load_study_config
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import load_vehicle_params
 
@@ -69,10 +69,10 @@ def _tune_cli(tmp_path: Path, *extra: str) -> tuple[int, Path]:
     cfg_path.write_text(TINY_TOML)
     out = tmp_path / "tuned.toml"
     parser = argparse.ArgumentParser()
-    tune.add_arguments(parser)
+    cli.add_tune_arguments(parser)
     args = ["--controller", "esaf2c", "--budget", "4", "--config", str(cfg_path), "--out", str(out),
             "--json", str(tmp_path / "t.json"), "--no-progress", *extra]
-    return tune.main(parser.parse_args(args)), out
+    return cli.tune_main(parser.parse_args(args)), out
 
 
 def test_tiny_budget_tune_returns_parameters_in_range_and_a_toml_that_loads(tmp_path: Path):
@@ -112,8 +112,8 @@ def test_without_the_chattering_weight_the_best_rmse_beats_every_random_set(tmp_
 ])
 def test_tune_rejects_bad_input_with_exit_2(argv, needle, capsys):
     parser = argparse.ArgumentParser()
-    tune.add_arguments(parser)
-    assert tune.main(parser.parse_args(argv + ["--no-progress"])) == 2
+    cli.add_tune_arguments(parser)
+    assert cli.tune_main(parser.parse_args(argv + ["--no-progress"])) == 2
     assert needle in capsys.readouterr().err
 
 

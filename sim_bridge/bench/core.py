@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 Suite = Callable[[bool], dict[str, float]]
 
 #: modules of other engineers, each with ``suite(quick: bool) -> dict[str, float]``.
-SUITES = ["sim_bridge.study_bench", "sim_bridge.app_bench"]
+SUITES = ["sim_bridge.bench.study", "sim_bridge.bench.app"]
 
 #: figure -> (comparison, bound) it should meet; printed next to the value.
 TARGETS: dict[str, tuple[str, float]] = {

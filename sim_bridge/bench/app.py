@@ -43,6 +43,8 @@ def _peer_main(app_port: int, rate_hz: float, stop_after_s: float) -> None:
     """The vehicle peer (child process): blocking UDP, absolute deadlines on its own clock."""
     from pymavlink.dialects.v20 import common as mavlink2
 
+    from esaf2c_offboard.link.wire import parse_datagram
+
     class Sink:
         data = b""
 
@@ -76,8 +78,7 @@ def _peer_main(app_port: int, rate_hz: float, stop_after_s: float) -> None:
                 data = sock.recv(2048)
             except BlockingIOError:
                 break
-            rx.buf, rx.buf_index = bytearray(), 0
-            for m in rx.parse_buffer(data) or []:
+            for m in parse_datagram(rx, data)[0]:
                 kind = m.get_type()
                 if kind == "SET_POSITION_TARGET_LOCAL_NED" and mode == offboard:
                     vel = [m.vx, m.vy, m.vz]

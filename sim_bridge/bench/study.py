@@ -13,7 +13,9 @@ import dataclasses
 import statistics
 import time
 
-from sim_bridge.study import CONTROLLERS, ControllerGroup, load_study_config, run_study, simulate_scalar
+from sim_bridge.study.closed_loop import ControllerGroup, simulate_scalar
+from sim_bridge.study.config import CONTROLLERS, load_study_config
+from sim_bridge.study.run import run_study
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import load_vehicle_params
 
@@ -26,7 +28,7 @@ def suite(quick: bool) -> dict[str, float]:
     cfg = load_study_config()
     seeds = 100
     if quick:
-        cfg = dataclasses.replace(cfg, duration_s=2.0, split_s=1.0)
+        cfg = dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, duration_s=2.0, split_s=1.0))
         seeds = 4
     params = load_vehicle_params()
     env = load_environment()
@@ -38,4 +40,4 @@ def suite(quick: bool) -> dict[str, float]:
         t0 = time.perf_counter()
         simulate_scalar(cfg, cfg.case("disturbance"), ControllerGroup("esaf2c", 1), seed, params, env)
         walls.append(time.perf_counter() - t0)
-    return {"study_full_s": full_s, "sim_realtime_factor": cfg.duration_s / statistics.median(walls)}
+    return {"study_full_s": full_s, "sim_realtime_factor": cfg.timing.duration_s / statistics.median(walls)}

@@ -14,32 +14,17 @@ hypercube also give the spread of RMSE over parameter sets: how forgiving a cont
 
 from __future__ import annotations
 
-import argparse
-import json
 import logging
 import math
-import sys
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import tomli_w
 
-from esaf2c_offboard.control import controller_config
-from sim_bridge.study import (
-    AXES,
-    CONTROLLERS,
-    ControllerGroup,
-    Segment,
-    StudyConfig,
-    TuneRange,
-    load_controller_params,
-    load_study_config,
-    simulate,
-)
-from sim_bridge.world.environment import load_environment
-from sim_bridge.world.params import load_vehicle_params
+from esaf2c_offboard.control import AXES, controller_config
+from sim_bridge.study.closed_loop import ControllerGroup, Segment, simulate
+from sim_bridge.study.config import CONTROLLERS, StudyConfig, TuneRange
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +75,7 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
     case = cfg.case(case_name)
     seeds = tuple(seeds)
     s = len(seeds)
-    powers = tuple(case.noise_powers[i % len(case.noise_powers)] for i in range(s)) if case.noise_powers else ()
+    powers = case.seed_noise_powers(s)
     segments = [Segment(case, ControllerGroup(name, s, cand), seeds, params, "nominal", powers) for cand in candidates]
     traces = simulate(cfg, segments, env, progress=progress, desc=f"tune {name}/{case_name}")
     costs = np.empty((len(candidates), 3))
@@ -98,7 +83,7 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
     for k, tr in enumerate(traces):
         err = tr.ref_ned_m[:, None, :] - tr.pos_ned_m
         rmse = np.sqrt(np.mean(err * err, axis=0)).mean(axis=0)
-        tv_rate = np.abs(np.diff(tr.u_ned_mps, axis=0)).sum(axis=0).mean(axis=0) / cfg.duration_s
+        tv_rate = np.abs(np.diff(tr.u_ned_mps, axis=0)).sum(axis=0).mean(axis=0) / cfg.timing.duration_s
         cost = rmse + cfg.tune.tv_weight_s * tv_rate
         rmses[k] = np.where(np.isfinite(rmse), rmse, np.inf)
         costs[k] = np.where(np.isfinite(cost), cost, np.inf)
@@ -134,7 +119,7 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
         controller_config(name, "x", **{pname: r.low})
         controller_config(name, "x", **{pname: r.high})
     start = {a: dict((start or {}).get(a, {})) for a in AXES}
-    seeds = cfg.train_seeds()
+    seeds = cfg.seeds.training()
     d = len(ranges)
     n_local = round(budget * cfg.tune.local_fraction)
     n_global = budget - n_local
@@ -211,60 +196,3 @@ def tuned_toml(result: Mapping[str, Any], command: str) -> str:
             "# training RMSE (m): " + ", ".join(f"{a} {result['rmse'][a]:.4f}" for a in AXES) + "\n")
     body = tomli_w.dumps({name: {a: dict(result["best"][a]) for a in AXES}})
     return head + body
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``esaf2c-study tune``."""
-    parser.add_argument("--controller", required=True, help="pid, t1fsmc, it2fsmc or esaf2c")
-    parser.add_argument("--budget", type=int, required=True, help="parameter sets tried per axis")
-    parser.add_argument("--case", default=None, help="case to tune on (default: the config's tune.case)")
-    parser.add_argument("--config", default=None, help="study TOML (default configs/study.toml)")
-    parser.add_argument("--params", default=None, help="starting parameters TOML for the axes not being tuned")
-    parser.add_argument("--vehicle", default=None, help="vehicle parameters TOML (default: the plant's)")
-    parser.add_argument("--environment", default=None, help="environment TOML (default: the plant's)")
-    parser.add_argument("--out", default=None, help="tuned TOML to write (default tuned-NAME.toml)")
-    parser.add_argument("--json", default=None, help="write the search result (best, spread, bounds) as JSON")
-    parser.add_argument("--fix", default="", help="comma-separated parameters kept at their starting values, "
-                                                  "e.g. delta (the paper's)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def main(args: argparse.Namespace) -> int:
-    """Run ``esaf2c-study tune``; exit code 2 on bad input."""
-    try:
-        cfg = load_study_config(args.config)
-        case = args.case or cfg.tune.case
-        start = load_controller_params(args.params).get(args.controller, {})
-        params = load_vehicle_params(args.vehicle)
-        env = load_environment(args.environment)
-        fixed = tuple(p.strip() for p in args.fix.split(",") if p.strip())
-        result = tune(cfg, args.controller, args.budget, case, params, env, start, progress=not args.no_progress,
-                      fixed=fixed)
-    except ValueError as exc:
-        print(f"esaf2c-study tune: {exc}", file=sys.stderr)
-        return 2
-    command = f"esaf2c-study tune --controller {args.controller} --budget {args.budget} --case {case}"
-    if args.vehicle:
-        command += f" --vehicle {args.vehicle}"
-    if fixed:
-        command += f" --fix {','.join(fixed)}"
-    out = Path(args.out or f"tuned-{args.controller}.toml")
-    try:
-        out.write_text(tuned_toml(result, command))
-        if args.json:
-            Path(args.json).write_text(json.dumps(result, indent=1))
-    except OSError as exc:
-        print(f"esaf2c-study tune: cannot write the output: {exc}", file=sys.stderr)
-        return 2
-    print(f"{args.controller} tuned on {case} ({args.budget} sets per axis, seeds {result['seeds'][0]}.."
-          f"{result['seeds'][-1]}): wrote {out}")
-    for a in AXES:
-        sp = result["spread"][a]
-        vals = ", ".join(f"{p}={v:.4g}" for p, v in result["best"][a].items())
-        print(f"  {a}: RMSE {result['rmse'][a]:.4f} m (cost {result['cost'][a]:.4f})  {vals}")
-        if sp["median"] is not None:
-            print(f"     random sets: RMSE p10 {sp['p10']:.4f}, median {sp['median']:.4f}, p90 {sp['p90']:.4f} m; "
-                  f"{100 * sp['within_10pct_of_best']:.0f}% within 10% of the best")
-        if result["on_bound"][a]:
-            print(f"     ON BOUND: {', '.join(result['on_bound'][a])} (widen the range)")
-    return 0

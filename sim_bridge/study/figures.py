@@ -16,10 +16,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-if TYPE_CHECKING:
-    from sim_bridge.study import CaseResult
+from esaf2c_offboard.control import AXES
+from sim_bridge.study.config import PAPER_NAMES
 
-_LABELS = {"pid": "PID", "t1fsmc": "T1-FSMC", "it2fsmc": "IT2-FSMC", "esaf2c": "ESAF2C"}
+if TYPE_CHECKING:
+    from sim_bridge.study.run import CaseResult
+
 _COLOURS = {"pid": "tab:gray", "t1fsmc": "tab:green", "it2fsmc": "tab:blue", "esaf2c": "tab:red"}
 _AXIS_NAMES = ("x (m)", "y (m)", "altitude (m)")
 _COEFFS = ("v0l", "v1l", "v2l", "v0r", "v1r", "v2r")
@@ -44,7 +46,7 @@ def positions_figure(result: CaseResult, path: Path) -> Path:
         first = next(iter(result.traces.values()))
         ax.plot(first.t_s, _up(first.ref_ned_m[:, i], i), "k--", lw=1.2, label="reference")
         for name, tr in result.traces.items():
-            ax.plot(tr.t_s, _up(tr.pos_ned_m[:, 0, i], i), color=_COLOURS[name], lw=1.0, label=_LABELS[name])
+            ax.plot(tr.t_s, _up(tr.pos_ned_m[:, 0, i], i), color=_COLOURS[name], lw=1.0, label=PAPER_NAMES[name])
         ax.set_ylabel(_AXIS_NAMES[i])
         ax.grid(alpha=0.3)
     axs[0].legend(loc="lower right", fontsize=8, ncol=5)
@@ -63,7 +65,7 @@ def errors_figure(result: CaseResult, path: Path) -> Path:
                 err = -err
             lo, hi = np.percentile(err, [5, 95], axis=1)
             ax.fill_between(tr.t_s, lo, hi, color=_COLOURS[name], alpha=0.15, lw=0)
-            ax.plot(tr.t_s, err[:, 0], color=_COLOURS[name], lw=0.9, label=_LABELS[name])
+            ax.plot(tr.t_s, err[:, 0], color=_COLOURS[name], lw=0.9, label=PAPER_NAMES[name])
         ax.set_ylabel(f"error {_AXIS_NAMES[i]}")
         ax.grid(alpha=0.3)
     axs[0].legend(loc="upper right", fontsize=8, ncol=4)
@@ -77,8 +79,8 @@ def control_figure(result: CaseResult, path: Path) -> Path:
     fig, axs = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     for i, ax in enumerate(axs):
         for name, tr in result.traces.items():
-            ax.plot(tr.t_s, tr.u_ned_mps[:, 0, i], color=_COLOURS[name], lw=0.8, label=_LABELS[name])
-        ax.set_ylabel(f"u_{'xyz'[i]} (m/s, NED)")
+            ax.plot(tr.t_s, tr.u_ned_mps[:, 0, i], color=_COLOURS[name], lw=0.8, label=PAPER_NAMES[name])
+        ax.set_ylabel(f"u_{AXES[i]} (m/s, NED)")
         ax.grid(alpha=0.3)
     axs[0].legend(loc="upper right", fontsize=8, ncol=4)
     axs[0].set_title(_title(result, "control signal"))
@@ -95,7 +97,7 @@ def noise_figure(result: CaseResult, path: Path) -> Path:
         first = int(np.flatnonzero(result.noise_power == p)[0])
         ax.plot(first_tr.t_s, -first_tr.ref_ned_m[:, 2], "k--", lw=1.2, label="reference")
         for name, tr in result.traces.items():
-            ax.plot(tr.t_s, -tr.pos_ned_m[:, first, 2], color=_COLOURS[name], lw=0.9, label=_LABELS[name])
+            ax.plot(tr.t_s, -tr.pos_ned_m[:, first, 2], color=_COLOURS[name], lw=0.9, label=PAPER_NAMES[name])
         dt = first_tr.t_s[1] - first_tr.t_s[0]
         ax.set_title(f"noise power {p:g} m^2 s (std {np.sqrt(p / dt) * 100:.1f} cm)", fontsize=9)
         ax.set_ylabel("altitude (m)")
@@ -118,10 +120,10 @@ def adaptation_figure(result: CaseResult, name: str, path: Path) -> Path:
         rule = int(np.argmax(np.linalg.norm(per_rule[-1], axis=1)))
         for j, label in enumerate(_COEFFS):
             ax.plot(t, per_rule[:, rule, j], lw=1.0, label=label)
-        ax.set_ylabel(f"{'xyz'[i]}: rule {rule + 1}")
+        ax.set_ylabel(f"{AXES[i]}: rule {rule + 1}")
         ax.grid(alpha=0.3)
     axs[0].legend(loc="upper right", fontsize=8, ncol=6)
-    axs[0].set_title(_title(result, f"{_LABELS[name]} consequent parameters (from zero)"))
+    axs[0].set_title(_title(result, f"{PAPER_NAMES[name]} consequent parameters (from zero)"))
     axs[-1].set_xlabel("time (s)")
     return _save(fig, path)
 
@@ -145,15 +147,15 @@ def case_figures(result: CaseResult, out_dir: Path) -> list[Path]:
 
 
 def robustness_figure(summary: dict, case: str, path: Path) -> Path:
-    """Mean RMSE over x, y, z per plant and controller (bars), from ``study.robustness_summary``."""
+    """Mean RMSE over x, y, z per plant and controller (bars), from ``report.robustness_summary``."""
     plants = summary[case]
-    names = [c for c in next(iter(plants.values())) if c in _LABELS]
+    names = [c for c in next(iter(plants.values())) if c in PAPER_NAMES]
     fig, ax = plt.subplots(figsize=(9, 4))
     width = 0.8 / len(names)
     for j, name in enumerate(names):
-        vals = [np.mean([plants[p][name][a]["rmse"] for a in ("x", "y", "z")]) for p in plants]
+        vals = [np.mean([plants[p][name][a]["rmse"] for a in AXES]) for p in plants]
         ax.bar(np.arange(len(plants)) + (j - (len(names) - 1) / 2) * width, vals, width,
-               color=_COLOURS[name], label=_LABELS[name])
+               color=_COLOURS[name], label=PAPER_NAMES[name])
     ax.set_xticks(np.arange(len(plants)), list(plants))
     ax.set_ylabel("RMSE, mean of x, y, z (m)")
     ax.set_title(f"{case} case: robustness to the plant (tuned on the nominal plant, not retuned)")

@@ -1,0 +1,280 @@
+"""The study's configuration (``configs/study.toml``) and the controller parameters it flies, from TOML.
+
+One dataclass per table, loaded through ``esaf2c_offboard.tomlconfig``: errors name the key path
+(``tune.ranges.pid.kp``). Defaults are the paper's values where it gives them; the references are
+the app's mission (Case 1's hover points, ``esaf2c_offboard.config.CASE1_POINTS``, and its sine).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from esaf2c_offboard.config import CASE1_POINTS, MissionConfig
+from esaf2c_offboard.control import AXES, NAMES, controller_config
+from esaf2c_offboard.tomlconfig import ConfigError, build, option, read_toml, validate
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "study.toml"
+
+#: how the paper's tables name our controllers, in its column order: the study's order everywhere
+PAPER_NAMES = {"pid": "PID", "t1fsmc": "T1-FSMC", "it2fsmc": "IT2-FSMC", "esaf2c": "ESAF2C"}
+#: the controllers (``esaf2c_offboard.control.NAMES``) in the paper's order
+CONTROLLERS = tuple(sorted(NAMES, key=list(PAPER_NAMES).index))
+
+#: the tuner's output (``esaf2c-study tune``, same budget for every controller): what ``run`` flies by default.
+#: It is not the app's ``make_controller`` default: tuned on this zero-latency loop for step RMSE, its x axis
+#: falls into a limit cycle behind the app's extra control step of latency and setpoint slew limit (settled
+#: RMSE 0.05-0.12 m in the SITL against 0.01-0.03 m with the hand-picked defaults).
+TUNED_PARAMS = Path(__file__).with_name("data") / "tuned.toml"
+
+_POS = {"lo": 0.0, "lo_open": True}
+_TAKEOFF, _ALT_STEP = CASE1_POINTS
+_SINE = MissionConfig()
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Run length, control period and the split of the transient from the learned steady state (s)."""
+
+    duration_s: float = option(30.0, doc="paper Sec. VI-D: simulation time", **_POS)
+    dt_s: float = option(0.01, doc="paper Sec. VI-D: sampling time Ts", **_POS)
+    split_s: float = option(10.0, doc="ours: transient = [0, split_s)", **_POS)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.dt_s >= self.duration_s or self.split_s >= self.duration_s:
+            raise ValueError("dt_s and split_s must be shorter than duration_s")
+
+    @property
+    def n_steps(self) -> int:
+        """Control steps in one run."""
+        return round(self.duration_s / self.dt_s)
+
+
+@dataclass(frozen=True)
+class StepReference:
+    """Case 1 step (paper Sec. VI-A), the app's default hover mission: x, y (m, NED) and altitude (m, up),
+    then the altitude step at a time (s)."""
+
+    target_m: tuple[float, float, float] = option((_TAKEOFF.x_m, _TAKEOFF.y_m, _TAKEOFF.alt_m))
+    alt_step_m: float = option(_ALT_STEP.alt_m)
+    alt_step_time_s: float = option(_TAKEOFF.hold_s, 0.0)
+
+
+@dataclass(frozen=True)
+class SineReference:
+    """Sine reference (paper Fig. 8 gives no numbers), the app's default sine mission: amplitudes x, y,
+    altitude (m), the altitude it oscillates about (m, up), period (s)."""
+
+    amplitude_m: tuple[float, float, float] = option(_SINE.sine_amplitude_m)
+    alt_offset_m: float = option(_SINE.sine_center_m[2])
+    period_s: float = option(_SINE.sine_period_s, **_POS)
+
+
+@dataclass(frozen=True)
+class References:
+    """The ``[reference]`` tables."""
+
+    step: StepReference = option(default_factory=StepReference)
+    sine: SineReference = option(default_factory=SineReference)
+
+
+@dataclass(frozen=True)
+class CaseSpec:
+    """One scenario: which reference, whether wind blows, the position-noise powers (m^2 s) it holds.
+
+    ``name`` is its key in ``[cases]`` (:class:`StudyConfig` sets it).
+    """
+
+    name: str = option("")
+    reference: str = option("step", choices=("step", "sine"))
+    wind: bool = option(False)
+    noise_powers: tuple[float, ...] = option((), **_POS)
+
+    def seed_noise_powers(self, n: int) -> tuple[float, ...]:
+        """The noise power (m^2 s) of each of ``n`` seeds, the case's powers round-robin; () without noise."""
+        return tuple(self.noise_powers[i % len(self.noise_powers)] for i in range(n)) if self.noise_powers else ()
+
+
+@dataclass(frozen=True)
+class Seeds:
+    """Evaluation seeds ``eval_first ..`` (at most ``eval_max``) and the tuner's training seeds, kept apart."""
+
+    eval_first: int = option(0, 0)
+    eval_max: int = option(10000, 1)
+    train_first: int = option(100000, 0)
+    train_count: int = option(6, 1)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        tf, tc, ef, em = self.train_first, self.train_count, self.eval_first, self.eval_max
+        if tf < ef + em and ef < tf + tc:
+            raise ValueError(f"training seeds {tf}..{tf + tc - 1} overlap evaluation seeds {ef}..{ef + em - 1}")
+
+    def evaluation(self, n: int) -> list[int]:
+        """The ``n`` evaluation seeds."""
+        if not 1 <= n <= self.eval_max:
+            raise ValueError(f"seeds must be in 1..{self.eval_max}, got {n}")
+        return list(range(self.eval_first, self.eval_first + n))
+
+    def training(self) -> list[int]:
+        """The tuner's training seeds."""
+        return list(range(self.train_first, self.train_first + self.train_count))
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """A change of the plant's ``VehicleParams``: fields to multiply, to add to, and to set.
+
+    ``name`` is its key in ``[perturbations]`` (:class:`StudyConfig` sets it).
+    """
+
+    name: str = option("")
+    scale: dict[str, float] = option({})
+    add: dict[str, float] = option({})
+    set: dict[str, Any] = option({})
+
+    def __post_init__(self) -> None:
+        validate(self)
+        object.__setattr__(self, "set", {k: tuple(v) if isinstance(v, list) else v for k, v in self.set.items()})
+
+    def apply(self, params: Any) -> Any:
+        """Return ``params`` with this perturbation applied (a new frozen dataclass).
+
+        A changed ``mass_kg`` leaves the autopilot's thrust feed-forward (``ff_mass_kg``) at the
+        nominal mass, as ``load_vehicle_params`` does: the autopilot is not told about the payload.
+        """
+        changes: dict[str, Any] = {}
+        if "mass_kg" in {*self.scale, *self.add, *self.set} and getattr(params, "ff_mass_kg", 0.0) is None:
+            changes["ff_mass_kg"] = params.mass_kg
+        for key, factor in self.scale.items():
+            changes[key] = self._field(params, key) * factor
+        for key, delta in self.add.items():
+            changes[key] = self._field(params, key) + delta
+        for key, value in self.set.items():
+            self._field(params, key)
+            changes[key] = value
+        return replace(params, **changes)
+
+    def _field(self, params: Any, key: str) -> Any:
+        if not hasattr(params, key):
+            raise ValueError(f"perturbation {self.name!r}: VehicleParams has no field {key!r}")
+        return getattr(params, key)
+
+
+def _default_perturbations() -> dict[str, Perturbation]:
+    """The plants of the robustness study (paper, Sec. I: "mechanical wear, rotor damage, battery drain")."""
+    return {
+        "mass": Perturbation("mass", scale={"mass_kg": 1.15}),
+        "rotor": Perturbation("rotor", set={"rotor_thrust_scale": (0.9, 1.0, 1.0, 1.0)}),
+        "battery": Perturbation("battery", add={"battery_sag_per_s": 0.005}),
+        "vel_loop": Perturbation("vel_loop", scale={"vel_loop_speed_scale": 0.5}),
+        "latency": Perturbation("latency", add={"cmd_latency_s": 0.05}),
+    }
+
+
+@dataclass(frozen=True)
+class TuneRange:
+    """Search range of one controller parameter; ``log`` searches in log scale."""
+
+    low: float = option()
+    high: float = option()
+    log: bool = option(False)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if not self.low < self.high or (self.log and self.low <= 0.0):
+            raise ValueError(f"need low < high (low > 0 in log scale), got {self.low}, {self.high}")
+
+
+def _default_ranges() -> dict[str, dict[str, TuneRange]]:
+    """The tuner's search ranges (ours; wide on purpose, see ``configs/study.toml``)."""
+    delta, lam, beta = TuneRange(0.1, 30.0, True), TuneRange(0.05, 200.0, True), TuneRange(0.001, 5.0, True)
+    plateau = TuneRange(0.0, 4.0)
+    smooth = {"delta": delta, "lam": lam, "kappa": TuneRange(0.001, 5.0, True), "iota": TuneRange(0.01, 2.0, True),
+              "beta": beta, "deadzone": TuneRange(0.001, 0.5, True), "set_plateau": plateau}
+    return {
+        "pid": {"kp": TuneRange(0.1, 50.0, True), "ki": TuneRange(1e-5, 10.0, True), "kd": TuneRange(0.001, 5.0, True),
+                "i_max": TuneRange(0.01, 1.0, True), "tau_d": TuneRange(0.001, 0.5, True)},
+        "esaf2c": dict(smooth),
+        "it2fsmc": {"delta": delta, "lam": lam, "beta": beta, "set_plateau": plateau},
+        "t1fsmc": dict(smooth),
+    }
+
+
+@dataclass(frozen=True)
+class TuneSettings:
+    """The tuner's settings (see ``configs/study.toml``)."""
+
+    case: str = option("disturbance", doc="the case the tuner flies by default")
+    search_seed: int = option(7)
+    local_fraction: float = option(0.5, 0.0, 1.0, hi_open=True)
+    local_width: float = option(0.15, **_POS)
+    bound_margin: float = option(0.01, **_POS)
+    tv_weight_s: float = option(0.001, 0.0)
+    ranges: dict[str, dict[str, TuneRange]] = option(default_factory=_default_ranges)
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """Everything ``run`` and ``tune`` need, one field per table of ``study.toml``."""
+
+    timing: Timing = option(default_factory=Timing)
+    reference: References = option(default_factory=References)
+    cases: dict[str, CaseSpec] = option(default_factory=lambda: {
+        "nominal": CaseSpec("nominal", "step", False, ()),
+        "sine": CaseSpec("sine", "sine", False, ()),
+        "disturbance": CaseSpec("disturbance", "step", True, ()),
+        "noise": CaseSpec("noise", "step", True, (1e-6, 1e-5, 1e-4)),
+    })
+    seeds: Seeds = option(default_factory=Seeds)
+    perturbations: dict[str, Perturbation] = option(default_factory=_default_perturbations)
+    tune: TuneSettings = option(default_factory=TuneSettings)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        object.__setattr__(self, "cases", {k: replace(c, name=k) for k, c in self.cases.items()})
+        object.__setattr__(self, "perturbations", {k: replace(p, name=k) for k, p in self.perturbations.items()})
+        if self.tune.case not in self.cases:
+            raise ConfigError(f"tune.case: {self.tune.case!r} is not one of the cases {', '.join(self.cases)}")
+
+    def case(self, name: str) -> CaseSpec:
+        """The case called ``name``; ValueError listing the known ones otherwise."""
+        if name not in self.cases:
+            raise ValueError(f"unknown case {name!r}; known: {', '.join(self.cases)}")
+        return self.cases[name]
+
+
+def load_study_config(path: str | Path | None = None) -> StudyConfig:
+    """Load ``study.toml`` (default: the repository's ``configs/study.toml``, else the built-in defaults)."""
+    p = Path(path) if path is not None else DEFAULT_CONFIG
+    if path is None and not p.exists():
+        return StudyConfig()
+    return build(StudyConfig, read_toml(p, "study config"))
+
+
+def load_controller_params(path: str | Path | None) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per-controller, per-axis parameter overrides from a TOML file (``[name.axis]`` tables), or ``{}``.
+
+    This is the shape ``esaf2c-study tune`` writes; unknown controllers, axes or parameters raise ValueError.
+    """
+    if path is None:
+        return {}
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for name, per_axis in read_toml(path, "controller parameters").items():
+        if name not in CONTROLLERS:
+            raise ConfigError(f"{path}: unknown controller table [{name}]; known: {', '.join(CONTROLLERS)}")
+        if not isinstance(per_axis, Mapping):
+            raise ConfigError(f"{path}: [{name}] must hold [{name}.x], [{name}.y], [{name}.z] tables")
+        out[name] = {}
+        for axis, table in per_axis.items():
+            if axis not in AXES or not isinstance(table, Mapping):
+                raise ConfigError(f"{path}: [{name}.{axis}] is not an axis table ({', '.join(AXES)})")
+            try:
+                controller_config(name, axis, **table)  # validates names and values now, not mid-run
+            except (TypeError, ValueError) as exc:
+                raise ConfigError(f"{path}: [{name}.{axis}] {exc}") from None
+            out[name][axis] = dict(table)
+    return out

@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from esaf2c_offboard.config import AppConfig, ConfigError, dump_config, load_config
+from esaf2c_offboard.control import NAMES
 from esaf2c_offboard.flight import Flight, FlightResult
-from esaf2c_offboard.link.telemetry import VelocityLimits
-from esaf2c_offboard.link.url import parse_url
+from esaf2c_offboard.link import BACKENDS, FLAVOURS, PX4, VehicleLink
 from esaf2c_offboard.log import (
     FlightLog,
     format_summary,
@@ -57,14 +57,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", metavar="SECTION.KEY=VALUE", action="append", default=[],
                    help="override one config value (repeatable), e.g. --set failsafe.position_max_age_s=0.5")
     p.add_argument("--print-config", action="store_true", help="print the merged config as TOML and exit")
-    p.add_argument("--controller", choices=("pid", "t1fsmc", "it2fsmc", "esaf2c"), help="controller to fly")
+    p.add_argument("--controller", choices=NAMES, help="controller to fly")
     p.add_argument("--url", help="connection string (link.url), e.g. udpin://0.0.0.0:14540, tcp://127.0.0.1:5760")
-    p.add_argument("--backend", choices=("pymavlink", "mavsdk"), help="link backend (link.backend)")
+    p.add_argument("--backend", choices=BACKENDS, help="link backend (link.backend)")
     p.add_argument("--summary-json", metavar="PATH", help="write the flight summary as JSON")
     p.add_argument("--plot", metavar="PNG", help="write a plot of the flight")
     p.add_argument("--sitl", action="store_true",
                    help="start the bundled simulator (esaf2c-sitl) as a child process on loopback and fly it")
-    p.add_argument("--sitl-autopilot", choices=("px4", "ardupilot"), default="px4",
+    p.add_argument("--sitl-autopilot", choices=tuple(FLAVOURS), default=PX4.name,
                    help="flavour of the simulated autopilot (with --sitl)")
     p.add_argument("--speed", type=float, default=5.0, help="--sitl: simulation speed-up factor (default 5)")
     p.add_argument("--no-gusts", action="store_true", help="--sitl: no wind gusts")
@@ -79,11 +79,10 @@ def _free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def make_link(cfg: AppConfig) -> Any:
-    """The link backend the config names, not yet connected."""
+def make_link(cfg: AppConfig) -> VehicleLink:
+    """The link backend the config names, not yet opened; ConfigError for signing with MAVSDK."""
     key = bytes.fromhex(cfg.link.signing_key) if cfg.link.signing_key else None
-    limits = VelocityLimits(cfg.vehicle.max_vel_xy_mps, cfg.vehicle.max_vel_up_mps, cfg.vehicle.max_vel_down_mps)
-    common: dict[str, Any] = {"source_system": cfg.link.source_system, "limits": limits,
+    common: dict[str, Any] = {"source_system": cfg.link.source_system, "limits": cfg.vehicle.velocity_limits(),
                               "autopilot": cfg.link.autopilot, "target_system": cfg.link.target_system,
                               "max_jump_m": cfg.failsafe.max_jump_m}
     if cfg.link.backend == "mavsdk":
@@ -122,11 +121,9 @@ async def fly(cfg: AppConfig, args: argparse.Namespace) -> FlightResult:
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, flight.request_stop, sig.name)
     try:
-        if hasattr(link, "open"):
-            await link.open()
+        await link.open()
         if args.sitl:
-            port = parse_url(cfg.link.url).port or link.local_port
-            cmd = sitl_command(port, args)
+            cmd = sitl_command(link.local_port, args)
             log.info("starting the simulator: %s", " ".join(cmd[1:]))
             child = await asyncio.create_subprocess_exec(*cmd, stdin=asyncio.subprocess.DEVNULL,
                                                          start_new_session=True)

@@ -16,8 +16,12 @@ from typing import Any
 
 import tomli_w
 
-from esaf2c_offboard.control import controller_config
+from esaf2c_offboard.control import AXES, NAMES, controller_config
+from esaf2c_offboard.link import BACKENDS, FLAVOURS
+from esaf2c_offboard.link.telemetry import VelocityLimits
 from esaf2c_offboard.link.url import DEFAULT_URL, parse_url
+from esaf2c_offboard.link.wire import DIALECT
+from esaf2c_offboard.phases import Action
 from esaf2c_offboard.tomlconfig import ConfigError, build, merge, option, parse_override, read_toml
 
 __all__ = ["AppConfig", "ConfigError", "config_from_dict", "dump_config", "load_config", "parse_override"]
@@ -31,10 +35,11 @@ class LinkConfig:
     """How to reach the vehicle (see ``link.url`` for the connection strings)."""
 
     url: str = _opt(DEFAULT_URL, doc="connection string")
-    backend: str = _opt("pymavlink", choices=("pymavlink", "mavsdk"), doc="link implementation")
-    autopilot: str = _opt("auto", choices=("auto", "px4", "ardupilot"), doc="flavour; auto = from HEARTBEAT")
+    backend: str = _opt(BACKENDS[0], choices=BACKENDS, doc="link implementation")
+    autopilot: str = _opt("auto", choices=("auto", *FLAVOURS), doc="flavour; auto = from HEARTBEAT")
     source_system: int = _opt(1, 1, 255, doc="our MAVLink system id")
-    source_component: int = _opt(191, 1, 255, doc="our component id (191 = onboard computer)")
+    source_component: int = _opt(DIALECT.MAV_COMP_ID_ONBOARD_COMPUTER, 1, 255,
+                                 doc="our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)")
     target_system: int = _opt(0, 0, 255, doc="vehicle system id; 0 = first autopilot heard")
     signing_key: str = _opt("", doc="MAVLink 2 signing key, 64 hex digits; empty = unsigned")
     accept_unsigned: bool = _opt(False, doc="with a key: still accept unsigned packets")
@@ -60,10 +65,11 @@ class LoopConfig:
 class VehicleConfig:
     """Limits on what we command and how long we wait for the autopilot."""
 
-    max_vel_xy_mps: float = _opt(1.0, 0.0, 20.0, lo_open=True, doc="horizontal velocity limit per axis, m/s")
+    max_vel_xy_mps: float = _opt(1.0, 0.0, 20.0, lo_open=True,
+                                 doc="horizontal speed limit, m/s: on the norm of (vx, vy), as MPC_XY_VEL_MAX")
     max_vel_up_mps: float = _opt(1.0, 0.0, 10.0, lo_open=True, doc="climb limit, m/s")
     max_vel_down_mps: float = _opt(0.7, 0.0, 10.0, lo_open=True, doc="descent limit, m/s")
-    max_accel_mps2: float = _opt(4.0, 0.0, 100.0, lo_open=True, doc="slew limit of the setpoint, m/s^2")
+    max_accel_mps2: float = _opt(4.0, 0.0, 100.0, lo_open=True, doc="slew limit of the setpoint per axis, m/s^2")
     prestream_s: float = _opt(1.0, 0.0, 10.0, doc="setpoints streamed before OFFBOARD, s")
     ready_timeout_s: float = _opt(90.0, 0.0, 3600.0, lo_open=True, doc="bounded wait for mode + arm, s")
     arm_retry_s: float = _opt(2.0, 0.0, 60.0, lo_open=True, doc="time between arming tries, s")
@@ -71,6 +77,10 @@ class VehicleConfig:
     takeoff_timeout_s: float = _opt(30.0, 0.0, 600.0, lo_open=True, doc="NAV_TAKEOFF climb wait, s")
     takeoff_tolerance_m: float = _opt(0.15, 0.0, 5.0, lo_open=True, doc="takeoff done within this of alt, m")
     land_timeout_s: float = _opt(60.0, 0.0, 600.0, lo_open=True, doc="wait for touchdown + disarm, s")
+
+    def velocity_limits(self) -> VelocityLimits:
+        """The setpoint limits these fields declare: the flight's shaper and the link's final guard both hold them."""
+        return VelocityLimits(self.max_vel_xy_mps, self.max_vel_up_mps, self.max_vel_down_mps)
 
 
 @dataclass(frozen=True)
@@ -99,24 +109,27 @@ class MissionConfig:
     sine_duration_s: float = _opt(30.0, 0.0, 1e5, lo_open=True, doc="sine: duration, s")
 
 
+_HOLD_OR_LAND = (Action.HOLD, Action.LAND)
+
+
 @dataclass(frozen=True)
 class FailsafeConfig:
     """When the app stops flying the mission and what it does then."""
 
     position_max_age_s: float = _opt(0.3, 0.0, 10.0, lo_open=True, doc="older position = stale, s")
     stale_zero_s: float = _opt(0.5, 0.0, 10.0, doc="zero-velocity setpoints before the mode switch, s")
-    stale_action: str = _opt("hold", choices=("hold", "land"), doc="after a stale position")
+    stale_action: str = _opt(Action.HOLD, choices=_HOLD_OR_LAND, doc="after a stale position")
     max_jump_m: float = _opt(1.0, 0.0, 100.0, lo_open=True, doc="reject positions jumping more, m")
     runaway_u_mps: float = _opt(10.0, 0.0, 1000.0, lo_open=True, doc="|controller output| above = runaway, m/s")
     max_error_m: float = _opt(5.0, 0.0, 1000.0, lo_open=True, doc="|tracking error| above = runaway, m")
     fence_north_m: tuple[float, float] = _opt((-10.0, 10.0), doc="geofence north min, max (m)")
     fence_east_m: tuple[float, float] = _opt((-10.0, 10.0), doc="geofence east min, max (m)")
     fence_alt_max_m: float = _opt(5.0, 0.0, 1e4, lo_open=True, doc="geofence ceiling, m")
-    fence_action: str = _opt("land", choices=("hold", "land"), doc="outside the geofence")
-    signal_action: str = _opt("land", choices=("hold", "land"), doc="on Ctrl-C / SIGTERM")
+    fence_action: str = _opt(Action.LAND, choices=_HOLD_OR_LAND, doc="outside the geofence")
+    signal_action: str = _opt(Action.LAND, choices=_HOLD_OR_LAND, doc="on Ctrl-C / SIGTERM")
     resume_on_mode_return: bool = _opt(False, doc="resume when the pilot hands the mode back")
     mode_return_wait_s: float = _opt(10.0, 0.0, 3600.0, doc="how long to wait for that, s")
-    on_vehicle_restart: str = _opt("exit", choices=("exit", "wait"), doc="vehicle rebooted mid-flight")
+    on_vehicle_restart: str = _opt(Action.EXIT, choices=(Action.EXIT, Action.WAIT), doc="vehicle rebooted mid-flight")
     restart_wait_s: float = _opt(30.0, 0.0, 3600.0, doc="with wait: how long for the pilot to hand it back, s")
 
 
@@ -124,7 +137,7 @@ class FailsafeConfig:
 class ControllerConfig:
     """Which controller flies and the per-axis parameter overrides (paper values by default)."""
 
-    name: str = _opt("esaf2c", choices=("pid", "t1fsmc", "it2fsmc", "esaf2c"), doc="controller")
+    name: str = _opt("esaf2c", choices=NAMES, doc="controller")
     x: dict[str, Any] = _opt({}, doc="overrides of the x (north) controller")  # noqa: RUF009 - a field()
     y: dict[str, Any] = _opt({}, doc="overrides of the y (east) controller")  # noqa: RUF009 - a field()
     z: dict[str, Any] = _opt({}, doc="overrides of the z (down) controller")  # noqa: RUF009 - a field()
@@ -173,7 +186,7 @@ def _check(cfg: AppConfig) -> None:
                   and p.alt_m < f.fence_alt_max_m)
         if not inside and cfg.mission.kind != "sine":
             raise ConfigError(f"mission.points[{i}]: outside the geofence (failsafe.fence_*)")
-    for axis in ("x", "y", "z"):
+    for axis in AXES:
         controller_params(cfg, axis)
 
 
@@ -210,7 +223,7 @@ def config_to_dict(cfg: AppConfig, with_controller_defaults: bool = True) -> dic
             if isinstance(value, tuple):
                 section[key] = list(value)
     if with_controller_defaults:
-        for axis in ("x", "y", "z"):
+        for axis in AXES:
             out["controller"][axis] = dataclasses.asdict(controller_params(cfg, axis))
     return out
 

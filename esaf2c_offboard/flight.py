@@ -4,8 +4,11 @@ connect -> wait for a valid position -> pre-stream setpoints (PX4) -> OFFBOARD /
 checked in the HEARTBEAT -> arm (retried within a bounded wait) -> take off (ArduCopter:
 MAV_CMD_NAV_TAKEOFF; PX4: the controllers fly the first step from the ground) -> fly the
 mission -> land -> disarm. One ESAF2C (or PID, T1-FSMC, IT2-FSMC) per NED axis turns
-e = x_d - x and edot = v_d - v into a velocity setpoint (m/s), clamped per axis and
-slew-limited, sent velocity-only with yaw held.
+e = x_d - x and edot = v_d - v into a velocity setpoint (m/s), slew-limited per axis and
+held to the velocity limits (the horizontal ones on the norm of (vx, vy)), sent velocity-only
+with yaw held. Each control step runs ``Flight.STEP`` in order: the failsafe checks in their
+priority (vehicle reboot, mode taken, stale position, geofence, runaway) between the stages
+that compute what the next ones need.
 
 Clock: in ``vehicle`` mode the loop steps on each LOCAL_POSITION_NED and takes dt from its
 time_boot_ms, so a SITL running K times faster than real time flies a 30 s mission in
@@ -23,11 +26,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from esaf2c_offboard.config import AppConfig, controller_params
-from esaf2c_offboard.control import AxisController, controller_from_config
+from esaf2c_offboard.control import AXES, AxisController, controller_from_config
 from esaf2c_offboard.link import VehicleLink
-from esaf2c_offboard.link.telemetry import Position
-from esaf2c_offboard.log import AXES, FlightLog, Sample, link_columns, summarize
+from esaf2c_offboard.link.telemetry import Position, VelocityLimits
+from esaf2c_offboard.log import FlightLog, Sample, link_columns, summarize
 from esaf2c_offboard.mission import Mission
+from esaf2c_offboard.phases import Action, Phase
 
 log = logging.getLogger(__name__)
 Vec3 = tuple[float, float, float]
@@ -47,11 +51,10 @@ class _Interrupted(Exception):
 
 @dataclass(frozen=True)
 class Failsafe:
-    """Why the mission stopped and what to do: ``land``, ``hold``, ``release`` (stop commanding), ``exit``, or
-    ``wait`` (a rebooted vehicle: command nothing until the pilot hands it back)."""
+    """Why the mission stopped (``stale_position``, ``geofence``, ...) and what to do about it."""
 
     reason: str
-    action: str
+    action: Action
     vehicle_t_s: float  # when it tripped, on the vehicle's clock (s since its boot, extrapolated)
 
 
@@ -69,23 +72,17 @@ class FlightResult:
 
 @dataclass
 class SetpointShaper:
-    """Per-axis clamp and slew limit of the velocity setpoint (NED, m/s; slew m/s^2)."""
+    """The velocity setpoint (NED, m/s) slew-limited per axis to ``accel_mps2`` (m/s^2), then held to ``limits``."""
 
-    xy_mps: float
-    up_mps: float
-    down_mps: float
+    limits: VelocityLimits
     accel_mps2: float
     last: Vec3 = ZERO
 
     def step(self, u: Vec3, dt_s: float) -> Vec3:
-        """The next setpoint: ``u`` clamped to the limits and to ``accel_mps2 * dt_s`` from the last one."""
-        bounds = ((-self.xy_mps, self.xy_mps), (-self.xy_mps, self.xy_mps), (-self.up_mps, self.down_mps))
+        """The next setpoint: ``u`` within ``accel_mps2 * dt_s`` of the last one per axis, then within the limits."""
         dv = self.accel_mps2 * dt_s
-        out = []
-        for ui, prev, (lo, hi) in zip(u, self.last, bounds):
-            v = min(max(ui, prev - dv), prev + dv)
-            out.append(min(max(v, lo), hi))
-        self.last = (out[0], out[1], out[2])
+        slewed = [min(max(ui, prev - dv), prev + dv) for ui, prev in zip(u, self.last)]
+        self.last = self.limits.clamp((slewed[0], slewed[1], slewed[2]))
         return self.last
 
 
@@ -114,6 +111,17 @@ def outside_fence(pos_ned_m: Vec3, north: tuple[float, float], east: tuple[float
     return not (north[0] <= x <= north[1] and east[0] <= y <= east[1] and -z <= alt_max_m)
 
 
+def missed_deadlines(last_s: float, now_s: float, period_s: float) -> int:
+    """How many control periods passed with no control step between steps at ``last_s`` and ``now_s`` (s).
+
+    A deadline is missed when its period passed with no step: the gap less one period, in whole periods,
+    rounded to the nearest (a step up to half a period late is on time), so 0 up to 1.5 periods, 1 up to 2.5.
+    The flight counts them on the loop's clock (vehicle time_boot_ms, or the wall clock's deadlines) over the
+    mission, up to its end; never across a wait for the pilot (no deadlines then).
+    """
+    return max(math.ceil((now_s - last_s) / period_s - 1.5), 0)
+
+
 def runaway(u_raw: Vec3, e: Vec3, runaway_u_mps: float, max_error_m: float) -> str | None:
     """Why a control output is unusable: non-finite, beyond ``runaway_u_mps`` or error beyond ``max_error_m``."""
     if not all(math.isfinite(v) for v in u_raw):
@@ -125,20 +133,37 @@ def runaway(u_raw: Vec3, e: Vec3, runaway_u_mps: float, max_error_m: float) -> s
     return None
 
 
+@dataclass(slots=True)
+class _Step:
+    """One control step as it passes through :attr:`Flight.STEP`: its position, its time (the loop's clock, s)
+    and the vehicle's clock now (s), then what the stages compute (dt, mission time, reference, errors, output)."""
+
+    pos: Position
+    fresh: bool
+    tick_s: float
+    now_v: float
+    dt: float = 0.0
+    t_m: float = 0.0
+    ref: Vec3 = ZERO
+    e: Vec3 = ZERO
+    edot: Vec3 = ZERO
+    u_raw: Vec3 = ZERO
+
+
 class Flight:
     """One flight of the mission over ``link``; ``await run()`` returns the FlightResult."""
 
     def __init__(self, cfg: AppConfig, link: VehicleLink, flight_log: FlightLog | None = None) -> None:
         self.cfg = cfg
         self.link = link
+        self.vehicle = link.state
         self.log = flight_log if flight_log is not None else FlightLog()
         self.controllers: list[AxisController] = [
             controller_from_config(controller_params(cfg, a), a) for a in AXES]
-        v = cfg.vehicle
-        self.shaper = SetpointShaper(v.max_vel_xy_mps, v.max_vel_up_mps, v.max_vel_down_mps, v.max_accel_mps2)
+        self.shaper = SetpointShaper(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2)
         self.edot_filter = EdotFilter(cfg.loop.edot_filter_hz)
         self.period_s = 1.0 / cfg.loop.rate_hz
-        self.phase = "connect"
+        self.phase = Phase.CONNECT
         self.mission: Mission | None = None
         self.failsafe: Failsafe | None = None
         self.failsafe_history: list[str] = []
@@ -149,6 +174,7 @@ class Flight:
         self._t0: float | None = None
         self._last_t: float | None = None
         self._resume_mission_t_s = 0.0   # mission time the next first step starts at (after a reboot)
+        #: control periods of the mission that passed with no control step (see :func:`missed_deadlines`)
         self.missed_deadlines = 0
         #: vehicle-clock s at which the position went stale (None while it is fresh)
         self.stale_since_s: float | None = None
@@ -189,81 +215,79 @@ class Flight:
         code = 0 if reason == "ok" else 1
         summary = self._summary(fs, landed, reason)
         summary["failsafes"] = list(self.failsafe_history)
-        if self.cfg.loop.clock == "wall":
-            summary["missed_deadlines"] = self.missed_deadlines
         return FlightResult(code, reason, fs, landed, summary, self.log.samples)
 
     async def _connect(self) -> None:
-        self.phase = "connect"
+        self.phase = Phase.CONNECT
         try:
             autopilot = await self.link.connect(self.cfg.link.connect_timeout_s)
         except TimeoutError as exc:
             raise FlightError(str(exc)) from None
-        log.info("connected to %s, mode %s", autopilot.name, self.link.mode or "?")
-        await self.link.request_rates(self.cfg.loop.rate_hz)
-        self._restarts0 = self.link.restarts
+        log.info("connected to %s, mode %s", autopilot.name, self.vehicle.mode or "?")
+        await self.link.commands.request_rates(self.cfg.loop.rate_hz)
+        self._restarts0 = self.vehicle.restarts
 
     async def _wait_for_position(self) -> None:
-        self.phase = "wait_position"
-        ok = await self._wait_until(lambda: self.link.position is not None, self.cfg.vehicle.position_timeout_s,
+        self.phase = Phase.WAIT_POSITION
+        ok = await self._wait_until(lambda: self.vehicle.position is not None, self.cfg.vehicle.position_timeout_s,
                                     wall_fallback=True)
         if not ok:
             raise FlightError(f"no valid LOCAL_POSITION_NED within {self.cfg.vehicle.position_timeout_s:g} s")
-        p = self.link.position
+        p = self.vehicle.position
         assert p is not None
         self.mission = Mission(self.cfg.mission, p.pos_ned_m)
         log.info("position valid: NED %.2f %.2f %.2f m", *p.pos_ned_m)
 
     async def _prestream(self) -> None:
-        assert self.link.autopilot is not None
-        if self.link.autopilot.takeoff_command:
+        assert self.vehicle.autopilot is not None
+        if self.vehicle.autopilot.takeoff_command:
             return
-        self.phase = "prestream"
+        self.phase = Phase.PRESTREAM
         await self._sleep_vehicle(self.cfg.vehicle.prestream_s)
 
     async def _enter_offboard_and_arm(self) -> None:
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None
         want = autopilot.offboard_mode
-        self.phase = "arming_quiet" if autopilot.takeoff_command else "arming"
+        self.phase = Phase.ARMING_QUIET if autopilot.takeoff_command else Phase.ARMING
         timeout = self.cfg.vehicle.ready_timeout_s
-        deadline = self.link.vehicle_time_s() + timeout
+        deadline = self.vehicle.now_s() + timeout
         while True:
-            if self.link.mode != want:
-                await self.link.set_mode(want)
-                await self._wait_until(lambda: self.link.mode == want, 1.0)
-            if self.link.mode == want and not self.link.armed:
-                await self.link.arm()
-                await self._wait_until(lambda: self.link.armed, 1.0)
-            if self.link.mode == want and self.link.armed:
+            if self.vehicle.mode != want:
+                await self.link.commands.set_mode(want)
+                await self._wait_until(lambda: self.vehicle.mode == want, 1.0)
+            if self.vehicle.mode == want and not self.vehicle.armed:
+                await self.link.commands.arm()
+                await self._wait_until(lambda: self.vehicle.armed, 1.0)
+            if self.vehicle.mode == want and self.vehicle.armed:
                 log.info("%s and armed", want)
                 return
-            if self.link.vehicle_time_s() > deadline:
-                last = self.link.statustexts[-1] if self.link.statustexts else "none"
+            if self.vehicle.now_s() > deadline:
+                last = self.vehicle.statustexts[-1] if self.vehicle.statustexts else "none"
                 raise FlightError(f"vehicle not ready within vehicle.ready_timeout_s = {timeout:g} s "
-                                  f"(mode {self.link.mode or '?'}, armed {self.link.armed}; "
+                                  f"(mode {self.vehicle.mode or '?'}, armed {self.vehicle.armed}; "
                                   f"last autopilot message: {last})")
             await self._sleep_vehicle(self.cfg.vehicle.arm_retry_s)
 
     async def _take_off(self) -> None:
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None and self.mission is not None
         if autopilot.takeoff_command:
-            self.phase = "takeoff"
+            self.phase = Phase.TAKEOFF
             alt = -self.mission.first_target_ned_m[2]
             log.info("taking off to %.2f m with MAV_CMD_NAV_TAKEOFF", alt)
-            if not await self.link.takeoff(alt):
+            if not await self.link.commands.takeoff(alt):
                 raise FlightError(f"MAV_CMD_NAV_TAKEOFF to {alt:.2f} m refused")
             tol = self.cfg.vehicle.takeoff_tolerance_m
 
             def high_enough() -> bool:
-                p = self.link.position
+                p = self.vehicle.position
                 return p is not None and -p.pos_ned_m[2] >= alt - tol
 
             if not await self._wait_until(high_enough, self.cfg.vehicle.takeoff_timeout_s):
                 raise FlightError(f"take-off to {alt:.2f} m not reached within {self.cfg.vehicle.takeoff_timeout_s:g} s")
         self._mission_done = False
-        self.phase = "control"
+        self.phase = Phase.CONTROL
 
     async def _fly_mission(self) -> None:
         while True:
@@ -273,8 +297,8 @@ class Flight:
                 log.info("mission complete")
                 return
             if self.signal is not None and self.failsafe is None:
-                self.failsafe = Failsafe(f"signal:{self.signal}", self.cfg.failsafe.signal_action,
-                                         self.link.vehicle_time_s())
+                self.failsafe = Failsafe(f"signal:{self.signal}", Action(self.cfg.failsafe.signal_action),
+                                         self.vehicle.now_s())
                 self.failsafe_history.append(self.failsafe.reason)
             fs = self.failsafe
             if fs is None:
@@ -287,28 +311,28 @@ class Flight:
 
     async def _finish(self) -> bool:
         fs = self.failsafe
-        if fs is None or fs.action == "land":
+        if fs is None or fs.action == Action.LAND:
             return await self._land()
-        if fs.action == "hold":
-            return self.link.on_ground
-        self.phase = "released"
-        return self.link.on_ground
+        if fs.action == Action.HOLD:
+            return self.vehicle.on_ground
+        self.phase = Phase.RELEASED
+        return self.vehicle.on_ground
 
     # -- the pieces ----------------------------------------------------------------------
     async def _recover(self, fs: Failsafe) -> bool:
         """Act on a failsafe; True when control resumes (the pilot handed the mode back)."""
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None
-        if fs.action in ("land", "exit"):
+        if fs.action in (Action.LAND, Action.EXIT):
             return False
-        if fs.action == "wait":
+        if fs.action == Action.WAIT:
             return await self._wait_for_restarted_vehicle()
-        if fs.action == "hold":
-            self.phase = "hold"
-            await self.link.set_mode(autopilot.hold_mode)
+        if fs.action == Action.HOLD:
+            self.phase = Phase.HOLD
+            await self.link.commands.set_mode(autopilot.hold_mode)
         else:
-            log.warning("pilot took the vehicle (mode %s): no more setpoints", self.link.mode)
-            self.phase = "released"
+            log.warning("pilot took the vehicle (mode %s): no more setpoints", self.vehicle.mode)
+            self.phase = Phase.RELEASED
         if not self.cfg.failsafe.resume_on_mode_return or self.signal is not None:
             return False
         return await self._wait_for_hand_back(self.cfg.failsafe.mode_return_wait_s)
@@ -321,14 +345,14 @@ class Flight:
         arms a vehicle that rebooted. Mission time resumes where the reboot stopped it, in the local
         frame the autopilot reports now (an EKF that reset its origin moves the points with it).
         """
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None
-        self.phase = "released"
-        self._restarts0 = self.link.restarts
+        self.phase = Phase.RELEASED
+        self._restarts0 = self.vehicle.restarts
         mission_t_s = self._last_t - self._t0 if self._last_t is not None and self._t0 is not None else 0.0
         log.warning("vehicle rebooted: commanding nothing until it is armed and %s is handed back",
                     autopilot.offboard_mode)
-        await self.link.request_rates(self.cfg.loop.rate_hz)
+        await self.link.commands.request_rates(self.cfg.loop.rate_hz)
         if self.signal is not None or not await self._wait_for_hand_back(self.cfg.failsafe.restart_wait_s):
             return False
         self._t0, self._resume_mission_t_s = None, mission_t_s
@@ -339,20 +363,20 @@ class Flight:
         position, in a HEARTBEAT newer than the wait's start; True then (phase ``control``), False after
         ``timeout_s`` of vehicle time. PX4 accepts OFFBOARD only while setpoints stream; zero ones move nothing
         in any other mode."""
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None
-        self.phase = "wait_mode"
+        self.phase = Phase.WAIT_MODE
         log.info("waiting up to %g s for %s to be handed back", timeout_s, autopilot.offboard_mode)
-        mark = self.link.heartbeat_wall_s
-        away = [self.link.mode != autopilot.offboard_mode]  # already out of it (our HOLD, the pilot's mode)
+        mark = self.vehicle.heartbeat_wall_s
+        away = [self.vehicle.mode != autopilot.offboard_mode]  # already out of it (our HOLD, the pilot's mode)
 
         def handed_back() -> bool:
-            if self.link.heartbeat_wall_s <= mark:
+            if self.vehicle.heartbeat_wall_s <= mark:
                 return False
-            if self.link.mode != autopilot.offboard_mode:
+            if self.vehicle.mode != autopilot.offboard_mode:
                 away[0] = True
                 return False
-            return away[0] and self.link.armed and self._position_fresh()
+            return away[0] and self.vehicle.armed and self._position_fresh()
 
         back = await self._wait_until(handed_back, timeout_s)
         if back:
@@ -362,58 +386,58 @@ class Flight:
             self._last_t = None
             self.edot_filter = EdotFilter(self.cfg.loop.edot_filter_hz)   # e moved while away: no derivative kick
             self.shaper.last = ZERO                                       # it was hovering under the autopilot
-            self.phase = "control"
+            self.phase = Phase.CONTROL
         return back
 
     async def _land(self) -> bool:
-        autopilot = self.link.autopilot
+        autopilot = self.vehicle.autopilot
         assert autopilot is not None
-        self.phase = "land"
-        deadline = self.link.vehicle_time_s() + self.cfg.vehicle.land_timeout_s
-        while self.link.mode != autopilot.land_mode and not self.link.on_ground:
-            await self.link.set_mode(autopilot.land_mode)
-            if await self._wait_until(lambda: self.link.mode == autopilot.land_mode or self.link.on_ground, 1.0,
+        self.phase = Phase.LAND
+        deadline = self.vehicle.now_s() + self.cfg.vehicle.land_timeout_s
+        while self.vehicle.mode != autopilot.land_mode and not self.vehicle.on_ground:
+            await self.link.commands.set_mode(autopilot.land_mode)
+            if await self._wait_until(lambda: self.vehicle.mode == autopilot.land_mode or self.vehicle.on_ground, 1.0,
                                       interruptible=False):
                 break
-            if self.link.vehicle_time_s() > deadline:
+            if self.vehicle.now_s() > deadline:
                 log.error("vehicle did not accept %s", autopilot.land_mode)
                 return False
         log.info("landing")
-        remaining = max(deadline - self.link.vehicle_time_s(), 0.0)
-        if not await self._wait_until(lambda: self.link.on_ground, remaining, interruptible=False):
+        remaining = max(deadline - self.vehicle.now_s(), 0.0)
+        if not await self._wait_until(lambda: self.vehicle.on_ground, remaining, interruptible=False):
             log.error("not landed within vehicle.land_timeout_s = %g s", self.cfg.vehicle.land_timeout_s)
             return False
-        if self.link.armed and not await self._wait_until(lambda: not self.link.armed, 3.0, interruptible=False):
-            await self.link.disarm()
-            await self._wait_until(lambda: not self.link.armed, 2.0, interruptible=False)
-        log.info("landed%s", "" if not self.link.armed else " (still armed)")
+        if self.vehicle.armed and not await self._wait_until(lambda: not self.vehicle.armed, 3.0, interruptible=False):
+            await self.link.commands.disarm()
+            await self._wait_until(lambda: not self.vehicle.armed, 2.0, interruptible=False)
+        log.info("landed%s", "" if not self.vehicle.armed else " (still armed)")
         return True
 
     async def _abort_on_ground_or_land(self) -> bool:
-        if not self.link.armed or self.link.autopilot is None:
-            self.phase = "released"
-            return self.link.on_ground
-        if self.signal is not None and self.cfg.failsafe.signal_action == "hold":
-            self.phase = "hold"
-            await self.link.set_mode(self.link.autopilot.hold_mode)
-            return self.link.on_ground
+        if not self.vehicle.armed or self.vehicle.autopilot is None:
+            self.phase = Phase.RELEASED
+            return self.vehicle.on_ground
+        if self.signal is not None and self.cfg.failsafe.signal_action == Action.HOLD:
+            self.phase = Phase.HOLD
+            await self.link.commands.set_mode(self.vehicle.autopilot.hold_mode)
+            return self.vehicle.on_ground
         return await self._land()
 
     def request_stop(self, name: str) -> None:
-        """Ctrl-C / SIGTERM: land (or hold) and wait until landed; a second request is ignored."""
+        """Ctrl-C / SIGTERM: land and wait until landed (or hold); a second request is ignored."""
         if self.signal is not None:
             log.warning("%s again: still landing, please wait", name)
             return
-        log.warning("%s: %s", name, "landing" if self.cfg.failsafe.signal_action == "land" else "holding")
+        log.warning("%s: %s", name, "landing" if self.cfg.failsafe.signal_action == Action.LAND else "holding")
         self.signal = name
-        if self.phase == "control":
+        if self.phase == Phase.CONTROL:
             self._trip(f"signal:{name}", self.cfg.failsafe.signal_action)
         self._event.set()
         self._tick.set()
 
     def _position_fresh(self) -> bool:
-        p = self.link.position
-        return p is not None and self.link.vehicle_time_s() - p.t_s <= self.cfg.failsafe.position_max_age_s
+        p = self.vehicle.position
+        return p is not None and self.vehicle.now_s() - p.t_s <= self.cfg.failsafe.position_max_age_s
 
     async def _wait_until(self, pred: Callable[[], bool], timeout_s: float, *, interruptible: bool = True,
                           wall_fallback: bool = False) -> bool:
@@ -421,14 +445,14 @@ class Flight:
 
         ``wall_fallback``: before the vehicle has sent a timestamp, the timeout runs on the wall clock.
         """
-        start_v, start_w = self.link.vehicle_time_s(), time.monotonic()
+        start_v, start_w = self.vehicle.now_s(), time.monotonic()
         while True:
             if pred():
                 return True
             if interruptible and self.signal is not None:
                 raise _Interrupted()
-            elapsed = self.link.vehicle_time_s() - start_v
-            if wall_fallback and not self.link.clock.started:
+            elapsed = self.vehicle.now_s() - start_v
+            if wall_fallback and not self.vehicle.clock.started:
                 elapsed = time.monotonic() - start_w
             if elapsed >= timeout_s:
                 return False
@@ -445,9 +469,9 @@ class Flight:
     async def _tick_loop(self) -> None:
         if self.cfg.loop.clock == "vehicle":
             while self._running:
-                timeout = 2.0 * self.period_s / self.link.clock.speed
-                pos = await self.link.next_position(timeout)
-                latest = pos if pos is not None else self.link.position
+                timeout = 2.0 * self.period_s / self.vehicle.clock.speed
+                pos = await self.vehicle.next_position(timeout)
+                latest = pos if pos is not None else self.vehicle.position
                 self._on_tick(latest, pos is not None, latest.t_s if latest is not None else 0.0)
                 self._tick.set()
         else:
@@ -462,119 +486,171 @@ class Flight:
                     await asyncio.sleep(delay)
                 elif -delay > self.period_s:
                     behind = int(-delay / self.period_s)
-                    if self.phase == "control":
-                        missed = self._deadlines_in_mission(deadline, behind)
-                        self.missed_deadlines += missed
-                        log.debug("%d deadlines missed (%.2f ms late)", missed, -delay * 1e3)
+                    log.debug("%d deadlines skipped (%.2f ms late)", behind, -delay * 1e3)
                     k += behind
                     deadline = start + k * self.period_s
-                pos = self.link.position
+                pos = self.vehicle.position
                 self._on_tick(pos, pos is not None and pos is not last_seen, deadline)
                 last_seen = pos
                 self._tick.set()
 
-    def _deadlines_in_mission(self, first_s: float, n: int) -> int:
-        """How many of the ``n`` deadlines from ``first_s`` (one period apart) fall inside the mission (it starts
-        at its first control step, so none before that)."""
-        if self._t0 is None or self.mission is None:
-            return 0
-        end_s = self._t0 + self.mission.duration_s
-        return max(0, min(n, math.ceil((end_s - first_s) / self.period_s)))
-
     def _on_tick(self, pos: Position | None, fresh: bool, tick_s: float) -> None:
         phase = self.phase
-        if phase in ("prestream", "arming", "wait_mode"):
+        if phase in (Phase.PRESTREAM, Phase.ARMING, Phase.WAIT_MODE):
             self.link.send_velocity_ned(ZERO)
-        elif phase == "control" and pos is not None:
+        elif phase == Phase.CONTROL and pos is not None:
             self._control_step(pos, fresh, tick_s)
 
     def _trip(self, reason: str, action: str) -> None:
+        """Trip the failsafe ``reason`` with ``action`` (an Action or the config's word for one), unless one has."""
         if self.failsafe is None:
-            self.failsafe = Failsafe(reason, action, self.link.vehicle_time_s())
+            self.failsafe = Failsafe(reason, Action(action), self.vehicle.now_s())
             self.failsafe_history.append(reason)
-            self.phase = "failsafe"
+            self.phase = Phase.FAILSAFE
             self._event.set()
 
     def _control_step(self, pos: Position, fresh: bool, tick_s: float) -> None:
-        """One step: failsafe checks, e and edot, three controllers, shaping, send, log.
+        """One step on a position: the stages of :attr:`STEP` in order, until one ends the step.
 
         ``tick_s`` is the step's time: the position's time_boot_ms (vehicle clock) or the
         monotonic deadline (wall clock); dt is the difference of consecutive ones, capped at
         ``failsafe.position_max_age_s`` so a gap never reaches the controllers as one huge step.
         """
+        now_v = self.vehicle.now_s() if not fresh else max(pos.t_s, self.vehicle.now_s())
+        step = _Step(pos, fresh, tick_s, now_v)
+        for stage in self.STEP:
+            if stage(self, step):
+                return
+
+    def _check_restart(self, step: _Step) -> bool:
+        """Failsafe: the vehicle rebooted (its time_boot_ms went back): ``failsafe.on_vehicle_restart``."""
+        if self.vehicle.restarts == self._restarts0:
+            return False
+        self._trip("vehicle_restart", self.cfg.failsafe.on_vehicle_restart)
+        return True
+
+    def _check_mode(self, step: _Step) -> bool:
+        """Failsafe: out of OFFBOARD / GUIDED: no setpoint at once; release once it lasted ``MODE_CONFIRM_S``."""
+        autopilot = self.vehicle.autopilot
+        assert autopilot is not None
+        if self.vehicle.mode == autopilot.offboard_mode:
+            self._mode_lost_since = None
+            return False
+        if self._mode_lost_since is None:
+            self._mode_lost_since = step.now_v
+        if step.now_v - self._mode_lost_since >= MODE_CONFIRM_S:
+            self._trip(f"mode_taken:{self.vehicle.mode}", Action.RELEASE)
+        return True
+
+    def _check_stale(self, step: _Step) -> bool:
+        """Failsafe: a position older than ``position_max_age_s``: zero velocity (logged as stale), then
+        ``stale_action`` once it lasted ``stale_zero_s``."""
         fs_cfg = self.cfg.failsafe
-        autopilot = self.link.autopilot
-        assert autopilot is not None and self.mission is not None
-        now_v = self.link.vehicle_time_s() if not fresh else max(pos.t_s, self.link.vehicle_time_s())
-        if self.link.restarts != self._restarts0:
-            self._trip("vehicle_restart", self.cfg.failsafe.on_vehicle_restart)
-            return
-        if self.link.mode != autopilot.offboard_mode:
-            if self._mode_lost_since is None:
-                self._mode_lost_since = now_v
-            if now_v - self._mode_lost_since >= MODE_CONFIRM_S:
-                self._trip(f"mode_taken:{self.link.mode}", "release")
-            return
-        self._mode_lost_since = None
-        if now_v - pos.t_s > fs_cfg.position_max_age_s:
-            if self.stale_since_s is None:
-                self.stale_since_s = now_v
-                log.warning("position %.2f s old: zero velocity", now_v - pos.t_s)
-            self.shaper.last = ZERO
-            sent, _ = self.link.send_velocity_ned(ZERO)
-            self._record(tick_s - (self._t0 if self._t0 is not None else tick_s), pos, sent, sent, None, "stale")
-            if now_v - self.stale_since_s >= fs_cfg.stale_zero_s:
-                self._trip("stale_position", fs_cfg.stale_action)
-            return
-        if self.stale_since_s is not None:
-            log.info("position fresh again after %.2f s", max(now_v - self.stale_since_s, 0.0))
-            self.stale_since_s = None
-        if not fresh and self._last_t is not None and self.cfg.loop.clock == "vehicle":
-            self.link.send_velocity_ned(self.shaper.last)
-            return
+        pos, now_v = step.pos, step.now_v
+        if now_v - pos.t_s <= fs_cfg.position_max_age_s:
+            if self.stale_since_s is not None:
+                log.info("position fresh again after %.2f s", max(now_v - self.stale_since_s, 0.0))
+                self.stale_since_s = None
+            return False
+        if self.stale_since_s is None:
+            self.stale_since_s = now_v
+            log.warning("position %.2f s old: zero velocity", now_v - pos.t_s)
+        self.shaper.last = ZERO
+        sent, _ = self.link.send_velocity_ned(ZERO)
+        self._record(step.tick_s - (self._t0 if self._t0 is not None else step.tick_s), pos, sent, sent, None,
+                     Phase.STALE)
+        if now_v - self.stale_since_s >= fs_cfg.stale_zero_s:
+            self._trip("stale_position", fs_cfg.stale_action)
+        return True
+
+    def _hold_between_positions(self, step: _Step) -> bool:
+        """Vehicle clock, no new position since the last step: the last setpoint again, nothing to step."""
+        if step.fresh or self._last_t is None or self.cfg.loop.clock != "vehicle":
+            return False
+        self.link.send_velocity_ned(self.shaper.last)
+        return True
+
+    def _advance_clock(self, step: _Step) -> bool:
+        """The step's dt and mission time, and the deadlines missed since the last step; ends the step on a
+        time that did not advance, and at the mission's end (the mission is done)."""
+        assert self.mission is not None
+        tick_s = step.tick_s
         if self._t0 is None:
             self._t0 = tick_s - self._resume_mission_t_s
         dt = self.period_s if self._last_t is None else tick_s - self._last_t
         if dt <= 0.0:
-            return
-        dt = min(dt, fs_cfg.position_max_age_s)
+            return True
+        step.dt = min(dt, self.cfg.failsafe.position_max_age_s)
+        if self._last_t is not None:
+            end_s = self._t0 + self.mission.duration_s
+            self.missed_deadlines += missed_deadlines(self._last_t, min(tick_s, end_s), self.period_s)
         self._last_t = tick_s
-        t_m = tick_s - self._t0
-        if t_m >= self.mission.duration_s:
+        step.t_m = tick_s - self._t0
+        if step.t_m >= self.mission.duration_s:
             self._mission_done = True
             self._event.set()
-            return
-        ref, ref_vel = self.mission.reference(t_m)
+            return True
+        return False
+
+    def _check_fence(self, step: _Step) -> bool:
+        """Failsafe: the position is outside the geofence box: ``failsafe.fence_action``."""
+        fs_cfg = self.cfg.failsafe
+        if not outside_fence(step.pos.pos_ned_m, fs_cfg.fence_north_m, fs_cfg.fence_east_m, fs_cfg.fence_alt_max_m):
+            return False
+        self._trip("geofence", fs_cfg.fence_action)
+        return True
+
+    def _control_output(self, step: _Step) -> bool:
+        """The mission's reference, e and edot (reported velocity or filtered difference) and the three
+        controllers' output ``u_raw``."""
+        assert self.mission is not None
+        pos = step.pos
+        ref, ref_vel = self.mission.reference(step.t_m)
         e = (ref[0] - pos.pos_ned_m[0], ref[1] - pos.pos_ned_m[1], ref[2] - pos.pos_ned_m[2])
         if self.cfg.loop.edot == "velocity":
             edot = (ref_vel[0] - pos.vel_ned_mps[0], ref_vel[1] - pos.vel_ned_mps[1], ref_vel[2] - pos.vel_ned_mps[2])
         else:
-            edot = self.edot_filter.step(e, dt)
-        if outside_fence(pos.pos_ned_m, fs_cfg.fence_north_m, fs_cfg.fence_east_m, fs_cfg.fence_alt_max_m):
-            self._trip("geofence", fs_cfg.fence_action)
-            return
-        u_raw = (self.controllers[0].update(e[0], edot[0], dt), self.controllers[1].update(e[1], edot[1], dt),
-                 self.controllers[2].update(e[2], edot[2], dt))
-        bad = runaway(u_raw, e, fs_cfg.runaway_u_mps, fs_cfg.max_error_m)
-        if bad is not None:
-            self.link.send_velocity_ned(ZERO)
-            self._trip(bad, "land")
-            return
-        u = self.shaper.step(u_raw, dt)
-        sent, tx_ns = self.link.send_velocity_ned(u)
-        latency = (tx_ns - pos.rx_ns) / 1000.0 if fresh and pos.rx_ns else None
-        self._record(t_m, pos, u_raw, sent, latency, "", ref, e, edot)
+            edot = self.edot_filter.step(e, step.dt)
+        dt = step.dt
+        step.ref, step.e, step.edot = ref, e, edot
+        step.u_raw = (self.controllers[0].update(e[0], edot[0], dt), self.controllers[1].update(e[1], edot[1], dt),
+                      self.controllers[2].update(e[2], edot[2], dt))
+        return False
 
-    def _record(self, t_s: float, pos: Position, u_raw: Vec3, sent: Vec3, latency_us: float | None, failsafe: str,
+    def _check_runaway(self, step: _Step) -> bool:
+        """Failsafe: a non-finite or runaway output, or a runaway error: zero velocity and land."""
+        fs_cfg = self.cfg.failsafe
+        bad = runaway(step.u_raw, step.e, fs_cfg.runaway_u_mps, fs_cfg.max_error_m)
+        if bad is None:
+            return False
+        self.link.send_velocity_ned(ZERO)
+        self._trip(bad, Action.LAND)
+        return True
+
+    def _send(self, step: _Step) -> bool:
+        """The output slew-limited and held to the velocity limits, sent, and the step logged."""
+        u = self.shaper.step(step.u_raw, step.dt)
+        sent, tx_ns = self.link.send_velocity_ned(u)
+        latency = (tx_ns - step.pos.rx_ns) / 1000.0 if step.fresh and step.pos.rx_ns else None
+        self._record(step.t_m, step.pos, step.u_raw, sent, latency, Phase.CONTROL, step.ref, step.e, step.edot)
+        return True
+
+    #: One control step, in order: the failsafe checks (``_check_*``, in their priority) between the stages that
+    #: compute what the next ones need. Each returns True when the step ends there.
+    STEP = (_check_restart, _check_mode, _check_stale, _hold_between_positions, _advance_clock, _check_fence,
+            _control_output, _check_runaway, _send)
+
+    def _record(self, t_s: float, pos: Position, u_raw: Vec3, sent: Vec3, latency_us: float | None, phase: Phase,
                 ref: Vec3 | None = None, e: Vec3 = ZERO, edot: Vec3 = ZERO) -> None:
+        """Log one step: ``phase`` CONTROL, or STALE (its failsafe column says ``stale`` too)."""
         states = [c.state for c in self.controllers]
-        phase = "control" if failsafe == "" else failsafe
         self.log.add(Sample(
             t_s=t_s, wall_s=time.monotonic(), phase=phase, pos=pos.pos_ned_m, vel=pos.vel_ned_mps,
             ref=ref if ref is not None else pos.pos_ned_m, e=e, edot=edot,
             s=(states[0].s, states[1].s, states[2].s), u_raw=u_raw, u=sent,
             params=(states[0].params, states[1].params, states[2].params),
-            failsafe=failsafe, latency_us=latency_us, link=link_columns(self.link.counters.as_dict())))
+            failsafe="" if phase == Phase.CONTROL else phase, latency_us=latency_us,
+            link=link_columns(self.vehicle.counters.as_dict())))
 
     def _summary(self, failsafe: str | None, landed: bool, reason: str) -> dict:
         m = self.mission
@@ -584,6 +660,6 @@ class Flight:
             self.log.samples, change_times_s=m.change_times_s if m else [0.0],
             first_target_ned_m=m.first_target_ned_m if m else ZERO, first_segment_end_s=first_end,
             settle_s=self.cfg.log.settle_s, rate_hz=self.cfg.loop.rate_hz,
-            counters=self.link.counters.as_dict(), failsafe=failsafe, landed=landed, exit_reason=reason,
-            controller=self.cfg.controller.name,
-            autopilot=self.link.autopilot.name if self.link.autopilot else "none")
+            counters=self.vehicle.counters.as_dict(), failsafe=failsafe, landed=landed, exit_reason=reason,
+            missed_deadlines=self.missed_deadlines, controller=self.cfg.controller.name,
+            autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot else "none")

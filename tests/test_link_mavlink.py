@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
 
 import pytest
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.autopilot import ARDUPILOT, PX4
-from esaf2c_offboard.link.mavlink import TYPE_MASK_VELOCITY_ONLY, MavlinkLink
+from esaf2c_offboard.link.mavlink import MavlinkLink
 from esaf2c_offboard.link.telemetry import VelocityLimits
+from esaf2c_offboard.link.wire import DIALECT, setup_signing
 
 PX4_OFFBOARD = PX4.custom_mode("OFFBOARD")
 
@@ -27,16 +27,14 @@ class _Buf:
 class Peer(asyncio.DatagramProtocol):
     """A vehicle-side MAVLink endpoint: encodes with its own system id, decodes what the app sends."""
 
-    def __init__(self, system: int = 1, autopilot: int = mavlink2.MAV_AUTOPILOT_PX4, key: bytes | None = None) -> None:
+    def __init__(self, system: int = 1, autopilot: int = DIALECT.MAV_AUTOPILOT_PX4, key: bytes | None = None) -> None:
         self.buf = _Buf()
-        self.mav = mavlink2.MAVLink(self.buf, srcSystem=system, srcComponent=1)
-        self.rx = mavlink2.MAVLink(None, 0, 0)
+        self.mav = DIALECT.MAVLink(self.buf, srcSystem=system, srcComponent=1)
+        self.rx = DIALECT.MAVLink(None, 0, 0)
         self.rx.robust_parsing = True
         if key is not None:
             for m in (self.mav, self.rx):
-                m.signing.secret_key = key
-                m.signing.sign_outgoing = m is self.mav
-                m.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+                setup_signing(m, key, sign_outgoing=m is self.mav)
         self.autopilot = autopilot
         self.received: list = []
         self.transport: asyncio.DatagramTransport | None = None
@@ -50,7 +48,7 @@ class Peer(asyncio.DatagramProtocol):
         for m in self.rx.parse_buffer(data) or []:
             self.received.append(m)
             if m.get_type() == "COMMAND_LONG" and self.auto_ack:
-                self.send(self.mav.command_ack_encode(m.command, mavlink2.MAV_RESULT_ACCEPTED))
+                self.send(self.mav.command_ack_encode(m.command, DIALECT.MAV_RESULT_ACCEPTED))
 
     def encode(self, msg) -> bytes:
         self.mav.send(msg)
@@ -71,10 +69,11 @@ class Peer(asyncio.DatagramProtocol):
     def _system(self) -> int:
         return self.rx_system
 
-    def heartbeat(self, custom_mode: int = PX4_OFFBOARD, base_mode: int = 1) -> mavlink2.MAVLink_message:
-        return self.mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, self.autopilot, base_mode, custom_mode, 4)
+    def heartbeat(self, custom_mode: int = PX4_OFFBOARD, base_mode: int = 1) -> DIALECT.MAVLink_message:
+        return self.mav.heartbeat_encode(DIALECT.MAV_TYPE_QUADROTOR, self.autopilot, base_mode, custom_mode,
+                                     DIALECT.MAV_STATE_ACTIVE)
 
-    def position(self, t_ms: int, pos=(0.0, 0.0, -1.0), vel=(0.0, 0.0, 0.0)) -> mavlink2.MAVLink_message:
+    def position(self, t_ms: int, pos=(0.0, 0.0, -1.0), vel=(0.0, 0.0, 0.0)) -> DIALECT.MAVLink_message:
         return self.mav.local_position_ned_encode(t_ms, *pos, *vel)
 
     def of_type(self, kind: str) -> list:
@@ -108,6 +107,13 @@ async def _locked(peer: Peer, **kw) -> MavlinkLink:
     return link
 
 
+def test_both_backends_are_what_the_flight_and_the_cli_need():
+    from esaf2c_offboard.link.mavsdk_link import MavsdkLink
+
+    for link in (MavlinkLink("udpin://127.0.0.1:0"), MavsdkLink("udpin://127.0.0.1:14599")):  # neither opened
+        assert isinstance(link, VehicleLink)
+
+
 def test_link_identifies_px4_and_its_system_and_answers_the_source_address():
     async def go():
         peer = Peer(system=7)
@@ -115,10 +121,10 @@ def test_link_identifies_px4_and_its_system_and_answers_the_source_address():
         peer.send(peer.heartbeat())
         autopilot = await link.connect(2.0)
         assert autopilot is PX4 and link.target_system == 7 and link.target_component == 1
-        assert link.mode == "OFFBOARD"
+        assert link.state.mode == "OFFBOARD"
         assert await _settle(lambda: len(peer.of_type("HEARTBEAT")) >= 3)
         hb = peer.of_type("HEARTBEAT")[0]
-        assert hb.type == mavlink2.MAV_TYPE_ONBOARD_CONTROLLER and hb.autopilot == mavlink2.MAV_AUTOPILOT_INVALID
+        assert hb.type == DIALECT.MAV_TYPE_ONBOARD_CONTROLLER and hb.autopilot == DIALECT.MAV_AUTOPILOT_INVALID
         assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 191
         await link.close()
 
@@ -127,11 +133,11 @@ def test_link_identifies_px4_and_its_system_and_answers_the_source_address():
 
 def test_link_identifies_ardupilot_from_its_heartbeat():
     async def go():
-        peer = Peer(system=1, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
+        peer = Peer(system=1, autopilot=DIALECT.MAV_AUTOPILOT_ARDUPILOTMEGA)
         link = await _pair(peer)
         peer.send(peer.heartbeat(custom_mode=4))
         assert await link.connect(2.0) is ARDUPILOT
-        assert link.mode == "GUIDED"
+        assert link.state.mode == "GUIDED"
         await link.close()
 
     asyncio.run(go())
@@ -155,19 +161,20 @@ def test_gcs_heartbeats_do_not_lock_and_other_systems_are_ignored_and_counted():
     async def go():
         peer = Peer(system=1)
         link = await _pair(peer)
-        gcs = peer.mav.heartbeat_encode(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+        gcs = peer.mav.heartbeat_encode(DIALECT.MAV_TYPE_GCS, DIALECT.MAV_AUTOPILOT_INVALID, 0, 0,
+                                        DIALECT.MAV_STATE_ACTIVE)
         peer.send(gcs, system=255)
         await asyncio.sleep(0.05)
-        assert link.autopilot is None
+        assert link.state.autopilot is None
         peer.send(peer.heartbeat())
         await link.connect(2.0)
         peer.send(peer.position(1000, pos=(5.0, 5.0, -5.0)), system=2)
         peer.send(peer.heartbeat(custom_mode=PX4.custom_mode("LAND")), system=2)
         peer.send(peer.position(1010, pos=(0.1, 0.2, -1.0)))
-        assert await _settle(lambda: link.position is not None)
-        assert link.position.pos_ned_m == pytest.approx((0.1, 0.2, -1.0))
-        assert link.counters.foreign_system == 2
-        assert link.mode == "OFFBOARD"
+        assert await _settle(lambda: link.state.position is not None)
+        assert link.state.position.pos_ned_m == pytest.approx((0.1, 0.2, -1.0))
+        assert link.state.counters.foreign_system == 2
+        assert link.state.mode == "OFFBOARD"
         await link.close()
 
     asyncio.run(go())
@@ -180,14 +187,14 @@ def test_garbage_datagram_does_not_swallow_the_next_valid_one_and_bad_crc_is_cou
         good = peer.encode(peer.position(2000, pos=(0.3, 0.0, -1.0)))
         peer.raw(b"\xfd\x40" + b"\x00" * 5)  # a v2 start byte announcing 64 bytes that never come
         peer.raw(good)
-        assert await _settle(lambda: link.position is not None)
+        assert await _settle(lambda: link.state.position is not None)
         corrupt = bytearray(peer.encode(peer.position(2010, pos=(0.4, 0.0, -1.0))))
         corrupt[-1] ^= 0xFF
         peer.raw(bytes(corrupt))
         peer.raw(peer.encode(peer.position(2020, pos=(0.5, 0.0, -1.0))))
-        assert await _settle(lambda: link.position.t_s == pytest.approx(2.02))
-        assert link.counters.bad_crc == 1
-        assert link.position.pos_ned_m[0] == pytest.approx(0.5)
+        assert await _settle(lambda: link.state.position.t_s == pytest.approx(2.02))
+        assert link.state.counters.bad_crc == 1
+        assert link.state.position.pos_ned_m[0] == pytest.approx(0.5)
         await link.close()
 
     asyncio.run(go())
@@ -200,8 +207,8 @@ def test_lost_duplicate_and_reordered_packets_are_counted():
         frames = [peer.encode(peer.position(3000 + 10 * i, pos=(0.01 * i, 0.0, -1.0))) for i in range(8)]
         for i in (0, 1, 4, 4, 3, 5, 6, 7):  # 2 skipped at 4, one duplicate, 3 late: 1 lost, 1 reordered
             peer.raw(frames[i])
-        await _settle(lambda: link.counters.messages >= 9)
-        c = link.counters
+        await _settle(lambda: link.state.counters.messages >= 9)
+        c = link.state.counters
         await link.close()
         return c
 
@@ -219,8 +226,8 @@ def test_nonfinite_jumping_and_backwards_positions_are_rejected_and_counted():
         peer.send(peer.position(4030, pos=(2.0, 0.0, -1.0)))
         peer.send(peer.position(3990, pos=(0.0, 0.0, -1.0)))
         peer.send(peer.position(4050, pos=(0.1, 0.0, -1.0)))
-        assert await _settle(lambda: link.position is not None and link.position.t_s == pytest.approx(4.05))
-        c = link.counters
+        assert await _settle(lambda: link.state.position is not None and link.state.position.t_s == pytest.approx(4.05))
+        c = link.state.counters
         await link.close()
         return c
 
@@ -235,14 +242,14 @@ def test_vehicle_restart_is_noticed_when_time_boot_goes_back_to_zero():
         peer.send(peer.position(60_000))
         peer.send(peer.position(60_010))
         peer.send(peer.position(150, pos=(0.0, 0.0, 0.0)))
-        assert await _settle(lambda: link.restarts == 1)
-        assert link.position.t_s == pytest.approx(0.15)
+        assert await _settle(lambda: link.state.restarts == 1)
+        assert link.state.position.t_s == pytest.approx(0.15)
         await link.close()
 
     asyncio.run(go())
 
 
-def test_every_setpoint_on_the_wire_is_finite_clamped_and_velocity_only():
+def test_every_setpoint_on_the_wire_is_finite_limited_and_velocity_only():
     async def go():
         peer = Peer()
         link = await _locked(peer, limits=VelocityLimits(1.0, 0.8, 0.5))
@@ -252,26 +259,31 @@ def test_every_setpoint_on_the_wire_is_finite_clamped_and_velocity_only():
         got = [(m.vx, m.vy, m.vz) for m in peer.of_type("SET_POSITION_TARGET_LOCAL_NED")]
         masks = {m.type_mask for m in peer.of_type("SET_POSITION_TARGET_LOCAL_NED")}
         frames = {m.coordinate_frame for m in peer.of_type("SET_POSITION_TARGET_LOCAL_NED")}
-        guarded = link.counters.setpoints_guarded
+        guarded = link.state.counters.setpoints_guarded
         await link.close()
         return got, masks, frames, guarded
 
     got, masks, frames, guarded = asyncio.run(go())
     assert got[0] == pytest.approx((0.0, 0.2, 0.1))
-    assert got[1] == pytest.approx((1.0, -1.0, -0.8))
+    assert got[1] == pytest.approx((math.sqrt(0.5), -math.sqrt(0.5), -0.8))  # the horizontal norm, direction kept
     assert got[2] == pytest.approx((0.1, 0.2, 0.5))
     assert got[3] == pytest.approx((0.3, -0.4, 0.2))
-    assert masks == {TYPE_MASK_VELOCITY_ONLY} and frames == {1} and guarded == 3
+    (mask,) = masks
+    ignored = {e.name.removeprefix("POSITION_TARGET_TYPEMASK_")
+               for bit, e in DIALECT.enums["POSITION_TARGET_TYPEMASK"].items() if mask & bit and bit & (bit - 1) == 0}
+    assert ignored == {"X_IGNORE", "Y_IGNORE", "Z_IGNORE", "AX_IGNORE", "AY_IGNORE", "AZ_IGNORE", "YAW_IGNORE",
+                       "YAW_RATE_IGNORE"}  # velocity only, yaw held
+    assert frames == {DIALECT.MAV_FRAME_LOCAL_NED} and guarded == 3
 
 
 def test_set_mode_sends_do_set_mode_with_the_flavours_numbers_and_reads_the_ack():
     async def go():
         peer = Peer()
         link = await _locked(peer)
-        ok = await link.set_mode("HOLD")
+        ok = await link.commands.set_mode("HOLD")
         peer.auto_ack = False
         link.command_retries, link.command_timeout_s = 2, 0.05
-        no_ack = await link.arm()
+        no_ack = await link.commands.arm()
         cmds = peer.of_type("COMMAND_LONG")
         await link.close()
         return ok, no_ack, cmds
@@ -279,8 +291,9 @@ def test_set_mode_sends_do_set_mode_with_the_flavours_numbers_and_reads_the_ack(
     ok, no_ack, cmds = asyncio.run(go())
     assert ok is True and no_ack is False
     mode = cmds[0]
-    assert mode.command == mavlink2.MAV_CMD_DO_SET_MODE and (mode.param1, mode.param2, mode.param3) == (1, 4, 3)
-    arms = [c for c in cmds if c.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM]
+    assert mode.command == DIALECT.MAV_CMD_DO_SET_MODE and mode.param1 == DIALECT.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert (mode.param2, mode.param3) == (4, 3)  # PX4's HOLD: main mode AUTO, sub mode LOITER
+    arms = [c for c in cmds if c.command == DIALECT.MAV_CMD_COMPONENT_ARM_DISARM]
     assert len(arms) == 2 and [c.confirmation for c in arms] == [0, 1]
 
 
@@ -292,14 +305,14 @@ def test_signed_link_signs_what_it_sends_and_rejects_unsigned_packets():
         link = await _pair(peer, signing_key=key)
         peer.send(peer.heartbeat())
         await link.connect(2.0)
-        unsigned = mavlink2.MAVLink(_Buf(), srcSystem=1, srcComponent=1)
+        unsigned = DIALECT.MAVLink(_Buf(), srcSystem=1, srcComponent=1)
         unsigned.send(unsigned.local_position_ned_encode(5000, 9.0, 0.0, -1.0, 0, 0, 0))
         peer.raw(unsigned.file.data)
         peer.send(peer.position(5010, pos=(0.2, 0.0, -1.0)))
         link.send_velocity_ned((0.1, 0.0, 0.0))
-        assert await _settle(lambda: peer.of_type("SET_POSITION_TARGET_LOCAL_NED") and link.position is not None)
+        assert await _settle(lambda: peer.of_type("SET_POSITION_TARGET_LOCAL_NED") and link.state.position is not None)
         sp = peer.of_type("SET_POSITION_TARGET_LOCAL_NED")[0]
-        pos, bad = link.position, link.counters.bad_signature
+        pos, bad = link.state.position, link.state.counters.bad_signature
         await link.close()
         return sp, pos, bad, peer.rx.signing.goodsig_count
 
@@ -328,14 +341,14 @@ def test_tcp_link_reads_a_byte_stream_split_anywhere():
         port = server.sockets[0].getsockname()[1]
         link = MavlinkLink(f"tcp://127.0.0.1:{port}", heartbeat_hz=50.0)
         assert await link.connect(2.0) is PX4
-        assert await _settle(lambda: link.position is not None and bool(sent))
+        assert await _settle(lambda: link.state.position is not None and bool(sent))
         await link.close()
         server.close()
-        return link.position, sent[0]
+        return link.state.position, sent[0]
 
     pos, sent = asyncio.run(go())
     assert pos.pos_ned_m == pytest.approx((0.7, 0.8, -1.0))
-    rx = mavlink2.MAVLink(None)
+    rx = DIALECT.MAVLink(None)
     assert any(m.get_type() == "HEARTBEAT" for m in rx.parse_buffer(sent) or [])
 
 
@@ -351,10 +364,10 @@ def test_serial_link_reads_and_writes_a_uart_here_a_pty():
         await link.open()
         os.write(master, peer.encode(peer.heartbeat()) + peer.encode(peer.position(8000, pos=(0.1, 0.2, -0.3))))
         assert await link.connect(2.0) is PX4
-        assert await _settle(lambda: link.position is not None)
+        assert await _settle(lambda: link.state.position is not None)
         await asyncio.sleep(0.1)
         out = os.read(master, 4096)
-        pos = link.position
+        pos = link.state.position
         await link.close()
         os.close(master)
         os.close(slave)
@@ -362,5 +375,5 @@ def test_serial_link_reads_and_writes_a_uart_here_a_pty():
 
     pos, out = asyncio.run(go())
     assert pos.pos_ned_m == pytest.approx((0.1, 0.2, -0.3))
-    rx = mavlink2.MAVLink(None)
+    rx = DIALECT.MAVLink(None)
     assert any(m.get_type() == "HEARTBEAT" for m in rx.parse_buffer(out) or [])

@@ -9,7 +9,7 @@ import pytest
 
 from esaf2c_offboard.control import AXES
 from sim_bridge.study.closed_loop import ControllerGroup, Segment, simulate, simulate_scalar
-from sim_bridge.study.config import CONTROLLERS, Perturbation, load_study_config
+from sim_bridge.study.config import CONTROLLERS, TUNED_PARAMS, Perturbation, load_controller_params, load_study_config
 from sim_bridge.study.run import run_case, run_study
 from sim_bridge.study.statistics import axis_metrics
 from sim_bridge.world.environment import load_environment
@@ -37,7 +37,8 @@ def test_step_with_each_controller_settles_on_the_nominal_plant(world, name):
     overrides = {a: {"beta": 0.02, "lam": 5.0} for a in AXES} if name == "it2fsmc" else {}
     tr, _ = simulate_scalar(cfg, case, ControllerGroup(name, 1, overrides), 0, params, env)
     for i, axis in enumerate(AXES):
-        m = axis_metrics(cfg, "step", i, tr.t_s, tr.ref_ned_m[:, i], tr.pos_ned_m[:, 0, i], tr.u_ned_mps[:, 0, i], 1.0)
+        m = axis_metrics(cfg, "step", i, tr.t_s, tr.ref_ned_m[:, i], tr.pos_ned_m[:, 0, i], tr.u_ned_mps[:, 0, i],
+                         tr.u_raw_ned_mps[:, 0, i], 1.0)
         assert m["t_s"] is not None and m["t_s"] < 19.0, f"{name} {axis} never settled"
         assert m["t_r"] is not None and m["t_r"] < 5.0
         final_err = abs(tr.ref_ned_m[-1, i] - tr.pos_ned_m[-1, 0, i])
@@ -99,7 +100,8 @@ def test_gusts_move_the_hovering_vehicle_off_its_set_point(world):
         gentle = ControllerGroup("pid", 1, {a: {"kp": 1.2, "ki": 0.1, "kd": 0.1} for a in AXES})
         tr, _ = simulate_scalar(cfg, cfg.case(case), gentle, 0, params, env)
         steady.append(max(axis_metrics(cfg, "step", i, tr.t_s, tr.ref_ned_m[:, i], tr.pos_ned_m[:, 0, i],
-                                       tr.u_ned_mps[:, 0, i], 1.0)["max_err_steady"] for i in range(3)))
+                                       tr.u_ned_mps[:, 0, i], tr.u_raw_ned_mps[:, 0, i], 1.0)["max_err_steady"]
+                              for i in range(3)))
     assert steady[1] > steady[0] + 0.02
 
 
@@ -123,3 +125,39 @@ def test_a_perturbation_beyond_the_vehicles_authority_is_flagged(world):
     assert rep["all_hover_failed"]
     nominal = run_case(cfg, "nominal", ["pid"], 1, params, env, timing=False).report
     assert not nominal["authority"]["exceeded"] and not nominal["all_hover_failed"]
+
+
+def test_delay_compensation_ends_the_latency_limit_cycle_and_without_it_the_cycle_returns(world):
+    """The shipped tuned values behind +50 and +100 ms: x sits at the command limit for half the run
+    without the prediction; with ``loop.predict_s = "auto"`` only the take-off's second remains."""
+    params, env = world
+    base = short(15.0, 7.0)
+    tuned = load_controller_params(TUNED_PARAMS)
+    at_limit = {}
+    for predict in ("0", "auto"):
+        cfg = dataclasses.replace(base, loop=dataclasses.replace(base.loop, app_set=(f"loop.predict_s={predict}",)))
+        segs = [Segment(cfg.case("disturbance"), ControllerGroup(c, 2, tuned[c]), (0, 1),
+                        cfg.perturbations[p].apply(params), p) for c in ("esaf2c", "pid") for p in ("latency", "latency100")]
+        for s, tr in zip(segs, simulate(cfg, segs, env)):
+            u_max = tuned[s.group.name]["x"].get("u_max", 1.0)
+            at_limit[predict, s.group.name, s.plant] = float(
+                (np.abs(tr.u_raw_ned_mps[:, :, 0]) >= u_max - 1e-6).mean() * 15.0)
+    for key, seconds in at_limit.items():
+        if key[0] == "0":
+            assert seconds > 5.0, (key, seconds)
+        else:
+            assert seconds < 1.5, (key, seconds)
+
+
+def test_batch_and_scalar_study_loops_agree_with_the_online_delay_estimate(world):
+    """With ``predict_s = "auto"`` the estimate refits inside the run; batch and scalar paths stay equal."""
+    params, env = world
+    base = short(3.0, 1.0)
+    cfg = dataclasses.replace(base, loop=dataclasses.replace(base.loop, app_set=("loop.predict_s=auto",)))
+    seg = Segment(cfg.case("disturbance"), ControllerGroup("esaf2c", 2), (3, 4), params, "lossy", (), 0.2)
+    batch = simulate(cfg, [seg], env)[0]
+    for j, seed in enumerate(seg.seeds):
+        scalar, _ = simulate_scalar(cfg, seg.case, ControllerGroup("esaf2c", 1), seed, params, env, None, 0.2)
+        np.testing.assert_allclose(batch.pos_ned_m[:, j], scalar.pos_ned_m[:, 0], atol=1e-9, rtol=0)
+        np.testing.assert_allclose(batch.u_ned_mps[:, j], scalar.u_ned_mps[:, 0], atol=1e-9, rtol=0)
+    assert not np.array_equal(batch.u_ned_mps[1:, 0], batch.u_ned_mps[:-1, 0])

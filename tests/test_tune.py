@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from esaf2c_offboard.control import AXES, make_controller
-from sim_bridge.study import cli, tune
+from sim_bridge.study import cli, distribute, tune
 from sim_bridge.study.config import TuneRange, load_controller_params, load_study_config
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import load_vehicle_params
@@ -71,7 +71,7 @@ def _tune_cli(tmp_path: Path, *extra: str) -> tuple[int, Path]:
     parser = argparse.ArgumentParser()
     cli.add_tune_arguments(parser)
     args = ["--controller", "esaf2c", "--budget", "4", "--config", str(cfg_path), "--out", str(out),
-            "--json", str(tmp_path / "t.json"), "--no-progress", *extra]
+            "--json", str(tmp_path / "t.json"), "--no-progress", "--workers", "0", *extra]
     return cli.tune_main(parser.parse_args(args)), out
 
 
@@ -96,7 +96,7 @@ def test_tiny_budget_tune_returns_parameters_in_range_and_a_toml_that_loads(tmp_
 
 def test_without_the_chattering_weight_the_best_rmse_beats_every_random_set(tmp_path: Path):
     cfg_path = tmp_path / "study.toml"
-    cfg_path.write_text(TINY_TOML.replace('local_fraction = 0.5', 'local_fraction = 0.5\ntv_weight_s = 0.0'))
+    cfg_path.write_text(TINY_TOML.replace('local_fraction = 0.5', 'local_fraction = 0.5\ntv_weight_s = 0.0\nlimit_weight_m = 0.0'))
     cfg = load_study_config(cfg_path)
     result = tune.tune(cfg, "pid", 4, "disturbance", load_vehicle_params(), load_environment())
     for axis in AXES:
@@ -113,7 +113,7 @@ def test_without_the_chattering_weight_the_best_rmse_beats_every_random_set(tmp_
 def test_tune_rejects_bad_input_with_exit_2(argv, needle, capsys):
     parser = argparse.ArgumentParser()
     cli.add_tune_arguments(parser)
-    assert cli.tune_main(parser.parse_args(argv + ["--no-progress"])) == 2
+    assert cli.tune_main(parser.parse_args(argv + ["--no-progress", "--workers", "0"])) == 2
     assert needle in capsys.readouterr().err
 
 
@@ -134,3 +134,30 @@ def test_fixing_an_unsearched_or_every_parameter_is_refused_with_exit_2(tmp_path
     rc, _ = _tune_cli(tmp_path, "--fix", fix)
     assert rc == 2
     assert re.search(message, capsys.readouterr().err)
+
+
+def test_tune_gives_the_same_values_through_a_dask_scheduler_as_here(tmp_path: Path):
+    """One task here, or cut into tasks over two worker processes behind a scheduler address: same numbers."""
+    from dask.distributed import Client, LocalCluster
+
+    cfg_path = tmp_path / "study.toml"
+    cfg_path.write_text(TINY_TOML)
+    cfg = load_study_config(cfg_path)
+    params, env = load_vehicle_params(), load_environment()
+    plants = tune.tuning_plants(cfg, params, ["nominal", "lossy"])
+    here = tune.tune(cfg, "esaf2c", 4, "disturbance", params, env, plants=plants)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as lc, \
+            Client(lc.scheduler_address) as client:
+        there = tune.tune(cfg, "esaf2c", 4, "disturbance", params, env, plants=plants, client=client)
+    assert there["best"] == here["best"] and there["cost"] == here["cost"] and there["curve"] == here["curve"]
+    assert here["plants"] == ["nominal", "lossy"]
+    for a in AXES:   # the curve is the best so far: it never rises, and it ends at the winner's cost
+        c = here["curve"][a]
+        assert len(c) == 4 and all(b <= a_ for a_, b in zip(c, c[1:])) and c[-1] == here["cost"][a]
+
+
+def test_an_unreachable_scheduler_is_a_clear_exit_2(tmp_path: Path, capsys, monkeypatch):
+    monkeypatch.setattr(distribute, "CONNECT_TIMEOUT_S", 2.0)   # the real connection attempt, sooner given up
+    rc, _ = _tune_cli(tmp_path, "--scheduler", "tcp://127.0.0.1:9")
+    assert rc == 2
+    assert "cannot reach the Dask scheduler" in capsys.readouterr().err

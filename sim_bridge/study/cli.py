@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -12,18 +13,46 @@ from typing import Any
 
 from esaf2c_offboard.control import AXES
 from sim_bridge.bench import core as bench
-from sim_bridge.study.config import CONTROLLERS, TUNED_PARAMS, load_controller_params, load_study_config
+from sim_bridge.study.config import CONTROLLERS, TUNED_PARAMS, StudyConfig, load_controller_params, load_study_config
 from sim_bridge.study.report import format_robustness, format_table, robustness_summary, to_json, write_csv
 from sim_bridge.study.run import run_study
-from sim_bridge.study.tune import tune, tuned_toml
+from sim_bridge.study.distribute import cluster
+from sim_bridge.study.tune import tune, tuned_toml, tuning_plants
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import load_vehicle_params
 
 log = logging.getLogger(__name__)
 
 
+def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
+    """The app loop the study flies (its ``[loop]`` table): options of ``run`` and ``tune``."""
+    parser.add_argument("--app-config", default=None,
+                        help="app config TOML whose [loop] and [vehicle] limits every step flies (default: the "
+                             "study config's loop.app_config, else the app's defaults)")
+    parser.add_argument("--app-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override of that app config, as esaf2c-offboard --set (e.g. loop.predict_s=auto)")
+
+
+def with_loop(cfg: StudyConfig, args: argparse.Namespace) -> StudyConfig:
+    """``cfg`` with the loop options applied; ConfigError (a ValueError) on a bad app config or key."""
+    loop = dataclasses.replace(cfg.loop, app_config=args.app_config or cfg.loop.app_config,
+                               app_set=(*cfg.loop.app_set, *args.app_set))
+    loop.path_settings(cfg.timing.dt_s)
+    return dataclasses.replace(cfg, loop=loop)
+
+
+def add_dask_arguments(parser: argparse.ArgumentParser) -> None:
+    """Where the evaluations run (``sim_bridge.study.distribute``): options of ``run`` and ``tune``."""
+    parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                        help="a Dask scheduler to run on (dask scheduler / dask worker); default: a local cluster")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="local cluster: worker processes (default: one per core; 0: no cluster, all here)")
+
+
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``esaf2c-study run``."""
+    add_loop_arguments(parser)
+    add_dask_arguments(parser)
     parser.add_argument("--case", default="disturbance", help="nominal, sine, disturbance or noise (or 'all')")
     parser.add_argument("--seeds", type=int, default=10, help="evaluation seeds per controller")
     parser.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list of controllers")
@@ -44,7 +73,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 def run_main(args: argparse.Namespace) -> int:
     """Run ``esaf2c-study run``; exit code 2 on bad input."""
     try:
-        cfg = load_study_config(args.config)
+        cfg = with_loop(load_study_config(args.config), args)
         cases = list(cfg.cases) if args.case == "all" else [c.strip() for c in args.case.split(",")]
         for c in cases:
             cfg.case(c)
@@ -64,8 +93,13 @@ def run_main(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"esaf2c-study run: {exc}", file=sys.stderr)
         return 2
-    results = run_study(cfg, cases, controllers, args.seeds, plant_params, env, overrides,
-                        progress=not args.no_progress, adaptation=args.plots is not None)
+    try:
+        with cluster(args.scheduler, args.workers) as client:
+            results = run_study(cfg, cases, controllers, args.seeds, plant_params, env, overrides,
+                                progress=not args.no_progress, adaptation=args.plots is not None, client=client)
+    except ValueError as exc:
+        print(f"esaf2c-study run: {exc}", file=sys.stderr)
+        return 2
     reports = [r.report for r in results]
     for rep in reports:
         print(format_table(rep))
@@ -98,6 +132,10 @@ def run_main(args: argparse.Namespace) -> int:
 
 def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``esaf2c-study tune``."""
+    add_loop_arguments(parser)
+    add_dask_arguments(parser)
+    parser.add_argument("--plants", default=None,
+                        help="comma list of the plants every set is scored on (default: the config's tune.plants)")
     parser.add_argument("--controller", required=True, help=f"one of {', '.join(CONTROLLERS)}")
     parser.add_argument("--budget", type=int, required=True, help="parameter sets tried per axis")
     parser.add_argument("--case", default=None, help="case to tune on (default: the config's tune.case)")
@@ -115,14 +153,16 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
 def tune_main(args: argparse.Namespace) -> int:
     """Run ``esaf2c-study tune``; exit code 2 on bad input."""
     try:
-        cfg = load_study_config(args.config)
+        cfg = with_loop(load_study_config(args.config), args)
         case = args.case or cfg.tune.case
         start = load_controller_params(args.params).get(args.controller, {})
         params = load_vehicle_params(args.vehicle)
         env = load_environment(args.environment)
         fixed = tuple(p.strip() for p in args.fix.split(",") if p.strip())
-        result = tune(cfg, args.controller, args.budget, case, params, env, start, progress=not args.no_progress,
-                      fixed=fixed)
+        plants = tuning_plants(cfg, params, [p.strip() for p in args.plants.split(",")] if args.plants else None)
+        with cluster(args.scheduler, args.workers) as client:
+            result = tune(cfg, args.controller, args.budget, case, params, env, start,
+                          progress=not args.no_progress, fixed=fixed, client=client, plants=plants)
     except ValueError as exc:
         print(f"esaf2c-study tune: {exc}", file=sys.stderr)
         return 2
@@ -131,6 +171,10 @@ def tune_main(args: argparse.Namespace) -> int:
         command += f" --vehicle {args.vehicle}"
     if fixed:
         command += f" --fix {','.join(fixed)}"
+    if args.plants:
+        command += f" --plants {args.plants}"
+    for kv in args.app_set:
+        command += f" --app-set {kv}"
     out = Path(args.out or f"tuned-{args.controller}.toml")
     try:
         out.write_text(tuned_toml(result, command))
@@ -139,8 +183,8 @@ def tune_main(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"esaf2c-study tune: cannot write the output: {exc}", file=sys.stderr)
         return 2
-    print(f"{args.controller} tuned on {case} ({args.budget} sets per axis, seeds {result['seeds'][0]}.."
-          f"{result['seeds'][-1]}): wrote {out}")
+    print(f"{args.controller} tuned on {case} x {', '.join(result['plants'])} ({args.budget} sets per axis, "
+          f"seeds {result['seeds'][0]}..{result['seeds'][-1]}): wrote {out}")
     for a in AXES:
         sp = result["spread"][a]
         vals = ", ".join(f"{p}={v:.4g}" for p, v in result["best"][a].items())
@@ -148,6 +192,10 @@ def tune_main(args: argparse.Namespace) -> int:
         if sp["median"] is not None:
             print(f"     random sets: RMSE p10 {sp['p10']:.4f}, median {sp['median']:.4f}, p90 {sp['p90']:.4f} m; "
                   f"{100 * sp['within_10pct_of_best']:.0f}% within 10% of the best")
+        c = result["curve"][a]
+        half = c[len(c) // 2 - 1]
+        print(f"     tuning curve: best cost {c[0]:.4f} after 1 set, {half:.4f} after {len(c) // 2}, "
+              f"{c[-1]:.4f} after {len(c)} ({100 * (half - c[-1]) / c[-1]:.1f}% gained in the second half)")
         if result["on_bound"][a]:
             print(f"     ON BOUND: {', '.join(result['on_bound'][a])} (widen the range)")
     return 0

@@ -1,13 +1,17 @@
-"""The closed loop of the study: the controllers under test fly the plant, one control step at a time (pure).
+"""The closed loop of the study: the controllers under test fly the plant through the app's control path (pure).
 
-One control step (Ts = 0.01 s): measured position (noisy in Case 3) and true velocity ->
-``e = p_d - p``, ``edot = v_d - v`` per axis (NED, m and m/s) -> ``u = controller.update(e, edot, Ts)``
--> ``plant.step(u)`` (velocity set-point, NED, m/s). The vehicle starts landed at the origin, as the
-paper's take-off; altitude is ``-z``. Every controller learns from zero in every run. The Monte-Carlo
-path (:func:`simulate`) flies every case, plant, controller and seed in lockstep in one
-:class:`~sim_bridge.autopilot.plant.QuadrotorBatch` (wind switched per vehicle), each controller type
-is one batched controller per axis; the scalar path (:func:`simulate_scalar`) is the one the SITL
-uses, and the two agree to 1e-9.
+One control step (Ts = 0.01 s) is the app's (``esaf2c_offboard.control.path``): the measured
+position (noisy in Case 3) and velocity, predicted over the loop's dead time when delay
+compensation is on, give ``e`` and ``edot`` per axis (NED, m and m/s) against the reference one
+dead time ahead; the controllers give ``u_raw``; the slew and velocity limits give the setpoint,
+which reaches the plant after the loop's latency (``[loop] latency_s`` on top of the plant's own
+command latency) unless the link loses it (a perturbation's ``setpoint_loss``: the vehicle keeps
+the last one). The vehicle starts landed at the origin, as the paper's take-off; altitude is
+``-z``. Every controller learns from zero in every run. The Monte-Carlo path (:func:`simulate`)
+flies every case, plant, controller and seed in lockstep in one
+:class:`~sim_bridge.autopilot.plant.QuadrotorBatch` on one
+:class:`~esaf2c_offboard.control.path.BatchControlPath` (each controller type one batched controller
+per axis); the scalar path (:func:`simulate_scalar`, the app's :class:`ControlPath`) agrees to 1e-9.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from esaf2c_offboard.control import AXES, make_batch_controller, make_controller
+from esaf2c_offboard.control.path import BatchControlPath, ControlPath
 from sim_bridge.autopilot.plant import Quadrotor, QuadrotorBatch
 from sim_bridge.study.config import CaseSpec, StudyConfig
 from sim_bridge.study.references import reference_ned
@@ -60,7 +65,8 @@ class ControllerGroup:
 class Segment:
     """A block of vehicles of one lockstep run: case, controller group, seeds, plant (and noise powers).
 
-    ``noise_power`` (m^2 s) is per vehicle; empty means no position noise.
+    ``noise_power`` (m^2 s) is per vehicle; empty means no position noise. ``setpoint_loss``: the share
+    of setpoints the link loses.
     """
 
     case: CaseSpec
@@ -69,14 +75,16 @@ class Segment:
     params: Any
     plant: str = "nominal"
     noise_power: tuple[float, ...] = ()
+    setpoint_loss: float = 0.0
 
 
 @dataclass
 class Trace:
     """A closed-loop run of n vehicles: time (s), reference and rate (NED, (T, 3)), true position, commands.
 
-    ``pos_ned_m`` and ``u_ned_mps`` have shape (T, n, 3): sample k is the state at ``t_s[k]`` and the
-    command applied from it. ``e``/``edot`` (T, 3) are the controller inputs of the recorded vehicles.
+    ``pos_ned_m``, ``u_ned_mps`` and ``u_raw_ned_mps`` have shape (T, n, 3): sample k is the state at
+    ``t_s[k]``, the setpoint sent from it (shaped) and the controllers' output behind it.
+    ``e``/``edot`` (T, 3) are the controller inputs of the recorded vehicles.
     """
 
     t_s: np.ndarray
@@ -84,6 +92,7 @@ class Trace:
     vref_ned_mps: np.ndarray
     pos_ned_m: np.ndarray
     u_ned_mps: np.ndarray
+    u_raw_ned_mps: np.ndarray
     e: dict[int, np.ndarray] = field(default_factory=dict)
     edot: dict[int, np.ndarray] = field(default_factory=dict)
 
@@ -125,10 +134,11 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
     powers = [p for s, sz in zip(segments, sizes) for p in (s.noise_power or (0.0,) * sz)] if noisy else None
     windy = [s.case.wind for s in segments for _ in s.seeds]
     penv = environment_for(CaseSpec("", "step", any(windy), ()), env)
+    with_latency = {id(p): _with_loop_latency(cfg, p) for p in plist}
+    plist = [with_latency[id(p)] for p in plist]
     same = all(p is plist[0] for p in plist)
     quad = QuadrotorBatch(plist[0] if same else plist, penv, seeds, noise_power=powers,
-                                    wind_on=None if all(windy) or not any(windy) else windy)
-    plants = [(slice(0, n), quad)]
+                          wind_on=None if all(windy) or not any(windy) else windy)
     plans: list[list[tuple[slice | np.ndarray, Any]]] = []
     for axis in AXES:
         owners: dict[Any, list[int]] = {}
@@ -139,38 +149,29 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
             idx = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in members])
             plan.append((_index(idx), make_batch_controller(name, axis, idx.size, **dict(ov))))
         plans.append(plan)
+    dt = cfg.timing.dt_s
+    path = BatchControlPath(cfg.loop.path_settings(dt), plans, n)
     steps = t.size
+    lost = np.concatenate([_losses(seeds[int(offsets[i]):int(offsets[i + 1])], s.setpoint_loss, steps)
+                           for i, s in enumerate(segments)])
+    reference = _BatchReference(ref_stack, vref_stack, kind_of, dt)
     pos = np.empty((steps, n, 3))
     u = np.zeros((steps, n, 3))
-    meas = np.empty((n, 3))
-    vel = np.empty((n, 3))
+    u_raw = np.zeros((steps, n, 3))
+    applied = np.zeros((n, 3))
     firsts = [int(offsets[i]) for i in range(len(segments))] if record_first else []
     e_rec = np.empty((steps, len(firsts), 3))
     ed_rec = np.empty((steps, len(firsts), 3))
-    single = len(kinds) == 1
-    dt = cfg.timing.dt_s
     bar = _progress(steps, desc) if progress else None
     for k in range(steps):
-        for idx, quad in plants:
-            pos[k, idx] = quad.pos_ned_m
-            meas[idx] = quad.measured_pos_ned_m()
-            vel[idx] = quad.vel_ned_mps
-        if single:
-            e = ref_stack[0, k] - meas
-            edot = vref_stack[0, k] - vel
-        else:
-            e = ref_stack[kind_of, k] - meas
-            edot = vref_stack[kind_of, k] - vel
-        uk = u[k]
-        for a, plan in enumerate(plans):
-            ea, eda = e[:, a], edot[:, a]
-            for idx, ctrl in plan:
-                uk[idx, a] = ctrl.update(ea[idx], eda[idx], dt)
+        pos[k] = quad.pos_ned_m
+        out = path.step(quad.measured_pos_ned_m(), quad.vel_ned_mps, k * dt, reference)
+        u[k], u_raw[k] = out.u, out.u_raw
         if firsts:
-            e_rec[k] = e[firsts]
-            ed_rec[k] = edot[firsts]
-        for idx, quad in plants:
-            quad.step(uk[idx], dt)
+            e_rec[k] = out.e[firsts]
+            ed_rec[k] = out.edot[firsts]
+        applied = np.where(lost[:, k, None], applied, out.u)
+        quad.step(applied, dt)
         if bar is not None:
             bar.update()
     if bar is not None:
@@ -179,7 +180,7 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
     for i, s in enumerate(segments):
         kind = kinds.index(s.case.reference)
         sl = slice(int(offsets[i]), int(offsets[i + 1]))
-        tr = Trace(t, ref_stack[kind], vref_stack[kind], pos[:, sl], u[:, sl])
+        tr = Trace(t, ref_stack[kind], vref_stack[kind], pos[:, sl], u[:, sl], u_raw[:, sl])
         if record_first:
             tr.e[0], tr.edot[0] = e_rec[:, i], ed_rec[:, i]
         traces.append(tr)
@@ -187,40 +188,85 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
 
 
 def simulate_scalar(cfg: StudyConfig, case: CaseSpec, group: ControllerGroup, seed: int, params: Any, env: Any,
-                    noise_power: float | None = None) -> tuple[Trace, np.ndarray]:
-    """Fly one vehicle on the scalar path (the SITL's): a ``Trace`` with n = 1 and per-step compute µs.
+                    noise_power: float | None = None, setpoint_loss: float = 0.0) -> tuple[Trace, np.ndarray]:
+    """Fly one vehicle on the scalar path (the app's :class:`ControlPath`): a ``Trace`` with n = 1 and per-step µs.
 
-    The second value is the wall time of the three controller updates of each step, µs (T,).
-    ``noise_power`` (m^2 s) sets the position noise when the case has noise.
+    The second value is the wall time of each step of the control path, µs (T,). ``noise_power``
+    (m^2 s) sets the position noise when the case has noise.
     """
     t, ref, vref = reference_ned(cfg, case.reference)
-    quad = Quadrotor(params, environment_for(case, env, noise_power), seed)
-    cx, cy, cz = group.make_scalar()
-    ref_l, vref_l = ref.tolist(), vref.tolist()
+    quad = Quadrotor(_with_loop_latency(cfg, params), environment_for(case, env, noise_power), seed)
+    dt = cfg.timing.dt_s
+    path = ControlPath(cfg.loop.path_settings(dt), group.make_scalar())
+    reference = _BatchReference(ref[None], vref[None], np.zeros(1, dtype=int), dt).scalar
+    lost = _losses([seed], setpoint_loss, t.size)[0].tolist()
     pos: list[tuple[float, float, float]] = []
     u: list[tuple[float, float, float]] = []
+    u_raw: list[tuple[float, float, float]] = []
     e_rec: list[tuple[float, float, float]] = []
     ed_rec: list[tuple[float, float, float]] = []
     compute_ns: list[int] = []
-    dt = cfg.timing.dt_s
+    applied = (0.0, 0.0, 0.0)
     clock = time.perf_counter_ns
     for k in range(t.size):
         pos.append(quad.pos_ned_m)
-        px, py, pz = quad.measured_pos_ned_m()
-        vx, vy, vz = quad.vel_ned_mps
-        (rx, ry, rz), (wx, wy, wz) = ref_l[k], vref_l[k]
-        ex, ey, ez = rx - px, ry - py, rz - pz
-        dx, dy, dz = wx - vx, wy - vy, wz - vz
+        p, v = quad.measured_pos_ned_m(), quad.vel_ned_mps
         t0 = clock()
-        cmd = (cx.update(ex, dx, dt), cy.update(ey, dy, dt), cz.update(ez, dz, dt))
+        out = path.step(k * dt, p, v, k * dt, reference, dt)
         compute_ns.append(clock() - t0)
-        e_rec.append((ex, ey, ez))
-        ed_rec.append((dx, dy, dz))
-        u.append(cmd)
-        quad.step(cmd, dt)
-    trace = Trace(t, ref, vref, np.asarray(pos)[:, None, :], np.asarray(u)[:, None, :],
+        e_rec.append(out.e)
+        ed_rec.append(out.edot)
+        u.append(out.u)
+        u_raw.append(out.u_raw)
+        if not lost[k]:
+            applied = out.u
+        quad.step(applied, dt)
+    trace = Trace(t, ref, vref, np.asarray(pos)[:, None, :], np.asarray(u)[:, None, :], np.asarray(u_raw)[:, None, :],
                   {0: np.asarray(e_rec)}, {0: np.asarray(ed_rec)})
     return trace, np.asarray(compute_ns, dtype=float) / 1e3
+
+
+def _with_loop_latency(cfg: StudyConfig, params: Any) -> Any:
+    """``params`` with the app loop's latency added to the command latency (rounded to the plant's sub-step)."""
+    if cfg.loop.latency_s == 0.0:
+        return params
+    h = params.substep_s
+    return dataclasses.replace(params, cmd_latency_s=round((params.cmd_latency_s + cfg.loop.latency_s) / h) * h)
+
+
+def _losses(seeds: Sequence[int], share: float, steps: int) -> np.ndarray:
+    """Which setpoints the link loses, (len(seeds), steps) bool; each vehicle from its own seed, so a
+    vehicle's losses do not depend on the batch it flies in."""
+    if share == 0.0:
+        return np.zeros((len(seeds), steps), dtype=bool)
+    return np.stack([np.random.default_rng([int(sd), 0x5E7]).random(steps) < share for sd in seeds])
+
+
+class _BatchReference:
+    """The sampled references (K kinds, T, 3) read at mission time plus a look-ahead, linearly between samples."""
+
+    def __init__(self, ref: np.ndarray, vref: np.ndarray, kind_of: np.ndarray, dt_s: float) -> None:
+        self.ref, self.vref, self.dt = ref, vref, dt_s
+        self.kind = np.asarray(kind_of)[:, None]
+        self.axes = np.arange(3)[None, :]
+        self.last = ref.shape[1] - 1
+
+    def __call__(self, t_s: float, lead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        f = np.clip(round(t_s / self.dt, 9) + np.broadcast_to(lead_s, (self.kind.shape[0], 3)) / self.dt,
+                    0.0, self.last)
+        k0 = np.floor(f).astype(int)
+        k1 = np.minimum(k0 + 1, self.last)
+        w = f - k0
+        out = []
+        for arr in (self.ref, self.vref):
+            a0 = arr[self.kind, k0, self.axes]
+            out.append(a0 + w * (arr[self.kind, k1, self.axes] - a0))
+        return out[0], out[1]
+
+    def scalar(self, t_s: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """One vehicle's reference at ``t_s`` (the scalar path asks per look-ahead)."""
+        r, v = self(t_s, np.zeros((1, 3)))
+        return (float(r[0, 0]), float(r[0, 1]), float(r[0, 2])), (float(v[0, 0]), float(v[0, 1]), float(v[0, 2]))
 
 
 def replay_compute_us(group: ControllerGroup, e: np.ndarray, edot: np.ndarray, dt_s: float,

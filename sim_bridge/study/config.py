@@ -12,7 +12,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from esaf2c_offboard.config import CASE1_POINTS, MissionConfig
+from esaf2c_offboard.config import CASE1_POINTS, AppConfig, MissionConfig, load_config
+from esaf2c_offboard.control.path import PathSettings
 from esaf2c_offboard.control import AXES, NAMES, controller_config
 from esaf2c_offboard.tomlconfig import ConfigError, build, option, read_toml, validate
 
@@ -126,7 +127,8 @@ class Seeds:
 
 @dataclass(frozen=True)
 class Perturbation:
-    """A change of the plant's ``VehicleParams``: fields to multiply, to add to, and to set.
+    """A change of the plant's ``VehicleParams``: fields to multiply, to add to, and to set; and of its link:
+    the share of setpoints lost on the way (each vehicle draws its losses from its own seed).
 
     ``name`` is its key in ``[perturbations]`` (:class:`StudyConfig` sets it).
     """
@@ -135,6 +137,8 @@ class Perturbation:
     scale: dict[str, float] = option({})
     add: dict[str, float] = option({})
     set: dict[str, Any] = option({})
+    setpoint_loss: float = option(0.0, 0.0, 1.0, hi_open=True,
+                                  doc="share of the setpoints that never reach the vehicle (it keeps the last one)")
 
     def __post_init__(self) -> None:
         validate(self)
@@ -172,7 +176,38 @@ def _default_perturbations() -> dict[str, Perturbation]:
         "battery": Perturbation("battery", add={"battery_sag_per_s": 0.005}),
         "vel_loop": Perturbation("vel_loop", scale={"vel_loop_speed_scale": 0.5}),
         "latency": Perturbation("latency", add={"cmd_latency_s": 0.05}),
+        "latency100": Perturbation("latency100", add={"cmd_latency_s": 0.1}),
+        "lossy": Perturbation("lossy", setpoint_loss=0.2),
     }
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    """The app's loop, which the study flies between a position and the setpoint (``[loop]``): one loop.
+
+    Every control step goes through the app's own control path (``esaf2c_offboard.control.path``:
+    delay compensation, e and edot, the controller, slew and velocity limits) with the settings of
+    an app config (``app_config``, empty = the app's defaults, ``app_set`` its ``--set`` overrides).
+    ``latency_s`` is the loop's own latency that the plant's command latency does not hold: the
+    position travelling to the app and its setpoint back, one control period on the SITL. The app
+    steps on every position (its vehicle clock), so positions come at the control rate here too.
+    """
+
+    app_config: str = option("", doc="an app config TOML whose [loop] and [vehicle] limits are flown; empty = defaults")
+    app_set: tuple[str, ...] = option((), doc="overrides of that config, as esaf2c-offboard --set KEY=VALUE")
+    latency_s: float = option(0.01, 0.0, 1.0, doc="the app loop's latency on top of the plant's command latency, s")
+
+    def app(self) -> AppConfig:
+        """The app config the study flies."""
+        return load_config(self.app_config or None, self.app_set)
+
+    def path_settings(self, dt_s: float) -> PathSettings:
+        """The control path's settings at the study's control period ``dt_s`` (the app's rate must match it)."""
+        app = self.app()
+        if abs(app.loop.rate_hz * dt_s - 1.0) > 1e-9:
+            raise ConfigError(f"loop.app_config: loop.rate_hz = {app.loop.rate_hz:g} Hz is not the study's "
+                              f"1 / timing.dt_s = {1.0 / dt_s:g} Hz")
+        return app.loop.path_settings(app.vehicle.velocity_limits(), app.vehicle.max_accel_mps2)
 
 
 @dataclass(frozen=True)
@@ -198,8 +233,8 @@ def _default_ranges() -> dict[str, dict[str, TuneRange]]:
     return {
         "pid": {"kp": TuneRange(0.1, 50.0, True), "ki": TuneRange(1e-5, 10.0, True), "kd": TuneRange(0.001, 5.0, True),
                 "i_max": TuneRange(0.01, 1.0, True), "tau_d": TuneRange(0.001, 0.5, True)},
-        "esaf2c": dict(smooth),
-        "it2fsmc": {"delta": delta, "lam": lam, "beta": beta, "set_plateau": plateau},
+        "esaf2c": {**smooth, "set_lower_plateau": plateau},
+        "it2fsmc": {"delta": delta, "lam": lam, "beta": beta, "set_plateau": plateau, "set_lower_plateau": plateau},
         "t1fsmc": dict(smooth),
     }
 
@@ -213,7 +248,10 @@ class TuneSettings:
     local_fraction: float = option(0.5, 0.0, 1.0, hi_open=True)
     local_width: float = option(0.15, **_POS)
     bound_margin: float = option(0.01, **_POS)
-    tv_weight_s: float = option(0.001, 0.0)
+    tv_weight_s: float = option(0.001, 0.0, doc="cost weight of the steady command variation per second, s")
+    limit_weight_m: float = option(0.1, 0.0, doc="cost weight of the steady share at the command limit, m")
+    plants: tuple[str, ...] = option(("nominal", "latency", "vel_loop", "mass", "lossy"), min_len=1,
+                                     doc="the plants every parameter set is scored on")
     ranges: dict[str, dict[str, TuneRange]] = option(default_factory=_default_ranges)
 
 
@@ -230,6 +268,7 @@ class StudyConfig:
         "noise": CaseSpec("noise", "step", True, (1e-6, 1e-5, 1e-4)),
     })
     seeds: Seeds = option(default_factory=Seeds)
+    loop: LoopSpec = option(default_factory=LoopSpec)
     perturbations: dict[str, Perturbation] = option(default_factory=_default_perturbations)
     tune: TuneSettings = option(default_factory=TuneSettings)
 
@@ -239,6 +278,10 @@ class StudyConfig:
         object.__setattr__(self, "perturbations", {k: replace(p, name=k) for k, p in self.perturbations.items()})
         if self.tune.case not in self.cases:
             raise ConfigError(f"tune.case: {self.tune.case!r} is not one of the cases {', '.join(self.cases)}")
+        for i, p in enumerate(self.tune.plants):
+            if p != "nominal" and p not in self.perturbations:
+                raise ConfigError(f"tune.plants[{i}]: {p!r} is neither nominal nor one of the perturbations "
+                                  f"{', '.join(self.perturbations)}")
 
     def case(self, name: str) -> CaseSpec:
         """The case called ``name``; ValueError listing the known ones otherwise."""

@@ -17,6 +17,7 @@ from esaf2c_offboard import metrics
 from esaf2c_offboard.control import AXES
 from sim_bridge.study.closed_loop import ControllerGroup, Segment, Trace, replay_compute_us, simulate
 from sim_bridge.study.config import CONTROLLERS, CaseSpec, StudyConfig
+from sim_bridge.study.distribute import map_tasks
 from sim_bridge.study.references import rate_limited_floor
 from sim_bridge.study.statistics import aggregate, authority, axis_metrics, command_limits, pick_winners
 from sim_bridge.world.environment import EnvironmentConfig
@@ -35,14 +36,15 @@ class CaseResult:
 def run_study(cfg: StudyConfig, case_names: Sequence[str], controllers: Sequence[str], n_seeds: int,
               plants: Mapping[str, Any], env: EnvironmentConfig,
               overrides: Mapping[str, Mapping[str, Mapping[str, Any]]] | None = None, progress: bool = False,
-              timing: bool = True, adaptation: bool = False) -> list[CaseResult]:
-    """Fly every case x plant x controller on ``n_seeds`` evaluation seeds in one lockstep run.
+              timing: bool = True, adaptation: bool = False, client: Any = None) -> list[CaseResult]:
+    """Fly every case x plant x controller on ``n_seeds`` evaluation seeds, a Dask task per (case, plant).
 
     ``plants`` maps a plant name to its ``VehicleParams``. One :class:`CaseResult` per (case, plant),
     in that order; each report has per controller, axis and metric the seed statistics
     (:func:`aggregate`), the step-RMSE floor, the winners, the authority check and, in the noise case,
     the same per noise power. ``timing`` replays the first case's nominal (first) plant on the scalar
-    path to measure each controller's compute time; ``adaptation`` records the consequent parameters.
+    path to measure each controller's compute time (here, not on a worker: it is a timing);
+    ``adaptation`` records the consequent parameters. ``client``: the Dask client (None: here).
     """
     overrides = overrides or {}
     for c in controllers:
@@ -58,12 +60,13 @@ def run_study(cfg: StudyConfig, case_names: Sequence[str], controllers: Sequence
         for pname, params in plants.items():
             for c in controllers:
                 segments.append(Segment(case, ControllerGroup(c, n_seeds, overrides.get(c, {})), seeds, params,
-                                        pname, powers))
-    traces = simulate(cfg, segments, env, record_first=timing or adaptation, progress=progress,
-                      desc=f"{'+'.join(case_names)} x {len(plants)} plant(s)")
+                                        pname, powers, _setpoint_loss(cfg, pname)))
+    nc = len(controllers)
+    blocks = [(cfg, segments[j:j + nc], env, timing or adaptation) for j in range(0, len(segments), nc)]
+    traces = [tr for block in map_tasks(client, simulate, blocks, progress,
+                                        f"{'+'.join(case_names)} x {len(plants)} plant(s)") for tr in block]
     compute: dict[str, Any] = {}
     results = []
-    nc = len(controllers)
     for j in range(0, len(segments), nc):
         segs, trs = segments[j:j + nc], traces[j:j + nc]
         case, pname = segs[0].case, segs[0].plant
@@ -79,7 +82,7 @@ def run_study(cfg: StudyConfig, case_names: Sequence[str], controllers: Sequence
                         "us_per_step_median": float(np.median(us)),
                         "us_per_axis_update_median": float(np.median(us) / 3),
                         "s_per_run_controller_only": float(us.sum() / 1e6),
-                        "replay_matches_batch": bool(np.allclose(out, tr.u_ned_mps[:, 0], atol=1e-9, rtol=0.0)),
+                        "replay_matches_batch": bool(np.allclose(out, tr.u_raw_ned_mps[:, 0], atol=1e-9, rtol=0.0)),
                         "measured_on": f"{case.name}/{pname}",
                     }
                 if hist is not None:
@@ -89,6 +92,12 @@ def run_study(cfg: StudyConfig, case_names: Sequence[str], controllers: Sequence
         for r in results:
             r.report["compute"] = compute
     return results
+
+
+def _setpoint_loss(cfg: StudyConfig, plant: str) -> float:
+    """The share of setpoints plant ``plant``'s link loses (0 for the nominal plant)."""
+    p = cfg.perturbations.get(plant)
+    return p.setpoint_loss if p is not None else 0.0
 
 
 def run_case(cfg: StudyConfig, case_name: str, controllers: Sequence[str], n_seeds: int, params: Any,
@@ -146,7 +155,8 @@ def _per_run_metrics(cfg: StudyConfig, case: CaseSpec, trace: Trace, u_max: Sequ
     runs = []
     for v in range(trace.pos_ned_m.shape[1]):
         runs.append({a: axis_metrics(cfg, case.reference, i, trace.t_s, trace.ref_ned_m[:, i],
-                                     trace.pos_ned_m[:, v, i], trace.u_ned_mps[:, v, i], u_max[i])
+                                     trace.pos_ned_m[:, v, i], trace.u_ned_mps[:, v, i], trace.u_raw_ned_mps[:, v, i],
+                                     u_max[i])
                      for i, a in enumerate(AXES)})
     return runs
 

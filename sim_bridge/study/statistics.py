@@ -33,14 +33,14 @@ def command_limits(name: str, axis: str, overrides: Mapping[str, Any], params: A
 
 
 def axis_metrics(cfg: StudyConfig, kind: str, axis: int, t: np.ndarray, ref: np.ndarray, y: np.ndarray,
-                 u: np.ndarray, u_max: float) -> dict[str, float | None]:
+                 u: np.ndarray, u_raw: np.ndarray, u_max: float) -> dict[str, float | None]:
     """Every per-run metric of one axis: RMSE eq. (35) whole / transient / steady, t_r, t_s, effort ...
 
     ``ref`` and ``y`` are NED positions (m). For z the step metrics use altitude: rise time (10-90 %) of
     the take-off 0 -> 1.0 m before the altitude step, settling (2 % band) on the final 1.2 m measured
     from t = 0 with the band taken on the whole 1.2 m travel (the paper does not say; this keeps one
-    band for the whole manoeuvre). x and y: the step from 0 at t = 0. ``t_at_limit``: time with the
-    command at ``u_max`` (m/s). ``t_s_censored`` counts a run that never settles as the whole horizon.
+    band for the whole manoeuvre). x and y: the step from 0 at t = 0. ``u`` is the setpoint sent (effort,
+    variation), ``u_raw`` the controller's output: ``t_at_limit`` is the time it sat at ``u_max`` (m/s). ``t_s_censored`` counts a run that never settles as the whole horizon.
     """
     split = round(cfg.timing.split_s / cfg.timing.dt_s)
     out: dict[str, float | None] = {
@@ -51,7 +51,7 @@ def axis_metrics(cfg: StudyConfig, kind: str, axis: int, t: np.ndarray, ref: np.
         "max_err_steady": metrics.max_abs_error(ref[split:], y[split:]),
         "effort": metrics.control_effort(u, cfg.timing.dt_s),
         "tv": metrics.total_variation(u),
-        "t_at_limit": metrics.time_at_limit(u, u_max, cfg.timing.dt_s, tol=1e-6),
+        "t_at_limit": metrics.time_at_limit(u_raw, u_max, cfg.timing.dt_s, tol=1e-6),
     }
     if kind == "step":
         if axis < 2:

@@ -1,15 +1,23 @@
-"""Fair tuning (``esaf2c-study tune``): the same seeded Latin-hypercube budget for every controller.
+"""Fair, robust tuning (``esaf2c-study tune``): the same seeded Latin-hypercube budget for every controller.
 
-The budget K is the number of parameter sets tried per axis, each flown on every training seed
-(kept apart from the evaluation seeds) of one case; the cost of an axis is its RMSE (eq. 35)
-averaged over those seeds. The search runs in two stages because the axes are not independent:
-a vehicle whose altitude controller is poor takes off late, and that spoils its x and y errors.
-Stage z tunes the altitude controller with x and y on the starting parameters; stage xy then
-tunes x and y (flown together, scored separately) with z on the stage-z winner. Each stage spends
-``1 - local_fraction`` of K on a hypercube over the whole ranges (log scale where configured) and
-the rest on a second hypercube around the best point so far (``local_width`` of each range).
-All candidates of a stage fly at once in one plant batch. The random sets of the first
-hypercube also give the spread of RMSE over parameter sets: how forgiving a controller is to tune.
+The budget K is the number of parameter sets tried per axis. Each set flies the app's control path
+on every training seed (kept apart from the evaluation seeds) of one case on every plant of
+``tune.plants`` (default: nominal, +50 ms latency, a velocity loop half as fast, +15 % mass, a fifth
+of the setpoints lost), and its cost on an axis is the mean over those runs of
+
+    RMSE (eq. 35, m) + ``tv_weight_s`` x command variation per second in the steady window
+                     + ``limit_weight_m`` x share of the steady window the controller sits at u_max,
+
+so a set that limit-cycles on any plant (a bang-bang command in steady state) never wins on its
+RMSE alone. The search runs in two stages because the axes are not independent: a vehicle whose
+altitude controller is poor takes off late, and that spoils its x and y errors. Stage z tunes the
+altitude controller with x and y on the starting parameters; stage xy then tunes x and y (flown
+together, scored separately) with z on the stage-z winner. Each stage spends ``1 - local_fraction``
+of K on a hypercube over the whole ranges (log scale where configured) and the rest on a second
+hypercube around the best point so far (``local_width`` of each range). The candidates of a stage
+fly as Dask tasks (:mod:`.distribute`), each a batch of candidates x plants x seeds. The random sets
+of the first hypercube give the spread of RMSE over parameter sets (how forgiving a controller is
+to tune), and the best cost after each set in search order is the tuning curve.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ import tomli_w
 from esaf2c_offboard.control import AXES, controller_config
 from sim_bridge.study.closed_loop import ControllerGroup, Segment, simulate
 from sim_bridge.study.config import CONTROLLERS, StudyConfig, TuneRange
+from sim_bridge.study.distribute import chunks, map_tasks
 
 log = logging.getLogger(__name__)
 
@@ -65,41 +74,82 @@ def hypercube(d: int, n: int, seed: int, centre: np.ndarray | None = None, width
 
 
 def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[Mapping[str, Mapping[str, Any]]],
-             seeds: Sequence[int], params: Any, env: Any, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Cost and mean RMSE (m) over ``seeds`` per candidate and axis, each (K, 3); all candidates in one batch.
+             seeds: Sequence[int], plants: Mapping[str, Any], env: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Robust cost and mean RMSE (m) per candidate and axis, each (K, 3), over ``seeds`` x ``plants``.
 
-    cost = RMSE + ``tv_weight_s`` x total variation of the command per second (chattering costs;
-    the RMSE alone cannot see it). A candidate maps each axis to its parameter overrides; a run
-    whose numbers are not finite costs infinity.
+    ``plants`` maps a plant name (nominal or a perturbation) to its ``VehicleParams``. A candidate
+    maps each axis to its parameter overrides; a run whose numbers are not finite costs infinity.
+    All candidates fly in one batch (a Dask task calls this on its share of them).
     """
     case = cfg.case(case_name)
     seeds = tuple(seeds)
     s = len(seeds)
     powers = case.seed_noise_powers(s)
-    segments = [Segment(case, ControllerGroup(name, s, cand), seeds, params, "nominal", powers) for cand in candidates]
-    traces = simulate(cfg, segments, env, progress=progress, desc=f"tune {name}/{case_name}")
+    segments = [Segment(case, ControllerGroup(name, s, cand), seeds, params, pname, powers, _loss(cfg, pname))
+                for cand in candidates for pname, params in plants.items()]
+    traces = simulate(cfg, segments, env)
+    split = round(cfg.timing.split_s / cfg.timing.dt_s)
+    steady_s = cfg.timing.duration_s - cfg.timing.split_s
+    tw, lw = cfg.tune.tv_weight_s, cfg.tune.limit_weight_m
+    np_ = len(plants)
     costs = np.empty((len(candidates), 3))
     rmses = np.empty((len(candidates), 3))
-    for k, tr in enumerate(traces):
-        err = tr.ref_ned_m[:, None, :] - tr.pos_ned_m
-        rmse = np.sqrt(np.mean(err * err, axis=0)).mean(axis=0)
-        tv_rate = np.abs(np.diff(tr.u_ned_mps, axis=0)).sum(axis=0).mean(axis=0) / cfg.timing.duration_s
-        cost = rmse + cfg.tune.tv_weight_s * tv_rate
+    for k, cand in enumerate(candidates):
+        u_max = np.array([controller_config(name, a, **dict(cand.get(a, {}))).u_max for a in AXES])
+        c_runs, r_runs = [], []
+        for tr in traces[k * np_:(k + 1) * np_]:
+            err = tr.ref_ned_m[:, None, :] - tr.pos_ned_m
+            rmse = np.sqrt(np.mean(err * err, axis=0))                                    # (seeds, 3)
+            tv_rate = np.abs(np.diff(tr.u_ned_mps[split:], axis=0)).sum(axis=0) / steady_s
+            at_limit = np.mean(np.abs(tr.u_raw_ned_mps[split:]) >= u_max - 1e-6, axis=0)
+            c_runs.append(rmse + tw * tv_rate + lw * at_limit)
+            r_runs.append(rmse)
+        rmse = np.concatenate(r_runs).mean(axis=0)
+        cost = np.concatenate(c_runs).mean(axis=0)
         rmses[k] = np.where(np.isfinite(rmse), rmse, np.inf)
         costs[k] = np.where(np.isfinite(cost), cost, np.inf)
     return costs, rmses
 
 
+def _loss(cfg: StudyConfig, plant: str) -> float:
+    p = cfg.perturbations.get(plant)
+    return p.setpoint_loss if p is not None else 0.0
+
+
+def tuning_plants(cfg: StudyConfig, params: Any, names: Sequence[str] | None = None) -> dict[str, Any]:
+    """The plants a set is scored on (``tune.plants``, or ``names``) as VehicleParams around ``params``."""
+    out = {}
+    for p in (names if names is not None else cfg.tune.plants):
+        if p != "nominal" and p not in cfg.perturbations:
+            raise ValueError(f"unknown tuning plant {p!r}; known: nominal, {', '.join(cfg.perturbations)}")
+        out[p] = params if p == "nominal" else cfg.perturbations[p].apply(params)
+    return out
+
+
+def _evaluate_all(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[Mapping[str, Any]],
+                  seeds: Sequence[int], plants: Mapping[str, Any], env: Any, client: Any,
+                  progress: bool, desc: str) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`evaluate` of ``candidates`` cut into Dask tasks (a few per worker), in order."""
+    workers = len(client.scheduler_info()["workers"]) if client is not None else 1
+    parts = chunks(len(candidates), 2 * workers if client is not None else 1)
+    tasks = [(cfg, case_name, name, [candidates[i] for i in part], seeds, plants, env) for part in parts]
+    out = map_tasks(client, evaluate, tasks, progress, desc)
+    return np.concatenate([c for c, _ in out]), np.concatenate([r for _, r in out])
+
+
 def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, env: Any,
          start: Mapping[str, Mapping[str, Any]] | None = None, progress: bool = False,
-         fixed: tuple[str, ...] = ()) -> dict[str, Any]:
+         fixed: tuple[str, ...] = (), client: Any = None, plants: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Tune controller ``name`` per axis with ``budget`` parameter sets per axis; the result dict.
 
     ``fixed``: parameters left out of the search, kept at their ``start`` (or shipped default) values.
+    ``client``: a Dask client the evaluations run on (None: here). ``plants``: the plants scored on
+    (default :func:`tuning_plants` around ``params``).
 
     Result keys: ``best`` (axis -> parameters), ``cost`` and ``rmse`` (axis -> training cost and RMSE, m), ``on_bound``
     (axis -> parameters within ``bound_margin`` of a range end), ``spread`` (axis -> percentiles of
-    the RMSE over the random sets), ``ranges``, ``seeds``, ``budget``, ``case``.
+    the RMSE over the random sets), ``curve`` (axis -> the best cost after each set, in search order),
+    ``ranges``, ``seeds``, ``plants``, ``budget``, ``case``.
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
@@ -116,10 +166,12 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
     if not ranges:
         raise ValueError(f"--fix leaves nothing to search for {name}")
     for pname, r in ranges.items():
-        controller_config(name, "x", **{pname: r.low})
-        controller_config(name, "x", **{pname: r.high})
+        for bound in (r.low, r.high):   # the lower plateau is checked with an upper one it may sit under
+            probe = {pname: bound, "set_plateau": bound} if pname == "set_lower_plateau" else {pname: bound}
+            controller_config(name, "x", **probe)
     start = {a: dict((start or {}).get(a, {})) for a in AXES}
     seeds = cfg.seeds.training()
+    plants = dict(plants) if plants is not None else tuning_plants(cfg, params)
     d = len(ranges)
     n_local = round(budget * cfg.tune.local_fraction)
     n_global = budget - n_local
@@ -127,32 +179,37 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
     cost: dict[str, float] = {}
     rmse: dict[str, float] = {}
     random_rmse: dict[str, np.ndarray] = {}
+    curve: dict[str, list[float]] = {}
     stage_axes = (("z",), ("x", "y"))
     for stage, axes in enumerate(stage_axes):
         base = {a: ({**start[a], **best[a]} if a in best else start[a]) for a in AXES}
         pts = hypercube(d, n_global, cfg.tune.search_seed + 100 * stage)
         sets = [from_unit(ranges, p) for p in pts]
-        costs, rmses = evaluate(cfg, case_name, name, [_candidate(base, axes, {a: v for a in axes}) for v in sets],
-                                seeds, params, env, progress)
+        flown = [_candidate(name, base, axes, {a: v for a in axes}) for v in sets]
+        costs, rmses = _evaluate_all(cfg, case_name, name, flown, seeds, plants, env, client, progress,
+                                     f"tune {name} {'+'.join(axes)} global")
         local: dict[str, list[dict[str, float]]] = {}
         for a in axes:
             i = AXES.index(a)
             random_rmse[a] = rmses[:, i].copy()
+            curve[a] = costs[:, i].tolist()
             k = int(np.argmin(costs[:, i]))
-            best[a], cost[a], rmse[a] = {**start[a], **sets[k]}, float(costs[k, i]), float(rmses[k, i])
+            best[a], cost[a], rmse[a] = flown[k][a], float(costs[k, i]), float(rmses[k, i])
             if n_local:
                 centre = to_unit(ranges, sets[k])
                 local[a] = [from_unit(ranges, p) for p in
                             hypercube(d, n_local, cfg.tune.search_seed + 100 * stage + 1 + i, centre,
                                       cfg.tune.local_width)]
         if n_local:
-            cands = [_candidate(base, axes, {a: local[a][j] for a in axes}) for j in range(n_local)]
-            costs2, rmses2 = evaluate(cfg, case_name, name, cands, seeds, params, env, progress)
+            cands = [_candidate(name, base, axes, {a: local[a][j] for a in axes}) for j in range(n_local)]
+            costs2, rmses2 = _evaluate_all(cfg, case_name, name, cands, seeds, plants, env, client, progress,
+                                           f"tune {name} {'+'.join(axes)} local")
             for a in axes:
                 i = AXES.index(a)
+                curve[a] += costs2[:, i].tolist()
                 k = int(np.argmin(costs2[:, i]))
                 if costs2[k, i] < cost[a]:
-                    best[a], cost[a], rmse[a] = {**start[a], **local[a][k]}, float(costs2[k, i]), float(rmses2[k, i])
+                    best[a], cost[a], rmse[a] = cands[k][a], float(costs2[k, i]), float(rmses2[k, i])
     on_bound = {a: _on_bound(ranges, best[a], cfg.tune.bound_margin) for a in AXES}
     for a, names in on_bound.items():
         if names:
@@ -161,14 +218,26 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
     return {"controller": name, "case": case_name, "budget": budget, "seeds": seeds,
             "search_seed": cfg.tune.search_seed,
             "ranges": {p: {"low": r.low, "high": r.high, "log": r.log} for p, r in ranges.items()},
-            "tv_weight_s": cfg.tune.tv_weight_s,
+            "plants": list(plants), "tv_weight_s": cfg.tune.tv_weight_s, "limit_weight_m": cfg.tune.limit_weight_m,
             "best": {a: {p: best[a][p] for p in ranges} for a in AXES}, "cost": cost, "rmse": rmse,
-            "on_bound": on_bound, "spread": spread}
+            "on_bound": on_bound, "spread": spread,
+            "curve": {a: np.minimum.accumulate(np.asarray(curve[a])).tolist() for a in AXES}}
 
 
-def _candidate(base: Mapping[str, Mapping[str, Any]], axes: Sequence[str], values: Mapping[str, Mapping[str, float]]
+def _candidate(name: str, base: Mapping[str, Mapping[str, Any]], axes: Sequence[str], values: Mapping[str, Mapping[str, float]]
                ) -> dict[str, dict[str, Any]]:
-    return {a: ({**base[a], **values[a]} if a in axes else dict(base[a])) for a in AXES}
+    """The per-axis overrides of one set: ``values`` on ``axes``, ``base`` elsewhere.
+
+    The lower plateau of the IT2 sets is searched over the same range as the upper one and held
+    at or below it (a point above it is the type-1 set c = d), so the hypercube stays a box.
+    """
+    out = {a: ({**base[a], **values[a]} if a in axes else dict(base[a])) for a in AXES}
+    for a in axes:
+        o = out[a]
+        if "set_lower_plateau" in o:
+            d = o.get("set_plateau", controller_config(name, a).set_plateau)
+            o["set_lower_plateau"] = min(o["set_lower_plateau"], d)
+    return out
 
 
 def _on_bound(ranges: Mapping[str, TuneRange], values: Mapping[str, float], margin: float) -> list[str]:

@@ -71,7 +71,7 @@ class LoopConfig:
     edot: str = _opt("velocity", choices=("velocity", "difference"),
                      doc="edot from the reported velocity or a filtered difference of e")
     edot_filter_hz: float = _opt(20.0, 0.0, 500.0, lo_open=True, doc="low-pass cut-off of the difference, Hz")
-    predict_s: float | str = _opt(0.0, parse=_dead_time,
+    predict_s: float | str = _opt("auto", parse=_dead_time,
                                   doc='delay compensation: "auto" (estimated online), a dead time in s, 0 = off')
     predict_max_s: float = _opt(0.5, 0.0, 1.0, lo_open=True, doc="the longest dead time estimated or compensated, s")
     response_gain: tuple[float, float, float] = _opt((1.0, 1.0, 1.0), 0.0, 10.0, lo_open=True,

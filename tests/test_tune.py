@@ -87,7 +87,7 @@ def test_tiny_budget_tune_returns_parameters_in_range_and_a_toml_that_loads(tmp_
         assert 0.0 < result["cost"][axis] < 2.0
         assert result["spread"][axis]["p10"] <= result["spread"][axis]["p90"]
     text = out.read_text()
-    assert text.startswith("# Tuned by `esaf2c-study tune --controller esaf2c --budget 4 --case disturbance`")
+    assert text.startswith("# Tuned by `esaf2c-study tune --controller esaf2c --budget 4 --case disturbance --config ")
     loaded = load_controller_params(out)
     assert loaded["esaf2c"]["z"]["lam"] == pytest.approx(result["best"]["z"]["lam"])
     c = make_controller("esaf2c", "x", **loaded["esaf2c"]["x"])
@@ -124,8 +124,8 @@ def test_fixed_parameters_stay_at_their_start_and_the_command_line_says_so(tmp_p
     assert set(result["ranges"]) == {"lam", "set_plateau"}
     loaded = load_controller_params(out)["esaf2c"]
     assert all("beta" not in loaded[a] and "lam" in loaded[a] for a in AXES)   # beta: the shipped default
-    assert out.read_text().startswith("# Tuned by `esaf2c-study tune --controller esaf2c --budget 4 "
-                                      "--case disturbance --fix beta`")
+    assert re.match(r"# Tuned by `esaf2c-study tune --controller esaf2c --budget 4 --case disturbance --config \S+ "
+                    r"--fix beta`", out.read_text())
 
 
 @pytest.mark.parametrize("fix, message", [("delta", r"--fix delta: not searched for esaf2c"),

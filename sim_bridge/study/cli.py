@@ -11,7 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from esaf2c_offboard.control import AXES
+from esaf2c_offboard.control import AXES, CONFIGS
 from sim_bridge.bench import core as bench
 from sim_bridge.study.config import CONTROLLERS, TUNED_PARAMS, StudyConfig, load_controller_params, load_study_config
 from sim_bridge.study.report import format_robustness, format_table, robustness_summary, to_json, write_csv
@@ -136,7 +136,8 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
     add_dask_arguments(parser)
     parser.add_argument("--plants", default=None,
                         help="comma list of the plants every set is scored on (default: the config's tune.plants)")
-    parser.add_argument("--controller", required=True, help=f"one of {', '.join(CONTROLLERS)}")
+    parser.add_argument("--controller", required=True,
+                        help=f"one of {', '.join(CONTROLLERS)}, a comma list, or all (one file for all of them)")
     parser.add_argument("--budget", type=int, required=True, help="parameter sets tried per axis")
     parser.add_argument("--case", default=None, help="case to tune on (default: the config's tune.case)")
     parser.add_argument("--config", default=None, help="study TOML (default configs/study.toml)")
@@ -152,39 +153,56 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
 
 def tune_main(args: argparse.Namespace) -> int:
     """Run ``esaf2c-study tune``; exit code 2 on bad input."""
+    names = list(CONTROLLERS) if args.controller == "all" else [c.strip() for c in args.controller.split(",")]
     try:
         cfg = with_loop(load_study_config(args.config), args)
         case = args.case or cfg.tune.case
-        start = load_controller_params(args.params).get(args.controller, {})
+        given = load_controller_params(args.params)
         params = load_vehicle_params(args.vehicle)
         env = load_environment(args.environment)
         fixed = tuple(p.strip() for p in args.fix.split(",") if p.strip())
         plants = tuning_plants(cfg, params, [p.strip() for p in args.plants.split(",")] if args.plants else None)
+        results = []
         with cluster(args.scheduler, args.workers) as client:
-            result = tune(cfg, args.controller, args.budget, case, params, env, start,
-                          progress=not args.no_progress, fixed=fixed, client=client, plants=plants)
+            for name in names:
+                results.append(tune(cfg, name, args.budget, case, params, env, _start(name, given),
+                                    progress=not args.no_progress, fixed=fixed, client=client, plants=plants))
     except ValueError as exc:
         print(f"esaf2c-study tune: {exc}", file=sys.stderr)
         return 2
     command = f"esaf2c-study tune --controller {args.controller} --budget {args.budget} --case {case}"
-    if args.vehicle:
-        command += f" --vehicle {args.vehicle}"
-    if fixed:
-        command += f" --fix {','.join(fixed)}"
-    if args.plants:
-        command += f" --plants {args.plants}"
+    for flag, value in (("--config", args.config), ("--params", args.params), ("--vehicle", args.vehicle), ("--environment", args.environment),
+                        ("--fix", ",".join(fixed)), ("--plants", args.plants), ("--app-config", args.app_config)):
+        if value:
+            command += f" {flag} {value}"
     for kv in args.app_set:
         command += f" --app-set {kv}"
-    out = Path(args.out or f"tuned-{args.controller}.toml")
+    out = Path(args.out or f"tuned-{args.controller.replace(',', '-')}.toml")
     try:
-        out.write_text(tuned_toml(result, command))
+        out.write_text(tuned_toml(results, command))
         if args.json:
-            Path(args.json).write_text(json.dumps(result, indent=1))
+            Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=1))
     except OSError as exc:
         print(f"esaf2c-study tune: cannot write the output: {exc}", file=sys.stderr)
         return 2
-    print(f"{args.controller} tuned on {case} x {', '.join(result['plants'])} ({args.budget} sets per axis, "
-          f"seeds {result['seeds'][0]}..{result['seeds'][-1]}): wrote {out}")
+    for result in results:
+        _print_result(result, args.budget)
+    print(f"wrote {out}")
+    return 0
+
+
+def _start(name: str, given: dict[str, dict[str, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+    """Where a search starts: the controller's built-in values (not the shipped file, which a tune rewrites:
+    so the command in a file's header makes that file again), with ``--params`` on top."""
+    if name not in CONFIGS:
+        raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
+    built_in = dataclasses.asdict(CONFIGS[name]())
+    return {a: {**built_in, **given.get(name, {}).get(a, {})} for a in AXES}
+
+
+def _print_result(result: dict[str, Any], budget: int) -> None:
+    print(f"{result['controller']} tuned on {result['case']} x {', '.join(result['plants'])} ({budget} sets per "
+          f"axis, seeds {result['seeds'][0]}..{result['seeds'][-1]})")
     for a in AXES:
         sp = result["spread"][a]
         vals = ", ".join(f"{p}={v:.4g}" for p, v in result["best"][a].items())
@@ -198,7 +216,6 @@ def tune_main(args: argparse.Namespace) -> int:
               f"{c[-1]:.4f} after {len(c)} ({100 * (half - c[-1]) / c[-1]:.1f}% gained in the second half)")
         if result["on_bound"][a]:
             print(f"     ON BOUND: {', '.join(result['on_bound'][a])} (widen the range)")
-    return 0
 
 
 #: subcommand -> (its options, its main, what it does)

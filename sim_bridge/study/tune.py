@@ -256,12 +256,18 @@ def _spread(costs: np.ndarray, best: float) -> dict[str, float | None]:
             "diverged": float(1.0 - finite.size / costs.size)}
 
 
-def tuned_toml(result: Mapping[str, Any], command: str) -> str:
-    """The tuned parameters as a ``[name.axis]`` TOML with a header saying where they come from."""
-    name = result["controller"]
-    seeds = result["seeds"]
-    head = (f"# Tuned by `{command}`\n# case {result['case']}, budget {result['budget']} parameter sets per axis, "
-            f"training seeds {seeds[0]}..{seeds[-1]}, search seed {result['search_seed']}\n"
-            "# training RMSE (m): " + ", ".join(f"{a} {result['rmse'][a]:.4f}" for a in AXES) + "\n")
-    body = tomli_w.dumps({name: {a: dict(result["best"][a]) for a in AXES}})
-    return head + body
+def tuned_toml(results: Sequence[Mapping[str, Any]], command: str) -> str:
+    """The tuned parameters of one or more controllers as ``[name.axis]`` TOML, with a header saying where
+    they come from (the command that makes this file again, the plants, seeds, budget and training figures)."""
+    head = [f"# Tuned by `{command}`"]
+    r0 = results[0]
+    seeds = r0["seeds"]
+    head.append(f"# case {r0['case']} on the plants {', '.join(r0['plants'])}, budget {r0['budget']} parameter sets "
+                f"per axis, training seeds {seeds[0]}..{seeds[-1]}, search seed {r0['search_seed']};")
+    head.append(f"# cost = mean RMSE + {r0['tv_weight_s']:g} s x steady command variation per second "
+                f"+ {r0['limit_weight_m']:g} m x steady share at the command limit (docs/study.md, \"Fair tuning\").")
+    body = {}
+    for r in results:
+        head.append(f"# {r['controller']}: training RMSE (m) " + ", ".join(f"{a} {r['rmse'][a]:.4f}" for a in AXES))
+        body[r["controller"]] = {a: dict(r["best"][a]) for a in AXES}
+    return "\n".join(head) + "\n\n" + tomli_w.dumps(body)

@@ -4,6 +4,6 @@
 missions sampled at the control rate), ``closed_loop`` (controllers on the plant, batch and scalar),
 ``statistics`` (per-run metrics, seed statistics, winners), ``run`` (a study run and its reports),
 ``report`` (tables, CSV, JSON), ``tune`` (the fair tuner), ``figures`` (PNGs; matplotlib), ``cli``
-and ``data`` (the paper's tables, the tuner's output). Arrows point from ``cli`` down to ``config``;
-nothing imports ``cli`` or ``figures`` but ``cli``.
+(``run`` and ``tune``; ``sim_bridge.cli`` is ``esaf2c-study``) and ``data`` (the paper's tables, the tuner's
+output). Arrows point from ``cli`` down to ``config``; only ``cli`` imports ``figures``.
 """

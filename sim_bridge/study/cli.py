@@ -1,4 +1,4 @@
-"""``esaf2c-study``: the offline study (``run``, ``tune``) and the benchmarks (``bench``, ``sim_bridge.bench``)."""
+"""``esaf2c-study run`` and ``esaf2c-study tune``: their options and what they do (``sim_bridge.cli`` dispatches)."""
 
 from __future__ import annotations
 
@@ -6,12 +6,10 @@ import argparse
 import json
 import logging
 import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from esaf2c_offboard.control import AXES
-from sim_bridge.bench import core as bench
 from sim_bridge.study.config import CONTROLLERS, TUNED_PARAMS, load_controller_params, load_study_config
 from sim_bridge.study.report import format_robustness, format_table, robustness_summary, to_json, write_csv
 from sim_bridge.study.run import run_study
@@ -151,31 +149,3 @@ def tune_main(args: argparse.Namespace) -> int:
         if result["on_bound"][a]:
             print(f"     ON BOUND: {', '.join(result['on_bound'][a])} (widen the range)")
     return 0
-
-
-#: subcommand -> (its options, its main, what it does)
-SUBCOMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int], str]] = {
-    "run": (add_run_arguments, run_main, "fly the paper's cases for several controllers and seeds"),
-    "tune": (add_tune_arguments, tune_main, "search a controller's parameters with a fixed budget"),
-    "bench": (bench.add_arguments, bench.main, "measure the speed figures (medians, microseconds)"),
-}
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The command line with its subcommands."""
-    parser = argparse.ArgumentParser(prog="esaf2c-study", description=__doc__)
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for name, (add_arguments, main, help_text) in SUBCOMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        add_arguments(p)
-        p.set_defaults(_main=main)
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run ``esaf2c-study``."""
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s")
-    return int(args._main(args) or 0)

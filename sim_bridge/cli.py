@@ -1,0 +1,41 @@
+"""``esaf2c-study``: the offline study (``run``, ``tune``: ``sim_bridge.study.cli``) and the speed figures
+(``bench``: ``sim_bridge.bench.core``).
+
+Above both: the benches time the study, so the command that offers the two lives over them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from collections.abc import Callable
+
+from sim_bridge.bench import core as bench
+from sim_bridge.study.cli import add_run_arguments, add_tune_arguments, run_main, tune_main
+
+#: subcommand -> (its options, its main, what it does)
+SUBCOMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int], str]] = {
+    "run": (add_run_arguments, run_main, "fly the paper's cases for several controllers and seeds"),
+    "tune": (add_tune_arguments, tune_main, "search a controller's parameters with a fixed budget"),
+    "bench": (bench.add_arguments, bench.main, "measure the speed figures (medians, microseconds)"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line with its subcommands."""
+    parser = argparse.ArgumentParser(prog="esaf2c-study", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (add_arguments, main, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_arguments(p)
+        p.set_defaults(_main=main)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``esaf2c-study``."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    return int(args._main(args) or 0)

@@ -9,10 +9,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common
 
+from esaf2c_offboard.link.mavlink import TYPE_MASK_VELOCITY_ONLY as VEL_ONLY
+from esaf2c_offboard.link.wire import DIALECT
 from sim_bridge.sitl.pytest_plugin import MavlinkClient
 
-ARM, LAND, SET_MODE = 400, 21, 176
-VEL_ONLY = 3527
+ARM, LAND, SET_MODE = DIALECT.MAV_CMD_COMPONENT_ARM_DISARM, DIALECT.MAV_CMD_NAV_LAND, DIALECT.MAV_CMD_DO_SET_MODE
 KEY = bytes(range(32))
 
 

@@ -8,6 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from esaf2c_offboard.link.mavlink import TYPE_MASK_VELOCITY_ONLY as VEL_ONLY
+from esaf2c_offboard.link.wire import DIALECT
 from sim_bridge.autopilot.modes import px4_custom_mode
 from sim_bridge.autopilot.plant import Quadrotor
 from sim_bridge.autopilot.rules import (
@@ -25,8 +27,11 @@ from sim_bridge.autopilot.rules import (
 from sim_bridge.world.params import load_vehicle_params
 
 DT = 0.01
-VEL_ONLY = 3527        # velocity only, yaw and yaw rate ignored
-POS_ONLY = 3576        # position only
+#: SET_POSITION_TARGET_LOCAL_NED type_mask: position only (velocity, acceleration, yaw and yaw rate ignored).
+POS_ONLY = (DIALECT.POSITION_TARGET_TYPEMASK_VX_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_VY_IGNORE
+            | DIALECT.POSITION_TARGET_TYPEMASK_VZ_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_AX_IGNORE
+            | DIALECT.POSITION_TARGET_TYPEMASK_AY_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+            | DIALECT.POSITION_TARGET_TYPEMASK_YAW_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
 
 
 class Rig:

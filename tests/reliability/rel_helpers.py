@@ -21,11 +21,19 @@ from esaf2c_offboard.cli import make_link
 from esaf2c_offboard.config import load_config
 from esaf2c_offboard.flight import Flight, FlightResult
 from esaf2c_offboard.link.autopilot import FLAVOURS
-from esaf2c_offboard.link.wire import setup_signing
+from esaf2c_offboard.link.mavlink import TYPE_MASK_VELOCITY_ONLY as VEL_ONLY
+from esaf2c_offboard.link.wire import DIALECT, setup_signing
 
-#: SET_POSITION_TARGET_LOCAL_NED type_mask: velocity only, yaw and yaw rate ignored.
-VEL_ONLY = 3527
-ARM, SET_MODE, TAKEOFF, LAND, SET_INTERVAL, REQUEST_MESSAGE = 400, 176, 22, 21, 511, 512
+#: SET_POSITION_TARGET_LOCAL_NED type_mask: position only (velocity, acceleration, yaw and yaw rate ignored).
+POS_ONLY = (DIALECT.POSITION_TARGET_TYPEMASK_VX_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_VY_IGNORE
+            | DIALECT.POSITION_TARGET_TYPEMASK_VZ_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_AX_IGNORE
+            | DIALECT.POSITION_TARGET_TYPEMASK_AY_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+            | DIALECT.POSITION_TARGET_TYPEMASK_YAW_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+ARM, SET_MODE = DIALECT.MAV_CMD_COMPONENT_ARM_DISARM, DIALECT.MAV_CMD_DO_SET_MODE
+TAKEOFF, LAND = DIALECT.MAV_CMD_NAV_TAKEOFF, DIALECT.MAV_CMD_NAV_LAND
+SET_INTERVAL, REQUEST_MESSAGE = DIALECT.MAV_CMD_SET_MESSAGE_INTERVAL, DIALECT.MAV_CMD_REQUEST_MESSAGE
+REBOOT = DIALECT.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
+LOCAL_POSITION_NED = DIALECT.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 NAN, INF = math.nan, math.inf
 
 
@@ -77,8 +85,8 @@ def command_corpus(system: int = 255, component: int = 190) -> list[bytes]:
     msgs = [
         m.heartbeat_encode(6, 8, 0, 0, 4),
         m.set_position_target_local_ned_encode(0, 1, 1, 1, VEL_ONLY, 0, 0, 0, 0.1, 0.0, -0.1, 0, 0, 0, 0, 0),
-        m.command_long_encode(1, 1, REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0),
-        m.command_long_encode(1, 1, SET_INTERVAL, 0, 32, 20000, 0, 0, 0, 0, 0),
+        m.command_long_encode(1, 1, REQUEST_MESSAGE, 0, DIALECT.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0),
+        m.command_long_encode(1, 1, SET_INTERVAL, 0, LOCAL_POSITION_NED, 20000, 0, 0, 0, 0, 0),
         m.param_request_read_encode(1, 1, b"COM_OF_LOSS_T", -1),
         m.timesync_encode(0, 123),
         m.mission_request_list_encode(1, 1, 0),
@@ -98,10 +106,10 @@ def hostile_value_frames(system: int = 255, component: int = 190) -> list[bytes]
     for bad in (NAN, INF, -INF, 1e38, -1e38):
         out.append(m.set_position_target_local_ned_encode(0, 1, 1, 1, VEL_ONLY, 0, 0, 0, bad, 0, 0, 0, 0, 0, 0, 0))
         out.append(m.set_position_target_local_ned_encode(0, 1, 1, 1, VEL_ONLY, 0, 0, 0, 0, 0, bad, 0, 0, 0, 0, 0))
-        out.append(m.set_position_target_local_ned_encode(0, 1, 1, 1, 3576, bad, bad, bad, 0, 0, 0, 0, 0, 0, 0, 0))
+        out.append(m.set_position_target_local_ned_encode(0, 1, 1, 1, POS_ONLY, bad, bad, bad, 0, 0, 0, 0, 0, 0, 0, 0))
         out.append(m.command_long_encode(1, 1, ARM, 0, bad, 0, 0, 0, 0, 0, 0))
         out.append(m.command_long_encode(1, 1, SET_MODE, 0, 1, bad, 0, 0, 0, 0, 0))
-        out.append(m.command_long_encode(1, 1, SET_INTERVAL, 0, 32, bad, 0, 0, 0, 0, 0))
+        out.append(m.command_long_encode(1, 1, SET_INTERVAL, 0, LOCAL_POSITION_NED, bad, 0, 0, 0, 0, 0))
         out.append(m.command_long_encode(1, 1, REQUEST_MESSAGE, 0, bad, 0, 0, 0, 0, 0, 0))
         out.append(m.param_set_encode(1, 1, b"COM_OF_LOSS_T", bad, 9))
     for bad in (1e38, -1e38):
@@ -109,7 +117,7 @@ def hostile_value_frames(system: int = 255, component: int = 190) -> list[bytes]
     out.append(m.set_position_target_local_ned_encode(0, 1, 1, 1, 0xFFFF, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
     out.append(m.set_position_target_local_ned_encode(0, 1, 1, 77, VEL_ONLY, 0, 0, 0, 0.1, 0, 0, 0, 0, 0, 0, 0))
     out.append(m.command_long_encode(1, 1, 60_000, 0, NAN, NAN, NAN, NAN, NAN, NAN, NAN))
-    out.append(m.command_long_encode(1, 1, 246, 0, 1, 0, 0, 0, 0, 0, 0))        # reboot while armed: denied
+    out.append(m.command_long_encode(1, 1, REBOOT, 0, 1, 0, 0, 0, 0, 0, 0))     # reboot while armed: denied
     out.append(m.param_set_encode(1, 1, b"NO_SUCH_PARAM", 1.0, 9))
     return [e.frame(x) for x in out]
 

@@ -9,8 +9,11 @@ import random
 
 import pytest
 
+from esaf2c_offboard.config import load_config
 from esaf2c_offboard.fuzzy import N_PARAMS, RuleBase, it2_evaluate
+from esaf2c_offboard.tomlconfig import ConfigError
 from sim_bridge.bench import core as bench
+from sim_bridge.bench.app import RATES_HZ
 
 CORE_KEYS = {"esaf2c_axis_update_us", "type_reduce_eiasc_us", "type_reduce_km_us", "batch_axis_update_ns_per_system",
              "it2_eval_us", "pyit2fls_eiasc_us", "pyit2fls_it2_eval_us", "eiasc_speedup_vs_pyit2fls",
@@ -71,3 +74,11 @@ def test_pyit2fls_pipeline_computes_the_same_evaluation_as_ours():
         e, edot = rng.uniform(-6.0, 6.0), rng.uniform(-6.0, 6.0)
         assert bench.pyit2fls_it2_evaluate(rb, params, e, edot) == pytest.approx(it2_evaluate(rb, params, e, edot),
                                                                                   abs=1e-9)
+
+
+def test_the_app_rate_search_climbs_to_the_configs_limit_and_no_further():
+    for rate in RATES_HZ:                                   # a rate the config refused ended the whole bench (exit 1)
+        assert load_config(None, [f"loop.rate_hz={rate}"]).loop.rate_hz == rate
+    assert list(RATES_HZ) == sorted(RATES_HZ)
+    with pytest.raises(ConfigError, match="loop.rate_hz"):   # the last rate is the limit itself
+        load_config(None, [f"loop.rate_hz={RATES_HZ[-1] + 1.0}"])

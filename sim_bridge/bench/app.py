@@ -8,8 +8,9 @@ work, the plant does not matter here), ACKs commands and disarms on LAND.
 
 - ``app_latency_p50_us`` / ``app_latency_p99_us``: from each LOCAL_POSITION_NED datagram
   received to its setpoint sent, vehicle clock, 100 Hz (targets 500 us and 3000 us).
-- ``app_max_rate_hz``: the highest wall-clock loop rate (100, 250, 500, 750, 1000, 1500, 2000 Hz)
-  held for 10 s (2 s with ``quick``) with under 1 % missed deadlines, flight log on (target 500 Hz).
+- ``app_max_rate_hz``: the highest wall-clock loop rate (:data:`RATES_HZ`: 100, 250, 500, 750 Hz, then
+  the highest ``loop.rate_hz`` the config accepts) held for 10 s (2 s with ``quick``) with under 1 %
+  missed deadlines, flight log on (target 500 Hz).
   A deadline is missed when its step starts after the next deadline (a period lost); the
   peer streams positions at up to 250 Hz, the loop steps on the newest one. This figure
   includes the operating system's wake-up latency, so it drops on a loaded machine.
@@ -24,6 +25,7 @@ work, the plant does not matter here), ACKs commands and disarms on LAND.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import multiprocessing as mp
 import select
@@ -32,9 +34,15 @@ import tempfile
 import time
 from typing import Any
 
+from esaf2c_offboard.config import LoopConfig
+
 FIGURES = ("app_latency_p50_us", "app_latency_p99_us", "app_max_rate_hz", "app_missed_pct_100hz",
            "app_baseline_max_rate_hz", "app_baseline_missed_pct_100hz", "app_step_cpu_us")
-RATES_HZ = (100.0, 250.0, 500.0, 750.0, 1000.0, 1500.0, 2000.0)
+#: the highest loop rate the config accepts (``loop.rate_hz``'s limit): a faster search would only exit on
+#: the config error, so the search stops there (the bare-loop baseline too, so the two compare alike)
+RATE_LIMIT_HZ = float(next(f for f in dataclasses.fields(LoopConfig) if f.name == "rate_hz").metadata["hi"])
+#: the rates the loop searches, slowest first, ending at the config's limit
+RATES_HZ = (*(r for r in (100.0, 250.0, 500.0, 750.0) if r < RATE_LIMIT_HZ), RATE_LIMIT_HZ)
 PEER_MAX_HZ = 250.0
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
-"""``esaf2c-study``: the offline study (``run``, ``tune``: ``sim_bridge.study.cli``) and the speed figures
-(``bench``: ``sim_bridge.bench.core``).
+"""``esaf2c-study``: the offline study (``run``, ``tune``) and the speed figures (``bench``).
 
-Above both: the benches time the study, so the command that offers the two lives over them.
+``run`` and ``tune`` are ``sim_bridge.study.cli``'s, ``bench`` is ``sim_bridge.bench.core``'s. This module
+sits above both: the benches time the study, so the command that offers the two lives over them.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ SUBCOMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line with its subcommands."""
-    parser = argparse.ArgumentParser(prog="esaf2c-study", description=__doc__)
+    parser = argparse.ArgumentParser(prog="esaf2c-study", description=__doc__.split("\n\n")[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (add_arguments, main, help_text) in SUBCOMMANDS.items():

@@ -7,16 +7,13 @@ import pytest
 from esaf2c_offboard.link.mavlink import TYPE_MASK_VELOCITY_ONLY as VEL_ONLY
 from esaf2c_offboard.link.wire import DIALECT
 from sim_bridge.autopilot.modes import px4_custom_mode
-from sim_bridge.autopilot.rules import MavResult
+from sim_bridge.autopilot.rules import MASK_VX, MASK_VY, MASK_VZ, MASK_X, MASK_Y, MASK_Z, MavResult
 from sim_bridge.sitl.pytest_plugin import MavlinkClient
 
 ARM, SET_MODE = DIALECT.MAV_CMD_COMPONENT_ARM_DISARM, DIALECT.MAV_CMD_DO_SET_MODE
 ACCEPTED, TEMPORARILY_REJECTED = MavResult.ACCEPTED, MavResult.TEMPORARILY_REJECTED
-#: SET_POSITION_TARGET_LOCAL_NED type_mask: position only (velocity, acceleration, yaw and yaw rate ignored).
-POS_ONLY = (DIALECT.POSITION_TARGET_TYPEMASK_VX_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_VY_IGNORE
-            | DIALECT.POSITION_TARGET_TYPEMASK_VZ_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_AX_IGNORE
-            | DIALECT.POSITION_TARGET_TYPEMASK_AY_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-            | DIALECT.POSITION_TARGET_TYPEMASK_YAW_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+#: SET_POSITION_TARGET_LOCAL_NED type_mask: position only, the velocity-only mask with the two swapped.
+POS_ONLY = VEL_ONLY ^ (MASK_X | MASK_Y | MASK_Z | MASK_VX | MASK_VY | MASK_VZ)
 OFFBOARD, HOLD, LAND = px4_custom_mode(6), px4_custom_mode(4, 3), px4_custom_mode(4, 6)
 
 

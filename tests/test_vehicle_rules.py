@@ -9,13 +9,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from esaf2c_offboard.link.mavlink import TYPE_MASK_VELOCITY_ONLY as VEL_ONLY
-from esaf2c_offboard.link.wire import DIALECT
 from sim_bridge.autopilot.modes import px4_custom_mode
 from sim_bridge.autopilot.plant import Quadrotor
 from sim_bridge.autopilot.rules import (
     FORCE_MAGIC,
     FRAME_BODY_NED,
     FRAME_LOCAL_NED,
+    MASK_VX,
+    MASK_VY,
+    MASK_VZ,
+    MASK_X,
+    MASK_Y,
+    MASK_Z,
     MavResult,
     PlantSample,
     Setpoint,
@@ -27,11 +32,8 @@ from sim_bridge.autopilot.rules import (
 from sim_bridge.world.params import load_vehicle_params
 
 DT = 0.01
-#: SET_POSITION_TARGET_LOCAL_NED type_mask: position only (velocity, acceleration, yaw and yaw rate ignored).
-POS_ONLY = (DIALECT.POSITION_TARGET_TYPEMASK_VX_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_VY_IGNORE
-            | DIALECT.POSITION_TARGET_TYPEMASK_VZ_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_AX_IGNORE
-            | DIALECT.POSITION_TARGET_TYPEMASK_AY_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-            | DIALECT.POSITION_TARGET_TYPEMASK_YAW_IGNORE | DIALECT.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+#: SET_POSITION_TARGET_LOCAL_NED type_mask: position only, the velocity-only mask with the two swapped.
+POS_ONLY = VEL_ONLY ^ (MASK_X | MASK_Y | MASK_Z | MASK_VX | MASK_VY | MASK_VZ)
 
 
 class Rig:

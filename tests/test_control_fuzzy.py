@@ -9,7 +9,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from esaf2c_offboard.fuzzy.sets import Partition
 from esaf2c_offboard.control import (
     ESAF2CConfig,
     FuzzySlidingModeController,
@@ -18,6 +17,7 @@ from esaf2c_offboard.control import (
     make_batch_controller,
     make_controller,
 )
+from esaf2c_offboard.fuzzy.sets import Partition
 
 #: explicit tuning so these tests do not depend on the shipped defaults.
 TUNED = dict(delta=0.8, lam=5.0, beta=0.2, u_max=1.0, theta_max=5.0)

@@ -183,6 +183,10 @@ class Flight:
         code = 0 if reason == "ok" else 1
         summary = self._summary(fs, landed, reason)
         summary["failsafes"] = list(self.failsafe_history)
+        m = self.path.model
+        est = self.path.estimator
+        summary["response"] = {"gain": list(m.gain), "tau_s": list(m.tau_s), "delay_s": list(m.delay_s),
+                               "estimates": int(est.updates.sum()) if est is not None else 0}
         return FlightResult(code, reason, fs, landed, summary, self.log.samples)
 
     async def _connect(self) -> None:

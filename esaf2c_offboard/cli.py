@@ -84,7 +84,8 @@ def make_link(cfg: AppConfig) -> VehicleLink:
     key = bytes.fromhex(cfg.link.signing_key) if cfg.link.signing_key else None
     common: dict[str, Any] = {"source_system": cfg.link.source_system, "limits": cfg.vehicle.velocity_limits(),
                               "autopilot": cfg.link.autopilot, "target_system": cfg.link.target_system,
-                              "max_jump_m": cfg.failsafe.max_jump_m}
+                              "max_jump_m": cfg.failsafe.max_jump_m,
+                              "confirm_samples": cfg.failsafe.position_confirm_samples}
     if cfg.link.backend == "mavsdk":
         from esaf2c_offboard.link.mavsdk_link import MavsdkLink
 

@@ -120,6 +120,11 @@ class FailsafeConfig:
     stale_zero_s: float = _opt(0.5, 0.0, 10.0, doc="zero-velocity setpoints before the mode switch, s")
     stale_action: str = _opt(Action.HOLD, choices=_HOLD_OR_LAND, doc="after a stale position")
     max_jump_m: float = _opt(1.0, 0.0, 100.0, lo_open=True, doc="reject positions jumping more, m")
+    position_confirm_samples: int = _opt(3, 2, 100, doc="consecutive consistent positions before a first "
+                                         "position, a jumped one (reset) or a rebooted clock is believed")
+    on_position_reset: str = _opt(Action.SHIFT, choices=(Action.SHIFT, Action.HOLD, Action.LAND),
+                                  doc="the vehicle's local position jumped and stayed (an estimator reset): "
+                                      "shift = move the reference by the jump and fly on")
     runaway_u_mps: float = _opt(10.0, 0.0, 1000.0, lo_open=True, doc="|controller output| above = runaway, m/s")
     max_error_m: float = _opt(5.0, 0.0, 1000.0, lo_open=True, doc="|tracking error| above = runaway, m")
     fence_north_m: tuple[float, float] = _opt((-10.0, 10.0), doc="geofence north min, max (m)")

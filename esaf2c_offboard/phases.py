@@ -39,3 +39,4 @@ class Action(StrEnum):
     RELEASE = "release"  # stop commanding at once (the pilot took the mode)
     EXIT = "exit"        # end the flight, command nothing more
     WAIT = "wait"        # a rebooted vehicle: command nothing until the pilot hands it back
+    SHIFT = "shift"      # a position reset: move the reference by the reset's jump and fly on

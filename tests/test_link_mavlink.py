@@ -76,6 +76,10 @@ class Peer(asyncio.DatagramProtocol):
     def position(self, t_ms: int, pos=(0.0, 0.0, -1.0), vel=(0.0, 0.0, 0.0)) -> DIALECT.MAVLink_message:
         return self.mav.local_position_ned_encode(t_ms, *pos, *vel)
 
+    def track(self, t_ms: int, pos=(0.0, 0.0, -1.0), n: int = 3) -> list:
+        """``n`` positions 10 ms apart ending at ``t_ms``: a track the link believes (it confirms 3 by default)."""
+        return [self.position(t_ms - 10 * (n - 1 - i), pos) for i in range(n)]
+
     def of_type(self, kind: str) -> list:
         return [m for m in self.received if m.get_type() == kind]
 
@@ -170,7 +174,8 @@ def test_gcs_heartbeats_do_not_lock_and_other_systems_are_ignored_and_counted():
         await link.connect(2.0)
         peer.send(peer.position(1000, pos=(5.0, 5.0, -5.0)), system=2)
         peer.send(peer.heartbeat(custom_mode=PX4.custom_mode("LAND")), system=2)
-        peer.send(peer.position(1010, pos=(0.1, 0.2, -1.0)))
+        for m in peer.track(1010, pos=(0.1, 0.2, -1.0)):
+            peer.send(m)
         assert await _settle(lambda: link.state.position is not None)
         assert link.state.position.pos_ned_m == pytest.approx((0.1, 0.2, -1.0))
         assert link.state.counters.foreign_system == 2
@@ -184,9 +189,11 @@ def test_garbage_datagram_does_not_swallow_the_next_valid_one_and_bad_crc_is_cou
     async def go():
         peer = Peer()
         link = await _locked(peer)
-        good = peer.encode(peer.position(2000, pos=(0.3, 0.0, -1.0)))
+        *before, last = [peer.encode(m) for m in peer.track(2000, pos=(0.3, 0.0, -1.0))]
+        for frame in before:
+            peer.raw(frame)
         peer.raw(b"\xfd\x40" + b"\x00" * 5)  # a v2 start byte announcing 64 bytes that never come
-        peer.raw(good)
+        peer.raw(last)
         assert await _settle(lambda: link.state.position is not None)
         corrupt = bytearray(peer.encode(peer.position(2010, pos=(0.4, 0.0, -1.0))))
         corrupt[-1] ^= 0xFF
@@ -220,7 +227,8 @@ def test_nonfinite_jumping_and_backwards_positions_are_rejected_and_counted():
     async def go():
         peer = Peer()
         link = await _locked(peer, max_jump_m=1.0)
-        peer.send(peer.position(4000, pos=(0.0, 0.0, -1.0)))
+        for m in peer.track(4000, pos=(0.0, 0.0, -1.0)):
+            peer.send(m)
         peer.send(peer.position(4010, pos=(math.nan, 0.0, -1.0)))
         peer.send(peer.position(4020, vel=(math.inf, 0.0, 0.0)))
         peer.send(peer.position(4030, pos=(2.0, 0.0, -1.0)))
@@ -239,11 +247,10 @@ def test_vehicle_restart_is_noticed_when_time_boot_goes_back_to_zero():
     async def go():
         peer = Peer()
         link = await _locked(peer)
-        peer.send(peer.position(60_000))
-        peer.send(peer.position(60_010))
-        peer.send(peer.position(150, pos=(0.0, 0.0, 0.0)))
+        for m in peer.track(60_010) + peer.track(170, pos=(0.0, 0.0, 0.0)):  # a reboot: believed once confirmed
+            peer.send(m)
         assert await _settle(lambda: link.state.restarts == 1)
-        assert link.state.position.t_s == pytest.approx(0.15)
+        assert link.state.position.t_s == pytest.approx(0.17)
         await link.close()
 
     asyncio.run(go())
@@ -308,7 +315,8 @@ def test_signed_link_signs_what_it_sends_and_rejects_unsigned_packets():
         unsigned = DIALECT.MAVLink(_Buf(), srcSystem=1, srcComponent=1)
         unsigned.send(unsigned.local_position_ned_encode(5000, 9.0, 0.0, -1.0, 0, 0, 0))
         peer.raw(unsigned.file.data)
-        peer.send(peer.position(5010, pos=(0.2, 0.0, -1.0)))
+        for m in peer.track(5010, pos=(0.2, 0.0, -1.0)):
+            peer.send(m)
         link.send_velocity_ned((0.1, 0.0, 0.0))
         assert await _settle(lambda: peer.of_type("SET_POSITION_TARGET_LOCAL_NED") and link.state.position is not None)
         sp = peer.of_type("SET_POSITION_TARGET_LOCAL_NED")[0]
@@ -327,7 +335,7 @@ def test_tcp_link_reads_a_byte_stream_split_anywhere():
         sent: list[bytes] = []
 
         async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-            data = peer.encode(peer.heartbeat()) + peer.encode(peer.position(7000, pos=(0.7, 0.8, -1.0)))
+            data = b"".join(peer.encode(m) for m in [peer.heartbeat(), *peer.track(7000, pos=(0.7, 0.8, -1.0))])
             writer.write(data[:5])
             await writer.drain()
             await asyncio.sleep(0.01)
@@ -362,7 +370,7 @@ def test_serial_link_reads_and_writes_a_uart_here_a_pty():
         peer = Peer()
         link = MavlinkLink(f"serial://{os.ttyname(slave)}:921600", heartbeat_hz=50.0)
         await link.open()
-        os.write(master, peer.encode(peer.heartbeat()) + peer.encode(peer.position(8000, pos=(0.1, 0.2, -0.3))))
+        os.write(master, b"".join(peer.encode(m) for m in [peer.heartbeat(), *peer.track(8000, pos=(0.1, 0.2, -0.3))]))
         assert await link.connect(2.0) is PX4
         assert await _settle(lambda: link.state.position is not None)
         await asyncio.sleep(0.1)
@@ -377,3 +385,66 @@ def test_serial_link_reads_and_writes_a_uart_here_a_pty():
     assert pos.pos_ned_m == pytest.approx((0.1, 0.2, -0.3))
     rx = DIALECT.MAVLink(None)
     assert any(m.get_type() == "HEARTBEAT" for m in rx.parse_buffer(out) or [])
+
+
+def test_the_vehicles_ids_from_another_udp_port_are_dropped_and_counted_as_foreign_address():
+    async def go():
+        peer = Peer(system=1)
+        link = await _locked(peer)
+        forger = Peer(system=1)                              # same ids, its own socket: another port
+        forger.rx_system = 1
+        await asyncio.get_running_loop().create_datagram_endpoint(lambda: forger, local_addr=("127.0.0.1", 0))
+        forger.target = peer.target
+        for m in peer.track(1000, pos=(0.1, 0.0, -1.0)):
+            peer.send(m)
+        forged = [forger.heartbeat(custom_mode=PX4.custom_mode("LAND")), *forger.track(1100, pos=(50.0, -50.0, -80.0)),
+                  forger.position(1200, pos=(math.nan, 0.0, -1.0)), *forger.track(20, pos=(0.0, 0.0, 0.0))]
+        for m in forged:
+            forger.send(m)
+        peer.send(peer.position(1010, pos=(0.11, 0.0, -1.0)))
+        assert await _settle(lambda: link.state.position is not None and link.state.position.t_s == pytest.approx(1.01))
+        await asyncio.sleep(0.05)
+        c, state = link.state.counters, link.state
+        await link.close()
+        return c, state, len(forged)
+
+    c, state, n = asyncio.run(go())
+    assert c.foreign_address == n and c.foreign_system == 0
+    assert state.mode == "OFFBOARD" and state.restarts == 0 and state.position.pos_ned_m[0] == pytest.approx(0.11)
+    assert (c.rejected_nonfinite, c.rejected_jump, c.rejected_backwards, c.lost) == (0, 0, 0, 0)
+
+
+class _UnknownId(DIALECT.MAVLink_message):
+    """A frame with a message id no pymavlink dialect knows, packed by pymavlink's own framing. Its CRC is made
+    with a CRC_EXTRA of our choosing (the real one is unknown here too): the receiver cannot check it anyway."""
+
+    def __init__(self, msg_id: int, payload: bytes) -> None:
+        super().__init__(msg_id, f"UNKNOWN_{msg_id}")
+        self._body = payload
+
+    def pack(self, mav, force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, 0x5A, self._body, force_mavlink1=force_mavlink1)
+
+
+def test_px4_development_and_unknown_message_ids_count_as_unknown_not_as_bad_data_or_lost():
+    px4_ids = (8, 380, 410, 411)  # sent by PX4, in no pymavlink dialect
+
+    async def go():
+        peer = Peer()
+        link = await _locked(peer)
+        unknown = 0
+        for i in range(5):
+            for msg_id in px4_ids:
+                peer.send(_UnknownId(msg_id, bytes(range(1, 21))))
+                unknown += 1
+            peer.send(peer.mav.current_mode_encode(0, PX4_OFFBOARD, PX4_OFFBOARD))  # 436: development dialect
+            peer.send(peer.position(1000 + 10 * i))
+        assert await _settle(lambda: link.state.counters.datagrams >= 1 + 6 * 5)
+        c = link.state.counters
+        await link.close()
+        return c, unknown
+
+    c, unknown = asyncio.run(go())
+    assert c.unknown_msgid == unknown == 20
+    assert (c.bad_data, c.bad_crc, c.lost, c.duplicates, c.reordered) == (0, 0, 0, 0, 0)
+    assert c.messages == 1 + 2 * 5  # HEARTBEAT, then CURRENT_MODE and LOCAL_POSITION_NED decoded

@@ -48,15 +48,53 @@ def test_in_order_sequences_count_exactly_the_skipped_numbers(steps):
     assert (c.lost, c.duplicates, c.reordered) == (expected_lost, 0, 0)
 
 
-def test_validator_accepts_a_good_stream_and_notices_a_restart():
-    v, c = PositionValidator(max_jump_m=0.5), LinkCounters()
-    for i in range(5):
-        assert v.check(Position(10.0 + 0.01 * i, (0.01 * i, 0.0, -1.0), (1.0, 0.0, 0.0)), c) == "ok"
-    assert v.check(Position(10.02, (0.0, 0.0, -1.0), (0, 0, 0)), c) == "backwards"
-    assert v.check(Position(10.10, (0.7, 0.0, -1.0), (0, 0, 0)), c) == "jump"
-    assert v.check(Position(0.02, (0.7, 0.0, -1.0), (0, 0, 0)), c) == "restart"
-    assert v.check(Position(0.03, (0.71, 0.0, -1.0), (0, 0, 0)), c) == "ok"
-    assert (c.rejected_backwards, c.rejected_jump, c.vehicle_restarts) == (1, 1, 1)
+def _p(t_s: float, x: float, vx: float = 0.0) -> Position:
+    return Position(t_s, (x, 0.0, -1.0), (vx, 0.0, 0.0))
+
+
+def test_validator_believes_a_first_position_only_after_consistent_samples_and_notices_a_confirmed_restart():
+    v, c = PositionValidator(max_jump_m=0.5, confirm_samples=3), LinkCounters()
+    assert [v.check(_p(10.0 + 0.01 * i, 0.01 * i, 1.0), c) for i in range(5)] == ["pending", "pending", "ok", "ok",
+                                                                                     "ok"]
+    assert v.check(_p(10.02, 0.0), c) == "backwards"
+    assert v.check(_p(10.10, 0.7), c) == "jump"
+    assert v.check(_p(10.05, 0.05), c) == "ok"                 # the jump did not stay: the old track goes on
+    assert [v.check(_p(0.02 + 0.01 * i, 0.7), c) for i in range(3)] == ["backwards", "backwards", "restart"]
+    assert v.check(_p(0.05, 0.71), c) == "ok"
+    assert (c.rejected_backwards, c.rejected_jump, c.vehicle_restarts, c.position_resets) == (3, 1, 1, 0)
+
+
+def test_one_forged_first_sample_or_time_at_zero_is_never_believed():
+    v, c = PositionValidator(max_jump_m=1.0, confirm_samples=3), LinkCounters()
+    assert v.check(_p(5.00, 50.0), c) == "pending"            # a point 50 m away, alone
+    assert [v.check(_p(5.01 + 0.01 * i, 0.0), c) for i in range(3)] == ["jump", "pending", "ok"]
+    assert v.last is not None and v.last.pos_ned_m[0] == 0.0
+    assert v.check(_p(0.0, 0.0), c) == "backwards"             # one boot time back at 0: not a restart
+    assert v.check(_p(5.04, 0.0), c) == "ok"
+    assert (c.rejected_jump, c.vehicle_restarts) == (1, 0)
+
+
+def test_a_jump_that_stays_consistent_is_a_reset_with_its_delta_and_one_that_does_not_stays_rejected():
+    v, c = PositionValidator(max_jump_m=1.0, confirm_samples=4), LinkCounters()
+    for i in range(4):
+        v.check(_p(1.0 + 0.01 * i, 0.5 * 0.01 * i, 0.5), c)  # moving north at 0.5 m/s
+    assert v.check(_p(1.10, 9.0), c) == "jump"                # a spike, then the old track
+    assert v.check(_p(1.11, 0.055, 0.5), c) == "ok"
+    verdicts = [v.check(_p(1.12 + 0.01 * i, 2.06 + 0.005 * i, 0.5), c) for i in range(4)]
+    assert verdicts == ["jump", "jump", "jump", "reset"]
+    assert v.reset_delta_ned_m == pytest.approx((2.0, 0.0, 0.0), abs=1e-9)  # 2.06 less 0.055 + 0.5 * 0.01
+    assert v.check(_p(1.16, 2.08, 0.5), c) == "ok"
+    assert (c.rejected_jump, c.position_resets) == (4, 1)
+
+
+def test_an_announced_reset_is_taken_at_once_and_a_jump_after_a_long_gap_as_it_is():
+    v, c = PositionValidator(max_jump_m=1.0, confirm_samples=3), LinkCounters()
+    for i in range(3):
+        v.check(_p(1.0 + 0.01 * i, 0.0), c)
+    v.announce_reset()
+    assert v.check(_p(1.03, -3.0), c) == "reset" and v.reset_delta_ned_m == pytest.approx((-3.0, 0.0, 0.0))
+    assert [v.check(_p(3.0 + 0.01 * i, 0.0), c) for i in range(3)] == ["jump", "jump", "ok"]  # 2 s later
+    assert c.position_resets == 1
 
 
 @given(st.floats(0.5, 50.0))

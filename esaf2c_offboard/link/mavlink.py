@@ -3,8 +3,15 @@
 UDP (``udpin``/``udpout``): every datagram is parsed on its own with fresh parser state,
 so a garbage datagram never swallows the next valid one. TCP and serial are byte
 streams and keep one parser across reads. Only the locked vehicle (system and
-component of the first autopilot HEARTBEAT, or ``target_system``) is listened to;
-everything else is dropped and counted. Positions are LOCAL_POSITION_NED (NED, m, m/s).
+component of the first autopilot HEARTBEAT, or ``target_system``, and on UDP the address,
+host and port, that HEARTBEAT came from) is listened to; everything else is dropped and
+counted. Positions are LOCAL_POSITION_NED (NED, m, m/s).
+
+The address lock keeps a sender on another port from passing for the vehicle by copying its
+ids; it does not stop one that can send from the vehicle's address (a host on its network
+spoofing UDP, a process on the companion computer): MAVLink 2 signing (``signing_key``) does.
+A vehicle whose MAVLink endpoint moves to another port mid-flight (a restarted router) is no
+longer heard: its position goes stale and the stale-position failsafe acts.
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, 
 from esaf2c_offboard.link.telemetry import Position, PositionValidator, SequenceTracker, VelocityLimits
 from esaf2c_offboard.link.url import LinkUrl, parse_url
 from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
-from esaf2c_offboard.link.wire import DIALECT, reset_parser, setup_signing
+from esaf2c_offboard.link.wire import DIALECT, reset_parser, setup_signing, unknown_header
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +83,7 @@ class MavlinkLink:
     def __init__(self, url: str | LinkUrl, *, source_system: int = 1,
                  source_component: int = DIALECT.MAV_COMP_ID_ONBOARD_COMPUTER,
                  target_system: int = 0, signing_key: bytes | None = None, accept_unsigned: bool = False,
-                 limits: VelocityLimits | None = None, max_jump_m: float = 1.0,
+                 limits: VelocityLimits | None = None, max_jump_m: float = 1.0, confirm_samples: int = 3,
                  heartbeat_hz: float = 1.0, command_timeout_s: float = 0.5, command_retries: int = 3,
                  autopilot: str = "auto") -> None:
         self.url = parse_url(url) if isinstance(url, str) else url
@@ -91,13 +98,14 @@ class MavlinkLink:
         self.command_timeout_s = command_timeout_s
         self.command_retries = command_retries
         self.want_system = target_system
-        self.state = VehicleState(validator=PositionValidator(max_jump_m=max_jump_m))
+        self.state = VehicleState(validator=PositionValidator(max_jump_m=max_jump_m, confirm_samples=confirm_samples))
         self.commands = VehicleCommands(self.command, self.state)
         self.target_system = 0
         self.target_component = 0
         self._seq = SequenceTracker()
         self._transport: asyncio.BaseTransport | None = None
         self._peer: tuple[str, int] | None = None
+        self._vehicle_addr: tuple[str, int] | None = None  # UDP: where the locked vehicle's HEARTBEAT came from
         self._locked = asyncio.Event()
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._heartbeat_task: asyncio.Task[None] | None = None
@@ -245,8 +253,9 @@ class MavlinkLink:
             else:
                 counters.bad_data += 1
             return
-        if kind == "UNKNOWN" or kind.startswith("UNKNOWN_"):
-            counters.bad_data += 1
+        if kind.startswith("UNKNOWN"):
+            counters.unknown_msgid += 1
+            self._observe_unknown(msg, addr)
             return
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
         if not self._locked.is_set():
@@ -254,6 +263,9 @@ class MavlinkLink:
                 self._try_lock(msg, src_sys, src_comp, addr)
             if not self._locked.is_set():
                 return
+        if addr is not None and addr != self._vehicle_addr:
+            counters.foreign_address += 1
+            return
         if src_sys != self.target_system:
             counters.foreign_system += 1
             return
@@ -261,11 +273,24 @@ class MavlinkLink:
             return
         counters.messages += 1
         self._seq.observe(msg.get_seq(), counters)
-        if addr is not None and self.url.kind == "udpin":
-            self._peer = addr
         handler = getattr(self, f"_on_{kind.lower()}", None)
         if handler is not None:
             handler(msg, rx_ns)
+
+    def _observe_unknown(self, msg: Any, addr: tuple[str, int] | None) -> None:
+        """A message id no dialect knows: counted as ``unknown_msgid`` (by the caller); when it is the locked
+        vehicle's (address and ids, and its signature when signing), its sequence number still counts, so it
+        leaves no gap that would read as lost. Its CRC cannot be checked without the id's CRC_EXTRA."""
+        header = unknown_header(self.mav, msg)
+        if not self._locked.is_set() or (addr is not None and addr != self._vehicle_addr):
+            return
+        if (header.srcSystem, header.srcComponent) != (self.target_system, self.target_component):
+            return
+        if self.mav.signing.secret_key is not None and not (
+                header.incompat_flags & DIALECT.MAVLINK_IFLAG_SIGNED
+                and self.mav.check_signature(msg.get_msgbuf(), header.srcSystem, header.srcComponent)):
+            return
+        self._seq.observe(header.seq, self.state.counters)
 
     def _try_lock(self, msg: Any, src_sys: int, src_comp: int, addr: tuple[str, int] | None) -> None:
         flavour = autopilot_from_heartbeat(msg.autopilot)
@@ -280,9 +305,11 @@ class MavlinkLink:
         assert autopilot is not None
         self.state.autopilot = autopilot
         self.target_system, self.target_component = src_sys, src_comp
+        self._vehicle_addr = addr
         if addr is not None and self.url.kind == "udpin":
             self._peer = addr
-        log.info("vehicle: system %d component %d, %s", src_sys, src_comp, autopilot.name)
+        log.info("vehicle: system %d component %d%s, %s", src_sys, src_comp,
+                 f" at {addr[0]}:{addr[1]}" if addr is not None else "", autopilot.name)
         self._locked.set()
 
     def _on_heartbeat(self, msg: Any, rx_ns: int) -> None:
@@ -305,6 +332,9 @@ class MavlinkLink:
 
     def _on_attitude(self, msg: Any, rx_ns: int) -> None:
         self.state.observe_time(msg.time_boot_ms / 1000.0)
+
+    def _on_odometry(self, msg: Any, rx_ns: int) -> None:
+        self.state.on_odometry_reset_counter(int(msg.reset_counter))
 
     def _on_local_position_ned(self, msg: Any, rx_ns: int) -> None:
         self.state.accept_position(Position(msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z),

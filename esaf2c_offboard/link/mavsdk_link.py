@@ -48,7 +48,7 @@ class MavsdkLink:
     """A VehicleLink over MAVSDK 4 (``mavsdk.asyncio``); see the module docstring."""
 
     def __init__(self, url: str | LinkUrl, *, source_system: int = 1, target_system: int = 0,
-                 limits: VelocityLimits | None = None, max_jump_m: float = 1.0,
+                 limits: VelocityLimits | None = None, max_jump_m: float = 1.0, confirm_samples: int = 3,
                  autopilot: str = "auto") -> None:
         self.url = parse_url(url) if isinstance(url, str) else url
         if self.url.kind == "udpin" and self.url.port == 0:
@@ -57,7 +57,7 @@ class MavsdkLink:
         self.source_system = source_system
         self.want_system = target_system
         self.limits = limits if limits is not None else VelocityLimits()
-        self.state = VehicleState(validator=PositionValidator(max_jump_m=max_jump_m))
+        self.state = VehicleState(validator=PositionValidator(max_jump_m=max_jump_m, confirm_samples=confirm_samples))
         self.commands = VehicleCommands(self.command, self.state)
         self.target_system = 0
         self.yaw_deg = 0.0

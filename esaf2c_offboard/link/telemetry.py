@@ -33,6 +33,8 @@ class LinkCounters:
     bad_data: int = 0
     bad_signature: int = 0
     foreign_system: int = 0
+    foreign_address: int = 0
+    unknown_msgid: int = 0
     lost: int = 0
     reordered: int = 0
     duplicates: int = 0
@@ -40,6 +42,7 @@ class LinkCounters:
     rejected_jump: int = 0
     rejected_backwards: int = 0
     vehicle_restarts: int = 0
+    position_resets: int = 0
     setpoints_sent: int = 0
     setpoints_guarded: int = 0
 
@@ -72,36 +75,90 @@ class SequenceTracker:
 
 @dataclass
 class PositionValidator:
-    """Accepts a LOCAL_POSITION_NED only if finite, not older than the last, and no jump.
+    """Accepts a LOCAL_POSITION_NED only if finite and consistent with the track in force (forward in time, no
+    jump beyond ``max_jump_m`` from the last accepted sample).
 
-    A ``time_boot_ms`` that goes back by more than ``restart_backstep_s`` is a vehicle
-    restart (it rebooted: its clock starts again near 0), not a late packet: the
-    validator reports it, forgets the old vehicle and accepts the new one's positions.
+    A track is only believed once ``confirm_samples`` consecutive samples agree (each forward in time and within
+    ``max_jump_m`` of the one before): the first position, and any sample that does not fit the track in force.
+    Such a candidate track replaces the old one when it is confirmed: as the first position (``"ok"``), as a
+    vehicle restart when its ``time_boot_ms`` is more than ``restart_backstep_s`` behind the old track
+    (``"restart"``: the vehicle rebooted, its clock started again near 0) or as a position reset when it jumped
+    (``"reset"``: the estimator moved its local frame, as EKF2 and EKF3 do on a GPS or vision reset;
+    :attr:`reset_delta_ned_m` is the jump, the candidate's first sample less where the old track's last sample
+    and velocity put the vehicle at that time). A candidate that is not confirmed (one bad sample, a forgery)
+    is dropped: its samples were counted as rejected jumps or backward times, and the old track goes on.
+    A jump after more than ``reset_gap_s`` without a sample is taken as it is, not as a reset: after such a gap
+    (a link cut) the vehicle may really have moved that far, and shifting the reference would hide it.
+    :meth:`announce_reset` (ODOMETRY's ``reset_counter`` went up) lets the next jump be a reset at once.
     """
 
     max_jump_m: float = 1.0
+    confirm_samples: int = 3
     restart_backstep_s: float = 1.0
+    reset_gap_s: float = 1.0
     last: Position | None = None
+    reset_delta_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    _candidate: list[Position] = field(default_factory=list, repr=False)
+    _announced: int = field(default=0, repr=False)  # track samples an announced reset stays armed for
+
+    def announce_reset(self) -> None:
+        """The vehicle says its estimator reset (ODOMETRY.reset_counter went up): the next jump, if one comes within
+        ``confirm_samples`` samples, is a position reset without waiting for confirmation."""
+        self._announced = self.confirm_samples
+
+    def _fits(self, pos: Position, ref: Position) -> bool:
+        return pos.t_s > ref.t_s and math.dist(pos.pos_ned_m, ref.pos_ned_m) <= self.max_jump_m
 
     def check(self, pos: Position, counters: LinkCounters) -> str:
-        """``"ok"``, ``"restart"`` (accepted, vehicle rebooted) or the reason it was rejected."""
+        """``"ok"``, ``"restart"``, ``"reset"`` (accepted, see the class) or why it was not: ``"nonfinite"``,
+        ``"backwards"``, ``"jump"`` (each counted), ``"pending"`` (the first track, not yet confirmed)."""
         values = pos.pos_ned_m + pos.vel_ned_mps + (pos.t_s,)
         if not all(math.isfinite(v) for v in values):
             counters.rejected_nonfinite += 1
             return "nonfinite"
-        last = self.last
-        if last is not None and pos.t_s < last.t_s - self.restart_backstep_s:
-            counters.vehicle_restarts += 1
+        last, cand = self.last, self._candidate
+        if last is not None and self._fits(pos, last):
+            cand.clear()
+            self._announced = max(self._announced - 1, 0)
             self.last = pos
-            return "restart"
-        if last is not None and pos.t_s <= last.t_s:
+            return "ok"
+        if last is not None and last.t_s - self.restart_backstep_s <= pos.t_s <= last.t_s:
             counters.rejected_backwards += 1
             return "backwards"
-        if last is not None and math.dist(pos.pos_ned_m, last.pos_ned_m) > self.max_jump_m:
+        if cand and self._fits(pos, cand[-1]):
+            cand.append(pos)
+        elif cand and last is None:
+            cand[:] = [pos]          # the unconfirmed first track broke: it starts again from here
             counters.rejected_jump += 1
             return "jump"
+        else:
+            cand[:] = [pos]
+        restart = last is not None and pos.t_s < last.t_s
+        jump_now = last is not None and not restart and self._announced > 0
+        if len(cand) < self.confirm_samples and not jump_now:
+            if last is None:
+                return "pending"
+            if restart:
+                counters.rejected_backwards += 1
+                return "backwards"
+            counters.rejected_jump += 1
+            return "jump"
+        first = cand[0]
+        cand.clear()
+        self._announced = 0
         self.last = pos
-        return "ok"
+        if last is None:
+            return "ok"
+        if restart:
+            counters.vehicle_restarts += 1
+            return "restart"
+        dt = first.t_s - last.t_s
+        if dt > self.reset_gap_s:
+            return "ok"
+        self.reset_delta_ned_m = tuple(f - (p + v * dt) for f, p, v in  # type: ignore[assignment]
+                                       zip(first.pos_ned_m, last.pos_ned_m, last.vel_ned_mps))
+        counters.position_resets += 1
+        return "reset"
 
 
 @dataclass

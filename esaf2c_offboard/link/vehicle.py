@@ -35,7 +35,8 @@ class VehicleState:
 
     ``custom_mode`` is -1 before the first HEARTBEAT; ``heartbeat_wall_s`` is the wall time (monotonic s) of
     the last one (0 before it). ``counters`` count what arrived and what was thrown away, ``restarts`` the
-    reboots noticed (time_boot_ms going back).
+    reboots noticed (time_boot_ms going back), ``reset_shift_ned_m`` the sum of the position resets' jumps
+    (NED, m: where the local frame has moved since the first position).
     """
 
     validator: PositionValidator = field(default_factory=PositionValidator)
@@ -47,6 +48,8 @@ class VehicleState:
     clock: VehicleClock = field(default_factory=VehicleClock)
     position: Position | None = None
     restarts: int = 0
+    reset_shift_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    odometry_reset_counter: int | None = None
     counters: LinkCounters = field(default_factory=LinkCounters)
     statustexts: deque[str] = field(default_factory=lambda: deque(maxlen=50))
     _position_event: asyncio.Event = field(default_factory=asyncio.Event, repr=False)
@@ -72,12 +75,26 @@ class VehicleState:
             return
         self.clock.observe(t_s, now)
 
+    def on_odometry_reset_counter(self, reset_counter: int) -> None:
+        """ODOMETRY's ``reset_counter`` (uint8): a change announces an estimator reset to the position validator."""
+        if self.odometry_reset_counter is not None and reset_counter != self.odometry_reset_counter:
+            log.info("vehicle estimator reset (ODOMETRY reset_counter %d -> %d)", self.odometry_reset_counter,
+                     reset_counter)
+            self.validator.announce_reset()
+        self.odometry_reset_counter = reset_counter
+
     def accept_position(self, pos: Position) -> None:
-        """Validate a LOCAL_POSITION_NED; an accepted one (a restart's too) sets the clock and the position."""
+        """Validate a LOCAL_POSITION_NED; an accepted one (a restart's or a reset's too) sets the clock and the
+        position."""
         verdict = self.validator.check(pos, self.counters)
         if verdict == "restart":
             self.restarts += 1
             log.warning("vehicle restarted (time_boot_ms went back to %.3f s)", pos.t_s)
+        elif verdict == "reset":
+            d = self.validator.reset_delta_ned_m
+            self.reset_shift_ned_m = (self.reset_shift_ned_m[0] + d[0], self.reset_shift_ned_m[1] + d[1],
+                                      self.reset_shift_ned_m[2] + d[2])
+            log.warning("vehicle position reset: its local frame jumped by NED %.2f %.2f %.2f m", *d)
         elif verdict != "ok":
             return
         self.clock.observe(pos.t_s, time.monotonic())

@@ -3,6 +3,12 @@
 Everything numeric comes from pymavlink's generated dialect (``DIALECT.MAV_CMD_*``,
 ``DIALECT.MAVLINK_MSG_ID_*``); only the signing epoch, which pymavlink keeps inside
 ``mavutil.mavfile.setup_signing``, is restated here.
+
+The dialect is pymavlink's ``all``: ``ardupilotmega`` (whose enums, such as COPTER_MODE, the app reads) plus
+``development`` and the other public dialects, with the same CRC_EXTRA for every message they share. PX4
+streams development messages (CURRENT_MODE, 436) that ``ardupilotmega`` does not know; ``all`` decodes them.
+Ids no pymavlink dialect knows (PX4 also sends 8, 380, 410 and 411) arrive as ``MAVLink_unknown``, whose
+header :func:`unknown_header` reads.
 """
 
 from __future__ import annotations
@@ -11,7 +17,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from pymavlink.dialects.v20 import ardupilotmega as DIALECT
+from pymavlink.dialects.v20 import all as DIALECT
 
 #: MAVLink 2 signing epoch, 2015-01-01 00:00 UTC in Unix seconds (as ``mavutil.mavfile.setup_signing``);
 #: signing timestamps count 10 us steps from it.
@@ -40,6 +46,24 @@ def parse_datagram(mav: Any, data: bytes) -> tuple[list[Any], bool]:
     reset_parser(mav)
     msgs = mav.parse_buffer(data) or []
     return msgs, mav.buf_len() > 0
+
+
+def unknown_header(mav: Any, msg: Any) -> Any:
+    """The ``MAVLink_header`` (seq, system, component, flags) of a frame pymavlink returned as ``MAVLink_unknown``.
+
+    pymavlink hands such a frame back without a header, and before its CRC check (which needs the id's
+    CRC_EXTRA); the header is read here from the frame's bytes with ``mav``'s own header unpackers, as its
+    ``decode`` reads one. Nothing beyond the header is checked.
+    """
+    buf = msg.get_msgbuf()
+    if buf[0] == DIALECT.PROTOCOL_MARKER_V1:
+        _, mlen, seq, system, component, msg_id = mav.mav10_unpacker.unpack(buf[:DIALECT.HEADER_LEN_V1])
+        flags = 0
+    else:
+        _, mlen, flags, _, seq, system, component, id_low, id_high = mav.mav20_unpacker.unpack(
+            buf[:DIALECT.HEADER_LEN_V2])
+        msg_id = id_low | id_high << 16
+    return DIALECT.MAVLink_header(msg_id, flags, 0, mlen, seq, system, component)
 
 
 def signing_timestamp(now_unix_s: float | None = None) -> int:

@@ -122,7 +122,8 @@ def test_app_keeps_flying_through_100k_hostile_datagrams_and_counts_them(sitl_ve
            "--set", f'log.dir="{tmp_path}"', "--set", "link.connect_timeout_s=10.0",
            "--set", "mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=600.0}]"]
     app_port = sitl.config.remote_port
-    # foreign-system frames, mutated; plus valid-CRC NaN/inf positions from the vehicle's own id
+    # foreign-system frames, mutated; plus valid-CRC NaN/inf positions with the vehicle's own id (from another port:
+    # the app's address lock drops them before their values are looked at)
     gen = FuzzGenerator(vehicle_corpus(system=42), hostile_telemetry_frames(system=1), seed=12)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -154,9 +155,9 @@ def test_app_keeps_flying_through_100k_hostile_datagrams_and_counts_them(sitl_ve
     assert all(v < 0.15 for v in data["rmse_settled_m"].values()), data["rmse_settled_m"]
     junk = sum(gen.kinds[k] for k in ("random", "truncated", "mutated", "bad_length", "unknown_id"))
     assert kernel_drops == 0 and c["datagrams"] >= n_datagrams        # every fuzz datagram was read
-    assert c["bad_crc"] + c["bad_data"] >= 0.95 * junk - gen.kinds["truncated"]
-    assert c["foreign_system"] >= gen.kinds["glued"]
-    assert c["rejected_nonfinite"] >= 0.9 * gen.kinds["hostile"] * 6 / 9
+    assert c["bad_crc"] + c["bad_data"] + c["unknown_msgid"] >= 0.95 * junk - gen.kinds["truncated"]
+    assert c["foreign_address"] >= gen.kinds["glued"] + gen.kinds["hostile"]
+    assert c["rejected_nonfinite"] == 0 and c["foreign_system"] == 0      # nothing from another port got further
     vc = sitl.counters
     assert vc.get("setpoints_rejected_nonfinite", 0) == 0 and vc.get("setpoints_clamped", 0) == 0
     rows = list(csv.DictReader(next(tmp_path.glob("flight-*.csv")).open()))
@@ -215,7 +216,8 @@ _FOREIGN_FRAMES = vehicle_corpus(system=42)
 _MUTATION_V = st.tuples(st.sampled_from(range(len(_FOREIGN_FRAMES))),
                         st.lists(st.tuples(st.integers(0, 300), st.integers(0, 255)), min_size=1, max_size=4),
                         st.integers(1, 300))
-_APP_DROPS = ("bad_crc", "bad_data", "bad_signature", "foreign_system", "messages")
+_APP_DROPS = ("bad_crc", "bad_data", "bad_signature", "unknown_msgid", "foreign_system", "foreign_address",
+              "messages")
 
 
 def _locked_link() -> MavlinkLink:
@@ -232,6 +234,9 @@ def _locked_link() -> MavlinkLink:
        st.integers(1000, 4_000_000))
 def test_app_parser_understands_the_next_valid_position_after_any_junk(junk: list[bytes], t_ms: int) -> None:
     link = _locked_link()
+    for dt_ms in (30, 20, 10):                                    # a track the link believes
+        link._on_datagram(_VEHICLE.frame(_VEHICLE.mav.local_position_ned_encode(t_ms - dt_ms, 0.1, 0.2, -1.0,
+                                                                                0.0, 0.0, 0.0)), ("127.0.0.1", 9))
     for data in junk:
         link._on_datagram(data, ("127.0.0.1", 9))
     good = _VEHICLE.frame(_VEHICLE.mav.local_position_ned_encode(t_ms, 0.1, 0.2, -1.0, 0.0, 0.0, 0.0))

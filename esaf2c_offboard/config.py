@@ -107,6 +107,8 @@ class MissionConfig:
     sine_amplitude_m: tuple[float, float, float] = _opt((0.7, 0.8, 0.2), doc="sine: amplitude x, y, alt (m)")
     sine_period_s: float = _opt(10.0, 0.0, 1e4, lo_open=True, doc="sine: period, s")
     sine_duration_s: float = _opt(30.0, 0.0, 1e5, lo_open=True, doc="sine: duration, s")
+    takeoff_in_case: bool = _opt(False, doc="the paper's way: the mission clock starts on the ground and the climb "
+                                 "counts in the figures; false: take-off to the first altitude, then the clock starts")
 
 
 _HOLD_OR_LAND = (Action.HOLD, Action.LAND)

@@ -1,13 +1,13 @@
 """The offboard flight: a state machine read top to bottom, the control loop and the failsafes.
 
 connect -> wait for a valid position -> pre-stream setpoints (PX4) -> OFFBOARD / GUIDED,
-checked in the HEARTBEAT -> arm (retried within a bounded wait) -> take off (ArduCopter:
-MAV_CMD_NAV_TAKEOFF; PX4: the controllers fly the first step from the ground) -> fly the
-mission -> land -> disarm. One ESAF2C (or PID, T1-FSMC, IT2-FSMC) per NED axis turns
+checked in the HEARTBEAT -> arm (retried within a bounded wait) -> take off to the mission's
+first altitude, a phase of its own (ArduCopter: MAV_CMD_NAV_TAKEOFF; PX4: the controllers
+climb straight up) -> fly the mission, its clock started at that altitude -> land -> disarm. One ESAF2C (or PID, T1-FSMC, IT2-FSMC) per NED axis turns
 e = x_d - x and edot = v_d - v into a velocity setpoint (m/s), slew-limited per axis and
 held to the velocity limits (the horizontal ones on the norm of (vx, vy)), sent velocity-only
 with yaw held. Each control step runs ``Flight.STEP`` in order: the failsafe checks in their
-priority (vehicle reboot, mode taken, stale position, geofence, runaway) between the stages
+priority (vehicle reboot, position reset, mode taken, stale position, geofence, runaway) between the stages
 that compute what the next ones need.
 
 Clock: in ``vehicle`` mode the loop steps on each LOCAL_POSITION_NED and takes dt from its
@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from esaf2c_offboard.config import AppConfig, controller_params
+from esaf2c_offboard.config import AppConfig, MissionConfig, Waypoint, controller_params
 from esaf2c_offboard.control import AXES, AxisController, controller_from_config
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.telemetry import Position, VelocityLimits
@@ -165,6 +165,12 @@ class Flight:
         self.period_s = 1.0 / cfg.loop.rate_hz
         self.phase = Phase.CONNECT
         self.mission: Mission | None = None
+        #: what the control steps follow: the take-off's reference straight above the start, then the mission
+        self.track: Mission | None = None
+        self._takeoff_start_s = 0.0  # the loop's clock when the take-off began
+        #: the take-off apart, for the summary: altitude (m, up), in the case, reached, duration (s, loop clock)
+        self.takeoff: dict = {"alt_m": None, "in_case": cfg.mission.takeoff_in_case, "reached": False,
+                              "duration_s": None}
         self.failsafe: Failsafe | None = None
         self.failsafe_history: list[str] = []
         self.signal: str | None = None
@@ -180,6 +186,10 @@ class Flight:
         self.stale_since_s: float | None = None
         self._mode_lost_since: float | None = None
         self._restarts0 = 0
+        self._resets_seen = 0
+        #: the vehicle's summed position-reset jumps when the mission was made (NED, m); the reference moves by
+        #: what was added since (``failsafe.on_position_reset = "shift"``)
+        self._shift0: Vec3 = ZERO
         self._mission_done = False
         self._running = True
 
@@ -235,7 +245,8 @@ class Flight:
             raise FlightError(f"no valid LOCAL_POSITION_NED within {self.cfg.vehicle.position_timeout_s:g} s")
         p = self.vehicle.position
         assert p is not None
-        self.mission = Mission(self.cfg.mission, p.pos_ned_m)
+        self.mission = self.track = Mission(self.cfg.mission, p.pos_ned_m)
+        self._shift0, self._resets_seen = self.vehicle.reset_shift_ned_m, self.vehicle.counters.position_resets
         log.info("position valid: NED %.2f %.2f %.2f m", *p.pos_ned_m)
 
     async def _prestream(self) -> None:
@@ -270,24 +281,68 @@ class Flight:
             await self._sleep_vehicle(self.cfg.vehicle.arm_retry_s)
 
     async def _take_off(self) -> None:
-        autopilot = self.vehicle.autopilot
-        assert autopilot is not None and self.mission is not None
-        if autopilot.takeoff_command:
+        """The take-off, a phase of its own on every autopilot: climb to the mission's first altitude above where
+        the vehicle stands, then the mission clock starts there, so a mission means the same on PX4 and ArduPilot.
+
+        ArduCopter climbs on MAV_CMD_NAV_TAKEOFF (it takes no velocity setpoints on the ground); on PX4 the
+        controllers climb on a reference straight above the start (no other mode is asked for). The climb is
+        logged as phase ``takeoff``; a failsafe acts during it as in the mission. ``mission.takeoff_in_case``
+        (the paper's cases start on the ground): the mission clock starts with the climb and the climb counts in
+        the mission's figures; PX4's controllers then fly the mission's own reference from the ground, ArduCopter
+        still climbs on NAV_TAKEOFF (the controllers take over at the altitude, the clock already running).
+        """
+        autopilot, mission = self.vehicle.autopilot, self.mission
+        assert autopilot is not None and mission is not None
+        start = self.vehicle.position
+        assert start is not None
+        in_case = self.cfg.mission.takeoff_in_case
+        alt = -mission.first_target_ned_m[2]
+        self.takeoff["alt_m"] = alt
+        self._takeoff_start_s = self._loop_now()
+        timeout = self.cfg.vehicle.takeoff_timeout_s
+        if in_case and not autopilot.takeoff_command:
+            self._start_mission()        # the controllers fly the mission from the ground; the climb is watched
+        elif autopilot.takeoff_command:
             self.phase = Phase.TAKEOFF
-            alt = -self.mission.first_target_ned_m[2]
+            if in_case:
+                self._t0 = self._takeoff_start_s
             log.info("taking off to %.2f m with MAV_CMD_NAV_TAKEOFF", alt)
             if not await self.link.commands.takeoff(alt):
                 raise FlightError(f"MAV_CMD_NAV_TAKEOFF to {alt:.2f} m refused")
-            tol = self.cfg.vehicle.takeoff_tolerance_m
+        else:
+            self.phase = Phase.TAKEOFF
+            x0, y0, _ = start.pos_ned_m
+            self.track = Mission(MissionConfig(points=(Waypoint(x0, y0, alt, timeout),)), start.pos_ned_m)
+            log.info("taking off to %.2f m: the controllers climb straight up", alt)
+        tol = self.cfg.vehicle.takeoff_tolerance_m
 
-            def high_enough() -> bool:
-                p = self.vehicle.position
-                return p is not None and -p.pos_ned_m[2] >= alt - tol
+        def high_enough() -> bool:
+            p = self.vehicle.position
+            return p is not None and -p.pos_ned_m[2] >= alt - tol
 
-            if not await self._wait_until(high_enough, self.cfg.vehicle.takeoff_timeout_s):
-                raise FlightError(f"take-off to {alt:.2f} m not reached within {self.cfg.vehicle.takeoff_timeout_s:g} s")
+        await self._wait_until(lambda: high_enough() or self.failsafe is not None or self._mission_done, timeout)
+        if not high_enough():
+            if self.failsafe is not None or self._mission_done:
+                return  # the mission loop acts on it
+            raise FlightError(f"take-off to {alt:.2f} m not reached within {timeout:g} s")
+        self.takeoff.update(reached=True, duration_s=self._loop_now() - self._takeoff_start_s)
+        log.info("take-off: %.2f m reached after %.2f s", alt, self.takeoff["duration_s"])
+        if self.phase == Phase.TAKEOFF:
+            if not in_case:
+                self.mission = Mission(self.cfg.mission, (start.pos_ned_m[0], start.pos_ned_m[1], -alt))
+            self._start_mission()
+
+    def _start_mission(self) -> None:
+        """The controllers fly the mission; its clock starts at the next step unless it runs already (in case)."""
+        self.track = self.mission
+        if not self.cfg.mission.takeoff_in_case:
+            self._t0 = self._last_t = None
         self._mission_done = False
         self.phase = Phase.CONTROL
+
+    def _loop_now(self) -> float:
+        """The loop's clock now (s): the vehicle's, or the monotonic wall clock (``loop.clock``)."""
+        return self.vehicle.now_s() if self.cfg.loop.clock == "vehicle" else time.monotonic()
 
     async def _fly_mission(self) -> None:
         while True:
@@ -498,8 +553,23 @@ class Flight:
         phase = self.phase
         if phase in (Phase.PRESTREAM, Phase.ARMING, Phase.WAIT_MODE):
             self.link.send_velocity_ned(ZERO)
-        elif phase == Phase.CONTROL and pos is not None:
+        elif pos is None:
+            return
+        elif phase == Phase.CONTROL or (phase == Phase.TAKEOFF and self.track is not self.mission):
             self._control_step(pos, fresh, tick_s)
+        elif phase == Phase.TAKEOFF and fresh:
+            self._record_climb(pos, tick_s)
+
+    def _record_climb(self, pos: Position, tick_s: float) -> None:
+        """Log a step of the autopilot's own climb (ArduCopter's NAV_TAKEOFF; nothing is sent): its time from the
+        take-off's start, its reference the mission's with ``takeoff_in_case``, else the take-off altitude."""
+        assert self.mission is not None
+        t_s = tick_s - self._takeoff_start_s
+        if self.cfg.mission.takeoff_in_case:
+            ref = self.mission.reference(t_s)[0]
+        else:
+            ref = (pos.pos_ned_m[0], pos.pos_ned_m[1], self.mission.first_target_ned_m[2])
+        self._record(t_s, pos, ZERO, ZERO, None, Phase.TAKEOFF, ref)
 
     def _trip(self, reason: str, action: str) -> None:
         """Trip the failsafe ``reason`` with ``action`` (an Action or the config's word for one), unless one has."""
@@ -515,6 +585,7 @@ class Flight:
         ``tick_s`` is the step's time: the position's time_boot_ms (vehicle clock) or the
         monotonic deadline (wall clock); dt is the difference of consecutive ones, capped at
         ``failsafe.position_max_age_s`` so a gap never reaches the controllers as one huge step.
+        The steps follow :attr:`track`: the take-off's reference (phase ``takeoff``), then the mission.
         """
         now_v = self.vehicle.now_s() if not fresh else max(pos.t_s, self.vehicle.now_s())
         step = _Step(pos, fresh, tick_s, now_v)
@@ -528,6 +599,28 @@ class Flight:
             return False
         self._trip("vehicle_restart", self.cfg.failsafe.on_vehicle_restart)
         return True
+
+    def _check_reset(self, step: _Step) -> bool:
+        """The vehicle's local position was reset (it jumped and stayed, see ``PositionValidator``):
+        ``failsafe.on_position_reset``. ``shift`` moves the reference (and the geofence) with the local frame, as
+        PX4 moves its own setpoints by an estimator reset's delta, so the vehicle does not chase the jump; ``hold``
+        and ``land`` trip the failsafe ``position_reset``."""
+        resets = self.vehicle.counters.position_resets
+        if resets == self._resets_seen:
+            return False
+        self._resets_seen = resets
+        action = self.cfg.failsafe.on_position_reset
+        if action != Action.SHIFT:
+            self._trip("position_reset", action)
+            return True
+        log.warning("position reset: the reference moves with the vehicle's local frame, now NED %.2f %.2f %.2f m "
+                    "from where the mission was set", *self._reference_shift())
+        return False
+
+    def _reference_shift(self) -> Vec3:
+        """How far the vehicle's local frame moved by position resets since the mission was made (NED, m)."""
+        now, at0 = self.vehicle.reset_shift_ned_m, self._shift0
+        return (now[0] - at0[0], now[1] - at0[1], now[2] - at0[2])
 
     def _check_mode(self, step: _Step) -> bool:
         """Failsafe: out of OFFBOARD / GUIDED: no setpoint at once; release once it lasted ``MODE_CONFIRM_S``."""
@@ -572,8 +665,9 @@ class Flight:
 
     def _advance_clock(self, step: _Step) -> bool:
         """The step's dt and mission time, and the deadlines missed since the last step; ends the step on a
-        time that did not advance, and at the mission's end (the mission is done)."""
-        assert self.mission is not None
+        time that did not advance, and at the mission's end (the mission is done; a take-off ends on its altitude)."""
+        track = self.track
+        assert track is not None
         tick_s = step.tick_s
         if self._t0 is None:
             self._t0 = tick_s - self._resume_mission_t_s
@@ -581,31 +675,37 @@ class Flight:
         if dt <= 0.0:
             return True
         step.dt = min(dt, self.cfg.failsafe.position_max_age_s)
-        if self._last_t is not None:
-            end_s = self._t0 + self.mission.duration_s
+        if self._last_t is not None and self.phase == Phase.CONTROL:
+            end_s = self._t0 + track.duration_s
             self.missed_deadlines += missed_deadlines(self._last_t, min(tick_s, end_s), self.period_s)
         self._last_t = tick_s
         step.t_m = tick_s - self._t0
-        if step.t_m >= self.mission.duration_s:
+        if step.t_m >= track.duration_s and self.phase == Phase.CONTROL:
             self._mission_done = True
             self._event.set()
             return True
         return False
 
     def _check_fence(self, step: _Step) -> bool:
-        """Failsafe: the position is outside the geofence box: ``failsafe.fence_action``."""
+        """Failsafe: the position is outside the geofence box (which moves with the reference on a position reset):
+        ``failsafe.fence_action``."""
         fs_cfg = self.cfg.failsafe
-        if not outside_fence(step.pos.pos_ned_m, fs_cfg.fence_north_m, fs_cfg.fence_east_m, fs_cfg.fence_alt_max_m):
+        d = self._reference_shift()
+        pos = step.pos.pos_ned_m
+        if not outside_fence((pos[0] - d[0], pos[1] - d[1], pos[2] - d[2]), fs_cfg.fence_north_m, fs_cfg.fence_east_m,
+                             fs_cfg.fence_alt_max_m):
             return False
         self._trip("geofence", fs_cfg.fence_action)
         return True
 
     def _control_output(self, step: _Step) -> bool:
-        """The mission's reference, e and edot (reported velocity or filtered difference) and the three
-        controllers' output ``u_raw``."""
-        assert self.mission is not None
+        """The mission's reference (moved by the position resets, see :meth:`_check_reset`), e and edot (reported
+        velocity or filtered difference) and the three controllers' output ``u_raw``."""
+        assert self.track is not None
         pos = step.pos
-        ref, ref_vel = self.mission.reference(step.t_m)
+        ref, ref_vel = self.track.reference(step.t_m)
+        d = self._reference_shift()
+        ref = (ref[0] + d[0], ref[1] + d[1], ref[2] + d[2])
         e = (ref[0] - pos.pos_ned_m[0], ref[1] - pos.pos_ned_m[1], ref[2] - pos.pos_ned_m[2])
         if self.cfg.loop.edot == "velocity":
             edot = (ref_vel[0] - pos.vel_ned_mps[0], ref_vel[1] - pos.vel_ned_mps[1], ref_vel[2] - pos.vel_ned_mps[2])
@@ -632,24 +732,24 @@ class Flight:
         u = self.shaper.step(step.u_raw, step.dt)
         sent, tx_ns = self.link.send_velocity_ned(u)
         latency = (tx_ns - step.pos.rx_ns) / 1000.0 if step.fresh and step.pos.rx_ns else None
-        self._record(step.t_m, step.pos, step.u_raw, sent, latency, Phase.CONTROL, step.ref, step.e, step.edot)
+        self._record(step.t_m, step.pos, step.u_raw, sent, latency, self.phase, step.ref, step.e, step.edot)
         return True
 
     #: One control step, in order: the failsafe checks (``_check_*``, in their priority) between the stages that
     #: compute what the next ones need. Each returns True when the step ends there.
-    STEP = (_check_restart, _check_mode, _check_stale, _hold_between_positions, _advance_clock, _check_fence,
-            _control_output, _check_runaway, _send)
+    STEP = (_check_restart, _check_reset, _check_mode, _check_stale, _hold_between_positions, _advance_clock,
+            _check_fence, _control_output, _check_runaway, _send)
 
     def _record(self, t_s: float, pos: Position, u_raw: Vec3, sent: Vec3, latency_us: float | None, phase: Phase,
                 ref: Vec3 | None = None, e: Vec3 = ZERO, edot: Vec3 = ZERO) -> None:
-        """Log one step: ``phase`` CONTROL, or STALE (its failsafe column says ``stale`` too)."""
+        """Log one step: ``phase`` CONTROL or TAKEOFF, or STALE (its failsafe column says ``stale`` too)."""
         states = [c.state for c in self.controllers]
         self.log.add(Sample(
             t_s=t_s, wall_s=time.monotonic(), phase=phase, pos=pos.pos_ned_m, vel=pos.vel_ned_mps,
             ref=ref if ref is not None else pos.pos_ned_m, e=e, edot=edot,
             s=(states[0].s, states[1].s, states[2].s), u_raw=u_raw, u=sent,
             params=(states[0].params, states[1].params, states[2].params),
-            failsafe="" if phase == Phase.CONTROL else phase, latency_us=latency_us,
+            failsafe="stale" if phase == Phase.STALE else "", latency_us=latency_us,
             link=link_columns(self.vehicle.counters.as_dict())))
 
     def _summary(self, failsafe: str | None, landed: bool, reason: str) -> dict:
@@ -662,4 +762,5 @@ class Flight:
             settle_s=self.cfg.log.settle_s, rate_hz=self.cfg.loop.rate_hz,
             counters=self.vehicle.counters.as_dict(), failsafe=failsafe, landed=landed, exit_reason=reason,
             missed_deadlines=self.missed_deadlines, controller=self.cfg.controller.name,
-            autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot else "none")
+            autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot else "none",
+            takeoff=self.takeoff)

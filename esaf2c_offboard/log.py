@@ -1,6 +1,7 @@
 """The flight log: one CSV row per control step, flushed as it goes, and the end-of-flight summary.
 
-Columns: mission time ``t_s`` (vehicle clock), ``wall_s``, the phase, NED position (m),
+Columns: ``t_s`` (loop clock, s: mission time; in ``takeoff`` rows the time since the take-off
+began, as the mission clock starts at its altitude), ``wall_s``, the phase, NED position (m),
 velocity (m/s), reference (m), then per axis e (m), edot (m/s), S, u_raw (controller output,
 m/s), u (the setpoint sent, m/s) and the controller's adaptive parameters, then the
 failsafe state, the position-to-setpoint latency (us) and the link counters so far (lost,
@@ -124,14 +125,17 @@ def _finite_or_none(x: float | None) -> float | None:
 def summarize(samples: Sequence[Sample], *, change_times_s: Sequence[float], first_target_ned_m: Sequence[float],
               first_segment_end_s: float, settle_s: float, rate_hz: float, counters: dict[str, int],
               missed_deadlines: int, failsafe: str | None, landed: bool, exit_reason: str, controller: str,
-              autopilot: str) -> dict[str, Any]:
-    """The flight summary: RMSE (eq. 35), t_r (10-90 %) and t_s (2 %) per axis, loop rate, latency.
+              autopilot: str, takeoff: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The flight summary: RMSE (eq. 35), t_r (10-90 %) and t_s (2 %) per axis, loop rate, latency, the take-off.
 
-    ``rmse_m`` covers every controlled step; ``rmse_settled_m`` skips ``settle_s`` after each
-    reference change; t_r and t_s are measured on the first step (start -> first point).
+    ``rmse_m`` covers every controlled step of the mission (the climb's too when ``takeoff["in_case"]``);
+    ``rmse_settled_m`` skips ``settle_s`` after each reference change; t_r and t_s are measured on the first
+    step (start -> first point). ``takeoff`` (the flight's report of it: altitude, in the case, reached,
+    duration) is reported as given.
     ``missed_deadlines`` (control periods with no control step) is the flight's count, reported as given.
     """
-    ctl = [s for s in samples if s.phase == Phase.CONTROL]
+    takeoff = takeoff or {"alt_m": None, "in_case": False, "reached": False, "duration_s": None}
+    ctl = [s for s in samples if s.phase == Phase.CONTROL or (takeoff["in_case"] and s.phase == Phase.TAKEOFF)]
     out: dict[str, Any] = {
         "controller": controller, "autopilot": autopilot,
         "rmse_m": {a: None for a in AXES}, "rmse_settled_m": {a: None for a in AXES},
@@ -140,6 +144,7 @@ def summarize(samples: Sequence[Sample], *, change_times_s: Sequence[float], fir
         "latency_us": {"p50": None, "p99": None, "max": None},
         "counters": dict(counters), "failsafe": failsafe, "landed": landed, "exit": exit_reason,
         "mission_time_s": 0.0,
+        "takeoff": dict(takeoff),
     }
     if not ctl:
         return out
@@ -179,6 +184,9 @@ def format_summary(summary: dict[str, Any]) -> str:
     for key, label in (("rmse_m", "RMSE (m)"), ("rmse_settled_m", "RMSE settled (m)"),
                        ("t_r_s", "rise t_r (s)"), ("t_s_s", "settling t_s (s)")):
         lines.append(f"  {label:17s} " + "  ".join(f"{a} {f(summary[key][a])}" for a in AXES))
+    to = summary["takeoff"]
+    lines.append(f"  take-off to {f(to['alt_m'], '.2f')} m{' (in the case)' if to['in_case'] else ''}: "
+                 + (f"reached in {to['duration_s']:.2f} s" if to["reached"] else "not reached"))
     lat = summary["latency_us"]
     lines.append(f"  loop {f(summary['loop_rate_hz'], '.1f')} Hz of {summary['loop_rate_target_hz']:g} Hz, "
                  f"{summary['missed_deadlines']} missed; latency p50 {f(lat['p50'], '.0f')} us, "

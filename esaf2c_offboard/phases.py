@@ -12,7 +12,7 @@ from enum import StrEnum
 class Phase(StrEnum):
     """Where a flight is, in the order a flight passes them; then where a failsafe leaves it.
 
-    A logged step's phase is ``CONTROL``, or ``STALE`` while the position is too old (the flight itself
+    A logged step's phase is ``TAKEOFF`` or ``CONTROL``, or ``STALE`` while the position is too old (the flight itself
     stays in ``CONTROL`` then, streaming zero velocity).
     """
 
@@ -21,7 +21,7 @@ class Phase(StrEnum):
     PRESTREAM = "prestream"          # PX4: zero setpoints before OFFBOARD is asked for
     ARMING = "arming"                # OFFBOARD / GUIDED and arming, zero setpoints streamed (PX4)
     ARMING_QUIET = "arming_quiet"    # the same without setpoints (ArduCopter takes off on a command)
-    TAKEOFF = "takeoff"              # ArduCopter: MAV_CMD_NAV_TAKEOFF climbing
+    TAKEOFF = "takeoff"              # climbing to the first altitude (ArduCopter: NAV_TAKEOFF; PX4: the controllers)
     CONTROL = "control"              # the controllers fly the mission
     LAND = "land"                    # landing, then disarming
     FAILSAFE = "failsafe"            # a failsafe tripped; its action follows

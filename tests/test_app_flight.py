@@ -58,7 +58,8 @@ async def until_mission_time(flight: Flight, t_s: float, timeout_s: float = 20.0
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         p = flight.vehicle.position
-        if flight._t0 is not None and p is not None and p.t_s - flight._t0 >= t_s:
+        mission = flight.track is flight.mission and flight._t0 is not None   # past the take-off
+        if mission and p is not None and p.t_s - flight._t0 >= t_s:
             return
         await asyncio.sleep(0.005)
     raise TimeoutError(f"mission time {t_s} s not reached")
@@ -111,6 +112,36 @@ def test_ardupilot_waits_for_arming_takes_off_with_nav_takeoff_and_flies_case1(s
     first = next(s for s in result.samples if s.phase == "control")
     assert -first.pos[2] > 0.8  # the controllers took over after NAV_TAKEOFF climbed
     assert not sitl.state().armed
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_every_autopilot_takes_off_apart_and_starts_the_mission_clock_at_the_takeoff_altitude(sitl_vehicle, autopilot):
+    sitl = sitl_vehicle(autopilot=autopilot, speed=5.0, rules={"prearm_delay_s": 0.0})
+    result, _ = fly(sitl, ["mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=4.0}]"])
+    assert result.exit_code == 0 and result.landed, result.exit_reason
+    climb = [s for s in result.samples if s.phase == "takeoff"]
+    ctl = [s for s in result.samples if s.phase == "control"]
+    assert climb and -climb[0].pos[2] < 0.2 and climb[0].t_s < 0.1          # logged from the ground, on its own
+    assert ctl[0].t_s < 0.05 and -ctl[0].pos[2] >= 1.0 - 0.15 - 0.05          # mission time 0 at the altitude
+    assert abs(ctl[0].pos[0]) < 0.1 and abs(ctl[0].pos[1]) < 0.1             # climbed straight up: the step is whole
+    takeoff = result.summary["takeoff"]
+    assert takeoff["reached"] and not takeoff["in_case"] and takeoff["alt_m"] == pytest.approx(1.0)
+    assert 0.5 < takeoff["duration_s"] < 10.0
+    assert result.summary["mission_time_s"] == pytest.approx(4.0, abs=0.1)
+    assert result.summary["rmse_m"]["z"] < 0.1                               # the climb is not in the mission's RMSE
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_takeoff_in_case_starts_the_mission_clock_on_the_ground_and_counts_the_climb(sitl_vehicle, autopilot):
+    sitl = sitl_vehicle(autopilot=autopilot, speed=5.0, rules={"prearm_delay_s": 0.0})
+    result, _ = fly(sitl, ["mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=4.0}]", "mission.takeoff_in_case=true"])
+    assert result.exit_code == 0 and result.landed, result.exit_reason
+    flown = [s for s in result.samples if s.phase in ("takeoff", "control")]
+    assert flown[0].t_s < 0.1 and -flown[0].pos[2] < 0.2                    # mission time 0 on the ground
+    takeoff = result.summary["takeoff"]
+    assert takeoff["reached"] and takeoff["in_case"] and 0.5 < takeoff["duration_s"] < 4.0
+    assert result.summary["mission_time_s"] == pytest.approx(4.0, abs=0.1)  # the climb inside the 4 s
+    assert result.summary["rmse_m"]["z"] > 0.15                              # and inside the figures
 
 
 def test_arming_gives_up_after_the_bounded_wait_with_the_autopilots_reason(sitl_vehicle):
@@ -167,7 +198,7 @@ def test_the_flight_counts_missed_deadlines_on_its_clock_up_to_the_mission_end()
     link.state.autopilot = PX4
     link.state.on_heartbeat(PX4.custom_mode("OFFBOARD"), DIALECT.MAV_MODE_FLAG_SAFETY_ARMED)
     flight = Flight(cfg, link)
-    flight.mission = Mission(cfg.mission, (0.0, 0.0, -1.0))
+    flight.mission = flight.track = Mission(cfg.mission, (0.0, 0.0, -1.0))
     flight.phase = Phase.CONTROL
     for k in [*range(10), *range(13, 96), 130]:   # mission 10.00 .. 11.00 s: 10.10-10.12 missed, a stall from
         t_s = 10.0 + 0.01 * k                     # 10.95 past the end: 10.96-10.99 missed, none after it

@@ -92,7 +92,8 @@ class MavsdkLink:
         self._offboard = OffboardAsync(self._system)
         for name, handler in (("HEARTBEAT", self._on_heartbeat), ("LOCAL_POSITION_NED", self._on_position),
                               ("EXTENDED_SYS_STATE", self._on_extended_sys_state),
-                              ("STATUSTEXT", self._on_statustext), ("ATTITUDE", self._on_attitude)):
+                              ("STATUSTEXT", self._on_statustext), ("ATTITUDE", self._on_attitude),
+                              ("ODOMETRY", self._on_odometry)):
             self._tasks.append(asyncio.create_task(self._subscribe(name, handler)))
         try:
             await asyncio.wait_for(self._locked.wait(), timeout_s)
@@ -183,6 +184,9 @@ class MavsdkLink:
     def _on_attitude(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
         if self.state.position is None:
             self.yaw_deg = math.degrees(float(f["yaw"]))
+
+    def _on_odometry(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
+        self.state.on_odometry_reset_counter(int(f["reset_counter"]))
 
     def _on_position(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
         self.state.accept_position(Position(int(f["time_boot_ms"]) / 1000.0,

@@ -255,7 +255,8 @@ async def until_mission_time(flight: Flight, t_s: float, timeout_s: float = 20.0
     """Wait until the flight's mission clock reaches ``t_s`` (vehicle seconds)."""
     def reached() -> bool:
         p = flight.vehicle.position
-        return flight._t0 is not None and p is not None and p.t_s - flight._t0 >= t_s
+        mission = flight.track is flight.mission and flight._t0 is not None   # past the take-off
+        return mission and p is not None and p.t_s - flight._t0 >= t_s
     await until(reached, timeout_s, f"mission time {t_s} s")
 
 

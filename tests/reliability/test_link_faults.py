@@ -196,7 +196,7 @@ def test_vehicle_restart_with_wait_leaves_it_alone_and_exits_when_nobody_hands_i
     assert st.t_s - rec["restart_t"] >= 3.0 - STALL_S * 4.0
     # only zero-velocity setpoints went out, which PX4 ignores outside OFFBOARD: the vehicle lies where it fell
     assert not st.armed and st.mode == "HOLD" and st.landed
-    assert all(smp.u == (0.0, 0.0, 0.0) for smp in result.samples if smp.phase != "control")
+    assert all(smp.u == (0.0, 0.0, 0.0) for smp in result.samples if smp.phase not in ("takeoff", "control"))
 
 
 def test_vehicle_restart_with_wait_resumes_the_mission_once_the_pilot_arms_and_hands_offboard_back(sitl_vehicle):

@@ -24,7 +24,7 @@ log = logging.getLogger(__name__)
 
 
 def _fly_and_kill(sitl, tmp_path: Path, kill_after_s: float) -> tuple[Path, float, float]:
-    """Start the app's CLI, SIGKILL it ``kill_after_s`` wall seconds after its first logged control step.
+    """Start the app's CLI, SIGKILL it ``kill_after_s`` wall seconds after its take-off (its first control step).
 
     Returns (log path, monotonic time of the kill, the vehicle's altitude then).
     """
@@ -34,7 +34,7 @@ def _fly_and_kill(sitl, tmp_path: Path, kill_after_s: float) -> tuple[Path, floa
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
-        sitl.wait_until(lambda s: s.armed and s.mode == "OFFBOARD", 20.0)
+        sitl.wait_until(lambda s: s.armed and s.mode == "OFFBOARD" and s.alt_m >= 0.8 - 0.15, 20.0)
         end = time.monotonic() + 10.0
         while not any(tmp_path.glob("flight-*.csv")) and time.monotonic() < end:
             time.sleep(0.005)
@@ -61,8 +61,9 @@ def _check_log(path: Path, t_kill: float) -> list[dict[str, str]]:
     for r in records:
         for key in ("t_s", "wall_s", "x_m", "y_m", "z_m", "u_x", "u_y", "u_z"):
             assert math.isfinite(float(r[key])), (key, r)
-    t = [float(r["t_s"]) for r in records]
-    assert all(b >= a for a, b in itertools.pairwise(t))
+    for _, rows in itertools.groupby(records, key=lambda r: r["phase"] == "takeoff"):  # take-off time, mission time
+        t = [float(r["t_s"]) for r in rows]
+        assert all(b >= a for a, b in itertools.pairwise(t))
     missing_s = t_kill - float(records[-1]["wall_s"])
     assert missing_s <= 0.2, f"the last {missing_s:.3f} s of samples are missing"
     log.info("SIGKILL: %d rows parsed, the last %.0f ms missing", len(records), missing_s * 1000)

@@ -45,7 +45,7 @@ def test_a_forger_on_another_port_with_the_vehicles_ids_changes_nothing_and_is_c
         await until(lambda: flight.link.local_port != 0, what="the app's socket")
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             i = 0
-            while flight._t0 is None:           # while it locks (the stranger only), waits for a position, arms
+            while flight.phase != "control":    # while it locks (the stranger only), waits for a position, arms
                 locked = flight.vehicle.autopilot is not None
                 for frame in forgeries(10 * i, 50.0, -50.0, -80.0)[0 if locked else 5:]:
                     s.sendto(frame, app_addr)

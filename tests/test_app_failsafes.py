@@ -171,3 +171,35 @@ def test_a_diagonal_command_leaves_the_shaper_at_most_max_vel_xy_horizontally_in
     sh = SetpointShaper(VelocityLimits(xy_mps=1.0), accel_mps2=100.0)
     vx, vy, _ = sh.step((1.0, 1.0, 0.0), 1.0)
     assert math.hypot(vx, vy) == pytest.approx(1.0) and vx == pytest.approx(vy)
+
+
+RESET_NED_M = (1.2, -1.6, 0.0)  # 2 m: an EKF's local frame moving on a GPS or vision reset
+
+
+@pytest.mark.parametrize(("action", "odometry_hz"), [("shift", 0.0), ("shift", 100.0), ("hold", 0.0), ("land", 0.0)])
+def test_a_position_reset_mid_hover_is_counted_and_ends_as_the_config_says(sitl_vehicle, action, odometry_hz):
+    from sim_bridge.sitl.config import StreamRates
+
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules={"prearm_delay_s": 0.0},
+                        streams=StreamRates(odometry=odometry_hz))  # PX4 streams ODOMETRY on its onboard link
+
+    async def scenario(flight: Flight) -> None:
+        await until_mission_time(flight, 2.0)
+        await asyncio.to_thread(sitl.reset_position, RESET_NED_M)  # reported position jumps and stays offset
+
+    result, flight = fly(sitl, [HOVER_6S, f'failsafe.on_position_reset="{action}"'], scenario)
+    c, st = result.summary["counters"], sitl.state()
+    # believed after 3 consistent samples (2 rejected), or on the second when ODOMETRY's reset_counter announced it
+    assert c["position_resets"] == 1 and c["rejected_jump"] == (1 if odometry_hz else 2)
+    assert flight.vehicle.reset_shift_ned_m == pytest.approx(RESET_NED_M, abs=0.05)
+    if action == "shift":
+        assert result.exit_code == 0 and result.landed and result.failsafe is None, result.exit_reason
+        assert math.dist(st.pos_ned_m[:2], (0.7, 0.8)) < 0.2           # the vehicle did not chase the jump
+        last = [s for s in result.samples if s.phase == "control"][-1]
+        assert last.ref[:2] == pytest.approx((0.7 + 1.2, 0.8 - 1.6), abs=0.01)   # moved with the frame
+    else:
+        assert result.exit_code == 1 and result.failsafe == "position_reset"
+        if action == "hold":
+            assert st.mode == "HOLD" and st.armed
+        else:
+            assert result.landed and not st.armed

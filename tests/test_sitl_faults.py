@@ -127,3 +127,26 @@ def test_faults_set_and_cleared_at_run_time(sitl_vehicle) -> None:
             sitl.faults.set(los=0.1)
     finally:
         c.close()
+
+
+def test_a_position_reset_offsets_the_reported_position_for_good_and_counts_in_odometry(sitl_vehicle) -> None:
+    from sim_bridge.sitl.config import StreamRates
+
+    sitl = sitl_vehicle(lockstep=True, streams=StreamRates(odometry=50.0))
+    c = MavlinkClient(sitl)
+    try:
+        sitl.advance(0.2)
+        before = c.wait("LOCAL_POSITION_NED")
+        assert c.wait("ODOMETRY").reset_counter == 0
+        sitl.reset_position((2.0, -1.0, 0.5))
+        c.recv()
+        for _ in range(3):                                     # it stays offset
+            sitl.advance(0.1)
+            lpn, odo = c.wait("LOCAL_POSITION_NED"), c.wait("ODOMETRY")
+            truth = sitl.state().pos_ned_m
+            assert (lpn.x - truth[0], lpn.y - truth[1], lpn.z - truth[2]) == pytest.approx((2.0, -1.0, 0.5), abs=1e-3)
+            assert (odo.x, odo.y, odo.z) == pytest.approx((lpn.x, lpn.y, lpn.z), abs=0.05)
+            assert odo.reset_counter == 1 and odo.frame_id == 1   # MAV_FRAME_LOCAL_NED
+        assert lpn.time_boot_ms > before.time_boot_ms and sitl.counters["position_resets"] == 1
+    finally:
+        c.close()

@@ -51,6 +51,7 @@ class StreamRates:
     global_position_int: float = option(10.0, **_HZ)
     home_position: float = option(0.5, **_HZ)
     extended_sys_state: float = option(5.0, **_HZ)
+    odometry: float = option(0.0, doc="PX4 streams it at 30 Hz on its onboard link", **_HZ)
 
     def __post_init__(self) -> None:
         validate(self)

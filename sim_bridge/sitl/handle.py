@@ -165,6 +165,11 @@ class SitlHandle:
         """Reboot the autopilot mid-flight: new boot time, state reset (the plant keeps its motion)."""
         self.call(lambda s: s.reboot())
 
+    def reset_position(self, delta_ned_m: tuple[float, float, float]) -> None:
+        """Inject an estimator position reset: the reported local position jumps by ``delta_ned_m`` (NED, m) now and
+        stays offset (``Sitl.reset_position``)."""
+        self.call(lambda s: s.reset_position(delta_ned_m))
+
     def set_speed(self, speed: float) -> None:
         """Change the real-time factor K."""
         self.call(lambda s: s.set_speed(speed))

@@ -45,6 +45,8 @@ class Telemetry(Protocol):
     plant: Quadrotor
     t_s: float
     sample: PlantSample
+    position_offset_ned_m: tuple[float, float, float]
+    estimator_resets: int
 
 
 Encoder = Callable[[Telemetry, Any], None]
@@ -100,8 +102,29 @@ def _extended_sys_state(s: Telemetry, mav: Any) -> None:
     mav.extended_sys_state_send(DIALECT.MAV_VTOL_STATE_UNDEFINED, int(s.vehicle.landed_state))
 
 
+def _estimated_pos_ned_m(s: Telemetry) -> tuple[float, float, float]:
+    """The local position the autopilot reports: the sample plus an injected reset's offset (NED, m)."""
+    p, o = s.sample.pos_ned_m, s.position_offset_ned_m
+    return (p[0] + o[0], p[1] + o[1], p[2] + o[2])
+
+
 def _local_position_ned(s: Telemetry, mav: Any) -> None:
-    mav.local_position_ned_send(boot_ms(s), *s.sample.pos_ned_m, *s.sample.vel_ned_mps)
+    mav.local_position_ned_send(boot_ms(s), *_estimated_pos_ned_m(s), *s.sample.vel_ned_mps)
+
+
+def _odometry(s: Telemetry, mav: Any) -> None:
+    """ODOMETRY in MAV_FRAME_LOCAL_NED, as PX4 streams it on its onboard link: the reported position, the plant's
+    attitude (ZYX Euler angles as a quaternion) and rates, no covariances (NaN), ``reset_counter`` counting the
+    estimator resets."""
+    cr, cp, cy = (math.cos(float(a) / 2.0) for a in s.plant.euler_rad)
+    sr, sp, sy = (math.sin(float(a) / 2.0) for a in s.plant.euler_rad)
+    q = [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+         cr * cp * sy - sr * sp * cy]
+    w = s.plant.rates_body_radps
+    unknown = [math.nan] * 21
+    mav.odometry_send(boot_us(s), DIALECT.MAV_FRAME_LOCAL_NED, DIALECT.MAV_FRAME_BODY_FRD, *_estimated_pos_ned_m(s),
+                      q, *s.sample.vel_ned_mps, float(w[0]), float(w[1]), float(w[2]), unknown, unknown,
+                      s.estimator_resets & 0xFF, DIALECT.MAV_ESTIMATOR_TYPE_AUTOPILOT, 100)
 
 
 def _attitude(s: Telemetry, mav: Any) -> None:
@@ -150,4 +173,5 @@ ENCODERS: dict[int, Encoder] = {
     DIALECT.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _autopilot_version,
     DIALECT.MAVLINK_MSG_ID_HOME_POSITION: _home_position,
     DIALECT.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: _extended_sys_state,
+    DIALECT.MAVLINK_MSG_ID_ODOMETRY: _odometry,
 }

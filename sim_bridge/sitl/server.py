@@ -79,6 +79,10 @@ class Sitl:
         self.sample = self._read_plant()
         self.rules = rules_within_plant(config.rules, self.params)
         self.vehicle = Vehicle(self.rules, boot_t_s=self.t_s, sample=self.sample)
+        #: an injected estimator fault: the reported local position is the true one plus this (NED, m)
+        self.position_offset_ned_m = (0.0, 0.0, 0.0)
+        #: estimator resets so far (ODOMETRY's reset_counter, 8 bits on the wire)
+        self.estimator_resets = 0
         self.rx_faults = FaultInjector(config.faults, config.seed * 2 + 1)
         self.tx_faults = FaultInjector(config.faults, config.seed * 2 + 2)
         self._queue: list[tuple[float, int, Callable[[], None]]] = []
@@ -149,6 +153,19 @@ class Sitl:
             ep.reset(self.config, self.t_s)
         self.counters["reboots"] += 1
         log.info("autopilot rebooted at t=%.2f s", self.t_s)
+
+    def reset_position(self, delta_ned_m: tuple[float, float, float]) -> None:
+        """An estimator position reset (EKF2's or EKF3's on a GPS or vision change): from now on the reported local
+        position (LOCAL_POSITION_NED, ODOMETRY) is ``delta_ned_m`` (NED, m) further off the truth and stays so, and
+        ODOMETRY's reset_counter goes up. The autopilot's own hold keeps flying the truth, as PX4 moves its own
+        setpoints by a reset's delta."""
+        if not all(math.isfinite(d) for d in delta_ned_m):
+            raise ValueError(f"position reset must be finite, got {delta_ned_m!r}")
+        o = self.position_offset_ned_m
+        self.position_offset_ned_m = (o[0] + delta_ned_m[0], o[1] + delta_ned_m[1], o[2] + delta_ned_m[2])
+        self.estimator_resets += 1
+        self.counters["position_resets"] += 1
+        log.info("estimator position reset by NED %.2f %.2f %.2f m at t=%.2f s", *delta_ned_m, self.t_s)
 
     def set_rules(self, rules: VehicleRules) -> None:
         """Put new autopilot rules in force (a PARAM_SET), capped by the plant's limits."""

@@ -48,7 +48,7 @@ class MavsdkLink:
     """A VehicleLink over MAVSDK 4 (``mavsdk.asyncio``); see the module docstring."""
 
     def __init__(self, url: str | LinkUrl, *, source_system: int = 1, target_system: int = 0,
-                 limits: VelocityLimits | None = None, max_jump_m: float = 1.0,
+                 limits: VelocityLimits | None = None, max_jump_m: float = 1.0, confirm_samples: int = 3,
                  autopilot: str = "auto") -> None:
         self.url = parse_url(url) if isinstance(url, str) else url
         if self.url.kind == "udpin" and self.url.port == 0:
@@ -57,7 +57,7 @@ class MavsdkLink:
         self.source_system = source_system
         self.want_system = target_system
         self.limits = limits if limits is not None else VelocityLimits()
-        self.state = VehicleState(validator=PositionValidator(max_jump_m=max_jump_m))
+        self.state = VehicleState(validator=PositionValidator(max_jump_m=max_jump_m, confirm_samples=confirm_samples))
         self.commands = VehicleCommands(self.command, self.state)
         self.target_system = 0
         self.yaw_deg = 0.0
@@ -92,7 +92,8 @@ class MavsdkLink:
         self._offboard = OffboardAsync(self._system)
         for name, handler in (("HEARTBEAT", self._on_heartbeat), ("LOCAL_POSITION_NED", self._on_position),
                               ("EXTENDED_SYS_STATE", self._on_extended_sys_state),
-                              ("STATUSTEXT", self._on_statustext), ("ATTITUDE", self._on_attitude)):
+                              ("STATUSTEXT", self._on_statustext), ("ATTITUDE", self._on_attitude),
+                              ("ODOMETRY", self._on_odometry)):
             self._tasks.append(asyncio.create_task(self._subscribe(name, handler)))
         try:
             await asyncio.wait_for(self._locked.wait(), timeout_s)
@@ -183,6 +184,9 @@ class MavsdkLink:
     def _on_attitude(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
         if self.state.position is None:
             self.yaw_deg = math.degrees(float(f["yaw"]))
+
+    def _on_odometry(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
+        self.state.on_odometry_reset_counter(int(f["reset_counter"]))
 
     def _on_position(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
         self.state.accept_position(Position(int(f["time_boot_ms"]) / 1000.0,

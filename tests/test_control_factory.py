@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from importlib import resources
 
 import pytest
 
@@ -35,9 +36,11 @@ def test_every_name_and_axis_builds_a_fresh_controller(name, axis):
     assert isinstance(make_batch_controller(name, axis, 3), BatchAxisController)
 
 
-@pytest.mark.parametrize("name", ["esaf2c", "it2fsmc", "t1fsmc"])
-def test_shipped_delta_is_the_papers_per_axis_value(name):
-    assert [controller_config(name, axis).delta for axis in AXES] == [0.8, 0.7, 1.1]
+def test_the_shipped_defaults_are_the_robust_tune_and_say_the_command_that_made_them():
+    text = resources.files("esaf2c_offboard.control").joinpath("defaults.toml").read_text(encoding="utf-8")
+    assert text.startswith("# Tuned by `esaf2c-study tune --controller all --budget ")
+    assert set(shipped_defaults()) == set(NAMES)
+    assert all(set(per_axis) == set(AXES) for per_axis in shipped_defaults().values())
 
 
 def test_every_shipped_value_is_a_field_of_its_config():

@@ -240,7 +240,7 @@ def test_the_lower_plateau_narrows_the_footprint_and_closes_it_at_the_upper_one(
     assert gap(1.0) == 0.0
     assert 0.0 < gap(0.5) < gap(0.0)
     a = make_controller("esaf2c", "x", set_plateau=0.8, set_lower_plateau=0.8)
-    b = make_controller("esaf2c", "x", set_plateau=0.8)
+    b = make_controller("esaf2c", "x", set_plateau=0.8, set_lower_plateau=0.0)
     rng = np.random.default_rng(3)
     diff = max(abs(a.update(e, d, 0.01) - b.update(e, d, 0.01)) for e, d in rng.uniform(-2.0, 2.0, (300, 2)))
     assert diff > 1e-3

@@ -3,17 +3,22 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from esaf2c_offboard.control import AXES
 from sim_bridge.study.closed_loop import ControllerGroup, Segment, simulate, simulate_scalar
-from sim_bridge.study.config import CONTROLLERS, TUNED_PARAMS, Perturbation, load_controller_params, load_study_config
+from sim_bridge.study.config import CONTROLLERS, Perturbation, load_controller_params, load_study_config
 from sim_bridge.study.run import run_case, run_study
 from sim_bridge.study.statistics import axis_metrics
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import load_vehicle_params
+
+
+#: the study's tuned values of before the one loop (tuned with no loop latency, no slew limit, no prediction)
+ZERO_LATENCY_TUNED = Path(__file__).with_name("data") / "tuned-zero-latency-loop.toml"
 
 
 @pytest.fixture(scope="module")
@@ -31,10 +36,10 @@ def test_step_with_each_controller_settles_on_the_nominal_plant(world, name):
     params, env = world
     cfg = short(20.0, 10.0)
     case = cfg.case("nominal")
-    # The tuned IT2-FSMC (beta sgn(S) with beta 0.67 m/s on x, lam 53 /s on y, no dead zone or
-    # leakage) dithers by 2-4 cm and never holds the 2 % band (docs/study.md): this test of the
-    # closed loop gives it a small beta and a moderate learning rate instead.
-    overrides = {a: {"beta": 0.02, "lam": 5.0} for a in AXES} if name == "it2fsmc" else {}
+    # The shipped T1-FSMC's x dead zone (0.021 m/s at delta 1.2 /s) allows a steady offset of up to
+    # deadzone / delta = 17 mm, above the 2 % band of 14 mm: this test of the closed loop gives it a
+    # narrower dead zone; the study reports the offset as it is (docs/study.md).
+    overrides = {"x": {"deadzone": 0.005}} if name == "t1fsmc" else {}
     tr, _ = simulate_scalar(cfg, case, ControllerGroup(name, 1, overrides), 0, params, env)
     for i, axis in enumerate(AXES):
         m = axis_metrics(cfg, "step", i, tr.t_s, tr.ref_ned_m[:, i], tr.pos_ned_m[:, 0, i], tr.u_ned_mps[:, 0, i],
@@ -97,7 +102,7 @@ def test_gusts_move_the_hovering_vehicle_off_its_set_point(world):
     cfg = short(4.0, 2.0)
     steady = []
     for case in ("nominal", "disturbance"):
-        gentle = ControllerGroup("pid", 1, {a: {"kp": 1.2, "ki": 0.1, "kd": 0.1} for a in AXES})
+        gentle = ControllerGroup("pid", 1, {a: {"kp": 1.2, "ki": 0.1, "kd": 0.1, "i_max": 0.5, "tau_d": 0.0} for a in AXES})
         tr, _ = simulate_scalar(cfg, cfg.case(case), gentle, 0, params, env)
         steady.append(max(axis_metrics(cfg, "step", i, tr.t_s, tr.ref_ned_m[:, i], tr.pos_ned_m[:, 0, i],
                                        tr.u_ned_mps[:, 0, i], tr.u_raw_ned_mps[:, 0, i], 1.0)["max_err_steady"]
@@ -128,11 +133,11 @@ def test_a_perturbation_beyond_the_vehicles_authority_is_flagged(world):
 
 
 def test_delay_compensation_ends_the_latency_limit_cycle_and_without_it_the_cycle_returns(world):
-    """The shipped tuned values behind +50 and +100 ms: x sits at the command limit for half the run
-    without the prediction; with ``loop.predict_s = "auto"`` only the take-off's second remains."""
+    """Values tuned on the old zero-latency loop (tests/data), behind +50 and +100 ms: x sits at the command
+    limit for half the run without the prediction; with ``loop.predict_s = "auto"`` only the take-off's second."""
     params, env = world
     base = short(15.0, 7.0)
-    tuned = load_controller_params(TUNED_PARAMS)
+    tuned = load_controller_params(ZERO_LATENCY_TUNED)
     at_limit = {}
     for predict in ("0", "auto"):
         cfg = dataclasses.replace(base, loop=dataclasses.replace(base.loop, app_set=(f"loop.predict_s={predict}",)))

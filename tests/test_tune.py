@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from esaf2c_offboard.control import AXES, make_controller
+from esaf2c_offboard.control import AXES, ESAF2CConfig, make_controller
 from sim_bridge.study import cli, distribute, tune
 from sim_bridge.study.config import TuneRange, load_controller_params, load_study_config
 from sim_bridge.world.environment import load_environment
@@ -89,7 +89,8 @@ def test_tiny_budget_tune_returns_parameters_in_range_and_a_toml_that_loads(tmp_
     text = out.read_text()
     assert text.startswith("# Tuned by `esaf2c-study tune --controller esaf2c --budget 4 --case disturbance --config ")
     loaded = load_controller_params(out)
-    assert loaded["esaf2c"]["z"]["lam"] == pytest.approx(result["best"]["z"]["lam"])
+    assert loaded["esaf2c"]["z"]["lam"] == pytest.approx(result["best"]["z"]["lam"], rel=1e-3)   # 4 digits
+    assert set(loaded["esaf2c"]["x"]) == set(result["params"]["x"])   # every parameter: it flies as it is
     c = make_controller("esaf2c", "x", **loaded["esaf2c"]["x"])
     assert math.isfinite(c.update(0.5, 0.0, 0.01))
 
@@ -123,7 +124,7 @@ def test_fixed_parameters_stay_at_their_start_and_the_command_line_says_so(tmp_p
     result = json.loads((tmp_path / "t.json").read_text())
     assert set(result["ranges"]) == {"lam", "set_plateau"}
     loaded = load_controller_params(out)["esaf2c"]
-    assert all("beta" not in loaded[a] and "lam" in loaded[a] for a in AXES)   # beta: the shipped default
+    assert all(loaded[a]["beta"] == ESAF2CConfig().beta for a in AXES)   # beta: its built-in start
     assert re.match(r"# Tuned by `esaf2c-study tune --controller esaf2c --budget 4 --case disturbance --config \S+ "
                     r"--fix beta`", out.read_text())
 

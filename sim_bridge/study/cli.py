@@ -10,8 +10,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from esaf2c_offboard.control import AXES, CONFIGS
-from sim_bridge.study.config import CONTROLLERS, TUNED_PARAMS, StudyConfig, load_controller_params, load_study_config
+from esaf2c_offboard.control import AXES
+from sim_bridge.study.config import CONTROLLERS, StudyConfig, load_controller_params, load_study_config
 from sim_bridge.study.report import format_robustness, format_table, robustness_summary, to_json, write_csv
 from sim_bridge.study.run import run_study
 from sim_bridge.study.distribute import cluster
@@ -57,9 +57,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plant", default="nominal",
                         help="comma list: nominal and/or perturbations from the config, or 'all'")
     parser.add_argument("--config", default=None, help="study TOML (default configs/study.toml)")
-    parser.add_argument("--params", default=str(TUNED_PARAMS),
-                        help="controller parameters TOML ([name.axis] tables); default: the tuner's output "
-                             "shipped as sim_bridge/study/data/tuned.toml")
+    parser.add_argument("--params", default=None,
+                        help="controller parameters TOML ([name.axis] tables); default: the shipped defaults, the "
+                             "robust tune's output (esaf2c_offboard/control/defaults.toml), what the app flies")
     parser.add_argument("--vehicle", default=None, help="vehicle parameters TOML (default: the plant's)")
     parser.add_argument("--environment", default=None, help="environment TOML (default: the plant's)")
     parser.add_argument("--json", default=None, help="write the report JSON here")
@@ -163,7 +163,7 @@ def tune_main(args: argparse.Namespace) -> int:
         results = []
         with cluster(args.scheduler, args.workers) as client:
             for name in names:
-                results.append(tune(cfg, name, args.budget, case, params, env, _start(name, given),
+                results.append(tune(cfg, name, args.budget, case, params, env, given.get(name, {}),
                                     progress=not args.no_progress, fixed=fixed, client=client, plants=plants))
     except ValueError as exc:
         print(f"esaf2c-study tune: {exc}", file=sys.stderr)
@@ -187,15 +187,6 @@ def tune_main(args: argparse.Namespace) -> int:
         _print_result(result, args.budget)
     print(f"wrote {out}")
     return 0
-
-
-def _start(name: str, given: dict[str, dict[str, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
-    """Where a search starts: the controller's built-in values (not the shipped file, which a tune rewrites:
-    so the command in a file's header makes that file again), with ``--params`` on top."""
-    if name not in CONFIGS:
-        raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
-    built_in = dataclasses.asdict(CONFIGS[name]())
-    return {a: {**built_in, **given.get(name, {}).get(a, {})} for a in AXES}
 
 
 def _print_result(result: dict[str, Any], budget: int) -> None:

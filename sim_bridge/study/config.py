@@ -24,11 +24,6 @@ PAPER_NAMES = {"pid": "PID", "t1fsmc": "T1-FSMC", "it2fsmc": "IT2-FSMC", "esaf2c
 #: the controllers (``esaf2c_offboard.control.NAMES``) in the paper's order
 CONTROLLERS = tuple(sorted(NAMES, key=list(PAPER_NAMES).index))
 
-#: the tuner's output (``esaf2c-study tune``, same budget for every controller): what ``run`` flies by default.
-#: It is not the app's ``make_controller`` default: tuned on this zero-latency loop for step RMSE, its x axis
-#: falls into a limit cycle behind the app's extra control step of latency and setpoint slew limit (settled
-#: RMSE 0.05-0.12 m in the SITL against 0.01-0.03 m with the hand-picked defaults).
-TUNED_PARAMS = Path(__file__).with_name("data") / "tuned.toml"
 
 _POS = {"lo": 0.0, "lo_open": True}
 _TAKEOFF, _ALT_STEP = CASE1_POINTS

@@ -22,6 +22,7 @@ to tune), and the best cost after each set in search order is the tuning curve.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -30,7 +31,7 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from esaf2c_offboard.control import AXES, controller_config
+from esaf2c_offboard.control import AXES, CONFIGS, controller_config
 from sim_bridge.study.closed_loop import ControllerGroup, Segment, simulate
 from sim_bridge.study.config import CONTROLLERS, StudyConfig, TuneRange
 from sim_bridge.study.distribute import chunks, map_tasks
@@ -142,12 +143,14 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
          fixed: tuple[str, ...] = (), client: Any = None, plants: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Tune controller ``name`` per axis with ``budget`` parameter sets per axis; the result dict.
 
-    ``fixed``: parameters left out of the search, kept at their ``start`` (or shipped default) values.
+    The search starts from the controller's built-in values with ``start`` (axis -> overrides) on top, not
+    from the shipped file (which a tune rewrites: so the command in a file's header makes that file again).
+    ``fixed``: parameters left out of the search, kept at those starting values.
     ``client``: a Dask client the evaluations run on (None: here). ``plants``: the plants scored on
     (default :func:`tuning_plants` around ``params``).
 
     Result keys: ``best`` (axis -> parameters), ``cost`` and ``rmse`` (axis -> training cost and RMSE, m), ``on_bound``
-    (axis -> parameters within ``bound_margin`` of a range end), ``spread`` (axis -> percentiles of
+    (axis -> parameters within ``bound_margin`` of a range end), ``params`` (axis -> every parameter flown), ``spread`` (axis -> percentiles of
     the RMSE over the random sets), ``curve`` (axis -> the best cost after each set, in search order),
     ``ranges``, ``seeds``, ``plants``, ``budget``, ``case``.
     """
@@ -165,11 +168,12 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
     ranges = {p: r for p, r in ranges.items() if p not in fixed}
     if not ranges:
         raise ValueError(f"--fix leaves nothing to search for {name}")
+    built_in = dataclasses.asdict(CONFIGS[name]())
+    start = {a: {**built_in, **dict((start or {}).get(a, {}))} for a in AXES}
     for pname, r in ranges.items():
         for bound in (r.low, r.high):   # the lower plateau is checked with an upper one it may sit under
             probe = {pname: bound, "set_plateau": bound} if pname == "set_lower_plateau" else {pname: bound}
-            controller_config(name, "x", **probe)
-    start = {a: dict((start or {}).get(a, {})) for a in AXES}
+            controller_config(name, "x", **{**built_in, **probe})
     seeds = cfg.seeds.training()
     plants = dict(plants) if plants is not None else tuning_plants(cfg, params)
     d = len(ranges)
@@ -219,7 +223,8 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
             "search_seed": cfg.tune.search_seed,
             "ranges": {p: {"low": r.low, "high": r.high, "log": r.log} for p, r in ranges.items()},
             "plants": list(plants), "tv_weight_s": cfg.tune.tv_weight_s, "limit_weight_m": cfg.tune.limit_weight_m,
-            "best": {a: {p: best[a][p] for p in ranges} for a in AXES}, "cost": cost, "rmse": rmse,
+            "best": {a: {p: best[a][p] for p in ranges} for a in AXES}, "params": {a: dict(best[a]) for a in AXES},
+            "cost": cost, "rmse": rmse,
             "on_bound": on_bound, "spread": spread,
             "curve": {a: np.minimum.accumulate(np.asarray(curve[a])).tolist() for a in AXES}}
 
@@ -257,17 +262,24 @@ def _spread(costs: np.ndarray, best: float) -> dict[str, float | None]:
 
 
 def tuned_toml(results: Sequence[Mapping[str, Any]], command: str) -> str:
-    """The tuned parameters of one or more controllers as ``[name.axis]`` TOML, with a header saying where
-    they come from (the command that makes this file again, the plants, seeds, budget and training figures)."""
+    """The tuned parameters of one or more controllers as ``[name.axis]`` TOML (4 significant digits), with a
+    header saying where they come from (the command that makes this file again, the plants, seeds, budget and
+    training figures)."""
     head = [f"# Tuned by `{command}`"]
     r0 = results[0]
     seeds = r0["seeds"]
     head.append(f"# case {r0['case']} on the plants {', '.join(r0['plants'])}, budget {r0['budget']} parameter sets "
                 f"per axis, training seeds {seeds[0]}..{seeds[-1]}, search seed {r0['search_seed']};")
+    head.append("# every parameter of each controller as it was flown (4 significant digits), so the file flies as it is.")
     head.append(f"# cost = mean RMSE + {r0['tv_weight_s']:g} s x steady command variation per second "
                 f"+ {r0['limit_weight_m']:g} m x steady share at the command limit (docs/study.md, \"Fair tuning\").")
     body = {}
     for r in results:
         head.append(f"# {r['controller']}: training RMSE (m) " + ", ".join(f"{a} {r['rmse'][a]:.4f}" for a in AXES))
-        body[r["controller"]] = {a: dict(r["best"][a]) for a in AXES}
+        body[r["controller"]] = {a: {k: _rounded(v) for k, v in r["params"][a].items()} for a in AXES}
     return "\n".join(head) + "\n\n" + tomli_w.dumps(body)
+
+
+def _rounded(value: Any) -> Any:
+    """A float to 4 significant digits (finer is noise of the search), anything else as it is."""
+    return float(f"{value:.4g}") if isinstance(value, float) else value

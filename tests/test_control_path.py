@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from esaf2c_offboard.control import make_batch_controller, make_controller
+from esaf2c_offboard.control import CONFIGS, make_batch_controller, make_controller
 from esaf2c_offboard.control.estimator import EstimatorSettings, ResponseEstimator, UniformSampler
 from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.control.path import (
@@ -159,11 +160,16 @@ def _plant_step(p: np.ndarray, v: np.ndarray, u: np.ndarray, tau_s: float = 0.35
 @pytest.mark.parametrize("predict_s", [0.0, 0.05, None])
 @pytest.mark.parametrize("edot", ["velocity", "difference"])
 def test_batch_path_equals_scalar_path(name: str, predict_s: float | None, edot: str) -> None:
-    """The same samples through the scalar and the batch path give the same setpoints to 1e-9."""
+    """The same samples through the scalar and the batch path give the same setpoints to 1e-9.
+
+    The controllers fly their built-in values, gentle on this crude plant: a closed loop in a limit cycle
+    (the shipped high gains behind a filtered difference of e here) would grow 1e-16 into anything.
+    """
     n = 3
     settings = PathSettings(predict_s=predict_s, edot=edot, estimator=EstimatorSettings(first_fit_s=0.5, refit_s=0.5))
-    scalar = [ControlPath(settings, [make_controller(name, a) for a in "xyz"]) for _ in range(n)]
-    batch = BatchControlPath(settings, [[(slice(0, n), make_batch_controller(name, a, n))] for a in "xyz"], n)
+    gentle = dataclasses.asdict(CONFIGS[name]())
+    scalar = [ControlPath(settings, [make_controller(name, a, **gentle) for a in "xyz"]) for _ in range(n)]
+    batch = BatchControlPath(settings, [[(slice(0, n), make_batch_controller(name, a, n, **gentle))] for a in "xyz"], n)
     targets = np.array([[0.7, 0.8, -1.0], [-0.5, 0.2, -1.5], [0.1, -0.9, -0.5]])
 
     def reference(t_m: float, lead: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -117,31 +117,28 @@ def fit_fopdt(u: np.ndarray, v: np.ndarray, period_s: float, max_delay_s: float 
     sxx = np.einsum("...k,...k->...", x, x)
     sxy = np.einsum("...k,...k->...", x, y)
     syy = np.einsum("...k,...k->...", y, y)
-    shape = u.shape[:-1]
-    cost = np.full((d_max + 1, *shape), np.inf)
-    coef_a = np.zeros((d_max + 1, *shape))
-    coef_b = np.zeros((d_max + 1, *shape))
-    for d in range(d_max + 1):
-        w = u[..., d_max - d:n - 1 - d]
-        sww = np.einsum("...k,...k->...", w, w)
-        sxw = np.einsum("...k,...k->...", x, w)
-        swy = np.einsum("...k,...k->...", w, y)
-        if unit_gain:   # y - w = a (x - w)
-            sdd = sxx - 2.0 * sxw + sww
-            ok = sdd > 1e-12
-            with np.errstate(invalid="ignore", divide="ignore"):
-                a = np.where(ok, (sxy - sxw - swy + sww) / np.where(ok, sdd, 1.0), 0.0)
-            b = 1.0 - a
-        else:
-            det = sxx * sww - sxw * sxw
-            ok = det > 1e-12 * np.maximum(sxx * sww, 1e-300)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                a = np.where(ok, (sww * sxy - sxw * swy) / det, 0.0)
-                b = np.where(ok, (sxx * swy - sxw * sxy) / det, 0.0)
-        resid = syy - 2.0 * a * sxy - 2.0 * b * swy + a * a * sxx + 2.0 * a * b * sxw + b * b * sww
-        good = ok & (a > 0.0) & (a < 1.0) & (b / np.where(a < 1.0, 1.0 - a, 1.0) > 0.0)
-        cost[d] = np.where(good, resid, np.inf)
-        coef_a[d], coef_b[d] = a, b
+    # every dead time d at once: w[d] = u[..., d_max - d : n - 1 - d], the setpoint d samples before x
+    windows = np.lib.stride_tricks.sliding_window_view(u[..., :n - 1], n - 1 - d_max, axis=-1)   # (..., d_max + 1, L')
+    w = np.moveaxis(windows[..., ::-1, :], -2, 0)                                      # (d_max + 1, ..., L')
+    sww = np.einsum("d...k,d...k->d...", w, w)
+    sxw = np.einsum("...k,d...k->d...", x, w)
+    swy = np.einsum("d...k,...k->d...", w, y)
+    if unit_gain:   # y - w = a (x - w)
+        sdd = sxx - 2.0 * sxw + sww
+        ok = sdd > 1e-12
+        with np.errstate(invalid="ignore", divide="ignore"):
+            coef_a = np.where(ok, (sxy - sxw - swy + sww) / np.where(ok, sdd, 1.0), 0.0)
+        coef_b = 1.0 - coef_a
+    else:
+        det = sxx * sww - sxw * sxw
+        ok = det > 1e-12 * np.maximum(sxx * sww, 1e-300)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            coef_a = np.where(ok, (sww * sxy - sxw * swy) / det, 0.0)
+            coef_b = np.where(ok, (sxx * swy - sxw * sxy) / det, 0.0)
+    a, b = coef_a, coef_b
+    resid = syy - 2.0 * a * sxy - 2.0 * b * swy + a * a * sxx + 2.0 * a * b * sxw + b * b * sww
+    good = ok & (a > 0.0) & (a < 1.0) & (b / np.where(a < 1.0, 1.0 - a, 1.0) > 0.0)
+    cost = np.where(good, resid, np.inf)
     best = np.argmin(cost, axis=0)
     take = best[None]
     a = np.take_along_axis(coef_a, take, axis=0)[0]

@@ -18,6 +18,7 @@ import json
 import math
 import os
 import queue
+import selectors
 import signal
 import socket
 import subprocess
@@ -101,17 +102,6 @@ class AutopilotProcess:
             p.kill()
             p.wait(5.0)
 
-    def alive(self) -> bool:
-        """True while the process runs."""
-        return self.proc is not None and self.proc.poll() is None
-
-    def log_tail(self, n: int = 30) -> str:
-        """The last ``n`` lines of its output (for failure messages)."""
-        path = self.run_dir / "autopilot.log"
-        if not path.exists():
-            return ""
-        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
-
 
 def px4_process(build_dir: Path, run_dir: Path, speed: float) -> AutopilotProcess:
     """PX4 SIH quadrotor (headless) from ``build_dir`` (``.../build/px4_sitl_default``) on a free instance."""
@@ -146,8 +136,8 @@ class Relay:
 
     The autopilot sends to ``vehicle_port`` (bound here); datagrams go on to the app's ``app_port`` from
     a socket of our own, and the app's answers go back to wherever the autopilot last sent from. While
-    ``cut`` is set both directions are dropped (counted). Every SET_POSITION_TARGET_LOCAL_NED that reaches
-    the vehicle is timed (``setpoint_wall_s``), parsed with pymavlink.
+    ``cut`` is set both directions are dropped. Every SET_POSITION_TARGET_LOCAL_NED and COMMAND_LONG
+    that reaches the vehicle and every COMMAND_ACK it answers is timed, parsed with pymavlink.
     """
 
     def __init__(self, vehicle_port: int, app_port: int) -> None:
@@ -158,10 +148,11 @@ class Relay:
         self.app_addr = ("127.0.0.1", app_port)
         self.vehicle_addr: tuple[str, int] | None = None
         self.cut = threading.Event()
-        self.dropped = 0
         self.setpoint_wall_s: list[float] = []
         #: (wall s, MAV_CMD, param1) of every COMMAND_LONG that reached the vehicle
         self.commands: list[tuple[float, int, float]] = []
+        #: (wall s, MAV_CMD, MAV_RESULT) of every COMMAND_ACK the vehicle sent the app
+        self.acks: list[tuple[float, int, int]] = []
         self._parser = dialect.MAVLink(None)
         self._parser.robust_parsing = True
         self._stop = threading.Event()
@@ -169,8 +160,6 @@ class Relay:
         self._thread.start()
 
     def _run(self) -> None:
-        import selectors
-
         sel = selectors.DefaultSelector()
         sel.register(self.vehicle_sock, selectors.EVENT_READ)
         sel.register(self.app_sock, selectors.EVENT_READ)
@@ -182,13 +171,13 @@ class Relay:
                 except OSError:
                     continue
                 if self.cut.is_set():
-                    self.dropped += 1
                     continue
                 if sock is self.vehicle_sock:
                     self.vehicle_addr = addr
+                    self._record(data)
                     self._send(self.app_sock, data, self.app_addr)
                 elif self.vehicle_addr is not None:
-                    self._count_setpoints(data)
+                    self._record(data)
                     self._send(self.vehicle_sock, data, self.vehicle_addr)
         sel.close()
 
@@ -199,7 +188,7 @@ class Relay:
         except OSError:
             pass  # the other end is not listening (yet, or any more)
 
-    def _count_setpoints(self, data: bytes) -> None:
+    def _record(self, data: bytes) -> None:
         self._parser.buf, self._parser.buf_index, self._parser.expected_length = bytearray(), 0, 8
         for msg in self._parser.parse_buffer(data) or []:
             kind = msg.get_type()
@@ -207,6 +196,8 @@ class Relay:
                 self.setpoint_wall_s.append(time.monotonic())
             elif kind == "COMMAND_LONG":
                 self.commands.append((time.monotonic(), int(msg.command), float(msg.param1)))
+            elif kind == "COMMAND_ACK":
+                self.acks.append((time.monotonic(), int(msg.command), int(msg.result)))
 
     def setpoints_after(self, wall_s: float) -> list[float]:
         """Wall times of the setpoints that reached the vehicle after ``wall_s``."""
@@ -236,7 +227,6 @@ class Observed:
 
     mode: str = ""
     armed: bool = False
-    landed_state: int = dialect.MAV_LANDED_STATE_UNDEFINED
     vehicle_s: float = 0.0
     pos_ned_m: tuple[float, float, float] | None = None
     #: (wall s, vehicle s, NED position m, NED velocity m/s) of every LOCAL_POSITION_NED
@@ -251,7 +241,7 @@ class Observer:
     """A second MAVLink client (pymavlink mavutil, system 245) on the autopilot's other link.
 
     It sends its HEARTBEAT at 1 Hz (PX4 answers a link only once it hears one; ArduPilot streams only on
-    request, so it asks for LOCAL_POSITION_NED at 20 Hz and EXTENDED_SYS_STATE at 5 Hz), records what it
+    request, so it asks for LOCAL_POSITION_NED at 20 Hz), records what it
     sees in ``seen`` and sends commands from its own thread (``command``).
     """
 
@@ -290,10 +280,8 @@ class Observer:
                 msg = self.conn.recv_match(blocking=False)
 
     def _request_rates(self) -> None:
-        for msg_id, hz in ((dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0),
-                           (dialect.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0)):
-            self.conn.mav.command_long_send(self.system_id, 1, dialect.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                            msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+        self.conn.mav.command_long_send(self.system_id, 1, dialect.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                        dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / 20.0, 0, 0, 0, 0, 0)
 
     def _on(self, msg: Any) -> None:
         if msg.get_srcSystem() != self.system_id or msg.get_srcComponent() != 1:
@@ -309,8 +297,6 @@ class Observer:
             s.vehicle_s = msg.time_boot_ms / 1000.0
             s.pos_ned_m = (msg.x, msg.y, msg.z)
             s.track.append((now, s.vehicle_s, s.pos_ned_m, (msg.vx, msg.vy, msg.vz)))
-        elif kind == "EXTENDED_SYS_STATE":
-            s.landed_state = int(msg.landed_state)
         elif kind == "STATUSTEXT":
             s.texts.append((now, s.vehicle_s, str(msg.text)))
         elif kind == "COMMAND_ACK":

@@ -213,7 +213,7 @@ def check_mission_flown_and_landed(f: Flight, settled_rmse_max_m: float, refused
     s, rig = f.summary, f.rig
     assert f.exit_code == 0, f.output[-3000:]
     assert (s["exit"], s["failsafe"], s["failsafes"], s["landed"]) == ("ok", None, [], True)
-    assert s["mission_time_s"] >= MISSION_S - 0.1
+    assert s["mission_time_s"] >= MISSION_S - 0.5  # the last step comes a position gap (on PX4 up to 0.13 s) early
     # the loop steps on each position; PX4 stamps them on its estimator's 8 ms grid, ArduPilot at the asked rate
     assert s["loop_rate_hz"] >= 0.8 * s["loop_rate_target_hz"]
     for axis, rmse in s["rmse_settled_m"].items():
@@ -221,11 +221,11 @@ def check_mission_flown_and_landed(f: Flight, settled_rmse_max_m: float, refused
     seen = rig.observer.seen
     armed = next(c for c in seen.changes if c.wall_s == f.armed_wall_s)
     assert armed.mode == rig.ap.flavour.offboard_mode, f"armed in {armed.mode}"
-    assert not seen.armed, "still armed after the app said landed"
+    rig.observer.wait(lambda o: not o.armed, 3.0, "disarmed after the landing")  # its HEARTBEAT comes at 1 Hz
     # arming: a refusal by the vehicle is followed by another try, until one is accepted
-    arms = [w for w, cmd, p1 in rig.relay.commands if cmd == ARM and p1 == 1.0 and f.start_wall_s <= w <= f.armed_wall_s]
-    refusals = [w for w, _, t in seen.texts
-                if f.start_wall_s <= w <= f.armed_wall_s and ("denied" in t.lower() or "prearm" in t.lower())]
+    during = f.start_wall_s, f.armed_wall_s
+    arms = [w for w, cmd, p1 in rig.relay.commands if cmd == ARM and p1 == 1.0 and during[0] <= w <= during[1]]
+    refusals = [w for w, cmd, result in rig.relay.acks if cmd == ARM and result != 0 and during[0] <= w <= during[1]]
     assert arms, "no arm command reached the vehicle"
     assert refusals or not refused_first, "the vehicle never refused to arm"
     if refusals:

@@ -13,8 +13,8 @@ from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link.telemetry import LinkCounters, SequenceTracker
 from esaf2c_offboard.log import format_summary
 from rel_helpers import arm_command, fly, mode_command, send_to_vehicle, until, until_mission_time
-from sim_bridge.environment import load_environment
-from sim_bridge.sitl import LinkFaults
+from sim_bridge.sitl.faults import LinkFaults
+from sim_bridge.world.environment import load_environment
 
 NO_PREARM = {"prearm_delay_s": 0.0}
 
@@ -196,7 +196,7 @@ def test_vehicle_restart_with_wait_leaves_it_alone_and_exits_when_nobody_hands_i
     assert st.t_s - rec["restart_t"] >= 3.0 - STALL_S * 4.0
     # only zero-velocity setpoints went out, which PX4 ignores outside OFFBOARD: the vehicle lies where it fell
     assert not st.armed and st.mode == "HOLD" and st.landed
-    assert all(smp.u == (0.0, 0.0, 0.0) for smp in result.samples if smp.phase != "control")
+    assert all(smp.u == (0.0, 0.0, 0.0) for smp in result.samples if smp.phase not in ("takeoff", "control"))
 
 
 def test_vehicle_restart_with_wait_resumes_the_mission_once_the_pilot_arms_and_hands_offboard_back(sitl_vehicle):

@@ -153,6 +153,8 @@ class Relay:
         self.commands: list[tuple[float, int, float]] = []
         #: (wall s, MAV_CMD, MAV_RESULT) of every COMMAND_ACK the vehicle sent the app
         self.acks: list[tuple[float, int, int]] = []
+        #: wall s of every datagram from the vehicle with no MAVLink message in it (ArduPilot's boot text)
+        self.junk_wall_s: list[float] = []
         self._parser = dialect.MAVLink(None)
         self._parser.robust_parsing = True
         self._stop = threading.Event()
@@ -174,7 +176,8 @@ class Relay:
                     continue
                 if sock is self.vehicle_sock:
                     self.vehicle_addr = addr
-                    self._record(data)
+                    if not self._record(data):
+                        self.junk_wall_s.append(time.monotonic())
                     self._send(self.app_sock, data, self.app_addr)
                 elif self.vehicle_addr is not None:
                     self._record(data)
@@ -188,9 +191,11 @@ class Relay:
         except OSError:
             pass  # the other end is not listening (yet, or any more)
 
-    def _record(self, data: bytes) -> None:
+    def _record(self, data: bytes) -> bool:
+        """Time what matters in one datagram; False when it holds no MAVLink message."""
         self._parser.buf, self._parser.buf_index, self._parser.expected_length = bytearray(), 0, 8
-        for msg in self._parser.parse_buffer(data) or []:
+        msgs = [m for m in self._parser.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
+        for msg in msgs:
             kind = msg.get_type()
             if kind == "SET_POSITION_TARGET_LOCAL_NED":
                 self.setpoint_wall_s.append(time.monotonic())
@@ -198,6 +203,7 @@ class Relay:
                 self.commands.append((time.monotonic(), int(msg.command), float(msg.param1)))
             elif kind == "COMMAND_ACK":
                 self.acks.append((time.monotonic(), int(msg.command), int(msg.result)))
+        return bool(msgs)
 
     def setpoints_after(self, wall_s: float) -> list[float]:
         """Wall times of the setpoints that reached the vehicle after ``wall_s``."""

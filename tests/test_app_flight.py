@@ -173,3 +173,30 @@ def test_the_flight_counts_missed_deadlines_on_its_clock_up_to_the_mission_end()
         t_s = 10.0 + 0.01 * k                     # 10.95 past the end: 10.96-10.99 missed, none after it
         flight._on_tick(Position(t_s, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)), True, t_s)
     assert flight._mission_done and flight.missed_deadlines == 3 + 4
+
+
+def test_positions_that_arrive_together_each_get_a_control_step():
+    """A sped-up SITL, or a radio that batches, delivers several LOCAL_POSITION_NED at once: the vehicle-clock loop
+    steps on each in order (dt one period each), so no control period of the mission goes without a step."""
+    cfg = load_config(None, ["loop.rate_hz=100", "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=2.0}]"])
+    link = make_link(cfg)   # not opened: what it sends goes nowhere
+    link.state.autopilot = PX4
+    link.state.on_heartbeat(PX4.custom_mode("OFFBOARD"), DIALECT.MAV_MODE_FLAG_SAFETY_ARMED)
+    flight = Flight(cfg, link)
+    flight.mission = Mission(cfg.mission, (0.0, 0.0, -1.0))
+    flight.phase = Phase.CONTROL
+
+    async def bursts_of_three() -> None:
+        ticker = asyncio.create_task(flight._tick_loop())
+        for k in range(0, 90, 3):
+            for t_s in (10.0 + 0.01 * (k + i) for i in range(3)):
+                link.state.accept_position(Position(t_s, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)))
+            await asyncio.sleep(0.006)
+        flight._running = False
+        ticker.cancel()
+        await asyncio.wait([ticker], timeout=1.0)
+
+    asyncio.run(bursts_of_three())
+    t = np.array([s.t_s for s in flight.log.samples if s.phase == Phase.CONTROL])
+    assert len(t) >= 80 and np.allclose(np.diff(t), 0.01)
+    assert flight.missed_deadlines == 0

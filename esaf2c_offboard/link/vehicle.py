@@ -27,6 +27,8 @@ vehicle_log = logging.getLogger("esaf2c_offboard.vehicle")
 CommandSender = Callable[..., Awaitable[int | None]]
 #: A time stamp this far behind the clock (vehicle s) is a late message, not the clock (a restart shows in positions).
 _LATE_STAMP_S = 5.0
+#: Accepted positions kept for the control loop until it steps on them; older ones beyond are dropped (missed).
+POSITION_BACKLOG = 8
 
 
 @dataclass
@@ -50,6 +52,7 @@ class VehicleState:
     counters: LinkCounters = field(default_factory=LinkCounters)
     statustexts: deque[str] = field(default_factory=lambda: deque(maxlen=50))
     _position_event: asyncio.Event = field(default_factory=asyncio.Event, repr=False)
+    _unstepped: deque[Position] = field(default_factory=lambda: deque(maxlen=POSITION_BACKLOG), repr=False)
 
     # -- fed by the backend ------------------------------------------------------------------
     def on_heartbeat(self, custom_mode: int, base_mode: int) -> None:
@@ -82,6 +85,7 @@ class VehicleState:
             return
         self.clock.observe(pos.t_s, time.monotonic())
         self.position = pos
+        self._unstepped.append(pos)
         self._position_event.set()
 
     # -- read by the flight ------------------------------------------------------------------
@@ -107,14 +111,19 @@ class VehicleState:
         return self.clock.now(time.monotonic())
 
     async def next_position(self, timeout_s: float) -> Position | None:
-        """Wait up to ``timeout_s`` wall seconds for a new accepted position (None if none came)."""
-        if not self._position_event.is_set():
+        """The oldest accepted position not returned yet, waiting up to ``timeout_s`` wall seconds (None if none came).
+
+        Positions that arrive together (a sped-up SITL, a radio or router that batches datagrams) are each
+        returned in turn, so the vehicle-clock loop steps on every one and no control period goes without a
+        step; only beyond :data:`POSITION_BACKLOG` unread ones are the oldest dropped.
+        """
+        if not self._unstepped:
+            self._position_event.clear()
             try:
                 await asyncio.wait_for(self._position_event.wait(), timeout_s)
             except TimeoutError:
                 return None
-        self._position_event.clear()
-        return self.position
+        return self._unstepped.popleft()
 
 
 class VehicleCommands:

@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--url", help="connection string (link.url), e.g. udpin://0.0.0.0:14540, tcp://127.0.0.1:5760")
     p.add_argument("--backend", choices=BACKENDS, help="link backend (link.backend)")
     p.add_argument("--summary-json", metavar="PATH", help="write the flight summary as JSON")
-    p.add_argument("--plot", metavar="PNG", help="write a plot of the flight")
+    p.add_argument("--plot", metavar="PNG", help="write a plot of the flight (keeps every step in memory)")
     p.add_argument("--sitl", action="store_true",
                    help="start the bundled simulator (esaf2c-sitl) as a child process on loopback and fly it")
     p.add_argument("--sitl-autopilot", choices=tuple(FLAVOURS), default=PX4.name,
@@ -116,7 +116,7 @@ async def fly(cfg: AppConfig, args: argparse.Namespace) -> FlightResult:
     if cfg.log.dir:
         stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
         path = Path(cfg.log.dir) / f"flight-{stamp}-{cfg.controller.name}.csv"
-    flight = Flight(cfg, link, FlightLog(path, cfg.log.flush_s))
+    flight = Flight(cfg, link, FlightLog(path, cfg.log.flush_s, keep_samples=bool(args.plot)))
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, flight.request_stop, sig.name)

@@ -29,7 +29,7 @@ from esaf2c_offboard.config import AppConfig, controller_params
 from esaf2c_offboard.control import AXES, AxisController, controller_from_config
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.telemetry import Position, VelocityLimits
-from esaf2c_offboard.log import FlightLog, Sample, link_columns, summarize
+from esaf2c_offboard.log import FlightLog, FlightSummary, Sample, link_columns
 from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.phases import Action, Phase
 
@@ -182,6 +182,7 @@ class Flight:
         self._restarts0 = 0
         self._mission_done = False
         self._running = True
+        self._stats: FlightSummary | None = None
 
     # -- the state machine, top to bottom ------------------------------------------------
     async def run(self) -> FlightResult:
@@ -642,24 +643,31 @@ class Flight:
 
     def _record(self, t_s: float, pos: Position, u_raw: Vec3, sent: Vec3, latency_us: float | None, phase: Phase,
                 ref: Vec3 | None = None, e: Vec3 = ZERO, edot: Vec3 = ZERO) -> None:
-        """Log one step: ``phase`` CONTROL, or STALE (its failsafe column says ``stale`` too)."""
+        """Log one step and add it to the summary: ``phase`` CONTROL, or STALE (its failsafe column says ``stale``)."""
         states = [c.state for c in self.controllers]
-        self.log.add(Sample(
+        sample = Sample(
             t_s=t_s, wall_s=time.monotonic(), phase=phase, pos=pos.pos_ned_m, vel=pos.vel_ned_mps,
             ref=ref if ref is not None else pos.pos_ned_m, e=e, edot=edot,
             s=(states[0].s, states[1].s, states[2].s), u_raw=u_raw, u=sent,
             params=(states[0].params, states[1].params, states[2].params),
             failsafe="" if phase == Phase.CONTROL else phase, latency_us=latency_us,
-            link=link_columns(self.vehicle.counters.as_dict())))
+            link=link_columns(self.vehicle.counters.as_dict()))
+        self.log.add(sample)
+        self._summary_stats().add(sample)
+
+    def _summary_stats(self) -> FlightSummary:
+        """The summary of the mission's steps so far (made at the first step, when the mission is known)."""
+        if self._stats is None:
+            m = self.mission
+            first_end = m.change_times_s[1] if m is not None and len(m.change_times_s) > 1 else (
+                m.duration_s if m is not None else 0.0)
+            self._stats = FlightSummary(change_times_s=m.change_times_s if m else [0.0],
+                                        first_target_ned_m=m.first_target_ned_m if m else ZERO,
+                                        first_segment_end_s=first_end, settle_s=self.cfg.log.settle_s)
+        return self._stats
 
     def _summary(self, failsafe: str | None, landed: bool, reason: str) -> dict:
-        m = self.mission
-        first_end = m.change_times_s[1] if m is not None and len(m.change_times_s) > 1 else (
-            m.duration_s if m is not None else 0.0)
-        return summarize(
-            self.log.samples, change_times_s=m.change_times_s if m else [0.0],
-            first_target_ned_m=m.first_target_ned_m if m else ZERO, first_segment_end_s=first_end,
-            settle_s=self.cfg.log.settle_s, rate_hz=self.cfg.loop.rate_hz,
-            counters=self.vehicle.counters.as_dict(), failsafe=failsafe, landed=landed, exit_reason=reason,
-            missed_deadlines=self.missed_deadlines, controller=self.cfg.controller.name,
+        return self._summary_stats().result(
+            rate_hz=self.cfg.loop.rate_hz, counters=self.vehicle.counters.as_dict(), failsafe=failsafe, landed=landed,
+            exit_reason=reason, missed_deadlines=self.missed_deadlines, controller=self.cfg.controller.name,
             autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot else "none")

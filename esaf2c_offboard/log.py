@@ -1,21 +1,24 @@
-"""The flight log: one CSV row per control step, flushed as it goes, and the end-of-flight summary.
+"""The flight log: one CSV row per control step, flushed as it goes, and the flight summary, computed as it goes.
 
 Columns: mission time ``t_s`` (vehicle clock), ``wall_s``, the phase, NED position (m),
 velocity (m/s), reference (m), then per axis e (m), edot (m/s), S, u_raw (controller output,
 m/s), u (the setpoint sent, m/s) and the controller's adaptive parameters, then the
 failsafe state, the position-to-setpoint latency (us) and the link counters so far (lost,
 duplicate or late, malformed, foreign, rejected telemetry). The file is flushed at least
-every ``flush_s`` of wall time, so a SIGKILL loses at most that much.
+every ``flush_s`` of wall time, so a SIGKILL loses at most that much. Neither keeps the steps
+in memory (only a :class:`FlightLog` asked to, for a plot or a test), so a flight of any length
+runs in bounded memory.
 """
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
@@ -59,10 +62,14 @@ class Sample:
 
 @dataclass
 class FlightLog:
-    """Collects the samples of one flight and writes them to ``path`` (None: memory only)."""
+    """Writes the steps of one flight to ``path`` (None: no file); keeps them in ``samples`` if ``keep_samples``.
+
+    Kept samples (for a plot of the flight, or a test) grow with the flight: 250 Hz for an hour is 900 000.
+    """
 
     path: Path | None = None
     flush_s: float = 0.1
+    keep_samples: bool = True
     samples: list[Sample] = field(default_factory=list)
     _fh: IO[str] | None = None
     _row_fmt: str = ""
@@ -85,16 +92,11 @@ class FlightLog:
         self._last_flush = time.monotonic()
 
     def add(self, sample: Sample) -> None:
-        """Record one step; writes it and flushes when ``flush_s`` of wall time has passed.
-
-        With a file, the adaptive parameters (162 numbers a step) go to the file only: the
-        samples kept in memory for the summary drop them, so a long flight does not fill the
-        companion computer's memory.
-        """
-        if self.path is None:
+        """Record one step; writes it and flushes when ``flush_s`` of wall time has passed."""
+        if self.keep_samples:
             self.samples.append(sample)
+        if self.path is None:
             return
-        self.samples.append(replace(sample, params=()))
         if self._fh is None:
             self._open(sample)
         row: list[Any] = [sample.t_s, sample.wall_s, sample.phase, *sample.pos, *sample.vel, *sample.ref]
@@ -121,52 +123,76 @@ def _finite_or_none(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
 
-def summarize(samples: Sequence[Sample], *, change_times_s: Sequence[float], first_target_ned_m: Sequence[float],
-              first_segment_end_s: float, settle_s: float, rate_hz: float, counters: dict[str, int],
-              missed_deadlines: int, failsafe: str | None, landed: bool, exit_reason: str, controller: str,
-              autopilot: str) -> dict[str, Any]:
-    """The flight summary: RMSE (eq. 35), t_r (10-90 %) and t_s (2 %) per axis, loop rate, latency.
+class FlightSummary:
+    """The flight summary, computed step by step in bounded memory: RMSE (eq. 35), t_r (10-90 %) and t_s (2 %)
+    per axis, loop rate, latency.
 
-    ``rmse_m`` covers every controlled step; ``rmse_settled_m`` skips ``settle_s`` after each
-    reference change; t_r and t_s are measured on the first step (start -> first point).
-    ``missed_deadlines`` (control periods with no control step) is the flight's count, reported as given.
+    ``rmse_m`` covers every controlled step; ``rmse_settled_m`` skips ``settle_s`` after each reference change
+    (``change_times_s``, mission s); t_r and t_s are measured on the first step (from the first controlled
+    position to ``first_target_ned_m``, on the steps before ``first_segment_end_s``). Latency percentiles come
+    from a :class:`~esaf2c_offboard.metrics.LogHistogram`: within 0.05 % of the exact ones; everything else
+    equals the batch computation over the same steps.
     """
-    ctl = [s for s in samples if s.phase == Phase.CONTROL]
-    out: dict[str, Any] = {
-        "controller": controller, "autopilot": autopilot,
-        "rmse_m": {a: None for a in AXES}, "rmse_settled_m": {a: None for a in AXES},
-        "t_r_s": {a: None for a in AXES}, "t_s_s": {a: None for a in AXES},
-        "loop_rate_hz": None, "loop_rate_target_hz": rate_hz, "missed_deadlines": missed_deadlines, "steps": len(ctl),
-        "latency_us": {"p50": None, "p99": None, "max": None},
-        "counters": dict(counters), "failsafe": failsafe, "landed": landed, "exit": exit_reason,
-        "mission_time_s": 0.0,
-    }
-    if not ctl:
-        return out
-    t = np.array([s.t_s for s in ctl])
-    pos = np.array([s.pos for s in ctl])
-    ref = np.array([s.ref for s in ctl])
-    since_change = np.array([min((ti - c for c in change_times_s if c <= ti), default=ti) for ti in t])
-    settled = since_change >= settle_s
-    first = t < first_segment_end_s
-    for i, a in enumerate(AXES):
-        out["rmse_m"][a] = metrics.rmse(ref[:, i], pos[:, i])
-        if settled.any():
-            out["rmse_settled_m"][a] = metrics.rmse(ref[settled, i], pos[settled, i])
-        if first.sum() > 2:
-            y0, yf = float(pos[0, i]), float(first_target_ned_m[i])
-            if abs(yf - y0) > 0.05:
-                out["t_r_s"][a] = metrics.rise_time(t[first], pos[first, i], y0, yf)
-                out["t_s_s"][a] = metrics.settling_time(t[first], pos[first, i], y0, yf, t_step_s=float(t[0]))
-    span = float(t[-1] - t[0])
-    out["mission_time_s"] = span
-    if span > 0.0:
-        out["loop_rate_hz"] = (len(ctl) - 1) / span
-    lat = [s.latency_us for s in ctl if s.latency_us is not None]
-    if lat:
-        out["latency_us"] = {"p50": metrics.percentile(lat, 50), "p99": metrics.percentile(lat, 99),
-                             "max": float(max(lat))}
-    return out
+
+    def __init__(self, *, change_times_s: Sequence[float], first_target_ned_m: Sequence[float],
+                 first_segment_end_s: float, settle_s: float) -> None:
+        self._changes = sorted(change_times_s)
+        self._target = tuple(float(v) for v in first_target_ned_m)
+        self._first_end = first_segment_end_s
+        self._settle_s = settle_s
+        self._rmse = [metrics.RunningRmse() for _ in AXES]
+        self._rmse_settled = [metrics.RunningRmse() for _ in AXES]
+        self._steps: list[metrics.StepResponse | None] = []   # per axis, from the first step on (None: no step)
+        self._first_n = 0
+        self._t_first: float | None = None
+        self._t_last = 0.0
+        self.n = 0
+        self._latency = metrics.LogHistogram()
+
+    def add(self, sample: Sample) -> None:
+        """One logged step; only controlled ones (phase ``control``) count."""
+        if sample.phase != Phase.CONTROL:
+            return
+        t, pos, ref = sample.t_s, sample.pos, sample.ref
+        if self._t_first is None:
+            self._t_first = t
+            self._steps = [metrics.StepResponse(pos[i], yf, t) if abs(yf - pos[i]) > 0.05 else None
+                           for i, yf in enumerate(self._target)]
+        self.n += 1
+        self._t_last = t
+        k = bisect.bisect_right(self._changes, t) - 1
+        settled = (t - self._changes[k] if k >= 0 else t) >= self._settle_s
+        for i in range(3):
+            self._rmse[i].add(ref[i], pos[i])
+            if settled:
+                self._rmse_settled[i].add(ref[i], pos[i])
+        if t < self._first_end:
+            self._first_n += 1
+            for i, step in enumerate(self._steps):
+                if step is not None:
+                    step.add(t, pos[i])
+        if sample.latency_us is not None:
+            self._latency.add(sample.latency_us)
+
+    def result(self, *, rate_hz: float, counters: dict[str, int], missed_deadlines: int, failsafe: str | None,
+               landed: bool, exit_reason: str, controller: str, autopilot: str) -> dict[str, Any]:
+        """The summary's dict; ``missed_deadlines`` (control periods with no control step) is the flight's count."""
+        steps = self._steps if self._first_n > 2 else [None, None, None]
+        span = self._t_last - self._t_first if self._t_first is not None else 0.0
+        lat = self._latency
+        return {
+            "controller": controller, "autopilot": autopilot,
+            "rmse_m": {a: r.value() for a, r in zip(AXES, self._rmse)},
+            "rmse_settled_m": {a: r.value() for a, r in zip(AXES, self._rmse_settled)},
+            "t_r_s": {a: s.rise_time() if s else None for a, s in zip(AXES, steps)},
+            "t_s_s": {a: s.settling_time() if s else None for a, s in zip(AXES, steps)},
+            "loop_rate_hz": (self.n - 1) / span if span > 0.0 else None, "loop_rate_target_hz": rate_hz,
+            "missed_deadlines": missed_deadlines, "steps": self.n,
+            "latency_us": {"p50": lat.percentile(50), "p99": lat.percentile(99),
+                           "max": lat.max if lat.n else None},
+            "counters": dict(counters), "failsafe": failsafe, "landed": landed, "exit": exit_reason,
+            "mission_time_s": span,
+        }
 
 
 def format_summary(summary: dict[str, Any]) -> str:

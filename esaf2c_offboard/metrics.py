@@ -2,11 +2,14 @@
 
 Pure functions of sampled signals (time in s, positions in m, commands in m/s).
 Rise time is 10 % to 90 % of the step and settling is the 2 % band, as in
-python-control's ``step_info``; a metric that never happens is ``None``.
+python-control's ``step_info``; a metric that never happens is ``None``. The streaming forms
+(:class:`RunningRmse`, :class:`StepResponse`, :class:`LogHistogram`) take one sample at a time
+in bounded memory, for a flight of any length.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import numpy as np
@@ -85,7 +88,112 @@ def time_at_limit(u: ArrayLike, limit: float, dt_s: float, tol: float = 1e-9) ->
     return float(np.count_nonzero(uu >= limit - tol) * dt_s)
 
 
-def percentile(values: ArrayLike, q: float) -> float | None:
-    """The ``q``-th percentile (0-100) or ``None`` for no values."""
-    v = np.asarray(values, float)
-    return float(np.percentile(v, q)) if v.size else None
+class RunningRmse:
+    """Root mean square of ``reference - actual`` over a stream, eq. (35), from a running sum of squares.
+
+    Equal to :func:`rmse` over the same samples to rounding (a plain float sum: relative error at most
+    n * 2.2e-16, 4e-10 for two hours at 250 Hz).
+    """
+
+    def __init__(self) -> None:
+        self.n = 0
+        self._sum_sq = 0.0
+
+    def add(self, reference: float, actual: float) -> None:
+        """One sample (unit of the inputs)."""
+        d = reference - actual
+        self._sum_sq += d * d
+        self.n += 1
+
+    def value(self) -> float | None:
+        """The RMSE so far, ``None`` before a sample."""
+        return math.sqrt(self._sum_sq / self.n) if self.n else None
+
+
+class StepResponse:
+    """Rise and settling times of the step ``y0 -> y_final`` at ``t_step_s``, online over samples in time order.
+
+    Equal to :func:`rise_time` and :func:`settling_time` over the same samples: the first samples at the
+    ``low`` and ``high`` fractions, and the first sample after the last one outside the ``band``.
+    """
+
+    def __init__(self, y0: float, y_final: float, t_step_s: float,
+                 low: float = 0.1, high: float = 0.9, band: float = 0.02) -> None:
+        self._y0, self._span, self._yf, self._t0 = y0, y_final - y0, y_final, t_step_s
+        self._low, self._high, self._tol = low, high, band * abs(y_final - y0)
+        self._t_low: float | None = None
+        self._t_high: float | None = None
+        self._t_inside: float | None = None   # first sample after the last one outside the band
+        self._outside = False                 # the newest sample (at or after the step) is outside it
+
+    def add(self, t_s: float, y: float) -> None:
+        """One sample: time (s), response (unit of the step)."""
+        if self._span != 0.0 and self._t_high is None:
+            frac = (y - self._y0) / self._span
+            if self._t_low is None and frac >= self._low:
+                self._t_low = t_s
+            if frac >= self._high:
+                self._t_high = t_s
+        if t_s < self._t0:
+            return
+        if abs(y - self._yf) > self._tol:
+            self._outside, self._t_inside = True, None
+        elif self._t_inside is None:
+            self._outside, self._t_inside = False, t_s
+
+    def rise_time(self) -> float | None:
+        """10 % to 90 % (``low`` to ``high``) time, s; ``None`` when ``high`` was never reached."""
+        if self._t_low is None or self._t_high is None:
+            return None
+        return self._t_high - self._t_low
+
+    def settling_time(self) -> float | None:
+        """Time after the step from which the response stayed within the band, s; ``None`` when outside at the end."""
+        if self._tol == 0.0 or self._outside or self._t_inside is None:
+            return None
+        return max(self._t_inside - self._t0, 0.0)
+
+
+class LogHistogram:
+    """Percentiles of a stream of positive values from a fixed histogram of log-spaced bins (bounded memory).
+
+    Bins from ``lo`` to ``hi`` (values beyond go to the end bins), each ``1 + rel_width`` times the previous;
+    a value is represented by its bin's geometric centre, clamped to the exact minimum and maximum seen. A
+    percentile interpolates between the two order statistics around its rank as :func:`numpy.percentile`
+    does (linear), so it is within ``rel_width / 2`` (relative) of numpy's on the same values inside
+    [``lo``, ``hi``]. Defaults: 1 to 1e7 (latency in us: 1 us to 10 s), 0.1 % bins (16 119 of them,
+    0.05 % error: 1.5 us at 3 ms).
+    """
+
+    def __init__(self, lo: float = 1.0, hi: float = 1e7, rel_width: float = 1e-3) -> None:
+        self._lo = lo
+        self._log_r = math.log1p(rel_width)
+        self._counts = np.zeros(int(math.ceil(math.log(hi / lo) / self._log_r)), dtype=np.int64)
+        self.n = 0
+        self.min = math.inf
+        self.max = -math.inf
+
+    def add(self, x: float) -> None:
+        """One value (finite, unit of ``lo``)."""
+        i = int(math.log(x / self._lo) / self._log_r) if x > self._lo else 0
+        self._counts[min(i, len(self._counts) - 1)] += 1
+        self.n += 1
+        self.min = min(self.min, x)
+        self.max = max(self.max, x)
+
+    def _order_statistic(self, cum: np.ndarray, k: int) -> float:
+        i = int(np.searchsorted(cum, k, side="right"))
+        centre = self._lo * math.exp((i + 0.5) * self._log_r)
+        return min(max(centre, self.min), self.max)
+
+    def percentile(self, q: float) -> float | None:
+        """The ``q``-th percentile (0-100), ``None`` before a value."""
+        if self.n == 0:
+            return None
+        cum = np.cumsum(self._counts)
+        h = (self.n - 1) * q / 100.0
+        k = int(math.floor(h))
+        lower = self._order_statistic(cum, k)
+        if k + 1 >= self.n:
+            return lower
+        return lower + (h - k) * (self._order_statistic(cum, k + 1) - lower)

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from esaf2c_offboard.config import MissionConfig, Waypoint, load_config
 from esaf2c_offboard.flight import EdotFilter
-from esaf2c_offboard.log import FlightLog, Sample, summarize
+from esaf2c_offboard.log import FlightLog, FlightSummary, Sample
 from esaf2c_offboard.mission import Mission
 
 
@@ -62,13 +62,16 @@ def _sample(t: float, x: float) -> Sample:
 
 def test_summary_has_rmse_rise_settling_rate_and_latency():
     samples = [_sample(0.01 * k, min(0.01 * k, 1.0)) for k in range(501)]  # ramp to 1 m in 1 s, then hold
-    s = summarize(samples, change_times_s=[0.0], first_target_ned_m=(1.0, 0.0, -1.0), first_segment_end_s=5.0,
-                  settle_s=2.0, rate_hz=100.0, counters={"lost": 2}, missed_deadlines=3, failsafe=None, landed=True,
-                  exit_reason="ok", controller="esaf2c", autopilot="px4")
+    summary = FlightSummary(change_times_s=[0.0], first_target_ned_m=(1.0, 0.0, -1.0), first_segment_end_s=5.0,
+                            settle_s=2.0)
+    for sample in samples:
+        summary.add(sample)
+    s = summary.result(rate_hz=100.0, counters={"lost": 2}, missed_deadlines=3, failsafe=None, landed=True,
+                       exit_reason="ok", controller="esaf2c", autopilot="px4")
     assert s["t_r_s"]["x"] == pytest.approx(0.8, abs=0.011) and s["t_s_s"]["x"] == pytest.approx(0.99, abs=0.011)
     assert s["rmse_settled_m"]["x"] == pytest.approx(0.0, abs=1e-12) and s["rmse_m"]["x"] > 0.2
     assert s["loop_rate_hz"] == pytest.approx(100.0) and s["missed_deadlines"] == 3  # the flight's count
-    assert s["latency_us"]["p50"] == pytest.approx(102.5) and s["counters"] == {"lost": 2}
+    assert s["latency_us"]["p50"] == pytest.approx(102.5, rel=5e-4) and s["counters"] == {"lost": 2}
     assert s["failsafe"] is None and s["landed"] and s["exit"] == "ok"
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from sim_bridge.sitl.pytest_plugin import MavlinkClient
 from sim_bridge.sitl.config import SitlConfig, config_from_mapping, load_sitl_config
+from sim_bridge.sitl.server import steps_due
 from sim_bridge.world.environment import load_environment
 
 
@@ -37,6 +38,13 @@ def test_speed_scales_sim_time_against_wall_time(sitl_vehicle) -> None:
     wall = time.monotonic() - w0
     assert st.t_s - s0 <= 20.0 * wall + 0.05          # never ahead of K x wall time
     assert st.t_s - s0 >= 0.3 * 20.0 * wall           # and not far behind it (loose: the machine is shared)
+
+
+def test_a_control_step_is_taken_when_its_end_has_come_not_half_a_step_early() -> None:
+    # the scaled wall clock 1.5 steps on (a wake-up 1 ms late at 5x, 10 ms steps): one step, one position sent
+    due = [steps_due(0.0, k * 0.01, 0.01) for k in (0.4, 0.6, 0.999, 1.0, 1.5, 1.6, 1.999, 2.0, 3.2)]
+    assert due == [0, 0, 0, 1, 1, 1, 1, 2, 3]
+    assert steps_due(10.0, 10.0 + 3 * 0.004, 0.004) == 3   # whole steps, float sums of dt included
 
 
 def test_wait_until_times_out_with_the_last_state(sitl_vehicle) -> None:

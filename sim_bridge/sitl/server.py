@@ -39,6 +39,16 @@ CATCH_UP_BATCH_S = 0.02
 MAX_LAG_S = 0.5
 
 
+def steps_due(t_s: float, target_s: float, dt_s: float) -> int:
+    """How many control steps of ``dt_s`` are due with the sim at ``t_s`` and the scaled wall clock at ``target_s``
+    (sim s): those whose end, when their positions are sent, has come.
+
+    Taking a step once half of it had come turned every wake-up half a period late (1 ms of wall time at 5x,
+    the granularity of asyncio's epoll timer) into two steps at once, two positions sent together.
+    """
+    return max(math.floor((target_s - t_s) / dt_s + 1e-9), 0)
+
+
 @dataclass(frozen=True)
 class VehicleState:
     """A snapshot of the SITL vehicle (sim time s, NED m, m/s, rad)."""
@@ -173,11 +183,9 @@ class Sitl:
                 wall0, sim0, self._rebase = loop.time(), self.t_s, False
             target = sim0 + (loop.time() - wall0) * self._speed
             if until_s is not None:
-                target = min(target, until_s)
-            n = 0
-            while self.t_s + 0.5 * dt <= target and n < batch:
+                target = min(target, until_s + 0.5 * dt)   # to the step nearest until_s
+            for _ in range(min(steps_due(self.t_s, target, dt), batch)):
                 self.step()
-                n += 1
             if target - self.t_s > MAX_LAG_S:
                 if not self.counters["overruns"]:
                     log.info("the sim fell %.2f s behind speed x%g: backlog dropped (each time counted in overruns)",

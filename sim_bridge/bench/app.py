@@ -20,6 +20,13 @@ work, the plant does not matter here), ACKs commands and disarms on LAND.
 - ``app_step_cpu_us``: CPU time of the app's process per control step in the 100 Hz run
   (receive, parse, three ESAF2C, send, log, heartbeat): 1e6 / this bounds the loop rate
   on one free core, whatever the load.
+- ``first_flight_missed_pct`` / ``first_flight_loop_rate_hz``: ``esaf2c-offboard --sitl`` as the README's
+  first command flies it (the SITL as a child process, PX4, gusts, 5x), median of :data:`FIRST_FLIGHTS`
+  flights: missed deadlines in % of the mission's control periods (target 1 %) and the loop's rate.
+- ``first_flight_position_rate_hz`` / ``first_flight_position_gap_p99_ms`` / ``first_flight_position_burst_pct``:
+  the SITL's LOCAL_POSITION_NED stream as the app's link receives it in those flights: its rate on the
+  vehicle clock, the 99th percentile of the wall-time gap between two (nominal 2 ms: 10 ms at 5x), and the
+  share of gaps under a quarter of the mean one (positions that came together: the app steps on each).
 """
 
 from __future__ import annotations
@@ -28,27 +35,40 @@ import asyncio
 import dataclasses
 import logging
 import multiprocessing as mp
+import os
 import select
 import socket
+import statistics
 import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 from esaf2c_offboard.config import LoopConfig
 
 FIGURES = ("app_latency_p50_us", "app_latency_p99_us", "app_max_rate_hz", "app_missed_pct_100hz",
-           "app_baseline_max_rate_hz", "app_baseline_missed_pct_100hz", "app_step_cpu_us")
+           "app_baseline_max_rate_hz", "app_baseline_missed_pct_100hz", "app_step_cpu_us",
+           "first_flight_missed_pct", "first_flight_loop_rate_hz", "first_flight_position_rate_hz",
+           "first_flight_position_gap_p99_ms", "first_flight_position_burst_pct")
+#: ``esaf2c-offboard --sitl`` flights of the first-flight figures (their medians); one with ``quick``
+FIRST_FLIGHTS = 3
 #: the highest loop rate the config accepts (``loop.rate_hz``'s limit): a faster search would only exit on
 #: the config error, so the search stops there (the bare-loop baseline too, so the two compare alike)
 RATE_LIMIT_HZ = float(next(f for f in dataclasses.fields(LoopConfig) if f.name == "rate_hz").metadata["hi"])
 #: the rates the loop searches, slowest first, ending at the config's limit
 RATES_HZ = (*(r for r in (100.0, 250.0, 500.0, 750.0) if r < RATE_LIMIT_HZ), RATE_LIMIT_HZ)
 PEER_MAX_HZ = 250.0
+#: wall s the lockstep peer waits for a setpoint before its clock advances anyway
+LOCKSTEP_WAIT_S = 0.002
 log = logging.getLogger(__name__)
 
 
-def _peer_main(app_port: int, rate_hz: float, stop_after_s: float) -> None:
-    """The vehicle peer (child process): blocking UDP, absolute deadlines on its own clock."""
+def _peer_main(app_port: int, rate_hz: float, stop_after_s: float, lockstep: bool = False) -> None:
+    """The vehicle peer (child process): blocking UDP, absolute deadlines on its own clock (vehicle s).
+
+    ``lockstep``: its clock advances one period per setpoint received (or per ``LOCKSTEP_WAIT_S`` of wall
+    time without one, before the app streams), so a flight runs as fast as the app and the peer can go.
+    """
     from pymavlink.dialects.v20 import common as mavlink2
 
     from esaf2c_offboard.link.wire import parse_datagram
@@ -72,15 +92,13 @@ def _peer_main(app_port: int, rate_hz: float, stop_after_s: float) -> None:
     t0 = time.monotonic()
     period = 1.0 / rate_hz
     k, next_hb, landed_at = 0, 0.0, None
+    now, sent_w, answered = 0.0, t0, False   # lockstep: when the last position went, and a setpoint since
 
     def send(msg: Any) -> None:
         mav.send(msg)
         sock.sendto(Sink.data, target)
 
     while True:
-        now = time.monotonic() - t0
-        if now > stop_after_s or (landed_at is not None and now - landed_at > 0.5):
-            break
         while True:
             try:
                 data = sock.recv(2048)
@@ -88,12 +106,21 @@ def _peer_main(app_port: int, rate_hz: float, stop_after_s: float) -> None:
                 break
             for m in parse_datagram(rx, data)[0]:
                 kind = m.get_type()
-                if kind == "SET_POSITION_TARGET_LOCAL_NED" and mode == offboard:
-                    vel = [m.vx, m.vy, m.vz]
+                if kind == "SET_POSITION_TARGET_LOCAL_NED":
+                    answered = True
+                    if mode == offboard:
+                        vel = [m.vx, m.vy, m.vz]
                 elif kind == "COMMAND_LONG":
                     if m.command == mavlink2.MAV_CMD_DO_SET_MODE and int(m.param2) == 4 and int(m.param3) == 6:
                         mode, vel, landed_at, armed = land, [0.0, 0.0, 0.0], now, False
                     send(mav.command_ack_encode(m.command, mavlink2.MAV_RESULT_ACCEPTED))
+        wall = time.monotonic()
+        if not lockstep:
+            now = wall - t0
+        elif answered or wall - sent_w >= LOCKSTEP_WAIT_S:
+            now = (k + 1) * period
+        if now > stop_after_s or (landed_at is not None and now - landed_at > 0.5):
+            break
         if now >= next_hb:
             send(mav.heartbeat_encode(2, 12, 128 * armed | 1, mode, 4))
             next_hb += 0.5
@@ -102,36 +129,69 @@ def _peer_main(app_port: int, rate_hz: float, stop_after_s: float) -> None:
             k += 1
             pos = [p + v * period for p, v in zip(pos, vel)]
             send(mav.local_position_ned_encode(int(deadline * 1000), *pos, *vel))
+            sent_w, answered = wall, False
         else:
-            select.select([sock], [], [], min(deadline - now, next_hb - now, 0.05))
+            select.select([sock], [], [], LOCKSTEP_WAIT_S if lockstep else min(deadline - now, next_hb - now, 0.05))
     sock.close()
 
 
-def _fly(rate_hz: float, clock: str, duration_s: float, log_dir: str) -> dict[str, Any]:
-    from pathlib import Path
+def _rss_mb() -> float:
+    """This process's resident set size now, MB (Linux /proc; elsewhere its peak so far)."""
+    try:
+        with open("/proc/self/statm", encoding="ascii") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except OSError:
+        import resource
 
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
+
+
+def _fly(rate_hz: float, clock: str, duration_s: float, log_dir: str, *, lockstep: bool = False,
+         rss_every_s: float = 0.0) -> dict[str, Any]:
+    """One hover flight of the app against the peer: its summary, with ``cpu_s`` (the app's CPU time) and
+    ``rss_mb``: with ``rss_every_s``, the app's RSS (MB) at the first controlled step, every that many wall
+    seconds after, and at the end of the flight. ``log_dir`` "": the CSV rows go to the null device."""
     from esaf2c_offboard.config import load_config
     from esaf2c_offboard.flight import Flight
     from esaf2c_offboard.link.mavlink import MavlinkLink
     from esaf2c_offboard.log import FlightLog
+    from esaf2c_offboard.phases import Phase
 
     cfg = load_config(None, [
         'link.url="udpin://127.0.0.1:0"', f"loop.rate_hz={rate_hz}", f'loop.clock="{clock}"',
         f"mission.points=[{{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s={duration_s}}}]", "vehicle.prestream_s=0.2",
-        f'log.dir="{log_dir}"', "failsafe.position_max_age_s=1.0", "link.connect_timeout_s=10.0"])
+        "failsafe.position_max_age_s=1.0", "link.connect_timeout_s=10.0"])
+    csv = Path(log_dir) / f"bench-{clock}-{rate_hz:g}.csv" if log_dir else Path(os.devnull)
     peer_hz = min(rate_hz, PEER_MAX_HZ) if clock == "wall" else rate_hz
 
     async def main() -> dict[str, Any]:
         link = MavlinkLink(cfg.link.url)
         await link.open()
         ctx = mp.get_context("spawn")
-        peer = ctx.Process(target=_peer_main, args=(link.local_port, peer_hz, duration_s + 15.0), daemon=True)
+        peer = ctx.Process(target=_peer_main, args=(link.local_port, peer_hz, duration_s + 15.0, lockstep),
+                           daemon=True)
         peer.start()
+        rss: list[float] = []
+
+        async def sample_rss() -> None:
+            while flight.phase != Phase.CONTROL:
+                await asyncio.sleep(0.05)
+            while True:
+                rss.append(_rss_mb())
+                p = flight.vehicle.position
+                log.info("RSS %.1f MB at vehicle time %.0f s", rss[-1], p.t_s if p else 0.0)
+                await asyncio.sleep(rss_every_s)
+
         try:
-            flight = Flight(cfg, link, FlightLog(Path(log_dir) / f"bench-{clock}-{rate_hz:g}.csv"))
+            flight = Flight(cfg, link, FlightLog(csv, keep_samples=False))
+            sampler = asyncio.create_task(sample_rss()) if rss_every_s > 0.0 else None
             cpu0 = time.process_time()
             result = await flight.run()
             result.summary["cpu_s"] = time.process_time() - cpu0
+            if sampler is not None:
+                sampler.cancel()
+                rss.append(_rss_mb())
+            result.summary["rss_mb"] = rss
         finally:
             await link.close()
             peer.join(5.0)
@@ -143,10 +203,66 @@ def _fly(rate_hz: float, clock: str, duration_s: float, log_dir: str) -> dict[st
     return asyncio.run(main())
 
 
+def _first_flight(log_dir: str) -> dict[str, float]:
+    """``esaf2c-offboard --sitl`` as the README's first command flies it (the SITL child process, PX4, gusts, the
+    default speed-up, the CSV log), with the wall time each LOCAL_POSITION_NED reaches the app's link recorded
+    while the controllers fly; the first-flight figures (see the module docstring)."""
+    import numpy as np
+
+    from esaf2c_offboard import cli
+    from esaf2c_offboard.flight import Flight
+    from esaf2c_offboard.log import FlightLog
+    from esaf2c_offboard.phases import Phase
+
+    args = cli.build_parser().parse_args(["--sitl"])
+    cfg = cli.resolve_config(args)
+
+    async def main() -> tuple[dict[str, Any], list[tuple[int, float]]]:
+        link = cli.make_link(cfg)
+        flight = Flight(cfg, link, FlightLog(Path(log_dir) / "first-flight.csv", keep_samples=False))
+        arrivals: list[tuple[int, float]] = []   # (perf_counter_ns at receipt, vehicle time s)
+        accept = link.state.accept_position
+
+        def record(pos: Any) -> None:
+            if flight.phase == Phase.CONTROL:
+                arrivals.append((pos.rx_ns, pos.t_s))
+            accept(pos)
+
+        link.state.accept_position = record  # type: ignore[method-assign]  # the bench's tap on the link
+        await link.open()
+        child = await asyncio.create_subprocess_exec(*cli.sitl_command(link.local_port, args),
+                                                     stdin=asyncio.subprocess.DEVNULL,
+                                                     stdout=asyncio.subprocess.DEVNULL, start_new_session=True)
+        try:
+            result = await flight.run()
+        finally:
+            await link.close()
+            child.terminate()
+            await child.wait()
+        return result.summary, arrivals
+
+    summary, arrivals = asyncio.run(main())
+    if summary["exit"] != "ok" or len(arrivals) < 2:
+        log.warning("esaf2c-offboard --sitl did not fly its mission (exit %s): no first-flight figures",
+                    summary["exit"])
+        return {}
+    rx = np.array(arrivals, float)
+    gaps_ms = np.diff(rx[:, 0]) / 1e6
+    span_s = rx[-1, 1] - rx[0, 1]
+    periods = summary["steps"] + summary["missed_deadlines"]
+    return {"first_flight_missed_pct": 100.0 * summary["missed_deadlines"] / max(periods, 1),
+            "first_flight_loop_rate_hz": float(summary["loop_rate_hz"] or 0.0),
+            "first_flight_position_rate_hz": float((len(rx) - 1) / span_s),
+            "first_flight_position_gap_p99_ms": float(np.percentile(gaps_ms, 99)),
+            "first_flight_position_burst_pct": 100.0 * float(np.mean(gaps_ms < 0.25 * np.mean(gaps_ms)))}
+
+
 def suite(quick: bool) -> dict[str, float]:
     """The app figures (see the module docstring)."""
     out: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
+        flights = [f for f in (_first_flight(tmp) for _ in range(1 if quick else FIRST_FLIGHTS)) if f]
+        out.update({k: statistics.median(f[k] for f in flights) for k in (flights[0] if flights else ())})
         s = _fly(100.0, "vehicle", 3.0 if quick else 10.0, tmp)
         out["app_latency_p50_us"] = float(s["latency_us"]["p50"])
         out["app_latency_p99_us"] = float(s["latency_us"]["p99"])

@@ -161,14 +161,21 @@ def test_a_deadline_is_missed_when_its_control_period_passes_with_no_step():
     assert [missed_deadlines(0.0, gap, 0.01) for gap in (0.01, 0.015, 0.016, 0.02, 0.025, 0.03)] == [0, 0, 1, 1, 1, 2]
 
 
-def test_the_flight_counts_missed_deadlines_on_its_clock_up_to_the_mission_end():
-    cfg = load_config(None, ["loop.rate_hz=100", "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=1.0}]"])
-    link = make_link(cfg)   # not opened: what it sends goes nowhere
+def flying_unlinked(hold_s: float) -> Flight:
+    """A flight at 100 Hz in its control phase, OFFBOARD and armed, hovering at 1 m for ``hold_s``, on a link
+    that is not opened (what it sends goes nowhere): the tests feed its ticks or positions themselves."""
+    cfg = load_config(None, ["loop.rate_hz=100", f"mission.points=[{{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s={hold_s}}}]"])
+    link = make_link(cfg)
     link.state.autopilot = PX4
     link.state.on_heartbeat(PX4.custom_mode("OFFBOARD"), DIALECT.MAV_MODE_FLAG_SAFETY_ARMED)
     flight = Flight(cfg, link)
     flight.mission = Mission(cfg.mission, (0.0, 0.0, -1.0))
     flight.phase = Phase.CONTROL
+    return flight
+
+
+def test_the_flight_counts_missed_deadlines_on_its_clock_up_to_the_mission_end():
+    flight = flying_unlinked(1.0)
     for k in [*range(10), *range(13, 96), 130]:   # mission 10.00 .. 11.00 s: 10.10-10.12 missed, a stall from
         t_s = 10.0 + 0.01 * k                     # 10.95 past the end: 10.96-10.99 missed, none after it
         flight._on_tick(Position(t_s, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)), True, t_s)
@@ -178,19 +185,14 @@ def test_the_flight_counts_missed_deadlines_on_its_clock_up_to_the_mission_end()
 def test_positions_that_arrive_together_each_get_a_control_step():
     """A sped-up SITL, or a radio that batches, delivers several LOCAL_POSITION_NED at once: the vehicle-clock loop
     steps on each in order (dt one period each), so no control period of the mission goes without a step."""
-    cfg = load_config(None, ["loop.rate_hz=100", "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=2.0}]"])
-    link = make_link(cfg)   # not opened: what it sends goes nowhere
-    link.state.autopilot = PX4
-    link.state.on_heartbeat(PX4.custom_mode("OFFBOARD"), DIALECT.MAV_MODE_FLAG_SAFETY_ARMED)
-    flight = Flight(cfg, link)
-    flight.mission = Mission(cfg.mission, (0.0, 0.0, -1.0))
-    flight.phase = Phase.CONTROL
+    flight = flying_unlinked(2.0)
+    state = flight.vehicle
 
     async def bursts_of_three() -> None:
         ticker = asyncio.create_task(flight._tick_loop())
         for k in range(0, 90, 3):
             for t_s in (10.0 + 0.01 * (k + i) for i in range(3)):
-                link.state.accept_position(Position(t_s, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)))
+                state.accept_position(Position(t_s, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)))
             await asyncio.sleep(0.006)
         flight._running = False
         ticker.cancel()

@@ -60,7 +60,7 @@ class Failsafe:
 
 @dataclass
 class FlightResult:
-    """How the flight ended: exit code (0 ok, 1 failsafe or error), reason, summary."""
+    """How the flight ended: exit code (0 ok, 1 failsafe or error), reason, summary; the steps if its log kept any."""
 
     exit_code: int
     exit_reason: str

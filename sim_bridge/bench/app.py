@@ -150,17 +150,23 @@ def _fly(rate_hz: float, clock: str, duration_s: float, log_dir: str, *, lockste
          rss_every_s: float = 0.0) -> dict[str, Any]:
     """One hover flight of the app against the peer: its summary, with ``cpu_s`` (the app's CPU time) and
     ``rss_mb``: with ``rss_every_s``, the app's RSS (MB) at the first controlled step, every that many wall
-    seconds after, and at the end of the flight. ``log_dir`` "": the CSV rows go to the null device."""
+    seconds after, and at the end of the flight. ``log_dir`` "": the CSV rows go to the null device.
+
+    In ``lockstep`` the app extrapolates the vehicle clock over a stall of its own process at the pair's mean
+    speed-up, so a 100 ms stall on a loaded machine reads as a position a second old: that flight allows
+    positions 10 s old (it measures memory, not the stale-position failsafe)."""
     from esaf2c_offboard.config import load_config
     from esaf2c_offboard.flight import Flight
     from esaf2c_offboard.link.mavlink import MavlinkLink
     from esaf2c_offboard.log import FlightLog
     from esaf2c_offboard.phases import Phase
 
+    stale = ["failsafe.position_max_age_s=10.0", "failsafe.stale_zero_s=10.0"] if lockstep else [
+        "failsafe.position_max_age_s=1.0"]
     cfg = load_config(None, [
         'link.url="udpin://127.0.0.1:0"', f"loop.rate_hz={rate_hz}", f'loop.clock="{clock}"',
         f"mission.points=[{{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s={duration_s}}}]", "vehicle.prestream_s=0.2",
-        "failsafe.position_max_age_s=1.0", "link.connect_timeout_s=10.0"])
+        *stale, "link.connect_timeout_s=10.0"])
     csv = Path(log_dir) / f"bench-{clock}-{rate_hz:g}.csv" if log_dir else Path(os.devnull)
     peer_hz = min(rate_hz, PEER_MAX_HZ) if clock == "wall" else rate_hz
 

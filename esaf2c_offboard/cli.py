@@ -139,6 +139,7 @@ async def fly(cfg: AppConfig, args: argparse.Namespace) -> FlightResult:
             except TimeoutError:
                 child.kill()
                 await child.wait()
+    result.summary["log"] = str(path) if path is not None else None
     if path is not None:
         log.info("flight log: %s", path)
     return result

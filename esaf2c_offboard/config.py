@@ -131,15 +131,30 @@ CASE1_POINTS = (Waypoint(0.7, 0.8, 1.0, 5.0), Waypoint(0.7, 0.8, 1.2, 25.0))
 
 @dataclass(frozen=True)
 class MissionConfig:
-    """What to fly: hover steps (default: the paper's Case 1), a sine, or waypoints."""
+    """What to fly: hover steps (default: the paper's Case 1), a sine, waypoints, or an identification flight.
 
-    kind: str = _opt("hover", choices=("hover", "sine", "waypoints"), doc="reference type")
+    ``identify`` (for ``esaf2c-study identify``): hover at ``points[0]`` for its ``hold_s``, then per axis
+    of ``identify_axes`` in turn ``identify_repeats`` velocity doublets of ``identify_amplitude_mps``,
+    each ``identify_rest_s`` apart, back at ``points[0]``, then land (see ``esaf2c_offboard.mission``).
+    """
+
+    kind: str = _opt("hover", choices=("hover", "sine", "waypoints", "identify"), doc="reference type")
     points: tuple[Waypoint, ...] = _opt(CASE1_POINTS, min_len=1, doc="hover points / waypoints")
     cruise_mps: float = _opt(0.5, 0.0, 20.0, lo_open=True, doc="waypoints: reference speed between points, m/s")
     sine_center_m: tuple[float, float, float] = _opt((0.0, 0.0, 1.0), doc="sine: centre x, y, alt (m)")
     sine_amplitude_m: tuple[float, float, float] = _opt((0.7, 0.8, 0.2), doc="sine: amplitude x, y, alt (m)")
     sine_period_s: float = _opt(10.0, 0.0, 1e4, lo_open=True, doc="sine: period, s")
     sine_duration_s: float = _opt(30.0, 0.0, 1e5, lo_open=True, doc="sine: duration, s")
+    identify_axes: tuple[str, ...] = _opt(AXES, min_len=1, choices=AXES, doc="identify: the NED axes excited, in turn (x, y, z)")
+    identify_amplitude_mps: float = _opt(0.5, 0.0, 2.0, lo_open=True, doc="identify: doublet velocity, m/s")
+    identify_step_s: float = _opt(1.2, 0.0, 10.0, lo_open=True,
+                                  doc="identify: each half of the first doublet, s (the next ones alternate with half of it)")
+    identify_repeats: int = _opt(3, 1, 20, doc="identify: doublets per axis, alternating in sign")
+    identify_rest_s: float = _opt(2.0, 0.0, 60.0, doc="identify: hold at the start point after each doublet, s")
+
+    def identify_excursion_m(self) -> float:
+        """identify: how far the reference goes from ``points[0]`` along an axis, m."""
+        return self.identify_amplitude_mps * self.identify_step_s
 
 
 _HOLD_OR_LAND = (Action.HOLD, Action.LAND)
@@ -219,8 +234,30 @@ def _check(cfg: AppConfig) -> None:
                   and p.alt_m < f.fence_alt_max_m)
         if not inside and cfg.mission.kind != "sine":
             raise ConfigError(f"mission.points[{i}]: outside the geofence (failsafe.fence_*)")
+    if cfg.mission.kind == "identify":
+        _check_identify(cfg)
     for axis in AXES:
         controller_params(cfg, axis)
+
+
+#: identify: the lowest altitude the excitation may take the reference to, m
+IDENTIFY_MIN_ALT_M = 0.3
+
+
+def _check_identify(cfg: AppConfig) -> None:
+    """The identification flight's axes are x, y, z and its excursions stay inside the geofence and above ground."""
+    m, f = cfg.mission, cfg.failsafe
+    bad = [a for a in m.identify_axes if a not in AXES]
+    if bad or len(set(m.identify_axes)) != len(m.identify_axes):
+        raise ConfigError(f"mission.identify_axes: expected distinct axes of {', '.join(AXES)}, got {list(m.identify_axes)}")
+    p, r = m.points[0], m.identify_excursion_m()
+    span = {"x": (p.x_m, f.fence_north_m), "y": (p.y_m, f.fence_east_m), "z": (p.alt_m, (IDENTIFY_MIN_ALT_M, f.fence_alt_max_m))}
+    for a in m.identify_axes:
+        c, (lo, hi) = span[a]
+        if not (lo < c - r and c + r < hi):
+            raise ConfigError(f"mission.identify_amplitude_mps x identify_step_s: the {a} excursion of {r:g} m from "
+                              f"points[0] ({c:g} m) leaves [{lo:g}, {hi:g}] m (failsafe.fence_*, or {IDENTIFY_MIN_ALT_M:g} m "
+                              "above ground)")
 
 
 def controller_params(cfg: AppConfig, axis: str) -> Any:

@@ -1,4 +1,4 @@
-"""Mission references as functions of mission time: hover steps, a sine, waypoints (pure).
+"""Mission references as functions of mission time: hover steps, a sine, waypoints, identification (pure).
 
 ``reference(t_s) -> (pos_ned_m, vel_ned_mps)`` in local NED (z down; config altitudes are
 up, ``z = -alt_m``). Mission time 0 is the first control step. ``change_times_s`` are the
@@ -35,6 +35,7 @@ class Mission:
     Hover (paper Case 1): the reference steps to each point and stays for its ``hold_s``.
     Waypoints: it travels from the start position to each point at ``cruise_mps``, then holds.
     Sine: centre + amplitude * sin(2 pi t / period) per axis for ``sine_duration_s``.
+    Identify: see :meth:`_identify`.
     """
 
     def __init__(self, cfg: MissionConfig, start_ned_m: Vec3) -> None:
@@ -44,7 +45,9 @@ class Mission:
         self.change_times_s: list[float] = [0.0]
         t = 0.0
         here = start_ned_m
-        for p in cfg.points:
+        if cfg.kind == "identify":
+            t = self._identify(cfg)
+        for p in cfg.points if cfg.kind != "identify" else ():
             target = _ned(p.x_m, p.y_m, p.alt_m)
             if cfg.kind == "waypoints":
                 travel = math.dist(here, target) / cfg.cruise_mps
@@ -63,6 +66,38 @@ class Mission:
         self.duration_s = cfg.sine_duration_s if cfg.kind == "sine" else t
         self.first_target_ned_m = (self.reference(0.0)[0] if cfg.kind == "sine"
                                    else _ned(cfg.points[0].x_m, cfg.points[0].y_m, cfg.points[0].alt_m))
+
+    def _identify(self, cfg: MissionConfig) -> float:
+        """The identification flight's segments; returns its duration (s).
+
+        Hover at ``points[0]`` for its ``hold_s`` (the take-off), then per axis of ``identify_axes``
+        ``identify_repeats`` doublets: the reference moves away from ``points[0]`` at
+        ``identify_amplitude_mps`` and back at the same speed, alternating in sign and between
+        ``identify_step_s`` and half of it per half (two time scales for the fit), each followed by
+        ``identify_rest_s`` at ``points[0]``. We chose a reference whose velocity is the excitation
+        over a feed-forward added to the setpoint: the control path is the one every mission flies
+        (e and edot = v_ref - v drive the controller, so the setpoint steps with the reference's
+        velocity), the position hold stays on throughout, and the excursion (amplitude x step) is
+        bounded and checked against the geofence at load.
+        """
+        p0 = cfg.points[0]
+        home = _ned(p0.x_m, p0.y_m, p0.alt_m)
+        t = p0.hold_s
+        self.segments.append(Segment(0.0, t, home, home))
+        for axis in cfg.identify_axes:
+            i = "xyz".index(axis)
+            for k in range(cfg.identify_repeats):
+                half = cfg.identify_step_s * (1.0 if k % 2 == 0 else 0.5)
+                sign = 1.0 if k % 2 == 0 else -1.0
+                away = list(home)
+                away[i] += sign * cfg.identify_amplitude_mps * half
+                far = (away[0], away[1], away[2])
+                for a, b, dur in ((home, far, half), (far, home, half), (home, home, cfg.identify_rest_s)):
+                    if dur > 0.0:
+                        self.change_times_s.append(t)
+                        self.segments.append(Segment(t, t + dur, a, b))
+                        t += dur
+        return t
 
     def reference(self, t_s: float) -> tuple[Vec3, Vec3]:
         """Reference position (NED, m) and velocity (NED, m/s) at mission time ``t_s``."""

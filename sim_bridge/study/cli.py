@@ -11,11 +11,13 @@ from pathlib import Path
 from typing import Any
 
 from esaf2c_offboard.control import AXES, CONFIGS
+from sim_bridge.study import identify as ident
 from sim_bridge.study.config import CONTROLLERS, TUNED_PARAMS, StudyConfig, load_controller_params, load_study_config
 from sim_bridge.study.report import format_robustness, format_table, robustness_summary, to_json, write_csv
 from sim_bridge.study.run import run_study
 from sim_bridge.study.distribute import cluster
 from sim_bridge.study.tune import tune, tuned_toml, tuning_plants
+from sim_bridge.study.vehicle_id import identified_app_toml, identified_plants, load_vehicle_id, response_settings
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import load_vehicle_params
 
@@ -142,6 +144,9 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", default=None, help="starting parameters TOML for the axes not being tuned")
     parser.add_argument("--vehicle", default=None, help="vehicle parameters TOML (default: the plant's)")
     parser.add_argument("--environment", default=None, help="environment TOML (default: the plant's)")
+    parser.add_argument("--vehicle-id", default=None, metavar="TOML",
+                        help="tune on the vehicle identified by esaf2c-study identify (its plant and the robust corners "
+                             "around it); --out is then an app config: esaf2c-offboard -c OUT flies it")
     parser.add_argument("--out", default=None, help="tuned TOML to write (default tuned-NAME.toml)")
     parser.add_argument("--json", default=None, help="write the search result (best, spread, bounds) as JSON")
     parser.add_argument("--fix", default="", help="comma-separated parameters kept at their starting values, "
@@ -153,10 +158,16 @@ def tune_main(args: argparse.Namespace) -> int:
     """Run ``esaf2c-study tune``; exit code 2 on bad input."""
     names = list(CONTROLLERS) if args.controller == "all" else [c.strip() for c in args.controller.split(",")]
     try:
-        cfg = with_loop(load_study_config(args.config), args)
+        cfg = load_study_config(args.config)
+        params = load_vehicle_params(args.vehicle)
+        identified = None
+        if args.vehicle_id:
+            if len(names) != 1:
+                raise ValueError("--vehicle-id writes an app config: tune one controller (--controller NAME)")
+            cfg, params, identified = _identified(cfg, params, args.vehicle_id)
+        cfg = with_loop(cfg, args)
         case = args.case or cfg.tune.case
         given = load_controller_params(args.params)
-        params = load_vehicle_params(args.vehicle)
         env = load_environment(args.environment)
         fixed = tuple(p.strip() for p in args.fix.split(",") if p.strip())
         plants = tuning_plants(cfg, params, [p.strip() for p in args.plants.split(",")] if args.plants else None)
@@ -169,15 +180,21 @@ def tune_main(args: argparse.Namespace) -> int:
         print(f"esaf2c-study tune: {exc}", file=sys.stderr)
         return 2
     command = f"esaf2c-study tune --controller {args.controller} --budget {args.budget} --case {case}"
-    for flag, value in (("--config", args.config), ("--params", args.params), ("--vehicle", args.vehicle), ("--environment", args.environment),
+    for flag, value in (("--config", args.config), ("--params", args.params), ("--vehicle", args.vehicle),
+                        ("--vehicle-id", args.vehicle_id), ("--environment", args.environment),
                         ("--fix", ",".join(fixed)), ("--plants", args.plants), ("--app-config", args.app_config)):
         if value:
             command += f" {flag} {value}"
     for kv in args.app_set:
         command += f" --app-set {kv}"
     out = Path(args.out or f"tuned-{args.controller.replace(',', '-')}.toml")
+    if identified is not None:
+        results[0]["vehicle_id"] = identified
+        text = identified_app_toml(results[0], _start(names[0], given), identified, command)
+    else:
+        text = tuned_toml(results, command)
     try:
-        out.write_text(tuned_toml(results, command))
+        out.write_text(text)
         if args.json:
             Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=1))
     except OSError as exc:
@@ -187,6 +204,22 @@ def tune_main(args: argparse.Namespace) -> int:
         _print_result(result, args.budget)
     print(f"wrote {out}")
     return 0
+
+
+def _identified(cfg: StudyConfig, base: Any, path: str) -> tuple[StudyConfig, Any, dict[str, Any]]:
+    """The study config and nominal plant of an identified vehicle: the robust corners as the tuning plants
+    (``sim_bridge.study.vehicle_id``), and the loop's response prior set to the identified one (as the app
+    config written will fly it)."""
+    ident = load_vehicle_id(path)
+    nominal, corners, check = identified_plants(ident, base, cfg.timing.dt_s, cfg.loop.latency_s)
+    resp = response_settings(ident)
+    loop = dataclasses.replace(cfg.loop, app_set=(*cfg.loop.app_set, *(f"loop.{k}={v}" for k, v in resp.items())))
+    cfg = dataclasses.replace(cfg, loop=loop, perturbations={**cfg.perturbations, **corners},
+                              tune=dataclasses.replace(cfg.tune, plants=("nominal", *corners)))
+    log.info("identified plant: vel_loop_speed_scale %.3f, cmd_latency_s %.3f; its own fit x tau %.3f s, "
+             "delay %.3f s", check["plant"]["vel_loop_speed_scale"], check["plant"]["cmd_latency_s"],
+             check["plant"]["x"]["tau_s"], check["plant"]["x"]["delay_s"])
+    return cfg, nominal, {"path": path, **check, "loop": resp}
 
 
 def _start(name: str, given: dict[str, dict[str, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
@@ -214,3 +247,50 @@ def _print_result(result: dict[str, Any], budget: int) -> None:
               f"{c[-1]:.4f} after {len(c)} ({100 * (half - c[-1]) / c[-1]:.1f}% gained in the second half)")
         if result["on_bound"][a]:
             print(f"     ON BOUND: {', '.join(result['on_bound'][a])} (widen the range)")
+
+
+def add_identify_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``esaf2c-study identify``."""
+    parser.add_argument("logs", nargs="+", metavar="LOG",
+                        help="flight logs: the app's CSV, a PX4 ULog (.ulg) or an ArduPilot DataFlash log (.BIN)")
+    parser.add_argument("--out", default="vehicle-id.toml", help="identified model TOML (tune --vehicle-id)")
+    parser.add_argument("--json", default=None, help="write the identification as JSON here")
+    parser.add_argument("--axes", default=",".join(AXES), help="comma list of the NED axes to identify")
+    parser.add_argument("--blocks", type=int, default=ident.Settings.blocks,
+                        help="blocks held out in turn (score and jackknife uncertainty)")
+    parser.add_argument("--max-delay-s", type=float, default=ident.Settings.max_delay_s,
+                        help="longest dead time tried, s")
+    parser.add_argument("--period-s", type=float, default=0.0, help="grid period, s (0: the logs' own)")
+    parser.add_argument("--free-gain", action="store_true",
+                        help="fit the gain too (default: held at 1, as an integrating velocity loop has)")
+
+
+def identify_main(args: argparse.Namespace) -> int:
+    """Run ``esaf2c-study identify``; exit code 2 when the logs cannot identify the vehicle (it says why)."""
+    axes = [a.strip() for a in args.axes.split(",") if a.strip()]
+    try:
+        if not axes or any(a not in AXES for a in axes):
+            raise ident.IdentifyError(f"--axes: expected a comma list of {', '.join(AXES)}, got {args.axes!r}")
+        if args.blocks < 3 or not 0.0 < args.max_delay_s <= 2.0 or args.period_s < 0.0:
+            raise ident.IdentifyError("--blocks must be >= 3, --max-delay-s in (0, 2] s, --period-s >= 0")
+        settings = ident.Settings(period_s=args.period_s, blocks=args.blocks, max_delay_s=args.max_delay_s,
+                                  free_gain=args.free_gain)
+        result = ident.identify(args.logs, axes, settings)
+    except ident.IdentifyError as exc:
+        print(f"esaf2c-study identify: {exc}", file=sys.stderr)
+        return 2
+    command = "esaf2c-study identify " + " ".join(args.logs) + f" --axes {','.join(axes)}" + (
+        " --free-gain" if args.free_gain else "")
+    try:
+        Path(args.out).write_text(ident.vehicle_id_toml(result, command))
+        if args.json:
+            Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    except OSError as exc:
+        print(f"esaf2c-study identify: cannot write the output: {exc}", file=sys.stderr)
+        return 2
+    for a, r in result["axes"].items():
+        print(f"{a}: gain {r['gain']:.3f} +- {r['gain_se']:.3f}, tau {r['tau_s']:.3f} +- {r['tau_s_se']:.3f} s, "
+              f"delay {1e3 * r['delay_s']:.0f} +- {1e3 * r['delay_s_se']:.0f} ms, fit {r['fit_pct']:.1f} % held out "
+              f"({r['duration_s']:.0f} s)")
+    print(f"wrote {args.out}")
+    return 0

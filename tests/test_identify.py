@@ -1,0 +1,120 @@
+"""Identification: the identify mission, ``esaf2c-study identify`` on logs (fits, exit 2), tuning on the result."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from esaf2c_offboard.config import ConfigError, load_config
+from esaf2c_offboard.mission import Mission
+from sim_bridge import cli as study_cli
+from sim_bridge.study import identify as ident
+from sim_bridge.study.vehicle_id import identification_flight, identified_plants, load_vehicle_id
+from sim_bridge.world.environment import load_environment
+from sim_bridge.world.params import VehicleParams
+
+DT = 0.01
+FIXTURES = Path(__file__).with_name("fixtures")
+
+
+def write_csv(path: Path, u: np.ndarray, v: np.ndarray, dt_s: float = DT) -> Path:
+    """An app-style flight CSV (the columns identify reads) of setpoints and velocities (3, L)."""
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write("t_s,phase,vx_mps,vy_mps,vz_mps,u_x,u_y,u_z\n")
+        for k in range(u.shape[1]):
+            fh.write(f"{k * dt_s:.4f},control,{v[0, k]:.5f},{v[1, k]:.5f},{v[2, k]:.5f},"
+                     f"{u[0, k]:.5f},{u[1, k]:.5f},{u[2, k]:.5f}\n")
+    return path
+
+
+def test_identify_mission_doublets_each_axis_and_returns_to_start():
+    cfg = load_config(None, ['mission.kind="identify"'])
+    m = cfg.mission
+    mission = Mission(m, (0.0, 0.0, 0.0))
+    home = mission.first_target_ned_m
+    t = np.arange(0.0, mission.duration_s, 0.01)
+    refs = [mission.reference(ti) for ti in t]
+    pos = np.array([r[0] for r in refs])
+    vel = np.array([r[1] for r in refs])
+    assert np.allclose(pos[-1], home) and np.allclose(mission.reference(mission.duration_s + 5.0)[0], home)
+    excursion = np.max(np.abs(pos - home), axis=0)
+    assert np.allclose(excursion, m.identify_excursion_m(), atol=0.01)
+    assert set(np.round(np.unique(np.abs(vel)), 6)) == {0.0, m.identify_amplitude_mps}
+    first_moving = [t[np.flatnonzero(vel[:, i])[0]] for i in range(3)]
+    assert first_moving == sorted(first_moving) and first_moving[0] >= m.points[0].hold_s - 1e-9
+
+
+def test_identify_excursion_outside_the_geofence_is_refused_at_load():
+    with pytest.raises(ConfigError, match="x excursion of 3 m"):
+        load_config(None, ['mission.kind="identify"', "mission.identify_amplitude_mps=1.5",
+                           "mission.identify_step_s=2.0", "failsafe.fence_north_m=[-2.0, 2.0]",
+                           'mission.identify_axes=["x"]'])
+    load_config(None, ['mission.kind="identify"', "mission.identify_amplitude_mps=1.5",
+                       "mission.identify_step_s=2.0", 'mission.identify_axes=["x"]'])
+
+
+@pytest.fixture(scope="module")
+def sitl_flights(tmp_path_factory):
+    """The SITL's plant (default and +50 ms command latency) flying the identification in gusts, as CSV logs."""
+    d = tmp_path_factory.mktemp("ident")
+    env = load_environment(None, wind={"gusts_enabled": True})
+    base = VehicleParams()
+    u, v = identification_flight([base, dataclasses.replace(base, cmd_latency_s=0.05)], DT, 0.01, env)
+    return [write_csv(d / f"flight{i}.csv", u[i], v[i]) for i in range(2)]
+
+
+def test_identify_fits_every_axis_and_sees_50_ms_more_dead_time(sitl_flights, tmp_path):
+    out = []
+    for i, log in enumerate(sitl_flights):
+        code = study_cli.main(["identify", str(log), "--out", str(tmp_path / f"id{i}.toml"),
+                               "--json", str(tmp_path / f"id{i}.json")])
+        assert code == 0
+        out.append(json.loads((tmp_path / f"id{i}.json").read_text())["axes"])
+    for axis in "xyz":
+        assert out[0][axis]["fit_pct"] >= 80.0 and out[1][axis]["fit_pct"] >= 80.0
+        assert 0.035 <= out[1][axis]["delay_s"] - out[0][axis]["delay_s"] <= 0.065
+        assert 0.0 < out[0][axis]["tau_s_se"] < out[0][axis]["tau_s"]
+    assert load_vehicle_id(tmp_path / "id0.toml")["x"]["tau_s"] == pytest.approx(out[0]["x"]["tau_s"])
+
+
+def test_identified_plant_responds_like_the_identified_vehicle():
+    ident_ = {a: {"gain": 1.0, "tau_s": 0.6, "delay_s": 0.2, "tau_s_se": 0.03, "delay_s_se": 0.01} for a in "xyz"}
+    nominal, corners, check = identified_plants(ident_, VehicleParams(), DT, 0.01, np.geomspace(0.3, 1.0, 4))
+    assert nominal.vel_loop_speed_scale < 1.0 and nominal.cmd_latency_s > 0.0
+    for axis in "xy":
+        assert check["plant"][axis]["tau_s"] == pytest.approx(0.6, rel=0.1)
+        assert check["plant"][axis]["delay_s"] == pytest.approx(0.2, abs=0.015)
+    slow, fast = corners["id_slow_late"].set, corners["id_fast_early"].set
+    assert slow["vel_loop_speed_scale"] < nominal.vel_loop_speed_scale < fast["vel_loop_speed_scale"]
+    assert fast["cmd_latency_s"] < nominal.cmd_latency_s < slow["cmd_latency_s"]
+
+
+def _exit2(tmp_path, capsys, log: Path, *extra: str) -> str:
+    assert study_cli.main(["identify", str(log), "--out", str(tmp_path / "id.toml"), *extra]) == 2
+    assert not (tmp_path / "id.toml").exists()
+    return capsys.readouterr().err
+
+
+def test_identify_exits_2_on_a_short_a_hover_a_saturated_or_a_foreign_log(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    t = np.arange(0.0, 30.0, DT)
+    steps = 0.4 * np.sign(np.sin(2 * np.pi * t / 4.0))
+    excited = np.stack([steps, steps, steps])
+    short = write_csv(tmp_path / "short.csv", excited[:, :300], excited[:, :300])
+    assert "at least 8 s needed" in _exit2(tmp_path, capsys, short)
+    hover_u = 0.005 * rng.standard_normal((3, t.size))
+    hover = write_csv(tmp_path / "hover.csv", hover_u, hover_u + 0.02 * rng.standard_normal((3, t.size)))
+    assert "barely moves" in _exit2(tmp_path, capsys, hover)
+    saturated = write_csv(tmp_path / "sat.csv", np.full((3, t.size), 1.0), np.full((3, t.size), 0.9))
+    err = _exit2(tmp_path, capsys, saturated, "--axes", "x")
+    assert "axis x: 0.0 s of excited data" in err and "axis y" not in err
+    bang = np.stack([np.where(steps > 0, 1.0, -1.0)] * 3)
+    assert "sits at its limit 1.00 m/s" in _exit2(tmp_path, capsys, write_csv(tmp_path / "bang.csv", bang, bang))
+    foreign = tmp_path / "notes.txt"
+    foreign.write_text("hello\n")
+    assert "neither an esaf2c-offboard CSV" in _exit2(tmp_path, capsys, foreign)
+    assert "cannot read" in _exit2(tmp_path, capsys, tmp_path / "missing.ulg")

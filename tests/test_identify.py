@@ -118,3 +118,23 @@ def test_identify_exits_2_on_a_short_a_hover_a_saturated_or_a_foreign_log(tmp_pa
     foreign.write_text("hello\n")
     assert "neither an esaf2c-offboard CSV" in _exit2(tmp_path, capsys, foreign)
     assert "cannot read" in _exit2(tmp_path, capsys, tmp_path / "missing.ulg")
+
+
+def test_dataflash_reader_takes_the_psc_target_and_actual_velocities_while_guided():
+    """A recorded ArduCopter SITL flight of the app (GUIDED, hover; trimmed to what identify reads)."""
+    s = ident.read_log(FIXTURES / "arducopter-guided-hover.BIN")
+    assert s.u.shape == s.v.shape == (582, 3) and np.all(np.isfinite(s.u)) and np.all(np.isfinite(s.v))
+    assert np.median(np.diff(s.t_v_s)) == pytest.approx(0.1, abs=0.001)   # PSCx at 10 Hz
+    assert s.spans_s[0] == pytest.approx((41.64, 76.47), abs=0.01)          # MODE 4 (GUIDED) -> 9 (LAND)
+    assert s.v[:, 2].min() < -1.0 and s.u[:, 2].min() < -0.8                # climbing: NED z down
+    pieces = ident.on_grid(s, 0.1)
+    assert len(pieces) == 1 and pieces[0][0].shape == (3, 349)
+
+
+def test_ulog_reader_takes_the_offboard_velocity_setpoint_and_the_local_velocity():
+    """A recorded PX4 SIH flight of the app (OFFBOARD, the climb to hover; trimmed to what identify reads)."""
+    s = ident.read_log(FIXTURES / "px4-offboard-hover.ulg")
+    assert s.source.endswith("(vehicle_local_position_setpoint)")           # 10 Hz, trajectory_setpoint 5 Hz
+    assert len(s.t_u_s) == 31 and len(s.t_v_s) == 626
+    assert len(s.spans_s) == 1 and s.spans_s[0][0] == pytest.approx(5.8, abs=0.01)
+    assert s.u[:, 2].min() == pytest.approx(-1.0) and s.v[:, 2].min() < -0.4

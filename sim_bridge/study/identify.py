@@ -1,8 +1,8 @@
 """``esaf2c-study identify``: a vehicle's velocity response from its flight logs, per NED axis.
 
 Reads the app's CSV log (``esaf2c_offboard.log``: ``u_x`` sent, ``vx_mps`` measured, the steps of
-phase ``control``), a PX4 ULog (pyulog: ``trajectory_setpoint`` velocity against
-``vehicle_local_position`` vx/vy/vz, while ``vehicle_status.nav_state`` is OFFBOARD) or an ArduPilot
+phase ``control``), a PX4 ULog (pyulog: the velocity setpoint against ``vehicle_local_position``
+vx/vy/vz, while ``vehicle_status.nav_state`` is OFFBOARD) or an ArduPilot
 DataFlash log (pymavlink DFReader: PSCN/PSCE/PSCD target velocity TVN/TVE/TVD against VN/VE/VD,
 while the MODE is GUIDED). Each log is put on a uniform grid (setpoint held, velocity interpolated)
 and every axis is fitted with the one fitter, :func:`esaf2c_offboard.control.response.fit_fopdt`
@@ -110,32 +110,35 @@ def _ulog_field(d: dict[str, np.ndarray], names: Sequence[str], path: Path, topi
 
 
 def read_ulog(path: Path) -> Stream:
-    """A PX4 ULog: ``trajectory_setpoint`` velocity (the offboard setpoint) and ``vehicle_local_position``
-    vx, vy, vz (NED), while OFFBOARD (``vehicle_status.nav_state``; the whole log without that topic)."""
+    """A PX4 ULog: the velocity setpoint (``vehicle_local_position_setpoint`` or ``trajectory_setpoint``
+    velocity, whichever is logged more often: PX4's default profile logs them at about 10 and 5 Hz) and
+    ``vehicle_local_position`` vx, vy, vz (NED), while OFFBOARD (``vehicle_status.nav_state``; the whole
+    log without that topic)."""
     from pyulog import ULog   # here: only this reader needs it
 
+    names = ["trajectory_setpoint", "vehicle_local_position_setpoint", "vehicle_local_position", "vehicle_status"]
     try:
-        ulog = ULog(str(path), ["trajectory_setpoint", "vehicle_local_position", "vehicle_status"])
+        ulog = ULog(str(path), names)
     except Exception as exc:  # noqa: BLE001 - pyulog raises bare Exceptions on foreign files
         raise IdentifyError(f"{path}: not a readable ULog ({exc})") from None
     topics = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
-    for topic in ("trajectory_setpoint", "vehicle_local_position"):
-        if topic not in topics:
-            raise IdentifyError(f"{path}: the ULog has no {topic} topic")
-    sp, lp = topics["trajectory_setpoint"], topics["vehicle_local_position"]
-    u = np.stack([_ulog_field(sp, (f"velocity[{i}]", f"v{a}"), path, "trajectory_setpoint")
-                  for i, a in enumerate(AXES)], axis=1)
+    setpoints = [t for t in names[:2] if t in topics]
+    if not setpoints or "vehicle_local_position" not in topics:
+        raise IdentifyError(f"{path}: the ULog needs vehicle_local_position and trajectory_setpoint "
+                            "(or vehicle_local_position_setpoint)")
+    sp_topic = max(setpoints, key=lambda t: len(topics[t]["timestamp"]))
+    sp, lp = topics[sp_topic], topics["vehicle_local_position"]
+    u = np.stack([_ulog_field(sp, (f"velocity[{i}]", f"v{a}"), path, sp_topic) for i, a in enumerate(AXES)], axis=1)
     v = np.stack([_ulog_field(lp, (f"v{a}",), path, "vehicle_local_position") for a in AXES], axis=1)
     t_u, t_v = sp["timestamp"] * 1e-6, lp["timestamp"] * 1e-6
     finite = np.all(np.isfinite(u), axis=1)
     if "vehicle_status" in topics:
         st = topics["vehicle_status"]
-        spans = _spans(st["timestamp"] * 1e-6, st["nav_state"] == PX4_NAV_OFFBOARD)
-        if spans and spans[-1][1] == st["timestamp"][-1] * 1e-6:
-            spans = (*spans[:-1], (spans[-1][0], float(max(t_u[-1], t_v[-1]))))
+        t_st = np.append(st["timestamp"] * 1e-6, max(t_u[-1], t_v[-1]))
+        spans = _spans(t_st, np.append(st["nav_state"] == PX4_NAV_OFFBOARD, False))
     else:
         spans = ((float(t_v[0]), float(t_v[-1])),)
-    return Stream(str(path), t_u[finite], u[finite], t_v, v, spans)
+    return Stream(f"{path} ({sp_topic})", t_u[finite], u[finite], t_v, v, spans)
 
 
 def read_dataflash(path: Path) -> Stream:
@@ -168,8 +171,8 @@ def read_dataflash(path: Path) -> Stream:
     u = np.stack([a[:, 1] for a in arr], axis=1)
     v = np.stack([a[:, 2] for a in arr], axis=1)
     if modes:
-        mt = np.array([m[0] for m in modes] + [float(t[-1])])
-        spans = _spans(mt, np.array([m[1] == COPTER_GUIDED for m in modes] + [False]))
+        spans = _spans(np.array([m[0] for m in modes] + [float(t[-1])]),
+                       np.array([m[1] == COPTER_GUIDED for m in modes] + [False]))
     else:
         spans = ((float(t[0]), float(t[-1])),)
     return Stream(str(path), t, u, t, v, spans)

@@ -145,6 +145,8 @@ class MissionConfig:
     sine_amplitude_m: tuple[float, float, float] = _opt((0.7, 0.8, 0.2), doc="sine: amplitude x, y, alt (m)")
     sine_period_s: float = _opt(10.0, 0.0, 1e4, lo_open=True, doc="sine: period, s")
     sine_duration_s: float = _opt(30.0, 0.0, 1e5, lo_open=True, doc="sine: duration, s")
+    takeoff_in_case: bool = _opt(False, doc="the paper's way: the mission clock starts on the ground and the climb "
+                                 "counts in the figures; false: take-off to the first altitude, then the clock starts")
     identify_axes: tuple[str, ...] = _opt(AXES, min_len=1, choices=AXES, doc="identify: the NED axes excited, in turn (x, y, z)")
     identify_amplitude_mps: float = _opt(0.5, 0.0, 2.0, lo_open=True, doc="identify: doublet velocity, m/s")
     identify_step_s: float = _opt(1.2, 0.0, 10.0, lo_open=True,
@@ -168,6 +170,11 @@ class FailsafeConfig:
     stale_zero_s: float = _opt(0.5, 0.0, 10.0, doc="zero-velocity setpoints before the mode switch, s")
     stale_action: str = _opt(Action.HOLD, choices=_HOLD_OR_LAND, doc="after a stale position")
     max_jump_m: float = _opt(1.0, 0.0, 100.0, lo_open=True, doc="reject positions jumping more, m")
+    position_confirm_samples: int = _opt(3, 2, 100, doc="consecutive consistent positions before a first "
+                                         "position, a jumped one (reset) or a rebooted clock is believed")
+    on_position_reset: str = _opt(Action.SHIFT, choices=(Action.SHIFT, Action.HOLD, Action.LAND),
+                                  doc="the vehicle's local position jumped and stayed (an estimator reset): "
+                                      "shift = move the reference by the jump and fly on")
     runaway_u_mps: float = _opt(10.0, 0.0, 1000.0, lo_open=True, doc="|controller output| above = runaway, m/s")
     max_error_m: float = _opt(5.0, 0.0, 1000.0, lo_open=True, doc="|tracking error| above = runaway, m")
     fence_north_m: tuple[float, float] = _opt((-10.0, 10.0), doc="geofence north min, max (m)")

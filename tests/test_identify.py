@@ -135,6 +135,25 @@ def test_ulog_reader_takes_the_offboard_velocity_setpoint_and_the_local_velocity
     """A recorded PX4 SIH flight of the app (OFFBOARD, the climb to hover; trimmed to what identify reads)."""
     s = ident.read_log(FIXTURES / "px4-offboard-hover.ulg")
     assert s.source.endswith("(vehicle_local_position_setpoint)")           # 10 Hz, trajectory_setpoint 5 Hz
-    assert len(s.t_u_s) == 31 and len(s.t_v_s) == 626
+    assert len(s.t_u_s) == 51 and np.all(np.isfinite(s.u), axis=1).sum() == 31 and len(s.t_v_s) == 626
     assert len(s.spans_s) == 1 and s.spans_s[0][0] == pytest.approx(5.8, abs=0.01)
-    assert s.u[:, 2].min() == pytest.approx(-1.0) and s.v[:, 2].min() < -0.4
+    (u, v), = ident.on_grid(s, 0.008)                                     # NaN setpoints (before OFFBOARD) dropped
+    assert u.shape == (3, 376) and np.all(np.isfinite(u)) and u[2].min() == pytest.approx(-1.0) and v[2].min() < -0.4
+
+
+def test_identify_drops_non_finite_samples_and_names_a_malformed_csv(sitl_flights, tmp_path, capsys):
+    lines = sitl_flights[0].read_text().splitlines()
+    for k in range(100, len(lines), 97):   # every 97th sample broken: NaN velocity, inf setpoint
+        f = lines[k].split(",")
+        f[2 + k % 2 * 3] = "nan" if k % 2 == 0 else "inf"
+        lines[k] = ",".join(f)
+    holes = tmp_path / "holes.csv"
+    holes.write_text("\n".join(lines) + "\n")
+    clean = ident.identify([sitl_flights[0]])["axes"]
+    got = ident.identify([holes])["axes"]
+    for axis in "xyz":
+        assert got[axis]["fit_pct"] >= 80.0 and got[axis]["tau_s"] == pytest.approx(clean[axis]["tau_s"], rel=0.1)
+    lines[50] = lines[50].replace("control,", "control,fast,", 1).rsplit(",", 1)[0]
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join(lines) + "\n")
+    assert "is not a number" in _exit2(tmp_path, capsys, bad)

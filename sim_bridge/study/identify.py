@@ -97,7 +97,10 @@ def read_csv(path: Path) -> Stream:
     control = [r for r in rows if r[1] == "control"]
     if not control:
         raise IdentifyError(f"{path}: no control steps in the log")
-    data = np.array([[r[0], *r[2:]] for r in control], dtype=float)
+    try:
+        data = np.array([[r[0], *r[2:]] for r in control], dtype=float)
+    except ValueError as exc:
+        raise IdentifyError(f"{path}: a value of t_s, v* or u_* is not a number ({exc})") from None
     t = data[:, 0]
     return Stream(str(path), t, data[:, 4:7], t, data[:, 1:4], ((float(t[0]), float(t[-1])),))
 
@@ -131,14 +134,13 @@ def read_ulog(path: Path) -> Stream:
     u = np.stack([_ulog_field(sp, (f"velocity[{i}]", f"v{a}"), path, sp_topic) for i, a in enumerate(AXES)], axis=1)
     v = np.stack([_ulog_field(lp, (f"v{a}",), path, "vehicle_local_position") for a in AXES], axis=1)
     t_u, t_v = sp["timestamp"] * 1e-6, lp["timestamp"] * 1e-6
-    finite = np.all(np.isfinite(u), axis=1)
     if "vehicle_status" in topics:
         st = topics["vehicle_status"]
         t_st = np.append(st["timestamp"] * 1e-6, max(t_u[-1], t_v[-1]))
         spans = _spans(t_st, np.append(st["nav_state"] == PX4_NAV_OFFBOARD, False))
     else:
         spans = ((float(t_v[0]), float(t_v[-1])),)
-    return Stream(f"{path} ({sp_topic})", t_u[finite], u[finite], t_v, v, spans)
+    return Stream(f"{path} ({sp_topic})", t_u, u, t_v, v, spans)
 
 
 def read_dataflash(path: Path) -> Stream:
@@ -204,7 +206,16 @@ def _period(streams: Sequence[Stream], settings: Settings) -> float:
 
 
 def on_grid(stream: Stream, period_s: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Each span of ``stream`` on a uniform grid: (setpoints (3, L) held, velocities (3, L) interpolated)."""
+    """Each span of ``stream`` on a uniform grid: (setpoints (3, L) held, velocities (3, L) interpolated).
+
+    Samples with a non-finite stamp or value are dropped first.
+    """
+    ok_u = np.isfinite(stream.t_u_s) & np.all(np.isfinite(stream.u), axis=1)
+    ok_v = np.isfinite(stream.t_v_s) & np.all(np.isfinite(stream.v), axis=1)
+    if ok_u.sum() < 2 or ok_v.sum() < 2:
+        return []
+    stream = Stream(stream.source, stream.t_u_s[ok_u], stream.u[ok_u], stream.t_v_s[ok_v], stream.v[ok_v],
+                    stream.spans_s)
     out = []
     for t0, t1 in stream.spans_s:
         t0 = max(t0, stream.t_u_s[0], stream.t_v_s[0])

@@ -19,6 +19,16 @@ from sim_bridge.world.params import VehicleParams
 
 DT = 0.01
 FIXTURES = Path(__file__).with_name("fixtures")
+TINY_STUDY = """
+[timing]
+duration_s = 1.0
+split_s = 0.5
+[seeds]
+train_first = 50000
+train_count = 1
+[tune.ranges.pid]
+kp = { low = 0.5, high = 5.0, log = true }
+"""
 
 
 def write_csv(path: Path, u: np.ndarray, v: np.ndarray, dt_s: float = DT) -> Path:
@@ -157,3 +167,25 @@ def test_identify_drops_non_finite_samples_and_names_a_malformed_csv(sitl_flight
     bad = tmp_path / "bad.csv"
     bad.write_text("\n".join(lines) + "\n")
     assert "is not a number" in _exit2(tmp_path, capsys, bad)
+
+
+def test_tune_on_a_vehicle_id_writes_an_app_config_that_flies_as_it_is(tmp_path):
+    (tmp_path / "study.toml").write_text(TINY_STUDY)
+    (tmp_path / "id.toml").write_text("".join(
+        f"[axes.{a}]\ngain = 1.0\ntau_s = 0.5\ndelay_s = 0.18\ntau_s_se = 0.05\ndelay_s_se = 0.02\n" for a in "xyz"))
+    out = tmp_path / "tuned.toml"
+    code = study_cli.main(["tune", "--controller", "pid", "--budget", "2", "--config", str(tmp_path / "study.toml"),
+                           "--vehicle-id", str(tmp_path / "id.toml"), "--out", str(out), "--json",
+                           str(tmp_path / "t.json"), "--workers", "0", "--no-progress"])
+    assert code == 0
+    result = json.loads((tmp_path / "t.json").read_text())
+    assert result["plants"] == ["nominal", "id_slow_late", "id_slow_early", "id_fast_late", "id_fast_early"]
+    assert result["vehicle_id"]["plant"]["x"]["tau_s"] == pytest.approx(0.5, rel=0.1)
+    cfg = load_config(out)                                   # esaf2c-offboard -c tuned.toml reads exactly this
+    assert cfg.controller.name == "pid" and cfg.loop.response_tau_s == (0.5, 0.5, 0.5)
+    assert cfg.loop.response_delay_s == (0.18, 0.18, 0.18)
+    for a in "xyz":
+        assert getattr(cfg.controller, a)["kp"] == pytest.approx(result["best"][a]["kp"])
+    assert "--vehicle-id" in out.read_text().splitlines()[0]
+    assert study_cli.main(["tune", "--controller", "pid,esaf2c", "--budget", "2", "--vehicle-id",
+                           str(tmp_path / "id.toml"), "--workers", "0"]) == 2

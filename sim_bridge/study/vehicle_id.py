@@ -17,6 +17,7 @@ errors (at least 10 % and 10 ms) around the identified values.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ from sim_bridge.study.config import Perturbation
 from sim_bridge.world.environment import EnvironmentConfig
 from sim_bridge.world.params import VehicleParams
 
+log = logging.getLogger(__name__)
 #: the grid of velocity-loop scales the plant is fitted on
 SCALES = np.geomspace(0.2, 4.0, 10)
 #: the robust corners: standard errors either side, and their floors (relative tau, absolute dead time s)
@@ -99,13 +101,20 @@ class PlantMap:
         self.scales = np.asarray(scales, float)
         grid = [dataclasses.replace(self.base, vel_loop_speed_scale=base.vel_loop_speed_scale * s) for s in self.scales]
         r = plant_response(grid, dt_s, loop_latency_s, axes=("x",))
-        self._log_tau = np.log(r["tau_s"][:, 0])
-        self._delay = r["delay_s"][:, 0]
+        tau = r["tau_s"][:, 0]
+        # the time constant falls as the loop speeds up until the attitude loop limits it, then rises again
+        # (the fit trades dead time for it): only the falling branch maps a time constant to one scale
+        n = int(np.argmax(np.diff(tau) >= 0.0)) + 1 if np.any(np.diff(tau) >= 0.0) else len(tau)
+        self.scales = self.scales[:n]
+        self._log_tau = np.log(tau[:n])
+        self._delay = r["delay_s"][:n, 0]
 
     def params(self, tau_s: float, delay_s: float) -> VehicleParams:
         """The plant whose horizontal response has time constant ``tau_s`` and dead time ``delay_s`` (s)."""
-        order = np.argsort(self._log_tau)
-        log_s = np.interp(np.log(tau_s), self._log_tau[order], np.log(self.scales)[order])
+        if not self._log_tau[-1] <= np.log(tau_s) <= self._log_tau[0]:
+            log.warning("identified time constant %.3f s outside the plant's %.3f..%.3f s: the nearest taken",
+                        tau_s, np.exp(self._log_tau[-1]), np.exp(self._log_tau[0]))
+        log_s = np.interp(np.log(tau_s), self._log_tau[::-1], np.log(self.scales)[::-1])
         own = float(np.interp(log_s, np.log(self.scales), self._delay))
         h = self.base.substep_s
         latency = round(max(0.0, delay_s - own) / h) * h

@@ -89,6 +89,9 @@ def test_identify_fits_every_axis_and_sees_50_ms_more_dead_time(sitl_flights, tm
         assert 0.035 <= out[1][axis]["delay_s"] - out[0][axis]["delay_s"] <= 0.065
         assert 0.0 < out[0][axis]["tau_s_se"] < out[0][axis]["tau_s"]
     assert load_vehicle_id(tmp_path / "id0.toml")["x"]["tau_s"] == pytest.approx(out[0]["x"]["tau_s"])
+    assert {r["gain"] for r in out[0].values()} == {1.0}                      # held at 1 unless --free-gain
+    free = ident.identify([sitl_flights[0]], settings=ident.Settings(unit_gain=False))["axes"]
+    assert all(0.9 < free[a]["gain"] < 1.4 and free[a]["gain_se"] > 0.0 for a in "xyz")
 
 
 def test_identified_plant_responds_like_the_identified_vehicle():

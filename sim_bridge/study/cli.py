@@ -274,7 +274,7 @@ def identify_main(args: argparse.Namespace) -> int:
         if args.blocks < 3 or not 0.0 < args.max_delay_s <= 2.0 or args.period_s < 0.0:
             raise ident.IdentifyError("--blocks must be >= 3, --max-delay-s in (0, 2] s, --period-s >= 0")
         settings = ident.Settings(period_s=args.period_s, blocks=args.blocks, max_delay_s=args.max_delay_s,
-                                  free_gain=args.free_gain)
+                                  unit_gain=not args.free_gain)
         result = ident.identify(args.logs, axes, settings)
     except ident.IdentifyError as exc:
         print(f"esaf2c-study identify: {exc}", file=sys.stderr)

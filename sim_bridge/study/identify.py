@@ -67,7 +67,7 @@ class Settings:
     min_duration_s: float = 8.0
     min_excitation_mps: float = 0.03
     max_saturated: float = 0.9
-    free_gain: bool = False
+    unit_gain: bool = True
 
 
 def _spans(t_s: np.ndarray, active: np.ndarray) -> tuple[tuple[float, float], ...]:
@@ -268,14 +268,14 @@ def identify_axis(axis: str, pieces: Sequence[tuple[np.ndarray, np.ndarray]], pe
         raise IdentifyError(f"axis {axis}: the setpoint sits at its limit {top:.2f} m/s for {100 * saturated:.0f} % "
                             f"of the data (at most {100 * settings.max_saturated:.0f} %): a saturated "
                             "command says nothing about the response; lower the amplitude or raise the limits")
-    whole = fit_fopdt(u_all, v_all, period_s, settings.max_delay_s, unit_gain=not settings.free_gain)
+    whole = fit_fopdt(u_all, v_all, period_s, settings.max_delay_s, unit_gain=settings.unit_gain)
     if not np.isfinite(whole.fit_pct):
         raise IdentifyError(f"axis {axis}: no first order plus dead time model fits the data")
     b = len(u_all) // k
     ub, vb = u_all[:k * b].reshape(k, b), v_all[:k * b].reshape(k, b)
     train_u = np.stack([np.delete(ub, i, axis=0).ravel() for i in range(k)])
     train_v = np.stack([np.delete(vb, i, axis=0).ravel() for i in range(k)])
-    folds = fit_fopdt(train_u, train_v, period_s, settings.max_delay_s, unit_gain=not settings.free_gain)
+    folds = fit_fopdt(train_u, train_v, period_s, settings.max_delay_s, unit_gain=settings.unit_gain)
     ok = np.isfinite(folds.fit_pct)
     if ok.sum() < 2:
         raise IdentifyError(f"axis {axis}: too few blocks of the data fit on their own ({int(ok.sum())} of {k})")

@@ -206,8 +206,12 @@ def _period(streams: Sequence[Stream], settings: Settings) -> float:
 
 
 def on_grid(stream: Stream, period_s: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Each span of ``stream`` on a uniform grid: (setpoints (3, L) held, velocities (3, L) interpolated).
+    """Each span of ``stream`` on a uniform grid: (setpoints (3, L), velocities (3, L) interpolated).
 
+    A setpoint logged at every step (the app's CSV) is held from its stamp, as the autopilot holds it;
+    one logged more sparsely than every second grid point (PX4 at 5-10 Hz, ArduPilot at 10 Hz) is
+    interpolated instead: holding a snapshot taken up to 0.1 s after the setpoint changed would shift
+    it late by half the logging interval on average, and the fitted dead time short by as much.
     Samples with a non-finite stamp or value are dropped first.
     """
     ok_u = np.isfinite(stream.t_u_s) & np.all(np.isfinite(stream.u), axis=1)
@@ -216,6 +220,7 @@ def on_grid(stream: Stream, period_s: float) -> list[tuple[np.ndarray, np.ndarra
         return []
     stream = Stream(stream.source, stream.t_u_s[ok_u], stream.u[ok_u], stream.t_v_s[ok_v], stream.v[ok_v],
                     stream.spans_s)
+    sparse = float(np.median(np.diff(stream.t_u_s))) > 2.0 * period_s
     out = []
     for t0, t1 in stream.spans_s:
         t0 = max(t0, stream.t_u_s[0], stream.t_v_s[0])
@@ -223,8 +228,11 @@ def on_grid(stream: Stream, period_s: float) -> list[tuple[np.ndarray, np.ndarra
         if t1 - t0 < 10 * period_s:
             continue
         grid = np.arange(t0, t1, period_s)
-        iu = np.clip(np.searchsorted(stream.t_u_s, grid, side="right") - 1, 0, len(stream.t_u_s) - 1)
-        u = stream.u[iu].T
+        if sparse:
+            u = np.stack([np.interp(grid, stream.t_u_s, stream.u[:, i]) for i in range(3)])
+        else:
+            iu = np.clip(np.searchsorted(stream.t_u_s, grid, side="right") - 1, 0, len(stream.t_u_s) - 1)
+            u = stream.u[iu].T
         v = np.stack([np.interp(grid, stream.t_v_s, stream.v[:, i]) for i in range(3)])
         out.append((u, v))
     return out

@@ -15,6 +15,7 @@ import signal
 import socket
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -27,6 +28,14 @@ from esaf2c_offboard.log import (
     format_summary,
     plot_flight,
     write_summary_json,
+)
+from esaf2c_offboard.swarm.run import (
+    SwarmResult,
+    fly_swarm,
+    format_swarm_summary,
+    plot_top_view,
+    swarm_urls,
+    vehicle_count,
 )
 
 log = logging.getLogger("esaf2c_offboard")
@@ -69,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=5.0, help="--sitl: simulation speed-up factor (default 5)")
     p.add_argument("--no-gusts", action="store_true", help="--sitl: no wind gusts")
     p.add_argument("--seed", type=int, default=0, help="--sitl: random seed of the simulated world")
+    p.add_argument("--vehicles", type=int, metavar="N",
+                   help="fly N vehicles from this process (swarm.vehicles): --url names vehicle 0, the others are on "
+                        "the next ports (swarm.port_step); with --sitl a swarm SITL of N (docs/swarm.md)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 
@@ -132,16 +144,57 @@ async def fly(cfg: AppConfig, args: argparse.Namespace) -> FlightResult:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
         await link.close()
-        if child is not None and child.returncode is None:
-            child.terminate()
-            try:
-                await asyncio.wait_for(child.wait(), 5.0)
-            except TimeoutError:
-                child.kill()
-                await child.wait()
+        if child is not None:
+            await _stop_child(child)
     if path is not None:
         log.info("flight log: %s", path)
     return result
+
+
+def _free_udp_ports(n: int, tries: int = 50) -> int:
+    """The first of ``n`` consecutive UDP ports on 127.0.0.1 that nothing is bound to right now."""
+    for _ in range(tries):
+        base = _free_udp_port()
+        socks: list[socket.socket] = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise OSError(f"no {n} consecutive free UDP ports on 127.0.0.1")
+
+
+async def fly_many(cfg: AppConfig, args: argparse.Namespace, n: int) -> SwarmResult:
+    """``--vehicles N``: the swarm (and with ``--sitl`` the swarm SITL child streaming to N consecutive ports)."""
+    child: asyncio.subprocess.Process | None = None
+    if args.sitl:
+        base = _free_udp_ports(n)
+        cfg = replace(cfg, link=replace(cfg.link, url=f"udpin://127.0.0.1:{base}"),
+                      swarm=replace(cfg.swarm, urls=(), port_step=1))
+        cmd = [*sitl_command(base, args), "--vehicles", str(n)]
+        log.info("starting the swarm simulator: %s", " ".join(cmd[1:]))
+        child = await asyncio.create_subprocess_exec(*cmd, stdin=asyncio.subprocess.DEVNULL, start_new_session=True)
+    try:
+        return await fly_swarm(cfg, swarm_urls(cfg, n), make_link, cfg.log.dir or None)
+    finally:
+        if child is not None:
+            await _stop_child(child)
+
+
+async def _stop_child(child: asyncio.subprocess.Process) -> None:
+    if child.returncode is None:
+        child.terminate()
+        try:
+            await asyncio.wait_for(child.wait(), 5.0)
+        except TimeoutError:
+            child.kill()
+            await child.wait()
 
 
 def resolve_config(args: argparse.Namespace) -> AppConfig:
@@ -178,6 +231,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     os.environ.setdefault("MAVLINK20", "1")
     try:
+        n = vehicle_count(cfg, args.vehicles)
+        if not 1 <= n <= 500:
+            raise ConfigError(f"--vehicles / swarm.vehicles: expected 1 to 500, got {n}")
+        if n > 1:
+            return _report_swarm(asyncio.run(fly_many(cfg, args, n)), args)
         result = asyncio.run(fly(cfg, args))
     except ConfigError as exc:
         print(f"esaf2c-offboard: config error: {exc}", file=sys.stderr)
@@ -190,4 +248,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         write_summary_json(result.summary, args.summary_json)
     if args.plot:
         plot_flight(result.samples, args.plot)
+    return result.exit_code
+
+
+def _report_swarm(result: SwarmResult, args: argparse.Namespace) -> int:
+    print(format_swarm_summary(result.summary))
+    if args.summary_json:
+        write_summary_json(result.summary, args.summary_json)
+    if args.plot:
+        plot_top_view(result, args.plot)
     return result.exit_code

@@ -186,6 +186,34 @@ class LogConfig:
 
 
 @dataclass(frozen=True)
+class SlotOffset:
+    """One explicit formation slot about the mission reference: north, east, up (m)."""
+
+    north_m: float = _opt(0.0, -1e4, 1e4)
+    east_m: float = _opt(0.0, -1e4, 1e4)
+    up_m: float = _opt(0.0, -1e4, 1e4)
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    """Several vehicles from one process (``--vehicles N``; docs/swarm.md). Frames: the common frame is NED
+    about the mean of the vehicles' homes; every slot and the geofence are in it."""
+
+    vehicles: int = _opt(1, 1, 500, doc="vehicles; 1 = the single-vehicle app (with urls: len(urls))")
+    urls: tuple[str, ...] = _opt((), doc="explicit link URL per vehicle; empty = link.url and the next ports")
+    port_step: int = _opt(1, 1, 100, doc="port step between instances (PX4 1, ArduPilot 10)")
+    formation: str = _opt("grid", choices=("grid", "line", "offsets"), doc="slots about the mission reference")
+    spacing_m: float = _opt(4.0, 0.5, 1000.0, doc="grid / line: slot spacing, m")
+    columns: int = _opt(0, 0, 500, doc="grid: columns; 0 = ceil(sqrt(vehicles))")
+    offsets: tuple[SlotOffset, ...] = _opt((), doc="offsets: one slot per vehicle")
+    min_separation_m: float = _opt(1.5, 0.1, 100.0, doc="predicted distance below which both brake and hold, m")
+    horizon_s: float = _opt(1.0, 0.0, 10.0, doc="separation guard: prediction horizon, s")
+    on_vehicle_failsafe: str = _opt("own", choices=("own", "land_all"), doc="a vehicle's failsafe: itself or all")
+    stagger_s: float = _opt(0.0, 0.0, 60.0, doc="take-off and landing of vehicle i delayed i x this, s")
+    home_timeout_s: float = _opt(10.0, 0.1, 600.0, doc="wait for every vehicle's HOME_POSITION, vehicle s")
+
+
+@dataclass(frozen=True)
 class AppConfig:
     """The whole app config."""
 
@@ -196,6 +224,7 @@ class AppConfig:
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    swarm: SwarmConfig = field(default_factory=SwarmConfig)
 
 
 def _check(cfg: AppConfig) -> None:

@@ -193,6 +193,8 @@ def write_summary_json(summary: dict[str, Any], path: str | Path) -> None:
     def clean(v: Any) -> Any:
         if isinstance(v, dict):
             return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [clean(x) for x in v]
         if isinstance(v, float):
             return _finite_or_none(v)
         return v

@@ -29,6 +29,7 @@ class Phase(StrEnum):
     WAIT_MODE = "wait_mode"          # zero setpoints until the pilot hands OFFBOARD / GUIDED back
     RELEASED = "released"            # commanding nothing: the pilot or the autopilot has the vehicle
     STALE = "stale"                  # a logged step while the position is stale (see above)
+    SEPARATION = "separation"        # a swarm's logged step braking for the separation guard (docs/swarm.md)
 
 
 class Action(StrEnum):

@@ -15,7 +15,8 @@ FLAGS = ["--config", "--autopilot", "--bind", "--port", "--local-port", "--remot
          "--gcs-local-port", "--speed", "--seed", "--environment", "--gusts", "--turbulence", "--noise",
          "--vehicle", "--signing-key", "--home",
          "--rate", "--loss", "--delay", "--jitter", "--duplicate", "--reorder", "--prearm-delay",
-         "--offboard-loss-timeout", "--offboard-loss-action", "--guided-timeout", "--duration", "--verbose"]
+         "--offboard-loss-timeout", "--offboard-loss-action", "--guided-timeout", "--vehicles", "--duration",
+         "--verbose"]
 
 
 def test_help_documents_every_flag(capsys) -> None:

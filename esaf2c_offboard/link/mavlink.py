@@ -306,6 +306,11 @@ class MavlinkLink:
     def _on_attitude(self, msg: Any, rx_ns: int) -> None:
         self.state.observe_time(msg.time_boot_ms / 1000.0)
 
+    def _on_home_position(self, msg: Any, rx_ns: int) -> None:
+        home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        if abs(home[0]) <= 90.0 and abs(home[1]) <= 180.0 and (home[0], home[1]) != (0.0, 0.0):
+            self.state.home = home
+
     def _on_local_position_ned(self, msg: Any, rx_ns: int) -> None:
         self.state.accept_position(Position(msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z),
                                             (msg.vx, msg.vy, msg.vz), rx_ns))

@@ -49,6 +49,8 @@ class VehicleState:
     restarts: int = 0
     counters: LinkCounters = field(default_factory=LinkCounters)
     statustexts: deque[str] = field(default_factory=lambda: deque(maxlen=50))
+    #: the last finite HOME_POSITION: latitude, longitude (deg), altitude AMSL (m); None before one
+    home: tuple[float, float, float] | None = None
     _position_event: asyncio.Event = field(default_factory=asyncio.Event, repr=False)
 
     # -- fed by the backend ------------------------------------------------------------------

@@ -14,6 +14,7 @@ from esaf2c_offboard.tomlconfig import merge
 from sim_bridge.sitl.config import STREAMS, SitlConfig, config_from_mapping, load_sitl_config, sitl_document
 from sim_bridge.sitl.faults import LinkFaults
 from sim_bridge.sitl.server import Sitl
+from sim_bridge.sitl.swarm import SwarmSitl
 from sim_bridge.world.environment import EnvironmentConfig, load_environment
 
 PROG = "esaf2c-sitl"
@@ -76,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PX4 offboard-loss failsafe (default hold)")
     p.add_argument("--guided-timeout", dest="guided_timeout_s", type=float, metavar="S",
                    help="ArduPilot GUID_TIMEOUT: seconds before a velocity setpoint stops (default 3)")
+    p.add_argument("--vehicles", type=int, metavar="N",
+                   help="N vehicles on one plant (swarm.vehicles), instance i: system id 1+i, ports +i (PX4) "
+                        "or +10 i (ArduPilot), spawned swarm.spacing_m apart (default 1)")
     p.add_argument("--duration", type=float, default=0.0, metavar="S",
                    help="stop after this many sim seconds (default 0 = run until interrupted)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -117,6 +121,8 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
     for f in fields(LinkFaults):
         if getattr(args, f.name, None) is not None:
             merge(doc, ["faults", f.name], getattr(args, f.name))
+    if args.vehicles is not None:
+        merge(doc, ["swarm", "vehicles"], args.vehicles)
     for name in _RULE_FLAGS:
         if getattr(args, name) is not None:
             merge(doc, [flown, name], getattr(args, name))
@@ -134,11 +140,13 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
 
 
 async def _serve(sitl: Sitl, duration_s: float) -> None:
-    cfg = sitl.config
     await sitl.open()
-    print(f"{PROG}: {cfg.autopilot} vehicle 1/1 on {cfg.bind_host}:{sitl.local_ports[0]}, streaming to "
-          f"{cfg.remote_host}:{cfg.remote_port} (clients: udpin://0.0.0.0:{cfg.remote_port}), speed x{cfg.speed:g}",
-          flush=True)
+    vehicles = sitl.vehicles if isinstance(sitl, SwarmSitl) else [sitl]
+    for i, v in enumerate(vehicles):
+        cfg = v.config
+        print(f"{PROG}: {cfg.autopilot} vehicle {i + 1}/{len(vehicles)} (system {cfg.system_id}) on "
+              f"{cfg.bind_host}:{v.local_ports[0]}, streaming to {cfg.remote_host}:{cfg.remote_port} "
+              f"(clients: udpin://0.0.0.0:{cfg.remote_port}), speed x{cfg.speed:g}", flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -155,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
-        sitl = Sitl(config_from_args(args))
+        cfg = config_from_args(args)
+        sitl = SwarmSitl(cfg) if cfg.swarm.vehicles > 1 else Sitl(cfg)
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

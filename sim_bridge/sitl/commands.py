@@ -18,7 +18,7 @@ from esaf2c_offboard.link.wire import DIALECT
 from sim_bridge.autopilot.modes import px4_custom_mode
 from sim_bridge.autopilot.rules import FORCE_MAGIC, MavResult, Setpoint, Vehicle, VehicleRules
 from sim_bridge.sitl.config import MAX_STREAM_HZ, SitlConfig
-from sim_bridge.sitl.endpoint import COMPONENT_ID, SYSTEM_ID, Endpoint
+from sim_bridge.sitl.endpoint import COMPONENT_ID, Endpoint
 from sim_bridge.sitl.messages import ENCODERS
 
 log = logging.getLogger(__name__)
@@ -96,7 +96,7 @@ def ack(host: Host, ep: Endpoint, msg: Any, command: int, result: MavResult) -> 
 
 
 def _for_us(host: Host, msg: Any) -> bool:
-    ok = msg.target_system in (0, SYSTEM_ID) and getattr(msg, "target_component", 0) in (0, COMPONENT_ID)
+    ok = msg.target_system in (0, host.config.system_id) and getattr(msg, "target_component", 0) in (0, COMPONENT_ID)
     if not ok:
         host.counters["rx_wrong_target"] += 1
     return ok
@@ -242,7 +242,7 @@ def _command(host: Host, ep: Endpoint, msg: Any) -> None:
 # ------------------------------------------------------------------------- other messages
 def _mode(host: Host, ep: Endpoint, msg: Any) -> None:
     """SET_MODE (no target component), answered with a COMMAND_ACK for command id SET_MODE."""
-    if msg.target_system in (0, SYSTEM_ID):
+    if msg.target_system in (0, host.config.system_id):
         ack(host, ep, msg, DIALECT.MAVLINK_MSG_ID_SET_MODE, _set_mode(host, int(msg.base_mode), int(msg.custom_mode),
                                                                       None))
     else:

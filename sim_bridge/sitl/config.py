@@ -76,6 +76,24 @@ def _signing_key(text: str) -> bytes | None:
     return parse_signing_key(text) if text else None
 
 
+@dataclass(frozen=True)
+class SwarmSpawn:
+    """The ``[swarm]`` table: how ``esaf2c-sitl --vehicles N`` places its vehicles and shares its wind.
+
+    Vehicle i spawns at row ``i // columns``, column ``i % columns`` of a grid ``spacing_m`` apart
+    (north along the rows' index, east along the columns'); its home is that spawn point.
+    """
+
+    vehicles: int = option(1, 1, 500, doc="vehicles of one SITL process")
+    spacing_m: float = option(4.0, 0.5, 1000.0, doc="grid spacing of the spawn points, m")
+    columns: int = option(0, 0, 500, doc="spawn grid columns; 0 = ceil(sqrt(vehicles))")
+    gust_front_mps: float = option(5.0, 0.1, 100.0, doc="speed a gust front crosses the swarm at, m/s")
+    batch_from: int = option(200, 1, 501, doc="swarms this large step one numpy batch plant (501 = never)")
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
 _sitl = functools.partial(option, table="sitl")
 
 
@@ -105,9 +123,11 @@ class SitlConfig:
     environment: str | EnvironmentConfig = _sitl("", doc="environment TOML; '' = the plant's defaults")
     vehicle: str | VehicleParams = _sitl("", doc="vehicle parameters TOML; '' = the plant's defaults")
     signing_key: bytes | None = _sitl(None, parse=_signing_key, doc="64 hex digits: MAVLink 2 signing; '' = off")
+    system_id: int = _sitl(1, 1, 255, doc="our MAVLink system id (a swarm's instance i is 1 + i)")
     home: HomeConfig = option(default_factory=HomeConfig)
     streams: StreamRates = option(default_factory=StreamRates)
     faults: LinkFaults = option(default_factory=LinkFaults, doc="the same in both directions")
+    swarm: SwarmSpawn = option(default_factory=SwarmSpawn)
     px4: VehicleRules = option(default_factory=lambda: VehicleRules.for_autopilot("px4"))
     ardupilot: VehicleRules = option(default_factory=lambda: VehicleRules.for_autopilot("ardupilot"))
 

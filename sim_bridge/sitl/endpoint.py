@@ -16,8 +16,7 @@ from sim_bridge.sitl.config import STREAMS, SitlConfig
 
 log = logging.getLogger(__name__)
 
-#: the vehicle's MAVLink system and component ids
-SYSTEM_ID = 1
+#: the vehicle's MAVLink component id (its system id is ``SitlConfig.system_id``)
 COMPONENT_ID = 1
 #: peers a link answers at most (the configured one is kept; the oldest learned one goes)
 MAX_PEERS = 8
@@ -65,8 +64,8 @@ class Endpoint(asyncio.DatagramProtocol):
     def reset(self, config: SitlConfig, now_s: float) -> None:
         """New encoder/parser and the configured stream schedule from sim time ``now_s`` (at start, after a reboot)."""
         dialect = dialect_for(config.autopilot)
-        self.tx = dialect.MAVLink(_Writer(self), srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
-        self.rx = dialect.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        self.tx = dialect.MAVLink(_Writer(self), srcSystem=config.system_id, srcComponent=COMPONENT_ID)
+        self.rx = dialect.MAVLink(None, srcSystem=config.system_id, srcComponent=COMPONENT_ID)
         self.rx.robust_parsing = True
         if config.signing_key is not None:
             setup_signing(self.tx, config.signing_key, link_id=self.link_id)

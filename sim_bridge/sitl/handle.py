@@ -54,8 +54,9 @@ class FaultControl:
 class SitlHandle:
     """A SITL vehicle in a background thread with its own asyncio loop; every method is thread-safe."""
 
-    def __init__(self, config: SitlConfig) -> None:
+    def __init__(self, config: SitlConfig, factory: Callable[[SitlConfig], Sitl] = Sitl) -> None:
         self.config = config
+        self._factory = factory
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sitl: Sitl | None = None
         self._stop: asyncio.Event | None = None
@@ -84,7 +85,7 @@ class SitlHandle:
         try:
             self._loop = asyncio.get_running_loop()
             self._stop = asyncio.Event()
-            self._sitl = Sitl(self.config)
+            self._sitl = self._factory(self.config)
             await self._sitl.open()
             self.ports = self._sitl.local_ports
         except Exception as exc:  # noqa: BLE001 - reported to the starting thread

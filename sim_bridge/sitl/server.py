@@ -64,16 +64,17 @@ class Sitl:
     """The SITL vehicle inside one asyncio loop: plant + :class:`Vehicle` + UDP endpoints.
 
     What it sends is encoded by ``messages.ENCODERS``, what it receives handled by ``commands.RECEIVERS``.
+    ``plant`` is a ready plant (a swarm's view of one vehicle of its batch); None builds a :class:`Quadrotor`.
     """
 
-    def __init__(self, config: SitlConfig) -> None:
+    def __init__(self, config: SitlConfig, plant: Quadrotor | None = None) -> None:
         self.config = config
         self.counters: Counter[str] = Counter()
         self.params = (config.vehicle if isinstance(config.vehicle, VehicleParams)
                        else load_vehicle_params(config.vehicle or None))
         self.environment = (config.environment if isinstance(config.environment, EnvironmentConfig)
                             else load_environment(config.environment or None))
-        self.plant = Quadrotor(self.params, self.environment, seed=config.seed)
+        self.plant = plant if plant is not None else Quadrotor(self.params, self.environment, seed=config.seed)
         self.t_s = float(self.plant.t_s)
         #: what the autopilot sees of the plant now (the position noisy when the environment says so)
         self.sample = self._read_plant()

@@ -1,0 +1,59 @@
+"""The swarm's geometry: the common frame from the homes, formation slots, the separation prediction (pure).
+
+Frames: each vehicle flies in its own local NED frame (origin its home, as PX4 instances report);
+the common frame is NED about the mean of the homes (flat earth over the swarm's extent), so
+vehicle i's local point p is ``p + offset_i`` in the common frame.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from esaf2c_offboard.config import SwarmConfig
+
+Vec3 = tuple[float, float, float]
+_EARTH_RADIUS_M = 6378137.0
+
+
+def home_offsets_ned(homes: Sequence[tuple[float, float, float]]) -> list[Vec3]:
+    """Each home (lat, lon deg, alt AMSL m) as NED m about the mean home (equirectangular, flat earth)."""
+    lat0 = sum(h[0] for h in homes) / len(homes)
+    lon0 = sum(h[1] for h in homes) / len(homes)
+    alt0 = sum(h[2] for h in homes) / len(homes)
+    k = math.radians(1.0) * _EARTH_RADIUS_M
+    return [((h[0] - lat0) * k, (h[1] - lon0) * k * math.cos(math.radians(lat0)), alt0 - h[2]) for h in homes]
+
+
+def formation_slots(cfg: SwarmConfig, n: int) -> list[Vec3]:
+    """N slots (NED m about the mission reference): a grid or a line ``spacing_m`` apart, centred on the reference,
+    or the explicit ``offsets``. Grid slot i is at row i // columns (north), column i % columns (east), the order
+    of the SITL's spawn grid, so with equal spacing every vehicle's slot is straight above its home."""
+    if cfg.formation == "offsets":
+        if len(cfg.offsets) < n:
+            raise ValueError(f"swarm.offsets: {len(cfg.offsets)} slots for {n} vehicles")
+        return [(o.north_m, o.east_m, -o.up_m) for o in cfg.offsets[:n]]
+    cols = n if cfg.formation == "line" else (cfg.columns or math.ceil(math.sqrt(n)))
+    pts = [((i // cols) * cfg.spacing_m, (i % cols) * cfg.spacing_m) for i in range(n)]
+    cn = sum(p[0] for p in pts) / n
+    ce = sum(p[1] for p in pts) / n
+    return [(p[0] - cn, p[1] - ce, 0.0) for p in pts]
+
+
+def separation(i: int, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarray, min_m: float,
+               horizon_s: float) -> tuple[bool, float]:
+    """Vehicle ``i`` against the other flying ones (rows of (N, 3) common-frame arrays): whether a closest
+    approach within ``horizon_s`` (both moving straight at their velocities) comes under ``min_m``, and the
+    least distance now (m; inf with no other vehicle flying)."""
+    others = flying.copy()
+    others[i] = False
+    if not others.any():
+        return False, math.inf
+    dp = pos_ned_m[others] - pos_ned_m[i]
+    dv = vel_ned_mps[others] - vel_ned_mps[i]
+    vv = np.einsum("ij,ij->i", dv, dv)
+    t = np.clip(-np.einsum("ij,ij->i", dp, dv) / np.where(vv > 0.0, vv, 1.0), 0.0, horizon_s)
+    ahead = np.linalg.norm(dp + dv * t[:, None], axis=1)
+    return bool(ahead.min() < min_m), float(np.linalg.norm(dp, axis=1).min())

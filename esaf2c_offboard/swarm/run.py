@@ -1,0 +1,161 @@
+"""Fly a swarm from one asyncio process: a link and a flight per vehicle, the swarm summary and the top view.
+
+URLs: ``swarm.urls`` when given, else ``link.url`` for vehicle 0 and the next ports (``swarm.port_step``)
+for the others, as the autopilots' multi-vehicle conventions number them (PX4 +1, ArduPilot +10).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+import logging
+import math
+import signal
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from esaf2c_offboard import metrics
+from esaf2c_offboard.config import AppConfig, ConfigError
+from esaf2c_offboard.flight import FlightResult
+from esaf2c_offboard.link import VehicleLink
+from esaf2c_offboard.link.url import parse_url
+from esaf2c_offboard.log import FlightLog
+from esaf2c_offboard.phases import Phase
+from esaf2c_offboard.swarm.fleet import Swarm, SwarmFlight
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SwarmResult:
+    """How the swarm's flight ended: exit code (0 = every vehicle flew and landed), summary, each vehicle's result."""
+
+    exit_code: int
+    summary: dict[str, Any]
+    results: list[FlightResult]
+    offsets_ned_m: list[tuple[float, float, float]]
+
+
+def swarm_urls(cfg: AppConfig, n: int) -> list[str]:
+    """The link URL of each of ``n`` vehicles; ConfigError when they cannot be numbered."""
+    if cfg.swarm.urls:
+        if len(cfg.swarm.urls) != n:
+            raise ConfigError(f"swarm.urls: {len(cfg.swarm.urls)} URLs for {n} vehicles")
+        for u in cfg.swarm.urls:
+            try:
+                parse_url(u)
+            except ValueError as exc:
+                raise ConfigError(f"swarm.urls: {exc}") from None
+        return list(cfg.swarm.urls)
+    u = parse_url(cfg.link.url)
+    if u.kind == "serial":
+        raise ConfigError("link.url: a serial link has no next ports; list each vehicle in swarm.urls")
+    if u.port + (n - 1) * cfg.swarm.port_step > 65535:
+        raise ConfigError(f"link.url: {n} vehicles from port {u.port} pass 65535")
+    return [str(replace(u, port=u.port + i * cfg.swarm.port_step)) for i in range(n)]
+
+
+def vehicle_count(cfg: AppConfig, vehicles: int | None) -> int:
+    """Vehicles to fly: ``--vehicles``, else ``swarm.vehicles``, else as many as ``swarm.urls``."""
+    if vehicles is not None:
+        return vehicles
+    return len(cfg.swarm.urls) if cfg.swarm.urls and cfg.swarm.vehicles == 1 else cfg.swarm.vehicles
+
+
+async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[AppConfig], VehicleLink],
+                    log_dir: str | None = None) -> SwarmResult:
+    """Fly every vehicle at once (links already reachable at ``urls``); Ctrl-C / SIGTERM land all."""
+    n = len(urls)
+    if cfg.link.backend == "mavsdk":
+        raise ConfigError("link.backend: a swarm flies over the pymavlink backend (HOME_POSITION gives its frame)")
+    swarm = Swarm(cfg, n)
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+    links = [make_link(replace(cfg, link=replace(cfg.link, url=u))) for u in urls]
+    for i, link in enumerate(links):
+        path = Path(log_dir) / f"flight-{stamp}-{cfg.controller.name}-v{i}.csv" if log_dir else None
+        SwarmFlight(cfg, link, FlightLog(path, cfg.log.flush_s), swarm, i)
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, swarm.request_stop, sig.name)
+    try:
+        for link in links:
+            await link.open()
+        results = list(await asyncio.gather(*(f.run() for f in swarm.flights)))
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        for link in links:
+            await link.close()
+    for i, r in enumerate(results):
+        r.summary["url"] = urls[i]
+    return SwarmResult(0 if all(r.exit_code == 0 for r in results) else 1, swarm_summary(swarm, results),
+                       results, swarm.offsets or [(0.0, 0.0, 0.0)] * n)
+
+
+def swarm_summary(swarm: Swarm, results: Sequence[FlightResult]) -> dict[str, Any]:
+    """The swarm summary: each vehicle's summary, the least separation seen, the pooled loop rate and latency."""
+    lat = [s.latency_us for r in results for s in r.samples if s.phase == Phase.CONTROL and s.latency_us is not None]
+    rates = [r.summary["loop_rate_hz"] for r in results if r.summary.get("loop_rate_hz")]
+    bad = [f"vehicle {i}: {r.exit_reason}" for i, r in enumerate(results) if r.exit_code != 0]
+    return {
+        "vehicles": [r.summary for r in results],
+        "min_separation_m": swarm.min_separation_m if math.isfinite(swarm.min_separation_m) else None,
+        "min_separation_limit_m": swarm.scfg.min_separation_m,
+        "separation_holds": swarm.separation_holds,
+        "landed": all(r.landed for r in results),
+        "exit": "; ".join(bad) if bad else "ok",
+        "landing_all": swarm.landing_all,
+        "loop_rate_hz": float(np.mean(rates)) if rates else None,
+        "missed_deadlines": sum(int(r.summary.get("missed_deadlines") or 0) for r in results),
+        "latency_us": {"p50": metrics.percentile(lat, 50), "p99": metrics.percentile(lat, 99)},
+    }
+
+
+def format_swarm_summary(summary: dict[str, Any]) -> str:
+    """The swarm summary as a few terminal lines: one per vehicle, then the swarm's."""
+    lines = []
+    for v in summary["vehicles"]:
+        r = v.get("rmse_m") or {}
+        rmse = "/".join("-" if r.get(a) is None else f"{r[a]:.3f}" for a in ("x", "y", "z"))
+        lines.append(f"vehicle {v.get('vehicle')}: exit {v['exit']}, landed {v['landed']}, rmse x/y/z {rmse} m, "
+                     f"separation holds {v.get('separation_holds', 0)}")
+    def num(v: float | None, fmt: str) -> str:
+        return "-" if v is None else format(v, fmt)
+
+    lines.append(f"swarm: exit {summary['exit']}, all landed {summary['landed']}, least separation "
+                 f"{num(summary['min_separation_m'], '.2f')} m, holds {summary['separation_holds']}, loop "
+                 f"{num(summary['loop_rate_hz'], '.1f')} Hz, latency p99 {num(summary['latency_us']['p99'], '.0f')} us")
+    return "\n".join(lines)
+
+
+def plot_top_view(result: SwarmResult, path: str | Path) -> None:
+    """PNG of every vehicle's track seen from above in the common frame (east right, north up), slots marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for i, (r, o) in enumerate(zip(result.results, result.offsets_ned_m)):
+        pts = [s for s in r.samples if s.phase in (Phase.CONTROL, Phase.SEPARATION, Phase.STALE)]
+        if not pts:
+            continue
+        north = [s.pos[0] + o[0] for s in pts]
+        east = [s.pos[1] + o[1] for s in pts]
+        line, = ax.plot(east, north, lw=1.0, label=f"vehicle {i}")
+        ax.plot([s.ref[1] + o[1] for s in pts[-1:]], [s.ref[0] + o[0] for s in pts[-1:]], "x", color=line.get_color())
+        held = [s for s in pts if s.phase == Phase.SEPARATION]
+        ax.plot([s.pos[1] + o[1] for s in held], [s.pos[0] + o[0] for s in held], ".", color="red", ms=3)
+    ax.set_xlabel("east (m, common frame)")
+    ax.set_ylabel("north (m, common frame)")
+    ax.set_aspect("equal")
+    ax.set_title("swarm tracks from above (x: last reference, red: separation holds)")
+    if len(result.results) <= 12:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -145,10 +145,12 @@ class SwarmFlight(Flight):
         return await super()._land()
 
     def land_for_swarm(self, reason: str) -> None:
-        """Another vehicle's failsafe lands this one: a LAND failsafe in flight, as Ctrl-C before it."""
+        """Another vehicle's failsafe lands this one: a LAND failsafe in flight, as Ctrl-C before it; nothing when it
+        is landing already or its own failsafe has it."""
         if self.phase == Phase.CONTROL:
             self._trip(reason, Action.LAND)
-        else:
+        elif self.phase in (Phase.CONNECT, Phase.WAIT_POSITION, Phase.PRESTREAM, Phase.ARMING, Phase.ARMING_QUIET,
+                            Phase.TAKEOFF):
             self.request_stop("swarm_land")
 
     def _trip(self, reason: str, action: str) -> None:

@@ -11,7 +11,7 @@ import datetime as dt
 import logging
 import math
 import signal
-from collections.abc import Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -67,8 +67,12 @@ def vehicle_count(cfg: AppConfig, vehicles: int | None) -> int:
 
 
 async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[AppConfig], VehicleLink],
-                    log_dir: str | None = None) -> SwarmResult:
-    """Fly every vehicle at once (links already reachable at ``urls``); Ctrl-C / SIGTERM land all."""
+                    log_dir: str | None = None,
+                    scenario: Callable[[Swarm], Awaitable[None]] | None = None) -> SwarmResult:
+    """Fly every vehicle at once (links already reachable at ``urls``); Ctrl-C / SIGTERM land all.
+
+    ``scenario(swarm)`` runs alongside once the links are open (tests, scripts); it is cancelled at the end.
+    """
     n = len(urls)
     if cfg.link.backend == "mavsdk":
         raise ConfigError("link.backend: a swarm flies over the pymavlink backend (HOME_POSITION gives its frame)")
@@ -84,7 +88,12 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
     try:
         for link in links:
             await link.open()
+        side = asyncio.create_task(scenario(swarm)) if scenario else None
         results = list(await asyncio.gather(*(f.run() for f in swarm.flights)))
+        if side is not None:
+            if side.done() and not side.cancelled() and side.exception() is not None:
+                raise side.exception()  # type: ignore[misc]
+            side.cancel()
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)

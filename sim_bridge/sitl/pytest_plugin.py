@@ -4,6 +4,9 @@
 vehicle in its own thread, bound to a free port on 127.0.0.1 and streaming to another free
 port that the client listens on (``sitl.url``, e.g. ``udpin://127.0.0.1:PORT``), and returns a
 :class:`~sim_bridge.sitl.handle.SitlHandle`. Every vehicle the test started is stopped at teardown.
+``sitl_swarm`` is its swarm form: ``swarm = sitl_swarm(3, speed=10.0)`` starts one swarm SITL of 3
+vehicles (system ids 1..3, homes on the spawn grid), each streaming to its own free port
+(``swarm.urls``), and returns a :class:`SwarmHandle`.
 """
 
 from __future__ import annotations
@@ -65,6 +68,44 @@ def sitl_vehicle() -> Iterator[Callable[..., SitlHandle]]:
         handle = SitlHandle(make_sitl_config(**kwargs)).start()
         handles.append(handle)
         return handle
+
+    yield start
+    for handle in handles:
+        handle.stop()
+
+
+class SwarmHandle:
+    """What :func:`sitl_swarm` returns: the running :class:`~sim_bridge.sitl.handle.SitlHandle` of a swarm SITL."""
+
+    def __init__(self, handle: SitlHandle, urls: list[str]) -> None:
+        self.handle = handle
+        self.urls = urls
+
+    def state(self, i: int) -> Any:
+        """Vehicle ``i``'s :class:`~sim_bridge.sitl.server.VehicleState` (its local NED frame)."""
+        return self.handle.call(lambda s: s.state(i))
+
+    def call(self, fn: Callable[[Any], Any]) -> Any:
+        """Run ``fn(swarm_sitl)`` in the SITL's thread (see :meth:`SitlHandle.call`)."""
+        return self.handle.call(fn)
+
+
+@pytest.fixture
+def sitl_swarm() -> Iterator[Callable[..., SwarmHandle]]:
+    """Factory fixture: ``sitl_swarm(n, spacing_m=4.0, autopilot=, speed=, ...)`` -> :class:`SwarmHandle`."""
+    handles: list[SitlHandle] = []
+
+    from sim_bridge.sitl.handle import SitlHandle
+    from sim_bridge.sitl.swarm import SwarmSitl, instance_config, spawn_points
+
+    def start(n: int, spacing_m: float = 4.0, **kwargs: Any) -> SwarmHandle:
+        base = make_sitl_config(**kwargs)
+        base = replace(base, swarm=replace(base.swarm, vehicles=n, spacing_m=spacing_m))
+        configs = [replace(instance_config(base, i, p), remote_port=free_udp_port(), gcs_remote_port=free_udp_port())
+                   for i, p in enumerate(spawn_points(n, spacing_m, base.swarm.columns))]
+        handle = SitlHandle(base, lambda cfg: SwarmSitl(cfg, configs)).start()
+        handles.append(handle)
+        return SwarmHandle(handle, [f"udpin://{c.remote_host}:{c.remote_port}" for c in configs])
 
     yield start
     for handle in handles:

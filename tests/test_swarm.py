@@ -1,0 +1,202 @@
+"""The swarm: geometry (pure), the swarm SITL's conventions and shared wind, and the app flying 3 vehicles.
+
+The flights run a 3-vehicle swarm SITL in this process faster than real time over real UDP on
+127.0.0.1; the app follows each vehicle's clock.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import signal
+import time
+from dataclasses import replace
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from esaf2c_offboard.cli import make_link
+from esaf2c_offboard.config import SwarmConfig, load_config
+from esaf2c_offboard.phases import Phase
+from esaf2c_offboard.swarm.formation import formation_slots, home_offsets_ned, separation
+from esaf2c_offboard.swarm.run import fly_swarm, swarm_urls
+from sim_bridge.sitl.config import HomeConfig, SitlConfig, SwarmSpawn
+from sim_bridge.sitl.swarm import SwarmSitl, home_at, instance_config, spawn_points
+from sim_bridge.world.environment import EnvironmentConfig
+from sim_bridge.world.wind import WindConfig
+
+HOVER_5S = "mission.points=[{x_m=0.5, y_m=0.0, alt_m=1.0, hold_s=5.0}]"
+
+
+# ------------------------------------------------------------------ geometry
+def test_grid_slots_are_centred_and_spaced() -> None:
+    slots = formation_slots(SwarmConfig(spacing_m=4.0), 4)
+    assert slots == [(-2.0, -2.0, 0.0), (-2.0, 2.0, 0.0), (2.0, -2.0, 0.0), (2.0, 2.0, 0.0)]
+    line = formation_slots(SwarmConfig(formation="line", spacing_m=3.0), 3)
+    assert line == [(0.0, -3.0, 0.0), (0.0, 0.0, 0.0), (0.0, 3.0, 0.0)]
+
+
+def test_explicit_offsets_need_one_slot_per_vehicle() -> None:
+    cfg = load_config(None, ['swarm.formation="offsets"', "swarm.offsets=[{north_m=1.0, east_m=2.0, up_m=0.5}]"])
+    assert formation_slots(cfg.swarm, 1) == [(1.0, 2.0, -0.5)]
+    with pytest.raises(ValueError, match="1 slots for 2 vehicles"):
+        formation_slots(cfg.swarm, 2)
+
+
+def test_home_offsets_recover_the_spawn_grid() -> None:
+    base = HomeConfig()
+    spawns = spawn_points(4, 4.0)
+    homes = [(h.lat_deg, h.lon_deg, h.alt_amsl_m) for h in (home_at(base, *p) for p in spawns)]
+    offsets = home_offsets_ned(homes)
+    for (n, e), o in zip(spawns, offsets):
+        assert o[0] == pytest.approx(n - 2.0, abs=0.01) and o[1] == pytest.approx(e - 2.0, abs=0.01)
+
+
+def test_separation_sees_a_head_on_pair_but_not_a_parallel_one() -> None:
+    pos = np.array([[0.0, 0.0, -1.0], [0.0, 3.0, -1.0]])
+    flying = np.array([True, True])
+    head_on = np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]])
+    parallel = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    assert separation(0, pos, head_on, flying, 1.5, 1.0) == (True, 3.0)
+    assert separation(0, pos, parallel, flying, 1.5, 1.0) == (False, 3.0)
+    assert separation(0, pos, head_on, np.array([True, False]), 1.5, 1.0) == (False, math.inf)
+
+
+def test_swarm_urls_follow_the_ports_of_vehicle_zero() -> None:
+    cfg = load_config(None, ['link.url="udpin://0.0.0.0:14540"'])
+    assert swarm_urls(cfg, 3) == ["udpin://0.0.0.0:14540", "udpin://0.0.0.0:14541", "udpin://0.0.0.0:14542"]
+    ardu = load_config(None, ['link.url="udpin://0.0.0.0:14550"', "swarm.port_step=10"])
+    assert swarm_urls(ardu, 2) == ["udpin://0.0.0.0:14550", "udpin://0.0.0.0:14560"]
+
+
+# ------------------------------------------------------------------ the swarm SITL
+def test_instances_follow_the_multi_vehicle_conventions() -> None:
+    px4 = [instance_config(SitlConfig(), i, (0.0, 4.0 * i)) for i in range(3)]
+    assert [(c.system_id, c.local_port, c.remote_port) for c in px4] == [(1, 14580, 14540), (2, 14581, 14541),
+                                                                          (3, 14582, 14542)]
+    ardu = instance_config(SitlConfig(autopilot="ardupilot"), 2, (0.0, 8.0))
+    assert (ardu.system_id, ardu.local_port, ardu.remote_port) == (3, 14600, 14560)
+    assert ardu.home.lon_deg > SitlConfig().home.lon_deg and ardu.home.lat_deg == SitlConfig().home.lat_deg
+
+
+@pytest.mark.parametrize("batch_from", [501, 1])
+def test_a_gust_front_reaches_each_vehicle_at_its_own_time(batch_from: int) -> None:
+    wind = WindConfig(gusts_enabled=True, gust_velocity_z_mps=0.0, gust_mean_interval_s=1.0)
+    env = EnvironmentConfig(wind=wind)
+    cfg = replace(SitlConfig(environment=env, local_port=0),
+                  swarm=SwarmSpawn(vehicles=3, spacing_m=10.0, columns=3, gust_front_mps=5.0, batch_from=batch_from))
+    sitl = SwarmSitl(cfg)
+    gusts = (sitl.batch.batch._gusts if sitl.batch.batch is not None  # type: ignore[union-attr]
+             else [q._gusts for q in sitl.batch.scalars])
+    g0, g1, g2 = gusts
+    assert g0.peak_ned_mps == g1.peak_ned_mps == g2.peak_ned_mps       # one gust for all
+    east = g0.peak_ned_mps[1] / math.hypot(*g0.peak_ned_mps[:2])       # the front's eastward share
+    assert g1.start_s - g0.start_s == pytest.approx(10.0 * east / 5.0)
+    assert g2.start_s - g0.start_s == pytest.approx(20.0 * east / 5.0)
+
+
+def test_swarm_vehicles_speak_with_their_own_ids_and_homes(sitl_swarm) -> None:
+    from sim_bridge.sitl.pytest_plugin import MavlinkClient
+
+    swarm = sitl_swarm(3, speed=5.0)
+    cfgs = swarm.call(lambda s: [v.config for v in s.vehicles])
+    for i, c in enumerate(cfgs):
+        port = swarm.handle.ports[i]
+        client = MavlinkClient(SimpleNamespace(config=c, ports=[port], vehicle_address=(c.bind_host, port)))
+        try:
+            home = client.wait("HOME_POSITION", 5.0)
+            assert home.get_srcSystem() == 1 + i
+            assert home.latitude == round(c.home.lat_deg * 1e7) and home.longitude == round(c.home.lon_deg * 1e7)
+        finally:
+            client.close()
+
+
+# ------------------------------------------------------------------ the app flying a swarm
+def fly(swarm, overrides: list[str], scenario=None, timeout_s: float = 60.0):
+    """Fly the app's swarm against ``swarm`` (a 3-vehicle swarm SITL in this process)."""
+    cfg = load_config(None, ['log.dir=""', "link.connect_timeout_s=5.0", "failsafe.position_max_age_s=1.0",
+                             HOVER_5S, "log.settle_s=2.5", *overrides])
+    return asyncio.run(asyncio.wait_for(fly_swarm(cfg, swarm.urls, make_link, scenario=scenario), timeout_s))
+
+
+async def until_all_flying(sw, alt_m: float = 0.5, timeout_s: float = 30.0) -> None:
+    """Wait (wall-bounded) until every vehicle is in control above ``alt_m``."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if all(f.phase == Phase.CONTROL and f.vehicle.position is not None and -f.vehicle.position.pos_ned_m[2] > alt_m
+               for f in sw.flights):
+            return
+        await asyncio.sleep(0.02)
+    raise TimeoutError("not every vehicle flew")
+
+
+def test_three_vehicles_fly_their_slots_and_land(sitl_swarm) -> None:
+    swarm = sitl_swarm(3, speed=4.0)
+    result = fly(swarm, ["swarm.stagger_s=0.5"])
+    s = result.summary
+    assert result.exit_code == 0, s["exit"]
+    assert s["landed"] and all(v["landed"] and v["exit"] == "ok" for v in s["vehicles"])
+    assert [v["system_id"] for v in s["vehicles"]] == [1, 2, 3]
+    assert s["min_separation_m"] > 3.0 and s["separation_holds"] == 0
+    for v in s["vehicles"]:
+        assert v["rmse_settled_m"]["z"] < 0.15
+    # each vehicle flew its own slot: the last reference, in the common frame, is the point plus its slot
+    slots = formation_slots(SwarmConfig(), 3)
+    for r, o, slot in zip(result.results, result.offsets_ned_m, slots):
+        last = [x for x in r.samples if x.phase == Phase.CONTROL][-1]
+        assert last.ref[0] + o[0] == pytest.approx(0.5 + slot[0], abs=1e-6)
+        assert last.ref[1] + o[1] == pytest.approx(slot[1], abs=1e-6)
+
+
+def test_separation_guard_brakes_two_vehicles_flying_at_each_other(sitl_swarm) -> None:
+    swarm = sitl_swarm(2, speed=4.0)
+    # vehicles 0 and 1 spawn 4 m apart east; their slots are swapped, so they fly head on
+    result = fly(swarm, ['swarm.formation="offsets"', "swarm.offsets=[{east_m=2.0}, {east_m=-2.0}]",
+                         "swarm.min_separation_m=1.5", "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=5.0}]",
+                         "failsafe.max_error_m=10.0"])
+    s = result.summary
+    assert s["separation_holds"] >= 2, s                     # both braked
+    assert all(v["separation_holds"] >= 1 for v in s["vehicles"])
+    assert s["min_separation_m"] >= 1.0
+    assert s["landed"]
+    held = [x for r in result.results for x in r.samples if x.phase == Phase.SEPARATION]
+    assert held and all(x.u == (0.0, 0.0, 0.0) for x in held)
+
+
+@pytest.mark.parametrize("policy", ["own", "land_all"])
+def test_one_vehicles_failsafe_handles_that_vehicle_unless_land_all(sitl_swarm, policy: str) -> None:
+    swarm = sitl_swarm(3, speed=4.0)
+
+    async def cut_vehicle_1(sw) -> None:
+        await until_all_flying(sw)
+        swarm.call(lambda s: setattr(s.vehicles[1].tx_faults, "faults",
+                                     replace(s.vehicles[1].tx_faults.faults, loss=1.0)))
+
+    result = fly(swarm, [f'swarm.on_vehicle_failsafe="{policy}"', 'failsafe.stale_action="hold"',
+                         "mission.points=[{x_m=0.5, y_m=0.0, alt_m=1.0, hold_s=12.0}]"], cut_vehicle_1)
+    v = result.summary["vehicles"]
+    assert v[1]["exit"] == "stale_position"
+    others = [v[0], v[2]]
+    if policy == "own":
+        assert all(o["exit"] == "ok" and o["landed"] for o in others)
+    else:
+        assert all(o["exit"] == "swarm:stale_position@1" and o["landed"] for o in others)
+        assert result.summary["landing_all"] == "vehicle 1: stale_position"
+    states = [swarm.state(i) for i in (0, 2)]
+    assert all(st.landed for st in states)
+
+
+def test_ctrl_c_lands_every_vehicle(sitl_swarm) -> None:
+    swarm = sitl_swarm(3, speed=4.0)
+
+    async def interrupt(sw) -> None:
+        await until_all_flying(sw)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    result = fly(swarm, ["mission.points=[{x_m=0.5, y_m=0.0, alt_m=1.0, hold_s=30.0}]"], interrupt)
+    s = result.summary
+    assert result.exit_code == 1
+    assert all(v["exit"] == "signal:SIGINT" and v["landed"] for v in s["vehicles"]), s["exit"]
+    assert all(swarm.state(i).landed and not swarm.state(i).armed for i in range(3))

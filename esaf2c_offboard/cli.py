@@ -75,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start the bundled simulator (esaf2c-sitl) as a child process on loopback and fly it")
     p.add_argument("--sitl-autopilot", choices=tuple(FLAVOURS), default=PX4.name,
                    help="flavour of the simulated autopilot (with --sitl)")
-    p.add_argument("--speed", type=float, default=5.0, help="--sitl: simulation speed-up factor (default 5)")
+    p.add_argument("--speed", type=float, help="--sitl: simulation speed-up factor (default 5; a swarm of N: "
+                                                "10/N within [1, 5])")
     p.add_argument("--no-gusts", action="store_true", help="--sitl: no wind gusts")
     p.add_argument("--seed", type=int, default=0, help="--sitl: random seed of the simulated world")
     p.add_argument("--vehicles", type=int, metavar="N",
@@ -170,6 +171,16 @@ def _free_udp_ports(n: int, tries: int = 50) -> int:
     raise OSError(f"no {n} consecutive free UDP ports on 127.0.0.1")
 
 
+def swarm_sitl_speed(n: int) -> float:
+    """``--sitl --vehicles N`` without ``--speed``: 5 as one vehicle's up to 2 vehicles, then 10/N, at least 1.
+
+    One process steps every vehicle's loop: N vehicles at 100 Hz and K times real time are 100 N K steps per
+    second, so the speed-up falls with N to keep that near what one core does (a 10-vehicle swarm flies in
+    real time).
+    """
+    return max(1.0, min(5.0, 10.0 / n))
+
+
 async def fly_many(cfg: AppConfig, args: argparse.Namespace, n: int) -> SwarmResult:
     """``--vehicles N``: the swarm (and with ``--sitl`` the swarm SITL child streaming to N consecutive ports)."""
     child: asyncio.subprocess.Process | None = None
@@ -177,6 +188,8 @@ async def fly_many(cfg: AppConfig, args: argparse.Namespace, n: int) -> SwarmRes
         base = _free_udp_ports(n)
         cfg = replace(cfg, link=replace(cfg.link, url=f"udpin://127.0.0.1:{base}"),
                       swarm=replace(cfg.swarm, urls=(), port_step=1))
+        if not args.speed_given:
+            args.speed = swarm_sitl_speed(n)
         cmd = [*sitl_command(base, args), "--vehicles", str(n)]
         log.info("starting the swarm simulator: %s", " ".join(cmd[1:]))
         child = await asyncio.create_subprocess_exec(*cmd, stdin=asyncio.subprocess.DEVNULL, start_new_session=True)
@@ -219,6 +232,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    args.speed_given = args.speed is not None
+    if args.speed is None:
+        args.speed = 5.0
     if args.speed <= 0:
         parser.error(f"argument --speed: expected a positive number, got {args.speed:g}")
     try:

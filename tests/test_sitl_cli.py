@@ -15,7 +15,7 @@ FLAGS = ["--config", "--autopilot", "--bind", "--port", "--local-port", "--remot
          "--gcs-local-port", "--speed", "--seed", "--environment", "--gusts", "--turbulence", "--noise",
          "--vehicle", "--signing-key", "--home",
          "--rate", "--loss", "--delay", "--jitter", "--duplicate", "--reorder", "--prearm-delay",
-         "--offboard-loss-timeout", "--offboard-loss-action", "--guided-timeout", "--vehicles", "--duration",
+         "--offboard-loss-timeout", "--offboard-loss-action", "--guided-timeout", "--system-id", "--vehicles", "--duration",
          "--verbose"]
 
 

@@ -200,3 +200,34 @@ def test_ctrl_c_lands_every_vehicle(sitl_swarm) -> None:
     assert result.exit_code == 1
     assert all(v["exit"] == "signal:SIGINT" and v["landed"] for v in s["vehicles"]), s["exit"]
     assert all(swarm.state(i).landed and not swarm.state(i).armed for i in range(3))
+
+
+def test_three_single_vehicle_processes_in_the_px4_convention_fly_from_one_app(tmp_path) -> None:
+    """Three ``esaf2c-sitl`` processes as PX4 instances 0-2 (system id 1+i, streaming to base+i), homes 4 m apart."""
+    import subprocess
+    import sys
+
+    from esaf2c_offboard.cli import _free_udp_ports
+    from sim_bridge.sitl.swarm import home_at
+
+    base = _free_udp_ports(3)
+    procs = []
+    for i in range(3):
+        h = home_at(HomeConfig(), 0.0, 4.0 * i)
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "sim_bridge.sitl", "--speed", "2", "--port", str(base + i), "--local-port", "0",
+             "--system-id", str(1 + i), "--home", f"{h.lat_deg},{h.lon_deg},{h.alt_amsl_m}"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    try:
+        cfg = load_config(None, [f'link.url="udpin://127.0.0.1:{base}"', 'log.dir=""', "link.connect_timeout_s=20.0",
+                                 "failsafe.position_max_age_s=1.0", 'swarm.formation="line"', HOVER_5S])
+        result = asyncio.run(asyncio.wait_for(fly_swarm(cfg, swarm_urls(cfg, 3), make_link), 90.0))
+    finally:
+        for p in procs:
+            p.terminate()
+            p.wait(10.0)
+    s = result.summary
+    assert result.exit_code == 0, s["exit"]
+    assert [v["system_id"] for v in s["vehicles"]] == [1, 2, 3] and s["landed"]
+    assert [o[1] for o in result.offsets_ned_m] == pytest.approx([-4.0, 0.0, 4.0], abs=0.01)
+    assert s["min_separation_m"] > 3.0

@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 Suite = Callable[[bool], dict[str, float]]
 
 #: modules of other engineers, each with ``suite(quick: bool) -> dict[str, float]``.
-SUITES = ["sim_bridge.bench.study", "sim_bridge.bench.app"]
+SUITES = ["sim_bridge.bench.study", "sim_bridge.bench.app", "sim_bridge.bench.swarm"]
 
 #: figure -> (comparison, bound) it should meet; printed next to the value.
 TARGETS: dict[str, tuple[str, float]] = {
@@ -55,6 +55,8 @@ TARGETS: dict[str, tuple[str, float]] = {
     "app_latency_p50_us": ("<=", 500.0),
     "app_latency_p99_us": ("<=", 3000.0),
     "app_max_rate_hz": (">=", 500.0),
+    "swarm_vehicles_100hz": (">=", 50.0),
+    "swarm_latency_p99_us": ("<=", 5000.0),
 }
 
 #: ratio figure -> (numerator, denominator); used when a suite did not measure the ratio itself

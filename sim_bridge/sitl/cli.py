@@ -77,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PX4 offboard-loss failsafe (default hold)")
     p.add_argument("--guided-timeout", dest="guided_timeout_s", type=float, metavar="S",
                    help="ArduPilot GUID_TIMEOUT: seconds before a velocity setpoint stops (default 3)")
+    p.add_argument("--system-id", dest="system_id", type=int, metavar="N",
+                   help="our MAVLink system id (default 1; PX4 instance i: 1+i)")
     p.add_argument("--vehicles", type=int, metavar="N",
                    help="N vehicles on one plant (swarm.vehicles), instance i: system id 1+i, ports +i (PX4) "
                         "or +10 i (ArduPilot), spawned swarm.spacing_m apart (default 1)")
@@ -88,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: flags that set a key of the [sitl] table
 _SITL_FLAGS = ("autopilot", "bind_host", "local_port", "remote_host", "remote_port", "gcs", "gcs_local_port",
-               "gcs_remote_port", "speed", "seed", "environment", "vehicle", "signing_key")
+               "gcs_remote_port", "speed", "seed", "environment", "vehicle", "signing_key", "system_id")
 #: flags that set a key of the flown flavour's rules table
 _RULE_FLAGS = ("prearm_delay_s", "offboard_loss_timeout_s", "offboard_loss_action", "guided_timeout_s")
 

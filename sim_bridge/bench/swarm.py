@@ -1,0 +1,101 @@
+"""Swarm figures for ``esaf2c-study bench``: how many vehicles one app process holds at 100 Hz, and its latency.
+
+The app (``esaf2c_offboard.swarm``: a pymavlink link, a flight and three ESAF2C axes per vehicle)
+flies a hover with N vehicles of a swarm SITL running in a child process (``esaf2c-sitl --vehicles
+N``, real time, LOCAL_POSITION_NED at 100 Hz), loop on each vehicle's clock at 100 Hz.
+
+- ``swarm_vehicles_100hz``: the largest N of :data:`SIZES` at which every vehicle exits ok with under
+  1 % missed deadlines and at least 99 control steps per wall second (so a SITL that fell behind real time
+  does not pass for a held loop); the search stops at the first N that fails (target >= 50).
+- ``swarm_latency_p99_us``: the p99 over all vehicles of LOCAL_POSITION_NED received to setpoint sent, N = 50
+  (target <= 5000).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import subprocess
+import sys
+import time
+from typing import Any
+
+FIGURES = ("swarm_vehicles_100hz", "swarm_latency_p99_us")
+SIZES = (10, 25, 50, 100, 200)
+LATENCY_N = 50
+log = logging.getLogger(__name__)
+
+
+def _wall_rate_hz(result: Any) -> float:
+    """Control steps per wall second over a vehicle's mission."""
+    from esaf2c_offboard.phases import Phase
+
+    wall = [s.wall_s for s in result.samples if s.phase == Phase.CONTROL]
+    return (len(wall) - 1) / (wall[-1] - wall[0]) if len(wall) > 1 and wall[-1] > wall[0] else 0.0
+
+
+def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
+    """Fly ``n`` vehicles against a swarm SITL child for ``hold_s`` of hover; the swarm summary plus wall rates."""
+    from esaf2c_offboard.cli import _free_udp_ports, make_link
+    from esaf2c_offboard.config import load_config
+    from esaf2c_offboard.swarm.run import fly_swarm, swarm_urls
+
+    base = _free_udp_ports(n)
+    cfg = load_config(None, [
+        f'link.url="udpin://127.0.0.1:{base}"', "loop.rate_hz=100.0", 'loop.clock="vehicle"', 'log.dir=""',
+        f"mission.points=[{{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s={hold_s}}}]", "link.connect_timeout_s=30.0",
+        "failsafe.position_max_age_s=1.0", "swarm.home_timeout_s=30.0", "failsafe.fence_north_m=[-100.0, 100.0]",
+        "failsafe.fence_east_m=[-100.0, 100.0]"])
+    cmd = [sys.executable, "-m", "sim_bridge.sitl", "--vehicles", str(n), "--speed", "1", "--port", str(base),
+           "--local-port", "0", "--rate", "local_position_ned=100"]
+    child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        result = asyncio.run(fly_swarm(cfg, swarm_urls(cfg, n), make_link))
+    finally:
+        child.terminate()
+        try:
+            child.wait(10.0)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+    s = result.summary
+    s["wall_rate_hz"] = [_wall_rate_hz(r) for r in result.results]
+    return s
+
+
+def held(s: dict[str, Any]) -> bool:
+    """Every vehicle exited ok, missed under 1 % of its deadlines and stepped at least 99 times per wall second."""
+    return all(v["exit"] == "ok" and v["steps"] > 0 and v["missed_deadlines"] / v["steps"] < 0.01 and w >= 99.0
+               for v, w in zip(s["vehicles"], s["wall_rate_hz"]))
+
+
+def suite(quick: bool) -> dict[str, float]:
+    """The swarm figures (see the module docstring)."""
+    hold_s = 4.0 if quick else 10.0
+    out: dict[str, float] = {}
+    best = 0
+    for n in SIZES:
+        t0 = time.monotonic()
+        s = fly_swarm_once(n, hold_s)
+        worst = max((v["missed_deadlines"] / max(v["steps"], 1) for v in s["vehicles"]), default=1.0)
+        log.info("swarm of %d: exit %s, worst missed %.2f %%, least wall rate %.1f Hz, p99 %s us (%.0f s)", n,
+                 s["exit"], 100 * worst, min(s["wall_rate_hz"], default=0.0), s["latency_us"]["p99"],
+                 time.monotonic() - t0)
+        if n == LATENCY_N and s["latency_us"]["p99"] is not None:
+            out["swarm_latency_p99_us"] = float(s["latency_us"]["p99"])
+        if not held(s):
+            break
+        best = n
+    out["swarm_vehicles_100hz"] = float(best)
+    if "swarm_latency_p99_us" not in out:
+        s = fly_swarm_once(LATENCY_N, hold_s)
+        if s["latency_us"]["p99"] is not None:
+            out["swarm_latency_p99_us"] = float(s["latency_us"]["p99"])
+    return out
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO)
+    print(suite(quick=True))

@@ -51,7 +51,8 @@ def instance_config(base: SitlConfig, i: int, spawn_ne_m: tuple[float, float]) -
     """
     step = PORT_STEP[base.autopilot] * i
     return replace(base, system_id=1 + i, local_port=base.local_port and base.local_port + step,
-                   remote_port=base.remote_port + step, gcs_local_port=base.gcs_local_port and base.gcs_local_port + step,
+                   remote_port=base.remote_port + step,
+                   gcs_local_port=base.gcs_local_port and base.gcs_local_port + step,
                    gcs_remote_port=base.gcs_remote_port + step, seed=base.seed + i,
                    home=home_at(base.home, *spawn_ne_m), swarm=replace(base.swarm, vehicles=1))
 

@@ -152,7 +152,7 @@ async def fly(cfg: AppConfig, args: argparse.Namespace) -> FlightResult:
     return result
 
 
-def _free_udp_ports(n: int, tries: int = 50) -> int:
+def free_udp_ports(n: int, tries: int = 50) -> int:
     """The first of ``n`` consecutive UDP ports on 127.0.0.1 that nothing is bound to right now."""
     for _ in range(tries):
         base = _free_udp_port()
@@ -185,7 +185,7 @@ async def fly_many(cfg: AppConfig, args: argparse.Namespace, n: int) -> SwarmRes
     """``--vehicles N``: the swarm (and with ``--sitl`` the swarm SITL child streaming to N consecutive ports)."""
     child: asyncio.subprocess.Process | None = None
     if args.sitl:
-        base = _free_udp_ports(n)
+        base = free_udp_ports(n)
         cfg = replace(cfg, link=replace(cfg.link, url=f"udpin://127.0.0.1:{base}"),
                       swarm=replace(cfg.swarm, urls=(), port_step=1))
         if not args.speed_given:

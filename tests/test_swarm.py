@@ -207,10 +207,10 @@ def test_three_single_vehicle_processes_in_the_px4_convention_fly_from_one_app(t
     import subprocess
     import sys
 
-    from esaf2c_offboard.cli import _free_udp_ports
+    from esaf2c_offboard.cli import free_udp_ports
     from sim_bridge.sitl.swarm import home_at
 
-    base = _free_udp_ports(3)
+    base = free_udp_ports(3)
     procs = []
     for i in range(3):
         h = home_at(HomeConfig(), 0.0, 4.0 * i)

@@ -37,11 +37,11 @@ def _wall_rate_hz(result: Any) -> float:
 
 def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
     """Fly ``n`` vehicles against a swarm SITL child for ``hold_s`` of hover; the swarm summary plus wall rates."""
-    from esaf2c_offboard.cli import _free_udp_ports, make_link
+    from esaf2c_offboard.cli import free_udp_ports, make_link
     from esaf2c_offboard.config import load_config
     from esaf2c_offboard.swarm.run import fly_swarm, swarm_urls
 
-    base = _free_udp_ports(n)
+    base = free_udp_ports(n)
     cfg = load_config(None, [
         f'link.url="udpin://127.0.0.1:{base}"', "loop.rate_hz=100.0", 'loop.clock="vehicle"', 'log.dir=""',
         f"mission.points=[{{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s={hold_s}}}]", "link.connect_timeout_s=30.0",

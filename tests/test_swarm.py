@@ -231,3 +231,16 @@ def test_three_single_vehicle_processes_in_the_px4_convention_fly_from_one_app(t
     assert [v["system_id"] for v in s["vehicles"]] == [1, 2, 3] and s["landed"]
     assert [o[1] for o in result.offsets_ned_m] == pytest.approx([-4.0, 0.0, 4.0], abs=0.01)
     assert s["min_separation_m"] > 3.0
+
+
+def test_bad_swarm_settings_are_named(capsys) -> None:
+    from esaf2c_offboard.cli import main
+    from esaf2c_offboard.config import ConfigError
+
+    assert main(["--vehicles", "0"]) == 2
+    assert "--vehicles / swarm.vehicles: expected 1 to 500, got 0" in capsys.readouterr().err
+    cfg = load_config(None, ['swarm.urls=["udpin://0.0.0.0:14540"]'])
+    with pytest.raises(ConfigError, match="swarm.urls: 1 URLs for 2 vehicles"):
+        swarm_urls(cfg, 2)
+    with pytest.raises(ConfigError, match="serial link has no next ports"):
+        swarm_urls(load_config(None, ['link.url="serial:///dev/ttyUSB0:57600"']), 2)

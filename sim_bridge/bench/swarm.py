@@ -9,6 +9,9 @@ N``, real time, LOCAL_POSITION_NED at 100 Hz), loop on each vehicle's clock at 1
   does not pass for a held loop); the search stops at the first N that fails (target >= 50).
 - ``swarm_latency_p99_us``: the p99 over all vehicles of LOCAL_POSITION_NED received to setpoint sent, N = 50
   (target <= 5000).
+- ``swarm_step_cpu_us``: CPU time of the app's process per control step of one vehicle (receive, parse, the
+  flight's step with the guard, send, log) in the first run (N = 10): 1e4 / this bounds the vehicles one free
+  core holds at 100 Hz, whatever the load of the machine.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import sys
 import time
 from typing import Any
 
-FIGURES = ("swarm_vehicles_100hz", "swarm_latency_p99_us")
+FIGURES = ("swarm_vehicles_100hz", "swarm_latency_p99_us", "swarm_step_cpu_us")
 SIZES = (10, 25, 50, 100, 200)
 LATENCY_N = 50
 log = logging.getLogger(__name__)
@@ -51,6 +54,7 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
            "--local-port", "0", "--rate", "local_position_ned=100"]
     child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    cpu0 = time.process_time()
     try:
         result = asyncio.run(fly_swarm(cfg, swarm_urls(cfg, n), make_link))
     finally:
@@ -61,6 +65,7 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
             child.kill()
             child.wait()
     s = result.summary
+    s["cpu_s"] = time.process_time() - cpu0
     s["wall_rate_hz"] = [_wall_rate_hz(r) for r in result.results]
     return s
 
@@ -83,6 +88,8 @@ def suite(quick: bool) -> dict[str, float]:
         log.info("swarm of %d: exit %s, worst missed %.2f %%, least wall rate %.1f Hz, p99 %s us (%.0f s)", n,
                  s["exit"], 100 * worst, min(s["wall_rate_hz"], default=0.0), s["latency_us"]["p99"],
                  time.monotonic() - t0)
+        if n == SIZES[0]:
+            out["swarm_step_cpu_us"] = 1e6 * s["cpu_s"] / max(sum(int(v["steps"]) for v in s["vehicles"]), 1)
         if n == LATENCY_N and s["latency_us"]["p99"] is not None:
             out["swarm_latency_p99_us"] = float(s["latency_us"]["p99"])
         if not held(s):

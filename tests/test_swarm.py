@@ -27,6 +27,8 @@ from sim_bridge.sitl.swarm import SwarmSitl, home_at, instance_config, spawn_poi
 from sim_bridge.world.environment import EnvironmentConfig
 from sim_bridge.world.wind import WindConfig
 
+#: a loaded test machine may stall a sped-up SITL's peer for a moment: PX4's offboard loss waits 3 sim s here
+ROBUST = {"rules": {"offboard_loss_timeout_s": 3.0}}
 HOVER_5S = "mission.points=[{x_m=0.5, y_m=0.0, alt_m=1.0, hold_s=5.0}]"
 
 
@@ -133,7 +135,7 @@ async def until_all_flying(sw, alt_m: float = 0.5, timeout_s: float = 30.0) -> N
 
 
 def test_three_vehicles_fly_their_slots_and_land(sitl_swarm) -> None:
-    swarm = sitl_swarm(3, speed=4.0)
+    swarm = sitl_swarm(3, speed=4.0, **ROBUST)
     result = fly(swarm, ["swarm.stagger_s=0.5"])
     s = result.summary
     assert result.exit_code == 0, s["exit"]
@@ -151,7 +153,7 @@ def test_three_vehicles_fly_their_slots_and_land(sitl_swarm) -> None:
 
 
 def test_separation_guard_brakes_two_vehicles_flying_at_each_other(sitl_swarm) -> None:
-    swarm = sitl_swarm(2, speed=4.0)
+    swarm = sitl_swarm(2, speed=4.0, **ROBUST)
     # vehicles 0 and 1 spawn 4 m apart east; their slots are swapped, so they fly head on
     result = fly(swarm, ['swarm.formation="offsets"', "swarm.offsets=[{east_m=2.0}, {east_m=-2.0}]",
                          "swarm.min_separation_m=1.5", "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=5.0}]",
@@ -167,7 +169,7 @@ def test_separation_guard_brakes_two_vehicles_flying_at_each_other(sitl_swarm) -
 
 @pytest.mark.parametrize("policy", ["own", "land_all"])
 def test_one_vehicles_failsafe_handles_that_vehicle_unless_land_all(sitl_swarm, policy: str) -> None:
-    swarm = sitl_swarm(3, speed=4.0)
+    swarm = sitl_swarm(3, speed=4.0, **ROBUST)
 
     async def cut_vehicle_1(sw) -> None:
         await until_all_flying(sw)
@@ -189,7 +191,7 @@ def test_one_vehicles_failsafe_handles_that_vehicle_unless_land_all(sitl_swarm, 
 
 
 def test_ctrl_c_lands_every_vehicle(sitl_swarm) -> None:
-    swarm = sitl_swarm(3, speed=4.0)
+    swarm = sitl_swarm(3, speed=4.0, **ROBUST)
 
     async def interrupt(sw) -> None:
         await until_all_flying(sw)

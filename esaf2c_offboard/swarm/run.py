@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
-import logging
 import math
 import signal
 from collections.abc import Awaitable, Callable, Sequence
@@ -26,8 +25,6 @@ from esaf2c_offboard.link.url import parse_url
 from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.phases import Phase
 from esaf2c_offboard.swarm.fleet import Swarm, SwarmFlight
-
-log = logging.getLogger(__name__)
 
 
 @dataclass

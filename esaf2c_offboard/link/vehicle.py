@@ -54,6 +54,8 @@ class VehicleState:
     odometry_reset_counter: int | None = None
     counters: LinkCounters = field(default_factory=LinkCounters)
     statustexts: deque[str] = field(default_factory=lambda: deque(maxlen=50))
+    #: the last finite HOME_POSITION: latitude, longitude (deg), altitude AMSL (m); None before one
+    home: tuple[float, float, float] | None = None
     _position_event: asyncio.Event = field(default_factory=asyncio.Event, repr=False)
     _unstepped: deque[Position] = field(default_factory=lambda: deque(maxlen=POSITION_BACKLOG), repr=False)
 

@@ -104,7 +104,11 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
 
 def swarm_summary(swarm: Swarm, results: Sequence[FlightResult]) -> dict[str, Any]:
     """The swarm summary: each vehicle's summary, the least separation seen, the pooled loop rate and latency."""
-    lat = [s.latency_us for r in results for s in r.samples if s.phase == Phase.CONTROL and s.latency_us is not None]
+    lat = metrics.LogHistogram()   # pooled over the vehicles, as each flight's own summary bins its latency
+    for r in results:
+        for s in r.samples:
+            if s.phase == Phase.CONTROL and s.latency_us is not None:
+                lat.add(s.latency_us)
     rates = [r.summary["loop_rate_hz"] for r in results if r.summary.get("loop_rate_hz")]
     bad = [f"vehicle {i}: {r.exit_reason}" for i, r in enumerate(results) if r.exit_code != 0]
     return {
@@ -117,7 +121,7 @@ def swarm_summary(swarm: Swarm, results: Sequence[FlightResult]) -> dict[str, An
         "landing_all": swarm.landing_all,
         "loop_rate_hz": float(np.mean(rates)) if rates else None,
         "missed_deadlines": sum(int(r.summary.get("missed_deadlines") or 0) for r in results),
-        "latency_us": {"p50": metrics.percentile(lat, 50), "p99": metrics.percentile(lat, 99)},
+        "latency_us": {"p50": lat.percentile(50), "p99": lat.percentile(99)},
     }
 
 

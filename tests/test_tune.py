@@ -99,7 +99,9 @@ def test_without_the_chattering_weight_the_best_rmse_beats_every_random_set(tmp_
     cfg_path = tmp_path / "study.toml"
     cfg_path.write_text(TINY_TOML.replace('local_fraction = 0.5', 'local_fraction = 0.5\ntv_weight_s = 0.0\nlimit_weight_m = 0.0'))
     cfg = load_study_config(cfg_path)
-    result = tune.tune(cfg, "pid", 4, "disturbance", load_vehicle_params(), load_environment())
+    params = load_vehicle_params()
+    result = tune.tune(cfg, "pid", 4, "disturbance", params, load_environment(),
+                       plants=tune.tuning_plants(cfg, params, ["nominal"]))   # one plant: the worst is the mean
     for axis in AXES:
         assert result["cost"][axis] == result["rmse"][axis]
         assert result["rmse"][axis] <= result["spread"][axis]["p10"] + 1e-12

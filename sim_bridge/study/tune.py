@@ -3,13 +3,15 @@
 The budget K is the number of parameter sets tried per axis. Each set flies the app's control path
 on every training seed (kept apart from the evaluation seeds) of one case on every plant of
 ``tune.plants`` (default: nominal, +50 ms latency, a velocity loop half as fast, +15 % mass, a fifth
-of the setpoints lost), and its cost on an axis is the mean over those runs of
+of the setpoints lost, +100 ms), and its cost on an axis is, on the worst of those plants, the mean
+over the seeds of
 
     RMSE (eq. 35, m) + ``tv_weight_s`` x command variation per second in the steady window
                      + ``limit_weight_m`` x share of the steady window the controller sits at u_max,
 
 so a set that limit-cycles on any plant (a bang-bang command in steady state) never wins on its
-RMSE alone. The search runs in two stages because the axes are not independent: a vehicle whose
+RMSE elsewhere: robust is the worst case here, not the mean (a mean over five plants let an
+aggressive altitude controller win that cycled on the slower ones). The search runs in two stages because the axes are not independent: a vehicle whose
 altitude controller is poor takes off late, and that spoils its x and y errors. Stage z tunes the
 altitude controller with x and y on the starting parameters; stage xy then tunes x and y (flown
 together, scored separately) with z on the stage-z winner. Each stage spends ``1 - local_fraction``
@@ -76,7 +78,8 @@ def hypercube(d: int, n: int, seed: int, centre: np.ndarray | None = None, width
 
 def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[Mapping[str, Mapping[str, Any]]],
              seeds: Sequence[int], plants: Mapping[str, Any], env: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Robust cost and mean RMSE (m) per candidate and axis, each (K, 3), over ``seeds`` x ``plants``.
+    """Robust cost (the worst plant's mean over the seeds) and mean RMSE (m) per candidate and axis, each (K, 3),
+    over ``seeds`` x ``plants``.
 
     ``plants`` maps a plant name (nominal or a perturbation) to its ``VehicleParams``. A candidate
     maps each axis to its parameter overrides; a run whose numbers are not finite costs infinity.
@@ -106,7 +109,7 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
             c_runs.append(rmse + tw * tv_rate + lw * at_limit)
             r_runs.append(rmse)
         rmse = np.concatenate(r_runs).mean(axis=0)
-        cost = np.concatenate(c_runs).mean(axis=0)
+        cost = np.max([c.mean(axis=0) for c in c_runs], axis=0)   # the worst plant's mean over the seeds
         rmses[k] = np.where(np.isfinite(rmse), rmse, np.inf)
         costs[k] = np.where(np.isfinite(cost), cost, np.inf)
     return costs, rmses

@@ -3,10 +3,11 @@
 connect -> wait for a valid position -> pre-stream setpoints (PX4) -> OFFBOARD / GUIDED,
 checked in the HEARTBEAT -> arm (retried within a bounded wait) -> take off to the mission's
 first altitude, a phase of its own (ArduCopter: MAV_CMD_NAV_TAKEOFF; PX4: the controllers
-climb straight up) -> fly the mission, its clock started at that altitude -> land -> disarm. One ESAF2C (or PID, T1-FSMC, IT2-FSMC) per NED axis turns
-e = x_d - x and edot = v_d - v into a velocity setpoint (m/s), slew-limited per axis and
-held to the velocity limits (the horizontal ones on the norm of (vx, vy)), sent velocity-only
-with yaw held. Each control step runs ``Flight.STEP`` in order: the failsafe checks in their
+climb straight up) -> fly the mission, its clock started at that altitude -> land -> disarm.
+Each step flies the one control path (``control.path.ControlPath``): the state predicted over
+the loop's dead time, e = x_d - x and edot = v_d - v into one ESAF2C (or PID, T1-FSMC, IT2-FSMC)
+per NED axis, the velocity setpoint (m/s) slew-limited and held to the velocity limits (the
+horizontal ones on the norm of (vx, vy)), sent velocity-only with yaw held. Each control step runs ``Flight.STEP`` in order: the failsafe checks in their
 priority (vehicle reboot, position reset, mode taken, stale position, geofence, runaway) between the stages
 that compute what the next ones need.
 

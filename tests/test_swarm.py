@@ -135,7 +135,9 @@ async def until_all_flying(sw, alt_m: float = 0.5, timeout_s: float = 30.0) -> N
 
 
 def test_three_vehicles_fly_their_slots_and_land(sitl_swarm) -> None:
-    swarm = sitl_swarm(3, speed=4.0, **ROBUST)
+    # 2x, not 4x: the swarm SITL and the three flights share this process (one GIL), and at 4x their queues
+    # added about a second of loop latency (a setpoint acted ~1.5 s late), a loop no controller is tuned for
+    swarm = sitl_swarm(3, speed=2.0, **ROBUST)
     result = fly(swarm, ["swarm.stagger_s=0.5"])
     s = result.summary
     assert result.exit_code == 0, s["exit"]

@@ -274,8 +274,8 @@ def tuned_toml(results: Sequence[Mapping[str, Any]], command: str) -> str:
     head.append(f"# case {r0['case']} on the plants {', '.join(r0['plants'])}, budget {r0['budget']} parameter sets "
                 f"per axis, training seeds {seeds[0]}..{seeds[-1]}, search seed {r0['search_seed']};")
     head.append("# every parameter of each controller as it was flown (4 significant digits), so the file flies as it is.")
-    head.append(f"# cost = mean RMSE + {r0['tv_weight_s']:g} s x steady command variation per second "
-                f"+ {r0['limit_weight_m']:g} m x steady share at the command limit (docs/study.md, \"Fair tuning\").")
+    head.append(f"# cost = on the worst plant, the mean over the seeds of RMSE + {r0['tv_weight_s']:g} s x steady command "
+                f"variation per second + {r0['limit_weight_m']:g} m x steady share at the command limit (docs/study.md).")
     body = {}
     for r in results:
         head.append(f"# {r['controller']}: training RMSE (m) " + ", ".join(f"{a} {r['rmse'][a]:.4f}" for a in AXES))

@@ -10,8 +10,8 @@ over the seeds of
                      + ``limit_weight_m`` x share of the steady window the controller sits at u_max,
 
 so a set that limit-cycles on any plant (a bang-bang command in steady state) never wins on its
-RMSE elsewhere: robust is the worst case here, not the mean (a mean over five plants let an
-aggressive altitude controller win that cycled on the slower ones). The search runs in two stages because the axes are not independent: a vehicle whose
+RMSE elsewhere: robust is the worst case here, not the mean (a mean over the plants would dilute a
+cycle on one of them by their number). The search runs in two stages because the axes are not independent: a vehicle whose
 altitude controller is poor takes off late, and that spoils its x and y errors. Stage z tunes the
 altitude controller with x and y on the starting parameters; stage xy then tunes x and y (flown
 together, scored separately) with z on the stage-z winner. Each stage spends ``1 - local_fraction``

@@ -113,10 +113,15 @@ def make_link(cfg: AppConfig) -> VehicleLink:
                        **common)
 
 
+#: ``--sitl``'s speed-up of one vehicle when ``--speed`` is not given
+SITL_SPEED = 5.0
+
+
 def sitl_command(port: int, args: argparse.Namespace) -> list[str]:
     """The ``esaf2c-sitl`` child process that sends to our UDP ``port`` (as PX4 SITL sends to 14540)."""
+    speed = args.speed if args.speed is not None else SITL_SPEED
     cmd = [sys.executable, "-m", "sim_bridge.sitl", "--autopilot", args.sitl_autopilot,
-           "--speed", f"{args.speed:g}", "--port", str(port), "--local-port", "0", "--seed", str(args.seed)]
+           "--speed", f"{speed:g}", "--port", str(port), "--local-port", "0", "--seed", str(args.seed)]
     if not args.no_gusts:
         cmd.append("--gusts")
     return cmd
@@ -236,7 +241,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     args.speed_given = args.speed is not None
     if args.speed is None:
-        args.speed = 5.0
+        args.speed = SITL_SPEED
     if args.speed <= 0:
         parser.error(f"argument --speed: expected a positive number, got {args.speed:g}")
     try:

@@ -85,3 +85,13 @@ def test_a_taken_local_port_falls_back_to_a_free_one(sitl_vehicle) -> None:
         taken = s.getsockname()[1]
         sitl = sitl_vehicle(lockstep=True, local_port=taken)
         assert sitl.ports[0] != taken and sitl.ports[0] > 0
+
+
+def test_the_apps_sitl_child_command_takes_its_speed_from_the_parser_as_the_bench_builds_it():
+    """``--speed`` unset (the swarm picks its own) falls back to one vehicle's 5x, never None."""
+    from esaf2c_offboard import cli
+
+    cmd = cli.sitl_command(14540, cli.build_parser().parse_args(["--sitl"]))
+    assert cmd[cmd.index("--speed") + 1] == "5"
+    cmd = cli.sitl_command(14540, cli.build_parser().parse_args(["--sitl", "--speed", "2.5"]))
+    assert cmd[cmd.index("--speed") + 1] == "2.5"

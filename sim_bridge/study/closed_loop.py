@@ -17,7 +17,6 @@ per axis); the scalar path (:func:`simulate_scalar`, the app's :class:`ControlPa
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -104,8 +103,8 @@ def _index(idx: np.ndarray) -> slice | np.ndarray:
     return idx
 
 
-def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConfig, record_first: bool = False,
-             progress: bool = False, desc: str = "") -> list[Trace]:
+def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConfig,
+             record_first: bool = False) -> list[Trace]:
     """Fly every segment in lockstep; one :class:`Trace` per segment (views into shared arrays).
 
     All segments share one :class:`~sim_bridge.autopilot.plant.QuadrotorBatch` (plant parameters, noise power
@@ -162,7 +161,6 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
     firsts = [int(offsets[i]) for i in range(len(segments))] if record_first else []
     e_rec = np.empty((steps, len(firsts), 3))
     ed_rec = np.empty((steps, len(firsts), 3))
-    bar = _progress(steps, desc) if progress else None
     for k in range(steps):
         pos[k] = quad.pos_ned_m
         out = path.step(quad.measured_pos_ned_m(), quad.vel_ned_mps, k * dt, reference)
@@ -172,10 +170,6 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
             ed_rec[k] = out.edot[firsts]
         applied = np.where(lost[:, k, None], applied, out.u)
         quad.step(applied, dt)
-        if bar is not None:
-            bar.update()
-    if bar is not None:
-        bar.close()
     traces = []
     for i, s in enumerate(segments):
         kind = kinds.index(s.case.reference)
@@ -295,8 +289,3 @@ def replay_compute_us(group: ControllerGroup, e: np.ndarray, edot: np.ndarray, d
             hist.append([tuple(c.state.params) for c in axes])
     params = np.asarray(hist, dtype=float) if record_params and hist and len(hist[0][0]) else None
     return us, out, params
-
-
-def _progress(total: int, desc: str) -> Any:
-    from tqdm import tqdm
-    return tqdm(total=total, desc=desc, file=sys.stderr, unit="step", leave=False, mininterval=0.5)

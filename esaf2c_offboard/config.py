@@ -216,6 +216,12 @@ class SlotOffset:
     up_m: float = _opt(0.0, -1e4, 1e4)
 
 
+#: streams a swarm may stop on its links: none of them is read by the app (it reads HEARTBEAT, LOCAL_POSITION_NED,
+#: EXTENDED_SYS_STATE, HOME_POSITION, ODOMETRY, STATUSTEXT, COMMAND_ACK and time stamps)
+STOPPABLE_STREAMS = ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "SYS_STATUS", "VFR_HUD",
+                     "HIGHRES_IMU", "ALTITUDE", "SERVO_OUTPUT_RAW", "BATTERY_STATUS")
+
+
 @dataclass(frozen=True)
 class SwarmConfig:
     """Several vehicles from one process (``--vehicles N``; docs/swarm.md). Frames: the common frame is NED
@@ -233,6 +239,12 @@ class SwarmConfig:
     on_vehicle_failsafe: str = _opt("own", choices=("own", "land_all"), doc="a vehicle's failsafe: itself or all")
     stagger_s: float = _opt(0.0, 0.0, 60.0, doc="take-off and landing of vehicle i delayed i x this, s")
     home_timeout_s: float = _opt(10.0, 0.1, 600.0, doc="wait for every vehicle's HOME_POSITION, vehicle s")
+    stop_streams: tuple[str, ...] = _opt(("ATTITUDE", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "SYS_STATUS"),
+                                         choices=STOPPABLE_STREAMS,
+                                         doc="telemetry the app never reads, stopped on each vehicle's link to it "
+                                             "(SET_MESSAGE_INTERVAL -1), so parsing N streams stays affordable")
+    gather_s: float = _opt(0.003, 0.0, 0.1, doc="a batch step waits at most this long (wall s at real time) after the "
+                           "first new position for the others'")
 
 
 @dataclass(frozen=True)

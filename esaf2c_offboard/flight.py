@@ -7,7 +7,7 @@ climb straight up) -> fly the mission, its clock started at that altitude -> lan
 Each step flies the one control path (``control.path.ControlPath``): the state predicted over
 the loop's dead time, e = x_d - x and edot = v_d - v into one ESAF2C (or PID, T1-FSMC, IT2-FSMC)
 per NED axis, the velocity setpoint (m/s) slew-limited and held to the velocity limits (the
-horizontal ones on the norm of (vx, vy)), sent velocity-only with yaw held. Each control step runs ``Flight.STEP`` in order: the failsafe checks in their
+horizontal ones on the norm of (vx, vy)), sent velocity-only with yaw held. Each control step runs ``Flight.PRE``, the control path and ``Flight.POST`` in order: the failsafe checks in their
 priority (vehicle reboot, position reset, mode taken, stale position, geofence, runaway) between the stages
 that compute what the next ones need.
 
@@ -23,12 +23,13 @@ import asyncio
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 
 from esaf2c_offboard.config import AppConfig, MissionConfig, Waypoint, controller_params
 from esaf2c_offboard.control import AXES, AxisController, controller_from_config
-from esaf2c_offboard.control.path import ControlPath
+from esaf2c_offboard.control.base import ControllerState
+from esaf2c_offboard.control.path import ControlPath, VehiclePath
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.log import FlightLog, FlightSummary, Sample, link_columns
@@ -72,6 +73,25 @@ class FlightResult:
     samples: list[Sample]
 
 
+async def wall_deadlines(period_s: float) -> AsyncIterator[float]:
+    """Absolute monotonic deadlines every ``period_s`` (no drift), each yielded once it has come; deadlines
+    already a period behind are skipped (logged at debug), not run in a burst."""
+    start = time.monotonic()
+    k = 0
+    while True:
+        k += 1
+        deadline = start + k * period_s
+        delay = deadline - time.monotonic()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        elif -delay > period_s:
+            behind = int(-delay / period_s)
+            log.debug("%d deadlines skipped (%.2f ms late)", behind, -delay * 1e3)
+            k += behind
+            deadline = start + k * period_s
+        yield deadline
+
+
 def outside_fence(pos_ned_m: Vec3, north: tuple[float, float], east: tuple[float, float], alt_max_m: float) -> bool:
     """True when a NED position is outside the geofence box (north, east ranges, ceiling up)."""
     x, y, z = pos_ned_m
@@ -102,7 +122,7 @@ def runaway(u_raw: Vec3, e: Vec3, runaway_u_mps: float, max_error_m: float) -> s
 
 @dataclass(slots=True)
 class _Step:
-    """One control step as it passes through :attr:`Flight.STEP`: its position, its time (the loop's clock, s)
+    """One control step as it passes through the stages of a :class:`Flight` step: its position, its time (the loop's clock, s)
     and the vehicle's clock now (s), then what the stages compute (dt, mission time, reference, errors, output)."""
 
     pos: Position
@@ -126,11 +146,9 @@ class Flight:
         self.link = link
         self.vehicle = link.state
         self.log = flight_log if flight_log is not None else FlightLog()
-        self.controllers: list[AxisController] = [
-            controller_from_config(controller_params(cfg, a), a) for a in AXES]
-        self.path = ControlPath(cfg.loop.path_settings(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2),
-                                self.controllers)
-        self._model_logged = self.path.model
+        self.controllers: list[AxisController] = []
+        self.path: ControlPath | VehiclePath = self._control_path()
+        self._estimates_logged = 0
         self.period_s = 1.0 / cfg.loop.rate_hz
         self.phase = Phase.CONNECT
         self.mission: Mission | None = None
@@ -162,6 +180,17 @@ class Flight:
         self._mission_done = False
         self._running = True
         self._stats: FlightSummary | None = None
+
+    def _control_path(self) -> ControlPath | VehiclePath:
+        """The control path this flight steps: its own, with one controller per axis (:attr:`controllers`)."""
+        cfg = self.cfg
+        self.controllers = [controller_from_config(controller_params(cfg, a), a) for a in AXES]
+        return ControlPath(cfg.loop.path_settings(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2),
+                           self.controllers)
+
+    def _controller_states(self) -> list[ControllerState]:
+        """The axis controllers' states after the last step (x, y, z), for the log."""
+        return [c.state for c in self.controllers]
 
     # -- the state machine, top to bottom ------------------------------------------------
     async def run(self) -> FlightResult:
@@ -196,9 +225,8 @@ class Flight:
         summary = self._summary(fs, landed, reason)
         summary["failsafes"] = list(self.failsafe_history)
         m = self.path.model
-        est = self.path.estimator
         summary["response"] = {"gain": list(m.gain), "tau_s": list(m.tau_s), "delay_s": list(m.delay_s),
-                               "estimates": int(est.updates.sum()) if est is not None else 0}
+                               "estimates": self.path.estimates}
         return FlightResult(code, reason, fs, landed, summary, self.log.samples)
 
     async def _connect(self) -> None:
@@ -208,8 +236,12 @@ class Flight:
         except TimeoutError as exc:
             raise FlightError(str(exc)) from None
         log.info("connected to %s, mode %s", autopilot.name, self.vehicle.mode or "?")
-        await self.link.commands.request_rates(self.cfg.loop.rate_hz)
+        await self._request_rates()
         self._restarts0 = self.vehicle.restarts
+
+    async def _request_rates(self) -> None:
+        """The streams the loop needs, at its rate (again after a reboot, which resets them)."""
+        await self.link.commands.request_rates(self.cfg.loop.rate_hz)
 
     async def _wait_for_position(self) -> None:
         self.phase = Phase.WAIT_POSITION
@@ -381,7 +413,7 @@ class Flight:
         mission_t_s = self._last_t - self._t0 if self._last_t is not None and self._t0 is not None else 0.0
         log.warning("vehicle rebooted: commanding nothing until it is armed and %s is handed back",
                     autopilot.offboard_mode)
-        await self.link.commands.request_rates(self.cfg.loop.rate_hz)
+        await self._request_rates()
         if self.signal is not None or not await self._wait_for_hand_back(self.cfg.failsafe.restart_wait_s):
             return False
         self._t0, self._resume_mission_t_s = None, mission_t_s
@@ -503,20 +535,10 @@ class Flight:
                 self._on_tick(latest, pos is not None, latest.t_s if latest is not None else 0.0)
                 self._tick.set()
         else:
-            start = time.monotonic()
-            k = 0
             last_seen: Position | None = None
-            while self._running:
-                k += 1
-                deadline = start + k * self.period_s
-                delay = deadline - time.monotonic()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                elif -delay > self.period_s:
-                    behind = int(-delay / self.period_s)
-                    log.debug("%d deadlines skipped (%.2f ms late)", behind, -delay * 1e3)
-                    k += behind
-                    deadline = start + k * self.period_s
+            async for deadline in wall_deadlines(self.period_s):
+                if not self._running:
+                    return
                 pos = self.vehicle.position
                 self._on_tick(pos, pos is not None and pos is not last_seen, deadline)
                 last_seen = pos
@@ -553,18 +575,29 @@ class Flight:
             self._event.set()
 
     def _control_step(self, pos: Position, fresh: bool, tick_s: float) -> None:
-        """One step on a position: the stages of :attr:`STEP` in order, until one ends the step.
+        """One step on a position: the stages of :attr:`PRE`, the control path, the stages of :attr:`POST`, until
+        one ends the step.
 
         ``tick_s`` is the step's time: the position's time_boot_ms (vehicle clock) or the
         monotonic deadline (wall clock); dt is the difference of consecutive ones, capped at
         ``failsafe.position_max_age_s`` so a gap never reaches the controllers as one huge step.
         The steps follow :attr:`track`: the take-off's reference (phase ``takeoff``), then the mission.
         """
+        step = self._begin_step(pos, fresh, tick_s)
+        if step is not None:
+            self._control_output(step)
+            for stage in self.POST:
+                if stage(self, step):
+                    return
+
+    def _begin_step(self, pos: Position, fresh: bool, tick_s: float) -> _Step | None:
+        """The stages of :attr:`PRE` on a position: the step for the control path, or None when one ended it."""
         now_v = self.vehicle.now_s() if not fresh else max(pos.t_s, self.vehicle.now_s())
         step = _Step(pos, fresh, tick_s, now_v)
-        for stage in self.STEP:
+        for stage in self.PRE:
             if stage(self, step):
-                return
+                return None
+        return step
 
     def _check_restart(self, step: _Step) -> bool:
         """Failsafe: the vehicle rebooted (its time_boot_ms went back): ``failsafe.on_vehicle_restart``."""
@@ -671,26 +704,31 @@ class Flight:
         self._trip("geofence", fs_cfg.fence_action)
         return True
 
-    def _control_output(self, step: _Step) -> bool:
-        """The control path on the step's position: the mission's reference (moved by the position resets, see
-        :meth:`_check_reset`), e and edot on the state predicted over the loop's dead time, the three controllers'
-        output ``u_raw`` and the shaped setpoint ``u``."""
+    def _reference(self, t_s: float) -> tuple[Vec3, Vec3]:
+        """The reference at mission time ``t_s`` of what the steps follow (:attr:`track`), moved by the position
+        resets (see :meth:`_check_reset`): position (NED, m) and velocity (m/s)."""
         assert self.track is not None
+        ref, ref_vel = self.track.reference(t_s)
+        d = self._reference_shift()
+        return (ref[0] + d[0], ref[1] + d[1], ref[2] + d[2]), ref_vel
+
+    def _control_output(self, step: _Step) -> bool:
+        """The control path on the step's position: e and edot on the state predicted over the loop's dead time
+        against :meth:`_reference`, the three controllers' output ``u_raw`` and the shaped setpoint ``u``."""
         pos = step.pos
-        track, d = self.track, self._reference_shift()
-
-        def reference(t_s: float) -> tuple[Vec3, Vec3]:
-            ref, ref_vel = track.reference(t_s)
-            return (ref[0] + d[0], ref[1] + d[1], ref[2] + d[2]), ref_vel
-
-        out = self.path.step(pos.t_s, pos.pos_ned_m, pos.vel_ned_mps, step.t_m, reference, step.dt)
+        out = self.path.step(pos.t_s, pos.pos_ned_m, pos.vel_ned_mps, step.t_m, self._reference, step.dt)
         step.ref, step.e, step.edot, step.u_raw, step.u = out.ref, out.e, out.edot, out.u_raw, out.u
-        if self.path.model is not self._model_logged:
-            self._model_logged = m = self.path.model
+        self._log_model()
+        return False
+
+    def _log_model(self) -> None:
+        """Log the velocity response each time an online estimate changes it."""
+        if self.path.estimates != self._estimates_logged:
+            self._estimates_logged = self.path.estimates
+            m = self.path.model
             log.info("velocity response: dead time x/y/z %s ms, tau %s s, gain %s",
                      "/".join(f"{d * 1e3:.0f}" for d in m.delay_s), "/".join(f"{t:.2f}" for t in m.tau_s),
                      "/".join(f"{g:.2f}" for g in m.gain))
-        return False
 
     def _check_runaway(self, step: _Step) -> bool:
         """Failsafe: a non-finite or runaway output, or a runaway error: zero velocity and land."""
@@ -706,19 +744,26 @@ class Flight:
         """The shaped setpoint sent, and the step logged."""
         sent, tx_ns = self.link.send_velocity_ned(step.u)
         latency = (tx_ns - step.pos.rx_ns) / 1000.0 if step.fresh and step.pos.rx_ns else None
-        self._record(step.t_m, step.pos, step.u_raw, sent, latency, self.phase, step.ref, step.e, step.edot)
+        self._log_step(step, sent, latency)
         return True
 
-    #: One control step, in order: the failsafe checks (``_check_*``, in their priority) between the stages that
-    #: compute what the next ones need. Each returns True when the step ends there.
-    STEP = (_check_restart, _check_reset, _check_mode, _check_stale, _hold_between_positions, _advance_clock,
-            _check_fence, _control_output, _check_runaway, _send)
+    def _log_step(self, step: _Step, sent: Vec3, latency_us: float | None) -> None:
+        """Log a sent control step."""
+        self._record(step.t_m, step.pos, step.u_raw, sent, latency_us, self.phase, step.ref, step.e, step.edot)
+
+    #: One control step, in order: the stages before the control path (``PRE``), :meth:`_control_output`, the
+    #: stages after it (``POST``); the failsafe checks (``_check_*``, in their priority) sit between the stages
+    #: that compute what the next ones need. Each returns True when the step ends there. A swarm runs ``PRE``
+    #: and ``POST`` of each vehicle around one batch step of the control path.
+    PRE = (_check_restart, _check_reset, _check_mode, _check_stale, _hold_between_positions, _advance_clock,
+           _check_fence)
+    POST = (_check_runaway, _send)
 
     def _record(self, t_s: float, pos: Position, u_raw: Vec3, sent: Vec3, latency_us: float | None, phase: Phase,
                 ref: Vec3 | None = None, e: Vec3 = ZERO, edot: Vec3 = ZERO) -> None:
         """Log one step and add it to the summary: ``phase`` CONTROL or TAKEOFF, or STALE (its failsafe column
         says ``stale`` too)."""
-        states = [c.state for c in self.controllers]
+        states = self._controller_states()
         sample = Sample(
             t_s=t_s, wall_s=time.monotonic(), phase=phase, pos=pos.pos_ned_m, vel=pos.vel_ned_mps,
             ref=ref if ref is not None else pos.pos_ned_m, e=e, edot=edot,

@@ -189,3 +189,61 @@ def test_batch_path_equals_scalar_path(name: str, predict_s: float | None, edot:
     assert worst < 1e-9
     if predict_s is None:  # the online estimate took over on the axes that moved most (vehicle 0's)
         assert batch.estimator is not None and batch.estimator.updates[0].min() > 0
+
+
+@pytest.mark.parametrize("name", ["esaf2c", "pid"])
+@pytest.mark.parametrize("edot", ["velocity", "difference"])
+def test_masked_batch_steps_equal_each_vehicles_own_path(name: str, edot: str) -> None:
+    """A swarm's batch steps only the vehicles whose positions arrived, each with its own mission time: every
+    vehicle's setpoints equal its own scalar path's on its own steps to 1e-9, however the others step, and a
+    vehicle that did not step keeps its setpoint."""
+    n = 3
+    settings = PathSettings(predict_s=None, edot=edot, estimator=EstimatorSettings(first_fit_s=0.5, refit_s=0.5))
+    gentle = dataclasses.asdict(CONFIGS[name]())
+    if name == "pid":
+        gentle["tau_d"] = 0.05
+    scalar = [ControlPath(settings, [make_controller(name, a, **gentle) for a in "xyz"]) for _ in range(n)]
+    batch = BatchControlPath(settings, [[(slice(0, n), make_batch_controller(name, a, n, **gentle))] for a in "xyz"], n)
+    targets = np.array([[0.7, 0.8, -1.0], [-0.5, 0.2, -1.5], [0.1, -0.9, -0.5]])
+    rng = np.random.default_rng(3)
+
+    def target(i: int, t_s: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        w = 0.3 * (i + 1)   # a moving reference, so a wrong mission time shows
+        return (targets[i, 0] + 0.3 * math.sin(w * t_s), targets[i, 1], targets[i, 2]), (0.3 * w * math.cos(w * t_s),
+                                                                                         0.0, 0.0)
+
+    def reference(t_m: np.ndarray, lead: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ref, vel = np.zeros((n, 3)), np.zeros((n, 3))
+        for i in range(n):
+            for a in range(3):
+                r, rv = target(i, float(t_m[i]) + float(lead[i, a]))
+                ref[i, a], vel[i, a] = r[a], rv[a]
+        return ref, vel
+
+    p, v = np.zeros((n, 3)), np.zeros((n, 3))
+    steps = np.zeros(n, dtype=int)       # each vehicle's own step count: its clock
+    start = np.array([0.0, 0.4, 1.1])    # and its own mission start
+    worst, held, masked = 0.0, 0, 0
+    for k in range(500):
+        which = rng.random(n) < [1.0, 0.7, 0.4]
+        if not which.any():
+            continue
+        before = batch.last.copy()
+        t_m = steps * T + start
+        out = batch.step(p, v, t_m, reference, np.full(n, T), which)
+        for i, path in enumerate(scalar):
+            if not which[i]:
+                masked += 1
+                held += int(np.array_equal(out.u[i], before[i]))
+                continue
+            mine = path.step(steps[i] * T, tuple(p[i]), tuple(v[i]), float(t_m[i]), lambda t, i=i: target(i, t), T)
+            worst = max(worst, float(np.abs(np.subtract(mine.u, out.u[i])).max()))
+        steps += which
+        u = np.where(which[:, None], out.u, 0.0)
+        for i in np.flatnonzero(which):   # each vehicle's plant advances on its own steps only
+            pi, vi = p[i:i + 1], v[i:i + 1]
+            _plant_step(pi, vi, u[i:i + 1])
+            p[i], v[i] = pi[0], vi[0]
+    assert worst < 1e-9
+    assert masked > 100 and held == masked
+    assert batch.estimator is not None and batch.estimator.updates[2].sum() > 0

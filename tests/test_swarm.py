@@ -20,7 +20,7 @@ import pytest
 from esaf2c_offboard.cli import make_link
 from esaf2c_offboard.config import SwarmConfig, load_config
 from esaf2c_offboard.phases import Phase
-from esaf2c_offboard.swarm.formation import formation_slots, home_offsets_ned, separation
+from esaf2c_offboard.swarm.formation import formation_slots, home_offsets_ned, separations
 from esaf2c_offboard.swarm.run import fly_swarm, swarm_urls
 from sim_bridge.sitl.config import HomeConfig, SitlConfig, SwarmSpawn
 from sim_bridge.sitl.swarm import SwarmSitl, home_at, instance_config, spawn_points
@@ -57,13 +57,21 @@ def test_home_offsets_recover_the_spawn_grid() -> None:
 
 
 def test_separation_sees_a_head_on_pair_but_not_a_parallel_one() -> None:
-    pos = np.array([[0.0, 0.0, -1.0], [0.0, 3.0, -1.0]])
-    flying = np.array([True, True])
-    head_on = np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]])
-    parallel = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    assert separation(0, pos, head_on, flying, 1.5, 1.0) == (True, 3.0)
-    assert separation(0, pos, parallel, flying, 1.5, 1.0) == (False, 3.0)
-    assert separation(0, pos, head_on, np.array([True, False]), 1.5, 1.0) == (False, math.inf)
+    pos = np.array([[0.0, 0.0, -1.0], [0.0, 3.0, -1.0], [20.0, 0.0, -1.0]])
+    flying = np.array([True, True, True])
+    head_on = np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 0.0]])
+    parallel = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    conflict, least = separations(pos, head_on, flying, 1.5, 1.0)
+    assert conflict.tolist() == [True, True, False]
+    assert least.tolist() == [3.0, 3.0, 20.0]
+    conflict, least = separations(pos, parallel, flying, 1.5, 1.0)
+    assert conflict.tolist() == [False, False, False] and least[0] == 3.0
+    conflict, least = separations(pos, head_on, np.array([True, False, False]), 1.5, 1.0)
+    assert conflict.tolist() == [False, False, False] and least[0] == math.inf
+    # a braking vehicle's wider release limit (per vehicle) sees the pair that the plain limit clears
+    wide = np.array([[0.0, 0.0, 0.0], [0.0, -0.5, 0.0], [0.0, 0.0, 0.0]])
+    assert separations(pos, wide, flying, np.array([1.5, 1.5, 1.5]), 1.0)[0].tolist() == [False, False, False]
+    assert separations(pos, wide, flying, np.array([3.0, 1.5, 1.5]), 1.0)[0].tolist() == [True, False, False]
 
 
 def test_swarm_urls_follow_the_ports_of_vehicle_zero() -> None:

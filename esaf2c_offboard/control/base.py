@@ -76,8 +76,13 @@ class BatchAxisController(Protocol):
     axis: str
     n: int
 
-    def update(self, e: np.ndarray, edot: np.ndarray, dt: float) -> np.ndarray:
-        """One step for all N systems: e (m), edot (m/s), dt (s) -> u (m/s), each of shape (N,)."""
+    def update(self, e: np.ndarray, edot: np.ndarray, dt: float | np.ndarray) -> np.ndarray:
+        """One step for all N systems: e (m), edot (m/s), dt (s: one, or one per system, 0 = not stepped)
+        -> u (m/s), each of shape (N,)."""
+        ...
+
+    def state_of(self, i: int) -> ControllerState:
+        """System ``i`` after its last step (what a batch keeps per system; the other fields 0 / ())."""
         ...
 
     def reset(self) -> None:
@@ -94,8 +99,12 @@ def check_step(e: float, edot: float, dt: float) -> None:
         raise ValueError(f"update: dt must be > 0 s, got {dt!r}")
 
 
-def check_batch_step(e: np.ndarray, edot: np.ndarray, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``e`` and ``edot`` as float arrays of shape (n,), ValueError on a wrong shape, non-finite value or dt <= 0."""
+def check_batch_step(e: np.ndarray, edot: np.ndarray, dt: float | np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``e`` and ``edot`` as float arrays of shape (n,), ValueError on a wrong shape, a non-finite value or a bad dt.
+
+    ``dt`` is one step for every system (s, > 0) or one per system, shape (n,), each >= 0: a system given 0 is
+    not stepped (a swarm's vehicle whose position did not arrive), its state stays as it was.
+    """
     e = np.asarray(e, dtype=float)
     edot = np.asarray(edot, dtype=float)
     for name, a in (("e", e), ("edot", edot)):
@@ -103,7 +112,10 @@ def check_batch_step(e: np.ndarray, edot: np.ndarray, dt: float, n: int) -> tupl
             raise ValueError(f"update: {name} must have shape ({n},), got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"update: {name} contains non-finite values")
-    if not math.isfinite(dt) or dt <= 0.0:
+    if isinstance(dt, np.ndarray):
+        if dt.shape != (n,) or not np.all(np.isfinite(dt)) or np.any(dt < 0.0):
+            raise ValueError(f"update: a dt array must have shape ({n},) with finite values >= 0 s, got {dt!r}")
+    elif not math.isfinite(dt) or dt <= 0.0:
         raise ValueError(f"update: dt must be finite and > 0 s, got {dt!r}")
     return e, edot
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..fuzzy.batch import clamp, consequents_rm, firing_rm, type_reduce_rm
 from ..fuzzy.rules import N_PARAMS, N_RULES
-from .base import check_batch_step
+from .base import ControllerState, check_batch_step
 from .esaf2c import FuzzyConfig, FuzzyVariant
 
 
@@ -58,8 +58,12 @@ class BatchFuzzySlidingModeController:
         self.y_fuzzy = np.zeros(self.n)
         self.u_robust = np.zeros(self.n)
 
-    def update(self, e: np.ndarray, edot: np.ndarray, dt: float) -> np.ndarray:
-        """One step for N systems, eqs. (19), (7), (9)-(11), (23)-(30): e (m), edot (m/s), dt (s) -> u (m/s)."""
+    def update(self, e: np.ndarray, edot: np.ndarray, dt: float | np.ndarray) -> np.ndarray:
+        """One step for N systems, eqs. (19), (7), (9)-(11), (23)-(30): e (m), edot (m/s), dt (s) -> u (m/s).
+
+        ``dt`` may be one per system; a system given 0 is not stepped: the adaptive law moves its consequents by
+        dt, so they stay as they were.
+        """
         e, edot = check_batch_step(e, edot, dt, self.n)
         c = self.config
         v = self.variant
@@ -104,7 +108,16 @@ class BatchFuzzySlidingModeController:
         norm = np.sqrt(np.einsum("kn,kn->n", p, p))
         if np.any(norm > c.theta_max):
             p *= np.where(norm > c.theta_max, c.theta_max / np.maximum(norm, 1e-300), 1.0)
+        if isinstance(dt, np.ndarray):   # systems not stepped (dt 0) keep what their last step showed
+            stepped = dt > 0.0
+            s, y, robust = (np.where(stepped, new, old) for new, old in
+                            ((s, self.s), (y, self.y_fuzzy), (robust, self.u_robust)))
         self.s = s
         self.y_fuzzy = y
         self.u_robust = robust
         return u
+
+    def state_of(self, i: int) -> ControllerState:
+        """System ``i`` after its last step: S, the fuzzy output, the robust term and the 54 consequents."""
+        return ControllerState(s=float(self.s[i]), y_fuzzy=float(self.y_fuzzy[i]), u_robust=float(self.u_robust[i]),
+                               params=tuple(self._params_rm[:, i].tolist()))

@@ -64,11 +64,12 @@ def slew(u: Vec3, last: Vec3, dv_mps: float) -> Vec3:
     return last[0] + dx, last[1] + dy, min(max(u[2], last[2] - dv_mps), last[2] + dv_mps)
 
 
-def slew_batch(u: np.ndarray, last: np.ndarray, dv_mps: float) -> np.ndarray:
-    """:func:`slew` of each row of (N, 3) arrays (a new array)."""
+def slew_batch(u: np.ndarray, last: np.ndarray, dv_mps: float | np.ndarray) -> np.ndarray:
+    """:func:`slew` of each row of (N, 3) arrays (a new array); ``dv_mps`` one, or one per row (N,)."""
     d = np.array(u, dtype=float) - last
     step = np.hypot(d[:, 0], d[:, 1])
-    over = step > dv_mps
-    d[over, :2] *= (dv_mps / step[over])[:, None]
-    np.clip(d[:, 2], -dv_mps, dv_mps, out=d[:, 2])
+    dv = np.asarray(dv_mps, dtype=float)
+    over = step > dv
+    d[over, :2] *= ((dv if dv.ndim == 0 else dv[over]) / step[over])[:, None]
+    np.clip(d[:, 2], -dv, dv, out=d[:, 2])
     return last + d

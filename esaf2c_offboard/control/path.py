@@ -81,8 +81,8 @@ def shape_setpoint(u: Vec3, last: Vec3, dt_s: float, s: PathSettings) -> Vec3:
     return s.limits.clamp(slew(u, last, s.max_accel_mps2 * dt_s))
 
 
-def shape_setpoints(u: np.ndarray, last: np.ndarray, dt_s: float, s: PathSettings) -> np.ndarray:
-    """:func:`shape_setpoint` for (N, 3) arrays."""
+def shape_setpoints(u: np.ndarray, last: np.ndarray, dt_s: float | np.ndarray, s: PathSettings) -> np.ndarray:
+    """:func:`shape_setpoint` for (N, 3) arrays; ``dt_s`` one, or one per row (N,)."""
     return s.limits.clamp_batch(slew_batch(u, last, s.max_accel_mps2 * dt_s))
 
 
@@ -125,6 +125,11 @@ class ControlPath:
     def model(self) -> ResponseModel:
         """The response model the prediction uses now."""
         return self.predictor.model
+
+    @property
+    def estimates(self) -> int:
+        """Accepted online estimates of the axes so far."""
+        return int(self.estimator.updates.sum()) if self.estimator is not None else 0
 
     def reset(self) -> None:
         """After a pause in control (the vehicle flew itself): no setpoint in flight, no derivative kick, from rest."""
@@ -205,8 +210,8 @@ class BatchStep:
 
 #: which vehicles each batch controller of one axis flies: (index into the N vehicles, controller)
 AxisPlan = Sequence[tuple[slice | np.ndarray, BatchAxisController]]
-#: the batch reference: (mission time s, look-ahead (N, 3) s) -> reference position and velocity (N, 3)
-BatchReference = Callable[[float, np.ndarray], tuple[np.ndarray, np.ndarray]]
+#: the batch reference: (mission time s, scalar or (N,), look-ahead (N, 3) s) -> reference position and velocity (N, 3)
+BatchReference = Callable[[float | np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 class BatchControlPath:
@@ -214,6 +219,12 @@ class BatchControlPath:
 
     ``plans[a]`` lists, for axis a (x, y, z), which vehicles each batch controller flies (one
     controller type and parameter set each), so vehicles with different controllers share a step.
+
+    A swarm steps only the vehicles whose position arrived (``which``), each with its own dt and
+    mission time: the others keep their controller state, their setpoints in flight and their last
+    setpoint, so a vehicle's numbers do not depend on when the others step. Decision: the prediction
+    and the online estimate count a vehicle's own steps as periods (they assume its position stream
+    at the loop's rate, which the app requests), while the controllers take the dt of its clock.
     """
 
     def __init__(self, settings: PathSettings, plans: Sequence[AxisPlan], n: int) -> None:
@@ -227,37 +238,109 @@ class BatchControlPath:
         self.estimator = (ResponseEstimator(n, settings.period_s, settings.model, settings.estimator)
                           if settings.auto else None)
         self.last = np.zeros((n, 3))
-        self._e_prev: np.ndarray | None = None
+        self._e_prev = np.zeros((n, 3))
+        self._e_seen = np.zeros(n, dtype=bool)   # per vehicle: a first e is known (the difference edot)
         self._d = np.zeros((n, 3))
 
-    def step(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, mission_t_s: float,
-             reference: BatchReference) -> BatchStep:
-        """One period for all N vehicles from their samples (N, 3) at mission time ``mission_t_s``."""
+    def reset(self, which: np.ndarray | None = None) -> None:
+        """:meth:`ControlPath.reset` for every vehicle, or only where ``which`` (N,) is True."""
+        rows = slice(None) if which is None else which
+        self.predictor.reset(which)
+        if self.estimator is not None:
+            self.estimator.reset(which)
+        self.last[rows] = 0.0
+        self._e_seen[rows] = False
+        self._d[rows] = 0.0
+
+    def step(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, mission_t_s: float | np.ndarray,
+             reference: BatchReference, dt_s: np.ndarray | None = None,
+             which: np.ndarray | None = None) -> BatchStep:
+        """One period for the N vehicles from their samples (N, 3) at mission time ``mission_t_s`` (one, or (N,)).
+
+        ``dt_s`` (N,) the controllers' step per vehicle (default: ``period_s``); ``which`` (N,) the vehicles
+        stepped (default: all): the others' rows of the result are not meaningful and their state is kept.
+        """
         s = self.settings
-        dt = s.period_s
         pred = self.predictor
         pos_hat, vel_hat = pred.predict(pos_ned_m, vel_ned_mps)
         ref, ref_vel = reference(mission_t_s, pred.delay_s)
         e = ref - pos_hat
+        dt: float | np.ndarray = s.period_s if dt_s is None else dt_s
+        if which is not None:
+            dt = np.where(which, dt, 0.0)
         if s.edot == "velocity":
             edot = ref_vel - vel_hat
-        elif self._e_prev is None:
-            edot = np.zeros_like(e)
-            self._e_prev = e
         else:
-            alpha = dt / (dt + 1.0 / (2.0 * math.pi * s.edot_filter_hz))
-            self._d = self._d + alpha * ((e - self._e_prev) / dt - self._d)
-            self._e_prev = e
-            edot = self._d
+            edot = self._difference(e, dt, which)
         u_raw = np.empty((self.n, 3))
         for a, plan in enumerate(self.plans):
             ea, eda = e[:, a], edot[:, a]
             for idx, ctrl in plan:
-                u_raw[idx, a] = ctrl.update(ea[idx], eda[idx], dt)
+                u_raw[idx, a] = ctrl.update(ea[idx], eda[idx], dt if isinstance(dt, float) else dt[idx])
         u = shape_setpoints(u_raw, self.last, dt, s)
+        if which is not None:
+            u[~which] = self.last[~which]
         self.last = u
-        pred.record(u)
-        if self.estimator is not None and self.estimator.record(u, vel_ned_mps):
+        pred.record(u, which)
+        if self.estimator is not None and self.estimator.record(u, vel_ned_mps, which):
             est = self.estimator
             pred.set_model(est.gain, est.tau_s, est.delay_s)
         return BatchStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u)
+
+    def _difference(self, e: np.ndarray, dt: float | np.ndarray, which: np.ndarray | None) -> np.ndarray:
+        """The low-pass filtered difference of e (N, 3), zero at a vehicle's first step, as :meth:`ControlPath._difference`."""
+        stepped = np.ones(self.n, dtype=bool) if which is None else which
+        first = stepped & ~self._e_seen
+        going = stepped & self._e_seen
+        if going.any():
+            dtg = dt if isinstance(dt, float) else dt[going][:, None]
+            alpha = dtg / (dtg + 1.0 / (2.0 * math.pi * self.settings.edot_filter_hz))
+            d = self._d[going]
+            self._d[going] = d + alpha * ((e[going] - self._e_prev[going]) / dtg - d)
+        self._d[first] = 0.0
+        self._e_prev[stepped] = e[stepped]
+        self._e_seen |= stepped
+        return self._d.copy()
+
+    def vehicle(self, i: int) -> VehiclePath:
+        """Vehicle ``i``'s view of the batch: what a flight reads and sets on its own path."""
+        return VehiclePath(self, i)
+
+
+class VehiclePath:
+    """One vehicle of a :class:`BatchControlPath`, seen as a flight sees its :class:`ControlPath`: its last
+    setpoint, its response model and estimates; hold and reset act on its row only."""
+
+    def __init__(self, batch: BatchControlPath, i: int) -> None:
+        self.batch = batch
+        self.i = i
+        self._row = np.zeros(batch.n, dtype=bool)
+        self._row[i] = True
+
+    @property
+    def last(self) -> Vec3:
+        """The vehicle's last setpoint (NED, m/s)."""
+        x, y, z = self.batch.last[self.i].tolist()
+        return (x, y, z)
+
+    @property
+    def model(self) -> ResponseModel:
+        """The response model its prediction uses now (the online estimate's, else the fixed one)."""
+        src = self.batch.estimator if self.batch.estimator is not None else self.batch.predictor
+        i = self.i
+        return ResponseModel(tuple(src.gain[i].tolist()), tuple(src.tau_s[i].tolist()),  # type: ignore[arg-type]
+                             tuple(src.delay_s[i].tolist()))
+
+    @property
+    def estimates(self) -> int:
+        """Accepted online estimates of its axes so far."""
+        est = self.batch.estimator
+        return int(est.updates[self.i].sum()) if est is not None else 0
+
+    def hold(self, u_ned_mps: Vec3) -> None:
+        """A setpoint was sent outside the batch step (zero velocity while the position is stale, a brake)."""
+        self.batch.last[self.i] = u_ned_mps
+
+    def reset(self) -> None:
+        """:meth:`ControlPath.reset` for this vehicle only."""
+        self.batch.reset(self._row)

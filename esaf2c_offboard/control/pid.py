@@ -95,17 +95,20 @@ class BatchPIDController:
         """Zero integrals and filters."""
         self.integral = np.zeros(self.n)
         self._d = np.zeros(self.n)
-        self._d_init = False
+        self._d_init = np.zeros(self.n, dtype=bool)   # per system: its first step sets the filter
+        self._u = np.zeros(self.n)
 
-    def update(self, e: np.ndarray, edot: np.ndarray, dt: float) -> np.ndarray:
-        """One step for N systems: e (m), edot (m/s) of shape (N,), dt (s) -> u (m/s) of shape (N,)."""
+    def update(self, e: np.ndarray, edot: np.ndarray, dt: float | np.ndarray) -> np.ndarray:
+        """One step for N systems: e (m), edot (m/s) of shape (N,), dt (s; or one per system, 0 = not stepped:
+        its integral and derivative filter stay as they were) -> u (m/s) of shape (N,)."""
         e, edot = check_batch_step(e, edot, dt, self.n)
         c = self.config
-        if c.tau_d > 0.0 and self._d_init:
-            self._d = self._d + dt / (c.tau_d + dt) * (edot - self._d)
+        if c.tau_d > 0.0:
+            first = ~self._d_init & (dt > 0.0)
+            self._d = np.where(first, edot, self._d + dt / (c.tau_d + dt) * (edot - self._d))
         else:
             self._d = edot.copy()
-            self._d_init = True
+        self._d_init |= dt > 0.0
         integral = self.integral + e * dt
         if c.ki > 0.0:
             i_lim = c.i_max / c.ki
@@ -115,4 +118,10 @@ class BatchPIDController:
         integral = np.where(wind, self.integral, integral)
         u = c.kp * e + c.ki * integral + c.kd * self._d
         self.integral = integral
-        return np.clip(u, -c.u_max, c.u_max)
+        u = np.clip(u, -c.u_max, c.u_max)
+        self._u = np.where(dt > 0.0, u, self._u) if isinstance(dt, np.ndarray) else u
+        return u
+
+    def state_of(self, i: int) -> ControllerState:
+        """System ``i`` after the last step: its output and integral."""
+        return ControllerState(u=float(self._u[i]), integral=float(self.integral[i]))

@@ -144,11 +144,17 @@ class BatchPredictor:
         else:
             self._count[which] = 0
 
-    def record(self, u_ned_mps: np.ndarray) -> None:
-        """The setpoints (N, 3) of this period were sent."""
-        self._u[1:] = self._u[:-1]
-        self._u[0] = u_ned_mps
-        self._count += 1
+    def record(self, u_ned_mps: np.ndarray, which: np.ndarray | None = None) -> None:
+        """The setpoints (N, 3) of this period were sent (by every vehicle, or only where ``which`` (N,) is True:
+        the others did not step, and their setpoints in flight stay as they were)."""
+        if which is None:
+            self._u[1:] = self._u[:-1]
+            self._u[0] = u_ned_mps
+            self._count += 1
+            return
+        self._u[1:, which] = self._u[:-1, which]
+        self._u[0, which] = u_ned_mps[which]
+        self._count[which] += 1
 
     def predict(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Position and velocity (N, 3) one dead time after the samples (N, 3) of this period."""

@@ -56,6 +56,8 @@ class VehicleState:
     statustexts: deque[str] = field(default_factory=lambda: deque(maxlen=50))
     #: the last finite HOME_POSITION: latitude, longitude (deg), altitude AMSL (m); None before one
     home: tuple[float, float, float] | None = None
+    #: called after each accepted position (a swarm batches the vehicles whose positions arrived together)
+    on_position: Callable[[], None] | None = field(default=None, repr=False)
     _position_event: asyncio.Event = field(default_factory=asyncio.Event, repr=False)
     _unstepped: deque[Position] = field(default_factory=lambda: deque(maxlen=POSITION_BACKLOG), repr=False)
 
@@ -106,6 +108,8 @@ class VehicleState:
         self.position = pos
         self._unstepped.append(pos)
         self._position_event.set()
+        if self.on_position is not None:
+            self.on_position()
 
     # -- read by the flight ------------------------------------------------------------------
     @property
@@ -144,6 +148,10 @@ class VehicleState:
                 return None
         return self._unstepped.popleft()
 
+    def pop_position(self) -> Position | None:
+        """:meth:`next_position` without waiting: the oldest unread accepted position, or None."""
+        return self._unstepped.popleft() if self._unstepped else None
+
 
 class VehicleCommands:
     """The commands both backends send the same way, on the backend's ``send`` (COMMAND_LONG -> MAV_RESULT)."""
@@ -174,10 +182,13 @@ class VehicleCommands:
         nan = math.nan
         return await self._accepted(DIALECT.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, alt_m)
 
-    async def request_rates(self, position_hz: float) -> None:
-        """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``position_hz``, EXTENDED_SYS_STATE at 5 Hz."""
-        for msg_id, hz in ((DIALECT.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_hz),
-                           (DIALECT.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0)):
-            result = await self._send(DIALECT.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+    async def request_rates(self, position_hz: float, stop: tuple[str, ...] = ()) -> None:
+        """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``position_hz``, EXTENDED_SYS_STATE at 5 Hz, and the
+        messages named in ``stop`` off (interval -1)."""
+        wanted = [(DIALECT.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_hz), (DIALECT.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
+                  *((getattr(DIALECT, f"MAVLINK_MSG_ID_{name}"), 0.0) for name in stop)]
+        for msg_id, hz in wanted:
+            result = await self._send(DIALECT.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz if hz > 0.0 else -1.0)
             if result != DIALECT.MAV_RESULT_ACCEPTED:
-                log.warning("vehicle did not accept message %d at %g Hz (result %s)", msg_id, hz, result)
+                log.warning("vehicle did not accept message %d at %s (result %s)", msg_id,
+                            f"{hz:g} Hz" if hz > 0.0 else "off", result)

@@ -1,23 +1,38 @@
-"""The swarm's flights: one :class:`~esaf2c_offboard.flight.Flight` per vehicle, sharing a frame and a guard.
+"""The swarm's flights: one :class:`~esaf2c_offboard.flight.Flight` per vehicle, one batched control path for all.
 
 Each vehicle keeps the single-vehicle state machine and failsafes (its own link, its own clock),
-flying the mission about its formation slot in the common frame (``formation``). What the swarm
-adds: every vehicle waits for all homes before it flies (the frame is fixed once); a control step
-checks the separation guard before it sends; a vehicle's failsafe lands the others when
+flying the mission about its formation slot in the common frame (``formation``). Its control steps
+are batched: every position accepted by a link schedules one swarm step at the end of the event
+loop's round, which takes the positions of every vehicle that arrived in that round, runs each
+vehicle's checks before the control path (``Flight.PRE``), then one :class:`BatchControlPath` step
+over the vehicles that passed (one batched controller per axis, each vehicle with its own dt and
+mission time, the others untouched), then each vehicle's checks after it, the separation guard
+and the send (``POST``); the steps are logged after every setpoint is out. Between positions a
+swarm clock ticks the vehicles whose positions stopped, so their stale failsafe runs as alone.
+What the swarm adds: every vehicle waits for all homes before it flies (the frame is fixed
+once); the separation guard; a vehicle's failsafe lands the others when
 ``swarm.on_vehicle_failsafe = "land_all"``; take-off and landing are staggered by ``swarm.stagger_s``.
 """
 
 from __future__ import annotations
 
+import asyncio
+import functools
 import logging
 import math
+import time
 from dataclasses import replace
 
 import numpy as np
 
-from esaf2c_offboard.config import AppConfig, SwarmConfig
-from esaf2c_offboard.flight import ZERO, Flight, FlightError, _Step
+from esaf2c_offboard.config import AppConfig, SwarmConfig, controller_params
+from esaf2c_offboard.control import AXES
+from esaf2c_offboard.control.base import BatchAxisController, ControllerState
+from esaf2c_offboard.control.factory import batch_controller_from_config
+from esaf2c_offboard.control.path import BatchControlPath, VehiclePath
+from esaf2c_offboard.flight import ZERO, Flight, FlightError, _Step, wall_deadlines
 from esaf2c_offboard.link import VehicleLink
+from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.phases import Action, Phase
@@ -25,16 +40,18 @@ from esaf2c_offboard.swarm.formation import (
     Vec3,
     formation_slots,
     home_offsets_ned,
-    separation,
+    separations,
 )
 
 log = logging.getLogger(__name__)
 #: a braking vehicle resumes only once the predicted distance clears ``min_separation_m`` by this factor
 RELEASE_MARGIN = 1.25
+#: one tick of a vehicle: its flight, its position (None before one), fresh, the tick's time (s, the loop's clock)
+Tick = tuple["SwarmFlight", Position | None, bool, float]
 
 
 class Swarm:
-    """What the vehicles share: the common frame, the latest common-frame states, the guard's counts."""
+    """What the vehicles share: the common frame, the batched control path and its clock, the guard's counts."""
 
     def __init__(self, cfg: AppConfig, n: int) -> None:
         self.cfg = cfg
@@ -51,7 +68,24 @@ class Swarm:
         self.separation_holds = 0
         self.flights: list[SwarmFlight] = []
         self.landing_all: str | None = None
+        #: one batch controller per axis across the vehicles, and the batch form of the control path
+        self.axis_controllers: list[BatchAxisController] = [
+            batch_controller_from_config(controller_params(cfg, a), n, a) for a in AXES]
+        self.path = BatchControlPath(cfg.loop.path_settings(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2),
+                                     [[(slice(None), c)] for c in self.axis_controllers], n)
+        self.batch_steps = 0    # batch steps of the control path, and the vehicle steps they held
+        self.vehicle_steps = 0
+        self._pending: list[tuple[SwarmFlight, _Step]] = []
+        self._unlogged: list[tuple[SwarmFlight, _Step, Vec3, float | None, Phase]] = []
+        self._conflict = np.zeros(n, dtype=bool)
+        self._least = np.full(n, math.inf)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._scheduled = False
+        self._timer: asyncio.TimerHandle | None = None
+        self._arrived: set[int] = set()   # vehicles with a position not stepped yet (vehicle clock)
+        self.ticking = 0                  # vehicles the clock ticks now
 
+    # -- the frame and the policy ----------------------------------------------------------
     def frame_ready(self) -> bool:
         """Fix the common frame once every vehicle still flying has reported its home; True once fixed."""
         if self.offsets is None and all(h is not None or g for h, g in zip(self.homes, self.gone)):
@@ -92,17 +126,175 @@ class Swarm:
         for f in self.flights:
             f.request_stop(name)
 
+    # -- the batched control steps ---------------------------------------------------------
+    async def run_clock(self) -> None:
+        """The swarm's clock, until cancelled. ``loop.clock = "vehicle"``: a step at the end of each event-loop
+        round in which positions arrived (:meth:`position_arrived`), and every period a tick of the vehicles
+        whose positions stopped for two periods (so their stale failsafe runs). ``"wall"``: every vehicle
+        ticks on each monotonic deadline with its newest position."""
+        self._loop = asyncio.get_running_loop()
+        period = 1.0 / self.cfg.loop.rate_hz
+        if self.cfg.loop.clock == "wall":
+            last: dict[int, Position | None] = {}
+            async for deadline in wall_deadlines(period):
+                ticks: list[Tick] = []
+                for f in self.flights:
+                    if f.ticking:
+                        pos = f.vehicle.position
+                        ticks.append((f, pos, pos is not None and pos is not last.get(f.index), deadline))
+                        last[f.index] = pos
+                self.tick(ticks)
+            return
+        while True:
+            speed = max((f.vehicle.clock.speed for f in self.flights), default=1.0)
+            await asyncio.sleep(period / speed)
+            now = time.monotonic()
+            quiet: list[Tick] = []
+            for f in self.flights:
+                if f.ticking and now - f.tick_wall_s > 2.0 * period / f.vehicle.clock.speed:
+                    pos = f.vehicle.position
+                    quiet.append((f, pos, False, pos.t_s if pos is not None else 0.0))
+            if quiet:
+                self.tick(quiet)
+
+    def position_arrived(self, i: int) -> None:
+        """Vehicle ``i``'s link accepted a position (vehicle clock): the swarm steps once every vehicle the clock
+        ticks has a new one, or ``swarm.gather_s`` (wall, divided by the vehicle clock's speed) after the first
+        of them arrived, whichever comes first; so one batch step serves the vehicles whose positions came
+        close together, and a vehicle whose stream stopped holds the others back by at most that."""
+        loop = self._loop
+        if loop is None or self.cfg.loop.clock != "vehicle":
+            return
+        self._arrived.add(i)
+        if len(self._arrived) >= self.ticking:
+            if self._timer is not None:
+                self._timer.cancel()
+                self._timer = None
+            if not self._scheduled:
+                self._scheduled = True
+                loop.call_soon(self._step_arrived)
+        elif self._timer is None and not self._scheduled:
+            speed = self.flights[i].vehicle.clock.speed
+            self._timer = loop.call_later(self.scfg.gather_s / speed, self._step_arrived)
+
+    def _step_arrived(self) -> None:
+        """Step every vehicle on its positions not stepped yet, one position each per batch, oldest first."""
+        self._scheduled = False
+        self._timer = None
+        self._arrived.clear()
+        while True:
+            ticks: list[Tick] = []
+            for f in self.flights:
+                pos = f.vehicle.pop_position() if f.ticking else None
+                if pos is not None:
+                    ticks.append((f, pos, True, pos.t_s))
+            if not ticks:
+                return
+            self.tick(ticks)
+
+    def tick(self, ticks: list[Tick]) -> None:
+        """One tick of these vehicles: each as its phase wants (its control steps gathered), then one batch step
+        of the gathered ones, then their logs."""
+        now = time.monotonic()
+        for f, pos, fresh, tick_s in ticks:
+            f.tick_wall_s = now
+            f._on_tick(pos, fresh, tick_s)   # a control step ends in :meth:`SwarmFlight._control_step`
+        if self._pending:
+            self._step_batch(self._pending)
+            self._pending = []
+        for f, step, sent, latency, phase in self._unlogged:
+            f._record(step.t_m, step.pos, step.u_raw, sent, latency, phase, step.ref, step.e, step.edot)
+        self._unlogged = []
+        for f, *_ in ticks:
+            f._tick.set()
+
+    def _step_batch(self, steps: list[tuple[SwarmFlight, _Step]]) -> None:
+        """One batch step of the control path for the vehicles of ``steps`` (their checks before it passed), then
+        each vehicle's checks after it, the separation guard and the send."""
+        n = self.n
+        which = np.zeros(n, dtype=bool)
+        pos, vel, t_m, dt = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n), np.zeros(n)
+        for f, st in steps:
+            i = f.index
+            which[i] = True
+            pos[i], vel[i], t_m[i], dt[i] = st.pos.pos_ned_m, st.pos.vel_ned_mps, st.t_m, st.dt
+
+        def reference(t_s: np.ndarray, ahead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            ref, ref_vel = np.zeros((n, 3)), np.zeros((n, 3))
+            for f, _ in steps:
+                i = f.index
+                seen: dict[float, tuple[Vec3, Vec3]] = {}
+                for a, d in enumerate(ahead_s[i].tolist()):
+                    if d not in seen:
+                        seen[d] = f._reference(float(t_s[i]) + d)
+                    ref[i, a], ref_vel[i, a] = seen[d][0][a], seen[d][1][a]
+            return ref, ref_vel
+
+        out = self.path.step(pos, vel, t_m, reference, dt, which)
+        self.batch_steps += 1
+        self.vehicle_steps += len(steps)
+        assert self.offsets is not None
+        self.pos[which] = pos[which] + np.asarray(self.offsets)[which]
+        self.vel[which] = vel[which]
+        self.flying[which] = True
+        limit = np.where([f._braking for f in self.flights], RELEASE_MARGIN, 1.0) * self.scfg.min_separation_m
+        self._conflict, self._least = separations(self.pos, self.vel, self.flying, limit, self.scfg.horizon_s)
+        ref, e, edot, u_raw, u = (a.tolist() for a in (out.ref, out.e, out.edot, out.u_raw, out.u))
+        for f, st in steps:
+            i = f.index
+            st.ref, st.e, st.edot, st.u_raw, st.u = (tuple(ref[i]), tuple(e[i]), tuple(edot[i]),  # type: ignore[assignment]
+                                                     tuple(u_raw[i]), tuple(u[i]))
+            f._log_model()
+            for stage in f.POST:
+                if stage(f, st):
+                    break
+
 
 class SwarmFlight(Flight):
-    """Vehicle ``index`` of a :class:`Swarm`: the single-vehicle flight with the swarm's frame, guard and policy."""
+    """Vehicle ``index`` of a :class:`Swarm`: the single-vehicle flight with the swarm's frame, guard and policy;
+    its control steps are rows of the swarm's batch step."""
 
     def __init__(self, cfg: AppConfig, link: VehicleLink, flight_log: FlightLog, swarm: Swarm, index: int) -> None:
-        super().__init__(cfg, link, flight_log)
         self.swarm = swarm
         self.index = index
+        super().__init__(cfg, link, flight_log)
         self.separation_holds = 0
         self._braking = False
+        #: True while the swarm's clock ticks this vehicle (its flight's ticker runs)
+        self.ticking = False
+        self.tick_wall_s = 0.0
+        link.state.on_position = functools.partial(swarm.position_arrived, index)
         swarm.flights.append(self)
+
+    def _control_path(self) -> VehiclePath:  # type: ignore[override]
+        return self.swarm.path.vehicle(self.index)
+
+    def _controller_states(self) -> list[ControllerState]:
+        return [c.state_of(self.index) for c in self.swarm.axis_controllers]
+
+    async def _request_rates(self) -> None:
+        await self.link.commands.request_rates(self.cfg.loop.rate_hz, self.swarm.scfg.stop_streams)
+
+    async def _tick_loop(self) -> None:
+        """The swarm's clock ticks this vehicle (:meth:`Swarm.tick`) until the flight ends."""
+        self.ticking = True
+        self.swarm.ticking += 1
+        self.tick_wall_s = time.monotonic()
+        try:
+            await asyncio.Event().wait()
+        finally:
+            self.ticking = False
+            self.swarm.ticking -= 1
+
+    def _control_step(self, pos: Position, fresh: bool, tick_s: float) -> None:
+        """The checks before the control path; a step that passes them waits for the swarm's batch step."""
+        step = self._begin_step(pos, fresh, tick_s)
+        if step is not None:
+            self.swarm._pending.append((self, step))
+
+    def _log_step(self, step: _Step, sent: Vec3, latency_us: float | None) -> None:
+        """Logged once every vehicle of the batch step has its setpoint sent (the log is not in the latency)."""
+        self.swarm._unlogged.append((self, step, sent, latency_us, self.phase))
 
     async def run(self):  # type: ignore[no-untyped-def]
         """The flight; a flight that ends before the frame is fixed no longer holds the others back."""
@@ -161,19 +353,12 @@ class SwarmFlight(Flight):
 
     def _check_separation(self, step: _Step) -> bool:
         """Separation guard: a predicted distance to another vehicle under ``swarm.min_separation_m`` within
-        ``swarm.horizon_s``: zero velocity (brake, then hold) until it clears by ``RELEASE_MARGIN``; each
-        hold is logged and counted. Both vehicles of a conflict see it, so both brake."""
+        ``swarm.horizon_s`` (every pair checked once per batch step, :func:`separations`): zero velocity (brake,
+        then hold) until it clears by ``RELEASE_MARGIN``; each hold is logged and counted. Both vehicles of a
+        conflict see it, so both brake."""
         sw = self.swarm
-        assert sw.offsets is not None
-        o = sw.offsets[self.index]
-        p = step.pos.pos_ned_m
-        sw.pos[self.index] = (p[0] + o[0], p[1] + o[1], p[2] + o[2])
-        sw.vel[self.index] = step.pos.vel_ned_mps
-        sw.flying[self.index] = True
-        limit = sw.scfg.min_separation_m * (RELEASE_MARGIN if self._braking else 1.0)
-        conflict, least = separation(self.index, sw.pos, sw.vel, sw.flying, limit, sw.scfg.horizon_s)
-        sw.min_separation_m = min(sw.min_separation_m, least)
-        if not conflict:
+        sw.min_separation_m = min(sw.min_separation_m, float(sw._least[self.index]))
+        if not sw._conflict[self.index]:
             if self._braking:
                 log.info("vehicle %d: separation clear, resuming", self.index)
                 self._braking = False
@@ -183,10 +368,10 @@ class SwarmFlight(Flight):
             self.separation_holds += 1
             sw.separation_holds += 1
             log.warning("vehicle %d: predicted separation under %.2f m (now %.2f m): braking and holding",
-                        self.index, sw.scfg.min_separation_m, least)
+                        self.index, sw.scfg.min_separation_m, sw._least[self.index])
         self.path.hold(ZERO)
         sent, _ = self.link.send_velocity_ned(ZERO)
-        self._record(step.t_m, step.pos, step.u_raw, sent, None, Phase.SEPARATION, step.ref, step.e, step.edot)
+        sw._unlogged.append((self, step, sent, None, Phase.SEPARATION))
         return True
 
-    STEP = (*Flight.STEP[:-1], _check_separation, Flight._send)
+    POST = (Flight._check_runaway, _check_separation, Flight._send)

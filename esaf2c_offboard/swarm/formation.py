@@ -42,18 +42,17 @@ def formation_slots(cfg: SwarmConfig, n: int) -> list[Vec3]:
     return [(p[0] - cn, p[1] - ce, 0.0) for p in pts]
 
 
-def separation(i: int, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarray, min_m: float,
-               horizon_s: float) -> tuple[bool, float]:
-    """Vehicle ``i`` against the other flying ones (rows of (N, 3) common-frame arrays): whether a closest
-    approach within ``horizon_s`` (both moving straight at their velocities) comes under ``min_m``, and the
-    least distance now (m; inf with no other vehicle flying)."""
-    others = flying.copy()
-    others[i] = False
-    if not others.any():
-        return False, math.inf
-    dp = pos_ned_m[others] - pos_ned_m[i]
-    dv = vel_ned_mps[others] - vel_ned_mps[i]
-    vv = np.einsum("ij,ij->i", dv, dv)
-    t = np.clip(-np.einsum("ij,ij->i", dp, dv) / np.where(vv > 0.0, vv, 1.0), 0.0, horizon_s)
-    ahead = np.linalg.norm(dp + dv * t[:, None], axis=1)
-    return bool(ahead.min() < min_m), float(np.linalg.norm(dp, axis=1).min())
+def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarray, min_m: np.ndarray | float,
+                horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every flying vehicle against every other (rows of (N, 3) common-frame arrays), in one pass: whether a
+    closest approach within ``horizon_s`` (both moving straight at their velocities) comes under its ``min_m``
+    (one, or (N,)), and the least distance now (m; inf with no other vehicle flying). Both (N,)."""
+    n = len(flying)
+    dp = pos_ned_m[None, :, :] - pos_ned_m[:, None, :]   # [i, j]: j as i sees it
+    dv = vel_ned_mps[None, :, :] - vel_ned_mps[:, None, :]
+    vv = np.einsum("ijk,ijk->ij", dv, dv)
+    t = np.clip(-np.einsum("ijk,ijk->ij", dp, dv) / np.where(vv > 0.0, vv, 1.0), 0.0, horizon_s)
+    pair = flying[:, None] & flying[None, :] & ~np.eye(n, dtype=bool)
+    ahead = np.where(pair, np.linalg.norm(dp + dv * t[:, :, None], axis=2), np.inf)
+    now = np.where(pair, np.linalg.norm(dp, axis=2), np.inf)
+    return (ahead < np.broadcast_to(min_m, (n,))[:, None]).any(axis=1), now.min(axis=1)

@@ -82,9 +82,11 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, swarm.request_stop, sig.name)
+    clock: asyncio.Task[None] | None = None
     try:
         for link in links:
             await link.open()
+        clock = asyncio.create_task(swarm.run_clock())
         side = asyncio.create_task(scenario(swarm)) if scenario else None
         results = list(await asyncio.gather(*(f.run() for f in swarm.flights)))
         if side is not None:
@@ -92,6 +94,8 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
                 raise side.exception()  # type: ignore[misc]
             side.cancel()
     finally:
+        if clock is not None:
+            clock.cancel()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
         for link in links:

@@ -9,9 +9,10 @@ N``, real time, LOCAL_POSITION_NED at 100 Hz), loop on each vehicle's clock at 1
   does not pass for a held loop); the search stops at the first N that fails (target >= 50).
 - ``swarm_latency_p99_us``: the p99 over all vehicles of LOCAL_POSITION_NED received to setpoint sent, N = 50
   (target <= 5000).
-- ``swarm_step_cpu_us``: CPU time of the app's process per control step of one vehicle (receive, parse, the
-  flight's step with the guard, send, log) in the first run (N = 10): 1e4 / this bounds the vehicles one free
-  core holds at 100 Hz, whatever the load of the machine.
+- ``swarm_step_cpu_us``: CPU time of the app's process per control step of one vehicle while every vehicle
+  flies the mission (receive and parse everything the vehicles stream, the checks, the batch step, the guard,
+  send, log), at N = 50: 1e4 / this bounds the vehicles one free core holds at 100 Hz, whatever the load of
+  the machine. ``swarm_batch_size``: the mean number of vehicles per batch step then.
 """
 
 from __future__ import annotations
@@ -19,12 +20,13 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import resource
 import subprocess
 import sys
 import time
 from typing import Any
 
-FIGURES = ("swarm_vehicles_100hz", "swarm_latency_p99_us", "swarm_step_cpu_us")
+FIGURES = ("swarm_vehicles_100hz", "swarm_latency_p99_us", "swarm_step_cpu_us", "swarm_batch_size")
 SIZES = (10, 25, 50, 100, 200)
 LATENCY_N = 50
 log = logging.getLogger(__name__)
@@ -54,9 +56,25 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
            "--local-port", "0", "--rate", "local_position_ned=100"]
     child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    cpu0 = time.process_time()
+    steady: dict[str, float] = {}
+
+    async def measure(sw: Any) -> None:
+        """CPU time and steps from when every vehicle flies the mission to when the first stops."""
+        from esaf2c_offboard.phases import Phase
+
+        while not all(f.phase == Phase.CONTROL for f in sw.flights):
+            await asyncio.sleep(0.01)
+        t0, v0, b0 = time.process_time(), sw.vehicle_steps, sw.batch_steps
+        while all(f.phase == Phase.CONTROL for f in sw.flights):
+            await asyncio.sleep(0.01)
+        steps = sw.vehicle_steps - v0
+        steady.update(cpu_us=1e6 * (time.process_time() - t0) / max(steps, 1),
+                      batch=steps / max(sw.batch_steps - b0, 1))
+
+    cpu0, wall0 = time.process_time(), time.monotonic()
+    child0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
-        result = asyncio.run(fly_swarm(cfg, swarm_urls(cfg, n), make_link))
+        result = asyncio.run(fly_swarm(cfg, swarm_urls(cfg, n), make_link, scenario=measure))
     finally:
         child.terminate()
         try:
@@ -66,6 +84,10 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
             child.wait()
     s = result.summary
     s["cpu_s"] = time.process_time() - cpu0
+    child = resource.getrusage(resource.RUSAGE_CHILDREN)
+    s["sitl_cpu_share"] = (child.ru_utime + child.ru_stime - child0.ru_utime - child0.ru_stime) / (
+        time.monotonic() - wall0)
+    s["steady"] = steady
     s["wall_rate_hz"] = [_wall_rate_hz(r) for r in result.results]
     return s
 
@@ -88,19 +110,24 @@ def suite(quick: bool) -> dict[str, float]:
         log.info("swarm of %d: exit %s, worst missed %.2f %%, least wall rate %.1f Hz, p99 %s us (%.0f s)", n,
                  s["exit"], 100 * worst, min(s["wall_rate_hz"], default=0.0), s["latency_us"]["p99"],
                  time.monotonic() - t0)
-        if n == SIZES[0]:
-            out["swarm_step_cpu_us"] = 1e6 * s["cpu_s"] / max(sum(int(v["steps"]) for v in s["vehicles"]), 1)
-        if n == LATENCY_N and s["latency_us"]["p99"] is not None:
-            out["swarm_latency_p99_us"] = float(s["latency_us"]["p99"])
+        if n == LATENCY_N:
+            _at_latency_n(s, out)
         if not held(s):
             break
         best = n
     out["swarm_vehicles_100hz"] = float(best)
     if "swarm_latency_p99_us" not in out:
-        s = fly_swarm_once(LATENCY_N, hold_s)
-        if s["latency_us"]["p99"] is not None:
-            out["swarm_latency_p99_us"] = float(s["latency_us"]["p99"])
+        _at_latency_n(fly_swarm_once(LATENCY_N, hold_s), out)
     return out
+
+
+def _at_latency_n(s: dict[str, Any], out: dict[str, float]) -> None:
+    """The figures of the run at N = LATENCY_N."""
+    if s["latency_us"]["p99"] is not None:
+        out["swarm_latency_p99_us"] = float(s["latency_us"]["p99"])
+    if s["steady"]:
+        out["swarm_step_cpu_us"] = s["steady"]["cpu_us"]
+        out["swarm_batch_size"] = s["steady"]["batch"]
 
 
 if __name__ == "__main__":

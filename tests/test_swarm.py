@@ -19,6 +19,7 @@ import pytest
 
 from esaf2c_offboard.cli import make_link
 from esaf2c_offboard.config import SwarmConfig, load_config
+from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.phases import Phase
 from esaf2c_offboard.swarm.formation import formation_slots, home_offsets_ned, separations
 from esaf2c_offboard.swarm.run import fly_swarm, swarm_urls
@@ -146,8 +147,23 @@ def test_three_vehicles_fly_their_slots_and_land(sitl_swarm) -> None:
     # 2x, not 4x: the swarm SITL and the three flights share this process (one GIL), and at 4x their queues
     # added about a second of loop latency (a setpoint acted ~1.5 s late), a loop no controller is tuned for
     swarm = sitl_swarm(3, speed=2.0, **ROBUST)
-    result = fly(swarm, ["swarm.stagger_s=0.5"])
+    seen: dict[str, float] = {}
+
+    async def watch(sw) -> None:
+        await until_all_flying(sw)
+        steps0, batches0 = sw.vehicle_steps, sw.batch_steps
+        await asyncio.sleep(1.0)
+        seen["batch"] = (sw.vehicle_steps - steps0) / max(sw.batch_steps - batches0, 1)
+        seen["attitude_hz"] = swarm.call(lambda s: [1.0 / v.endpoints[0].intervals[DIALECT.MAVLINK_MSG_ID_ATTITUDE]
+                                                    if v.endpoints[0].intervals[DIALECT.MAVLINK_MSG_ID_ATTITUDE] else 0.0
+                                                    for v in s.vehicles])
+
+    result = fly(swarm, ["swarm.stagger_s=0.5"], watch)
     s = result.summary
+    # one batch step of the control path serves the vehicles whose positions came together (the swarm SITL
+    # streams all three at once), and the streams the app never reads are stopped on its links
+    assert seen["batch"] > 2.0, seen
+    assert seen["attitude_hz"] == [0.0, 0.0, 0.0]
     assert result.exit_code == 0, s["exit"]
     assert s["landed"] and all(v["landed"] and v["exit"] == "ok" for v in s["vehicles"])
     assert [v["system_id"] for v in s["vehicles"]] == [1, 2, 3]

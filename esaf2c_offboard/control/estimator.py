@@ -46,7 +46,9 @@ class ResponseEstimator:
     """Online first-order-plus-dead-time estimate for N vehicles x 3 axes, sampled every ``period_s``."""
 
     def __init__(self, n: int, period_s: float, prior: ResponseModel,
-                 settings: EstimatorSettings = EstimatorSettings()) -> None:
+                 settings: EstimatorSettings = EstimatorSettings(), phase: np.ndarray | None = None) -> None:
+        """``phase`` (N,): each vehicle's refits come this many samples later (default none), so a swarm can
+        spread its vehicles' refits over the refit period instead of fitting them all in one step."""
         self.n = n
         self.period_s = period_s
         self.settings = settings
@@ -56,6 +58,7 @@ class ResponseEstimator:
         self._u = np.zeros((n, 3, self.length))
         self._v = np.zeros((n, 3, self.length))
         self._count = np.zeros(n, dtype=int)
+        self._phase = np.zeros(n, dtype=int) if phase is None else np.asarray(phase, dtype=int)
         full = np.ones((n, 3))
         self.gain = full * np.asarray(prior.gain, float)
         self.tau_s = full * np.asarray(prior.tau_s, float)
@@ -82,7 +85,8 @@ class ResponseEstimator:
         self._u[idx, :, slot] = u_ned_mps[idx]
         self._v[idx, :, slot] = vel_ned_mps[idx]
         self._count[idx] += 1
-        due = (self._count >= self._first) & ((self._count - self._first) % self._every == 0)
+        late = self._count - self._first - self._phase
+        due = (late >= 0) & (late % self._every == 0)
         if which is not None:
             due &= which
         if not due.any():

@@ -227,7 +227,9 @@ class BatchControlPath:
     at the loop's rate, which the app requests), while the controllers take the dt of its clock.
     """
 
-    def __init__(self, settings: PathSettings, plans: Sequence[AxisPlan], n: int) -> None:
+    def __init__(self, settings: PathSettings, plans: Sequence[AxisPlan], n: int,
+                 fit_phase: np.ndarray | None = None) -> None:
+        """``fit_phase``: see :class:`~.estimator.ResponseEstimator` (``phase``)."""
         if len(plans) != 3:
             raise ValueError(f"BatchControlPath needs a plan per axis (x, y, z), got {len(plans)}")
         self.settings = settings
@@ -235,7 +237,7 @@ class BatchControlPath:
         self.n = n
         self.predictor = BatchPredictor(n, settings.initial_model(), settings.period_s,
                                         settings.estimator.max_delay_s)
-        self.estimator = (ResponseEstimator(n, settings.period_s, settings.model, settings.estimator)
+        self.estimator = (ResponseEstimator(n, settings.period_s, settings.model, settings.estimator, fit_phase)
                           if settings.auto else None)
         self.last = np.zeros((n, 3))
         self._e_prev = np.zeros((n, 3))

@@ -50,6 +50,20 @@ RELEASE_MARGIN = 1.25
 Tick = tuple["SwarmFlight", Position | None, bool, float]
 
 
+#: vehicles whose online response estimates are refitted in the same step (a fit of 8 vehicles' 3 axes over
+#: the 4 s window costs about 3 ms here, of 50 vehicles 13 ms: one such step a second was the swarm's p99 latency)
+FIT_GROUP = 8
+
+
+def fit_phases(n: int, refit_s: float, period_s: float) -> np.ndarray:
+    """Each vehicle's refit offset (samples): groups of :data:`FIT_GROUP` vehicles spread evenly over the refit
+    period. Decision: a vehicle's first estimate and each later one come up to a refit period later than alone;
+    its numbers depend on its index in the swarm, never on what the others fly."""
+    groups = -(-n // FIT_GROUP)
+    every = max(int(round(refit_s / period_s)), 1)
+    return (np.arange(n) // FIT_GROUP) * every // groups
+
+
 class Swarm:
     """What the vehicles share: the common frame, the batched control path and its clock, the guard's counts."""
 
@@ -71,8 +85,9 @@ class Swarm:
         #: one batch controller per axis across the vehicles, and the batch form of the control path
         self.axis_controllers: list[BatchAxisController] = [
             batch_controller_from_config(controller_params(cfg, a), n, a) for a in AXES]
-        self.path = BatchControlPath(cfg.loop.path_settings(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2),
-                                     [[(slice(None), c)] for c in self.axis_controllers], n)
+        settings = cfg.loop.path_settings(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2)
+        self.path = BatchControlPath(settings, [[(slice(None), c)] for c in self.axis_controllers], n,
+                                     fit_phase=fit_phases(n, settings.estimator.refit_s, settings.period_s))
         self.batch_steps = 0    # batch steps of the control path, and the vehicle steps they held
         self.vehicle_steps = 0
         self._pending: list[tuple[SwarmFlight, _Step]] = []

@@ -7,9 +7,10 @@ climb straight up) -> fly the mission, its clock started at that altitude -> lan
 Each step flies the one control path (``control.path.ControlPath``): the state predicted over
 the loop's dead time, e = x_d - x and edot = v_d - v into one ESAF2C (or PID, T1-FSMC, IT2-FSMC)
 per NED axis, the velocity setpoint (m/s) slew-limited and held to the velocity limits (the
-horizontal ones on the norm of (vx, vy)), sent velocity-only with yaw held. Each control step runs ``Flight.PRE``, the control path and ``Flight.POST`` in order: the failsafe checks in their
-priority (vehicle reboot, position reset, mode taken, stale position, geofence, runaway) between the stages
-that compute what the next ones need.
+horizontal ones on the norm of (vx, vy)), sent velocity-only with yaw held. Each control step runs
+``Flight.PRE``, the control path and ``Flight.POST`` in order: the failsafe checks in their priority
+(vehicle reboot, position reset, mode taken, stale position, geofence, runaway) between the stages that
+compute what the next ones need.
 
 Clock: in ``vehicle`` mode the loop steps on each LOCAL_POSITION_NED and takes dt from its
 time_boot_ms, so a SITL running K times faster than real time flies a 30 s mission in
@@ -122,8 +123,8 @@ def runaway(u_raw: Vec3, e: Vec3, runaway_u_mps: float, max_error_m: float) -> s
 
 @dataclass(slots=True)
 class _Step:
-    """One control step as it passes through the stages of a :class:`Flight` step: its position, its time (the loop's clock, s)
-    and the vehicle's clock now (s), then what the stages compute (dt, mission time, reference, errors, output)."""
+    """One control step as it passes through a :class:`Flight`'s stages: its position, its time (the loop's clock,
+    s) and the vehicle's clock now (s), then what the stages compute (dt, mission time, reference, errors, output)."""
 
     pos: Position
     fresh: bool
@@ -712,14 +713,13 @@ class Flight:
         d = self._reference_shift()
         return (ref[0] + d[0], ref[1] + d[1], ref[2] + d[2]), ref_vel
 
-    def _control_output(self, step: _Step) -> bool:
+    def _control_output(self, step: _Step) -> None:
         """The control path on the step's position: e and edot on the state predicted over the loop's dead time
         against :meth:`_reference`, the three controllers' output ``u_raw`` and the shaped setpoint ``u``."""
         pos = step.pos
         out = self.path.step(pos.t_s, pos.pos_ned_m, pos.vel_ned_mps, step.t_m, self._reference, step.dt)
         step.ref, step.e, step.edot, step.u_raw, step.u = out.ref, out.e, out.edot, out.u_raw, out.u
         self._log_model()
-        return False
 
     def _log_model(self) -> None:
         """Log the velocity response each time an online estimate changes it."""

@@ -81,8 +81,8 @@ class BatchAxisController(Protocol):
         -> u (m/s), each of shape (N,)."""
         ...
 
-    def state_of(self, i: int) -> ControllerState:
-        """System ``i`` after its last step (what a batch keeps per system; the other fields 0 / ())."""
+    def states(self) -> list[ControllerState]:
+        """Every system after its last step (what a batch keeps per system; the other fields 0 / ())."""
         ...
 
     def reset(self) -> None:

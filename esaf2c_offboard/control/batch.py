@@ -117,7 +117,7 @@ class BatchFuzzySlidingModeController:
         self.u_robust = robust
         return u
 
-    def state_of(self, i: int) -> ControllerState:
-        """System ``i`` after its last step: S, the fuzzy output, the robust term and the 54 consequents."""
-        return ControllerState(s=float(self.s[i]), y_fuzzy=float(self.y_fuzzy[i]), u_robust=float(self.u_robust[i]),
-                               params=tuple(self._params_rm[:, i].tolist()))
+    def states(self) -> list[ControllerState]:
+        """Every system after its last step: S, the fuzzy output, the robust term and the 54 consequents."""
+        return [ControllerState(s=s, y_fuzzy=y, u_robust=r, params=tuple(p)) for s, y, r, p in
+                zip(self.s.tolist(), self.y_fuzzy.tolist(), self.u_robust.tolist(), self._params_rm.T.tolist())]

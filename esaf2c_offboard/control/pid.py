@@ -122,6 +122,6 @@ class BatchPIDController:
         self._u = np.where(dt > 0.0, u, self._u) if isinstance(dt, np.ndarray) else u
         return u
 
-    def state_of(self, i: int) -> ControllerState:
-        """System ``i`` after the last step: its output and integral."""
-        return ControllerState(u=float(self._u[i]), integral=float(self.integral[i]))
+    def states(self) -> list[ControllerState]:
+        """Every system after its last step: its output and integral."""
+        return [ControllerState(u=u, integral=i) for u, i in zip(self._u.tolist(), self.integral.tolist())]

@@ -2,13 +2,13 @@
 
 Each vehicle keeps the single-vehicle state machine and failsafes (its own link, its own clock),
 flying the mission about its formation slot in the common frame (``formation``). Its control steps
-are batched: every position accepted by a link schedules one swarm step at the end of the event
-loop's round, which takes the positions of every vehicle that arrived in that round, runs each
-vehicle's checks before the control path (``Flight.PRE``), then one :class:`BatchControlPath` step
-over the vehicles that passed (one batched controller per axis, each vehicle with its own dt and
-mission time, the others untouched), then each vehicle's checks after it, the separation guard
-and the send (``POST``); the steps are logged after every setpoint is out. Between positions a
-swarm clock ticks the vehicles whose positions stopped, so their stale failsafe runs as alone.
+are batched: the swarm steps once every vehicle has a new position, or ``swarm.gather_s`` after the
+first new one (:meth:`Swarm.position_arrived`). A step runs each vehicle's checks before the control
+path (``Flight.PRE``), then one :class:`BatchControlPath` step over the vehicles that passed (one
+batched controller per axis, each vehicle with its own dt and mission time, the others untouched),
+then each vehicle's checks after it, the separation guard and the send (``POST``); the steps are
+logged once every setpoint is out. Between positions a swarm clock ticks the vehicles whose
+positions stopped, so their stale failsafe runs as in a single flight.
 What the swarm adds: every vehicle waits for all homes before it flies (the frame is fixed
 once); the separation guard; a vehicle's failsafe lands the others when
 ``swarm.on_vehicle_failsafe = "land_all"``; take-off and landing are staggered by ``swarm.stagger_s``.
@@ -92,6 +92,7 @@ class Swarm:
         self.vehicle_steps = 0
         self._pending: list[tuple[SwarmFlight, _Step]] = []
         self._unlogged: list[tuple[SwarmFlight, _Step, Vec3, float | None, Phase]] = []
+        self._states: list[list[ControllerState]] | None = None
         self._conflict = np.zeros(n, dtype=bool)
         self._least = np.full(n, math.inf)
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -141,11 +142,17 @@ class Swarm:
         for f in self.flights:
             f.request_stop(name)
 
+    def controller_states(self) -> list[list[ControllerState]]:
+        """Per axis, every vehicle's controller state after its last step (read once per batch step, for the logs)."""
+        if self._states is None:
+            self._states = [c.states() for c in self.axis_controllers]
+        return self._states
+
     # -- the batched control steps ---------------------------------------------------------
     async def run_clock(self) -> None:
-        """The swarm's clock, until cancelled. ``loop.clock = "vehicle"``: a step at the end of each event-loop
-        round in which positions arrived (:meth:`position_arrived`), and every period a tick of the vehicles
-        whose positions stopped for two periods (so their stale failsafe runs). ``"wall"``: every vehicle
+        """The swarm's clock, until cancelled. ``loop.clock = "vehicle"``: the steps follow the positions
+        (:meth:`position_arrived`); every period, a tick of the vehicles whose positions stopped for two
+        periods (so their stale failsafe runs). ``"wall"``: every vehicle
         ticks on each monotonic deadline with its newest position."""
         self._loop = asyncio.get_running_loop()
         period = 1.0 / self.cfg.loop.rate_hz
@@ -246,6 +253,7 @@ class Swarm:
             return ref, ref_vel
 
         out = self.path.step(pos, vel, t_m, reference, dt, which)
+        self._states = None
         self.batch_steps += 1
         self.vehicle_steps += len(steps)
         assert self.offsets is not None
@@ -285,7 +293,8 @@ class SwarmFlight(Flight):
         return self.swarm.path.vehicle(self.index)
 
     def _controller_states(self) -> list[ControllerState]:
-        return [c.state_of(self.index) for c in self.swarm.axis_controllers]
+        i = self.index
+        return [axis[i] for axis in self.swarm.controller_states()]
 
     async def _request_rates(self) -> None:
         await self.link.commands.request_rates(self.cfg.loop.rate_hz, self.swarm.scfg.stop_streams)

@@ -38,6 +38,8 @@ from esaf2c_offboard.link.autopilot import ARDUPILOT, PX4, Autopilot
 REPO = Path(__file__).resolve().parent.parent
 #: PX4's ports for instance N (px4-rc.mavlink): offboard link binds 14580+N and sends to 14540+N, GCS binds 18570+N.
 PX4_PORTS = (14540, 14580, 18570, 14280, 13030, 19450)
+#: SIH's default home (SIH_LOC_LAT0, SIH_LOC_LON0 in simulator_sih/sih_params.c), deg
+SIH_HOME_DEG = (47.397742, 8.545594)
 #: ArduPilot SITL ports for instance N (-I N): TCP 5760+10N (serial0 default), UDP 5501+10N (RC input).
 APM_BASE_PORTS = (5760, 5501)
 
@@ -58,10 +60,24 @@ def free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
+def free_udp_ports(n: int) -> int:
+    """The first of ``n`` consecutive UDP ports on 127.0.0.1 that nobody holds now (a swarm's ``--url`` names the
+    first, the app binds the next ones)."""
+    for _ in range(50):
+        base = free_udp_port()
+        if base + n <= 65536 and all(_bindable(base + k, socket.SOCK_DGRAM) for k in range(n)):
+            return base
+    raise RuntimeError(f"no {n} consecutive free UDP ports")
+
+
+def _ports_free(ports: list[int]) -> bool:
+    return all(_bindable(p, socket.SOCK_DGRAM) and _bindable(p, socket.SOCK_STREAM) for p in ports)
+
+
 def free_instance(ports: Callable[[int], list[int]], first: int = 1, last: int = 9) -> int:
     """The first instance number whose ``ports(n)`` are all free for UDP and TCP (other jobs share this machine)."""
     for n in range(first, last + 1):
-        if all(_bindable(p, socket.SOCK_DGRAM) and _bindable(p, socket.SOCK_STREAM) for p in ports(n)):
+        if _ports_free(ports(n)):
             return n
     raise RuntimeError(f"no free autopilot instance in {first}..{last}")
 
@@ -103,11 +119,35 @@ class AutopilotProcess:
             p.wait(5.0)
 
 
-def px4_process(build_dir: Path, run_dir: Path, speed: float) -> AutopilotProcess:
-    """PX4 SIH quadrotor (headless) from ``build_dir`` (``.../build/px4_sitl_default``) on a free instance."""
-    n = free_instance(lambda i: [p + i for p in PX4_PORTS])
+def sih_home_east_of(east_m: float) -> tuple[float, float]:
+    """(lat, lon deg) ``east_m`` east of SIH's default home (flat earth; the app's ``home_offsets_ned`` inverted).
+
+    Decision: a row of homes runs east. SIH_LOC_LAT0 / LON0 are float32 parameters, whose step at this place is
+    3.8e-6 deg of latitude (0.42 m north) but 9.5e-7 deg of longitude (0.07 m east)."""
+    k = math.radians(1.0) * 6378137.0
+    return SIH_HOME_DEG[0], SIH_HOME_DEG[1] + east_m / (k * math.cos(math.radians(SIH_HOME_DEG[0])))
+
+
+def px4_process(build_dir: Path, run_dir: Path, speed: float, instance: int | None = None,
+                home_deg: tuple[float, float] | None = None) -> AutopilotProcess:
+    """PX4 SIH quadrotor (headless) from ``build_dir`` (``.../build/px4_sitl_default``) on a free instance, or on
+    ``instance`` (RuntimeError when its ports are taken).
+
+    ``home_deg`` (lat, lon): where SIH starts, through PX4_HOME_LAT / PX4_HOME_LON, which its
+    ``px4-rc.simulator`` sets as SIH_LOC_LAT0 / LON0 before ``simulator_sih`` starts; EKF2 takes its origin and
+    the commander its home from SIH's GPS there, so LOCAL_POSITION_NED starts at 0 and HOME_POSITION is the spot.
+    """
+    ports = lambda i: [p + i for p in PX4_PORTS]  # noqa: E731
+    if instance is None:
+        n = free_instance(ports)
+    elif _ports_free(ports(instance)):
+        n = instance
+    else:
+        raise RuntimeError(f"PX4 instance {instance}: one of its ports {ports(instance)} is taken")
     env = dict(os.environ, PX4_SIMULATOR="sihsim", PX4_SIM_MODEL="sihsim_quadx", HEADLESS="1",
                PX4_SIM_SPEED_FACTOR=f"{speed:g}")
+    if home_deg is not None:
+        env.update(PX4_HOME_LAT=f"{home_deg[0]:.9f}", PX4_HOME_LON=f"{home_deg[1]:.9f}")
     cmd = [str(build_dir / "bin" / "px4"), "-i", str(n), "-d", str(build_dir / "etc"), "-w", str(run_dir),
            "-s", "etc/init.d-posix/rcS"]
     return AutopilotProcess(PX4, cmd, run_dir, env, offboard_port=14540 + n,

@@ -15,6 +15,7 @@ on its other link (PX4's GCS port, ArduPilot's serial1) and plays the pilot who 
 from __future__ import annotations
 
 import csv
+import math
 import os
 import time
 from collections.abc import Iterator
@@ -22,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from real_autopilots import (
@@ -31,8 +33,10 @@ from real_autopilots import (
     Relay,
     ardupilot_process,
     free_udp_port,
+    free_udp_ports,
     max_drift_m,
     px4_process,
+    sih_home_east_of,
 )
 
 BACKENDS = ("pymavlink", "mavsdk")
@@ -100,8 +104,9 @@ class Rig:
         return 1.0 / self.ap.speed
 
 
-def open_rig(ap: AutopilotProcess) -> Rig:
-    app_port = free_udp_port()
+def open_rig(ap: AutopilotProcess, app_port: int | None = None) -> Rig:
+    """Relay (to ``app_port``, default a free one), autopilot and observer."""
+    app_port = free_udp_port() if app_port is None else app_port
     relay = Relay(ap.offboard_port, app_port)
     ap.start()
     return Rig(ap, relay, Observer(ap), app_port)
@@ -412,3 +417,97 @@ def test_ardupilot_mode_taken_by_a_second_client_stops_the_app_and_leaves_the_ve
     finally:
         run.kill()
         land_and_wait(rig)
+
+
+# -- a swarm: three PX4 instances flown by one app process -------------------------------------------
+#: the swarm's PX4 instances (multi-vehicle convention: system id 1 + i, binds 14580 + i, streams to 14540 + i);
+#: other jobs on this machine use instances 1 and 2
+SWARM_INSTANCES = (5, 6, 7)
+#: their homes, a row running east this far apart (m), and the hover's altitude (m) and length (vehicle s)
+SWARM_SPACING_M, SWARM_ALT_M, SWARM_HOVER_S = 4.0, 1.0, 10.0
+
+
+def least_separation_seen_m(rigs: list[Rig], t0_wall_s: float, t1_wall_s: float) -> float:
+    """Least distance (m) between any two vehicles as their observers saw them from ``t0_wall_s`` to ``t1_wall_s``:
+    vehicle k's LOCAL_POSITION_NED plus its SIH home (k x SWARM_SPACING_M east; one flat ground, so no vertical
+    offset), the others' tracks interpolated to vehicle 0's sample times."""
+    def track(k: int) -> tuple[np.ndarray, np.ndarray]:
+        t = [(w, p) for w, _, p, _ in rigs[k].observer.seen.track if t0_wall_s <= w <= t1_wall_s]
+        assert len(t) > 10, f"vehicle {k}: {len(t)} positions seen"
+        return np.array([w for w, _ in t]), np.array([p for _, p in t]) + [0.0, k * SWARM_SPACING_M, 0.0]
+
+    tracks = [track(k) for k in range(len(rigs))]
+    at = tracks[0][0]
+    pos = [np.column_stack([np.interp(at, w, p[:, a]) for a in range(3)]) for w, p in tracks]
+    return min(float(np.linalg.norm(pos[a] - pos[b], axis=1).min())
+               for a in range(len(pos)) for b in range(a + 1, len(pos)))
+
+
+@pytest.fixture
+def px4_swarm(tmp_path: Path) -> Iterator[list[Rig]]:
+    """Three PX4 SIH processes on instances 5-7, homes 4 m apart eastwards, each behind its relay; the relays
+    send to three consecutive free ports, the swarm's ``--url`` and the next two."""
+    build = px4_build()
+    base = free_udp_ports(len(SWARM_INSTANCES))
+    rigs: list[Rig] = []
+    try:
+        for k, n in enumerate(SWARM_INSTANCES):
+            ap = px4_process(build, tmp_path / f"px4-{n}", PX4_SPEED, instance=n,
+                             home_deg=sih_home_east_of(k * SWARM_SPACING_M))
+            rigs.append(open_rig(ap, base + k))
+        yield rigs
+    finally:
+        for rig in rigs:
+            close_rig(rig)
+
+
+@pytest.mark.timeout(180)
+def test_px4_swarm_of_three_instances_flies_from_one_app_process_and_lands(px4_swarm: list[Rig],
+                                                                           tmp_path: Path) -> None:
+    rigs = px4_swarm
+    for rig in rigs:
+        rig.observer.wait(lambda s: s.vehicle_s >= PX4_SETTLED_S, 60.0, f"PX4 at {PX4_SETTLED_S:g} s")
+    start = time.monotonic()
+    run = AppRun(["-c", "configs/px4-sitl.toml", "--vehicles", str(len(rigs)),
+                  "--url", f"udpin://127.0.0.1:{rigs[0].app_port}",
+                  "--set", 'swarm.formation="line"', "--set", f"swarm.spacing_m={SWARM_SPACING_M}",
+                  "--set", f"mission.points=[{{x_m=0.0, y_m=0.0, alt_m={SWARM_ALT_M}, hold_s={SWARM_HOVER_S}}}]"],
+                 tmp_path / "app")
+    run.start()
+    try:
+        summary = run.finish(timeout_s=120.0)
+    finally:
+        run.kill()
+    assert run.exit_code == 0, run.output[-4000:]
+    assert (summary["exit"], summary["landed"], summary["separation_holds"]) == ("ok", True, 0), summary
+    vehicles = summary["vehicles"]
+    assert [v["system_id"] for v in vehicles] == [r.ap.system_id for r in rigs] == [1 + n for n in SWARM_INSTANCES]
+    for v in vehicles:
+        assert (v["exit"], v["failsafes"], v["landed"]) == ("ok", [], True), v
+        assert v["mission_time_s"] >= SWARM_HOVER_S - 0.5
+        assert v["loop_rate_hz"] >= 90.0, v
+        assert all(r is not None and r < 0.8 for r in v["rmse_settled_m"].values()), v["rmse_settled_m"]
+    # the common frame: the homes PX4 reported, a row 4 m apart eastwards (SIH_LOC_* are float32: 0.07 m east).
+    # Only horizontally: each home's altitude is SIH's GPS altitude when EKF2 set its origin (white noise of 0.5 m
+    # in sensor_gps_sim), so homes on one flat ground differ by up to a metre and so do the hover heights
+    homes = [v["home_offset_ned_m"] for v in vehicles]
+    for a, b in zip(homes, homes[1:]):
+        assert math.dist(a[:2], b[:2]) == pytest.approx(SWARM_SPACING_M, abs=0.5), homes
+        assert b[1] - a[1] > 0.0, homes
+    assert summary["min_separation_m"] > 2.0
+    # the same from outside: PX4's own positions on its GCS link, each about its SIH home, at the app's wall times
+    seen_m = least_separation_seen_m(rigs, start, time.monotonic())
+    assert seen_m > 2.0
+    print(f"swarm of {len(rigs)} PX4: least separation {summary['min_separation_m']:.2f} m (PX4's own positions "
+          f"{seen_m:.2f} m), loop {summary['loop_rate_hz']:.1f} Hz, latency p50 / p99 {summary['latency_us']['p50']:.0f}"
+          f" / {summary['latency_us']['p99']:.0f} us; RMSE x/y/z m " + ", ".join(
+              "/".join(f"{v['rmse_m'][a]:.3f}" for a in "xyz") for v in vehicles))
+    for rig in rigs:
+        seen = rig.observer.seen
+        # flown in OFFBOARD, then PX4's LAND: the app's last setpoint reached it before its LAND command did
+        armed = [c for c in seen.changes if c.armed and c.wall_s > start]
+        assert armed and armed[0].mode == "OFFBOARD", seen.changes
+        landing = next(c.wall_s for c in seen.changes if c.wall_s > start and c.mode == rig.ap.flavour.land_mode)
+        assert rig.relay.setpoints_after(start), "no setpoint reached the vehicle"
+        assert rig.relay.setpoints_after(landing) == []
+        rig.observer.wait(lambda o: not o.armed, 3.0, "disarmed after the landing")

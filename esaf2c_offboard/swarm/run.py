@@ -100,10 +100,11 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
             loop.remove_signal_handler(sig)
         for link in links:
             await link.close()
+    offsets = swarm.offsets or [(0.0, 0.0, 0.0)] * n
     for i, r in enumerate(results):
-        r.summary["url"] = urls[i]
+        r.summary.update(url=urls[i], home_offset_ned_m=list(offsets[i]) if swarm.offsets else None)
     return SwarmResult(0 if all(r.exit_code == 0 for r in results) else 1, swarm_summary(swarm, results),
-                       results, swarm.offsets or [(0.0, 0.0, 0.0)] * n)
+                       results, offsets)
 
 
 def swarm_summary(swarm: Swarm, results: Sequence[FlightResult]) -> dict[str, Any]:

@@ -51,10 +51,11 @@ def test_explicit_offsets_need_one_slot_per_vehicle() -> None:
 def test_home_offsets_recover_the_spawn_grid() -> None:
     base = HomeConfig()
     spawns = spawn_points(4, 4.0)
-    homes = [(h.lat_deg, h.lon_deg, h.alt_amsl_m) for h in (home_at(base, *p) for p in spawns)]
+    homes = [(h.lat_deg, h.lon_deg, h.alt_amsl_m + 0.4 * i) for i, h in enumerate(home_at(base, *p) for p in spawns)]
     offsets = home_offsets_ned(homes)
     for (n, e), o in zip(spawns, offsets):
         assert o[0] == pytest.approx(n - 2.0, abs=0.01) and o[1] == pytest.approx(e - 2.0, abs=0.01)
+        assert o[2] == 0.0  # home altitudes (GNSS) differ by noise: each vehicle's altitude is above its own home
 
 
 def test_separation_sees_a_head_on_pair_but_not_a_parallel_one() -> None:

@@ -19,12 +19,16 @@ _EARTH_RADIUS_M = 6378137.0
 
 
 def home_offsets_ned(homes: Sequence[tuple[float, float, float]]) -> list[Vec3]:
-    """Each home (lat, lon deg, alt AMSL m) as NED m about the mean home (equirectangular, flat earth)."""
+    """Each home (lat, lon deg, alt AMSL m) as NED m about the mean home (equirectangular, flat earth).
+
+    Decision: horizontal only (down 0), so every vehicle's altitudes are above its own home, as a single
+    vehicle's are. A home's AMSL altitude is the GNSS altitude when the estimator took its origin: three PX4 SIH
+    instances on one flat ground reported homes up to 1.0 m apart in altitude (SIH's GPS has 0.5 m of vertical
+    noise; real receivers metres), which moved a 1 m hover to 0.46-1.60 m above the ground."""
     lat0 = sum(h[0] for h in homes) / len(homes)
     lon0 = sum(h[1] for h in homes) / len(homes)
-    alt0 = sum(h[2] for h in homes) / len(homes)
     k = math.radians(1.0) * _EARTH_RADIUS_M
-    return [((h[0] - lat0) * k, (h[1] - lon0) * k * math.cos(math.radians(lat0)), alt0 - h[2]) for h in homes]
+    return [((h[0] - lat0) * k, (h[1] - lon0) * k * math.cos(math.radians(lat0)), 0.0) for h in homes]
 
 
 def formation_slots(cfg: SwarmConfig, n: int) -> list[Vec3]:

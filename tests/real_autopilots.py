@@ -70,14 +70,10 @@ def free_udp_ports(n: int) -> int:
     raise RuntimeError(f"no {n} consecutive free UDP ports")
 
 
-def _ports_free(ports: list[int]) -> bool:
-    return all(_bindable(p, socket.SOCK_DGRAM) and _bindable(p, socket.SOCK_STREAM) for p in ports)
-
-
 def free_instance(ports: Callable[[int], list[int]], first: int = 1, last: int = 9) -> int:
     """The first instance number whose ``ports(n)`` are all free for UDP and TCP (other jobs share this machine)."""
     for n in range(first, last + 1):
-        if _ports_free(ports(n)):
+        if all(_bindable(p, socket.SOCK_DGRAM) and _bindable(p, socket.SOCK_STREAM) for p in ports(n)):
             return n
     raise RuntimeError(f"no free autopilot instance in {first}..{last}")
 
@@ -134,16 +130,11 @@ def px4_process(build_dir: Path, run_dir: Path, speed: float, instance: int | No
     ``instance`` (RuntimeError when its ports are taken).
 
     ``home_deg`` (lat, lon): where SIH starts, through PX4_HOME_LAT / PX4_HOME_LON, which its
-    ``px4-rc.simulator`` sets as SIH_LOC_LAT0 / LON0 before ``simulator_sih`` starts; EKF2 takes its origin and
-    the commander its home from SIH's GPS there, so LOCAL_POSITION_NED starts at 0 and HOME_POSITION is the spot.
+    ``px4-rc.simulator`` sets as SIH_LOC_LAT0 / LON0 before ``simulator_sih`` starts. EKF2 takes its origin and
+    the commander its home from SIH's GPS there (0.2 m of horizontal noise, 0.5 m vertical).
     """
-    ports = lambda i: [p + i for p in PX4_PORTS]  # noqa: E731
-    if instance is None:
-        n = free_instance(ports)
-    elif _ports_free(ports(instance)):
-        n = instance
-    else:
-        raise RuntimeError(f"PX4 instance {instance}: one of its ports {ports(instance)} is taken")
+    first, last = (1, 9) if instance is None else (instance, instance)
+    n = free_instance(lambda i: [p + i for p in PX4_PORTS], first, last)
     env = dict(os.environ, PX4_SIMULATOR="sihsim", PX4_SIM_MODEL="sihsim_quadx", HEADLESS="1",
                PX4_SIM_SPEED_FACTOR=f"{speed:g}")
     if home_deg is not None:

@@ -487,27 +487,32 @@ def test_px4_swarm_of_three_instances_flies_from_one_app_process_and_lands(px4_s
         assert v["mission_time_s"] >= SWARM_HOVER_S - 0.5
         assert v["loop_rate_hz"] >= 90.0, v
         assert all(r is not None and r < 0.8 for r in v["rmse_settled_m"].values()), v["rmse_settled_m"]
-    # the common frame: the homes PX4 reported, a row 4 m apart eastwards (SIH_LOC_* are float32: 0.07 m east).
-    # Only horizontally: each home's altitude is SIH's GPS altitude when EKF2 set its origin (white noise of 0.5 m
-    # in sensor_gps_sim), so homes on one flat ground differ by up to a metre and so do the hover heights
+    # the common frame: the homes PX4 reported, a row 4 m apart eastwards (SIH_LOC_* are float32: 0.07 m east),
+    # horizontally only: their altitudes (SIH's GPS, 0.5 m of noise, when EKF2 took its origin) differed by up to
+    # 1 m, so each vehicle's altitudes are above its own home, and all take off to the mission's 1 m
     homes = [v["home_offset_ned_m"] for v in vehicles]
     for a, b in zip(homes, homes[1:]):
         assert math.dist(a[:2], b[:2]) == pytest.approx(SWARM_SPACING_M, abs=0.5), homes
-        assert b[1] - a[1] > 0.0, homes
+        assert b[1] - a[1] > 0.0 and b[2] == 0.0, homes
+    assert [v["takeoff"]["alt_m"] for v in vehicles] == pytest.approx([SWARM_ALT_M] * len(rigs))
     assert summary["min_separation_m"] > 2.0
-    # the same from outside: PX4's own positions on its GCS link, each about its SIH home, at the app's wall times
-    seen_m = least_separation_seen_m(rigs, start, time.monotonic())
+    for rig in rigs:
+        seen = rig.observer.seen
+        rig.observer.wait(lambda o: not o.armed, 3.0, "disarmed after the landing")  # its HEARTBEAT comes at 1 Hz
+        # armed in OFFBOARD, then PX4's LAND: the app's last setpoint reached it before its LAND command did
+        assert next(c.mode for c in seen.changes if c.wall_s > start and c.armed) == "OFFBOARD", seen.changes
+        landing = next(c.wall_s for c in seen.changes if c.wall_s > start and c.mode == rig.ap.flavour.land_mode)
+        assert rig.relay.setpoints_after(start), "no setpoint reached the vehicle"
+        assert rig.relay.setpoints_after(landing) == []
+    # the same from outside: PX4's own positions on its GCS link, each about its SIH home, while all are armed
+    # (disarmed on the ground, EKF2's position wanders by half a metre)
+    armed = [[c.wall_s for c in r.observer.seen.changes if c.wall_s > start and c.armed] for r in rigs]
+    disarmed = [[c.wall_s for c in r.observer.seen.changes if c.wall_s > a[0] and not c.armed] for r, a in
+                zip(rigs, armed)]
+    assert all(armed) and all(disarmed), [r.observer.seen.changes for r in rigs]
+    seen_m = least_separation_seen_m(rigs, max(a[0] for a in armed), min(d[0] for d in disarmed))
     assert seen_m > 2.0
     print(f"swarm of {len(rigs)} PX4: least separation {summary['min_separation_m']:.2f} m (PX4's own positions "
           f"{seen_m:.2f} m), loop {summary['loop_rate_hz']:.1f} Hz, latency p50 / p99 {summary['latency_us']['p50']:.0f}"
           f" / {summary['latency_us']['p99']:.0f} us; RMSE x/y/z m " + ", ".join(
               "/".join(f"{v['rmse_m'][a]:.3f}" for a in "xyz") for v in vehicles))
-    for rig in rigs:
-        seen = rig.observer.seen
-        # flown in OFFBOARD, then PX4's LAND: the app's last setpoint reached it before its LAND command did
-        armed = [c for c in seen.changes if c.armed and c.wall_s > start]
-        assert armed and armed[0].mode == "OFFBOARD", seen.changes
-        landing = next(c.wall_s for c in seen.changes if c.wall_s > start and c.mode == rig.ap.flavour.land_mode)
-        assert rig.relay.setpoints_after(start), "no setpoint reached the vehicle"
-        assert rig.relay.setpoints_after(landing) == []
-        rig.observer.wait(lambda o: not o.armed, 3.0, "disarmed after the landing")

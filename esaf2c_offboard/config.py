@@ -245,6 +245,8 @@ class SwarmConfig:
                                              "(SET_MESSAGE_INTERVAL -1), so parsing N streams stays affordable")
     gather_s: float = _opt(0.003, 0.0, 0.1, doc="a batch step waits at most this long (wall s at real time) after the "
                            "first new position for the others'")
+    gather_quiet_s: float = _opt(0.0005, 0.0, 0.1, doc="and no longer than this after the last one (wall s at real "
+                                 "time): a burst is one step, positions at their own times barely wait")
 
 
 @dataclass(frozen=True)

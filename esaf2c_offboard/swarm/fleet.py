@@ -99,6 +99,7 @@ class Swarm:
         self._scheduled = False
         self._timer: asyncio.TimerHandle | None = None
         self._arrived: set[int] = set()   # vehicles with a position not stepped yet (vehicle clock)
+        self._first_arrival_s = self._last_arrival_s = 0.0   # monotonic s, of the gather under way
         self.ticking = 0                  # vehicles the clock ticks now
 
     # -- the frame and the policy ----------------------------------------------------------
@@ -180,14 +181,19 @@ class Swarm:
                 self.tick(quiet)
 
     def position_arrived(self, i: int) -> None:
-        """Vehicle ``i``'s link accepted a position (vehicle clock): the swarm steps once every vehicle the clock
-        ticks has a new one, or ``swarm.gather_s`` (wall, divided by the vehicle clock's speed) after the first
-        of them arrived, whichever comes first; so one batch step serves the vehicles whose positions came
-        close together, and a vehicle whose stream stopped holds the others back by at most that."""
+        """Vehicle ``i``'s link accepted a position (vehicle clock). The swarm steps once every vehicle the clock
+        ticks has a new one, or once no other arrived for ``swarm.gather_quiet_s``, or ``swarm.gather_s`` after
+        the first (wall s at real time; divided by the vehicle clock's speed), whichever comes first. So a burst
+        of positions (vehicles in step, as one SITL streams them) makes one batch step, while positions that come
+        at their own times (separate autopilots) wait about the quiet time, not the whole window."""
         loop = self._loop
         if loop is None or self.cfg.loop.clock != "vehicle":
             return
+        now = time.monotonic()
+        if not self._arrived:
+            self._first_arrival_s = now
         self._arrived.add(i)
+        self._last_arrival_s = now
         if len(self._arrived) >= self.ticking:
             if self._timer is not None:
                 self._timer.cancel()
@@ -196,8 +202,22 @@ class Swarm:
                 self._scheduled = True
                 loop.call_soon(self._step_arrived)
         elif self._timer is None and not self._scheduled:
-            speed = self.flights[i].vehicle.clock.speed
-            self._timer = loop.call_later(self.scfg.gather_s / speed, self._step_arrived)
+            self._timer = loop.call_later(self._gather_wait(now, self.flights[i].vehicle.clock.speed),
+                                          self._gathered, self.flights[i].vehicle.clock.speed)
+
+    def _gather_wait(self, now: float, speed: float) -> float:
+        """Wall s until the gather ends if no other position arrives (see :meth:`position_arrived`)."""
+        return max(min(self._last_arrival_s + self.scfg.gather_quiet_s / speed,
+                       self._first_arrival_s + self.scfg.gather_s / speed) - now, 0.0)
+
+    def _gathered(self, speed: float) -> None:
+        """The gather timer: step now, unless positions kept arriving (then wait again, within the window)."""
+        assert self._loop is not None
+        wait = self._gather_wait(time.monotonic(), speed)
+        if wait > 0.0:
+            self._timer = self._loop.call_later(wait, self._gathered, speed)
+            return
+        self._step_arrived()
 
     def _step_arrived(self) -> None:
         """Step every vehicle on its positions not stepped yet, one position each per batch, oldest first."""

@@ -92,6 +92,21 @@ class ResponseEstimator:
             changed |= self._refit(due & (np.minimum(self._count, self.length) == size), int(size))
         return changed
 
+    def record_one(self, u_ned_mps: tuple[float, float, float], vel_ned_mps: tuple[float, float, float]) -> bool:
+        """:meth:`record` of a one-vehicle estimator (the app's) from plain floats: the same window and refits,
+        without the array bookkeeping a batch needs, which would cost more than the rest of the app's step."""
+        if self.n != 1:
+            raise ValueError(f"record_one is for a one-vehicle estimator, this one has {self.n}")
+        count = int(self._count[0])
+        slot = count % self.length
+        self._u[0, :, slot] = u_ned_mps
+        self._v[0, :, slot] = vel_ned_mps
+        count += 1
+        self._count[0] = count
+        if count < self._first or (count - self._first) % self._every != 0:
+            return False
+        return self._refit(np.ones(1, dtype=bool), min(count, self.length))
+
     def _refit(self, due: np.ndarray, size: int) -> bool:
         idx = np.flatnonzero(due)
         ages = np.arange(size, 0, -1)   # oldest first: the newest sample is age 1

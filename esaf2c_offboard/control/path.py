@@ -184,7 +184,7 @@ class ControlPath:
             est.reset()
         changed = False
         for up, vp in points:
-            changed |= est.record(np.asarray([up]), np.asarray([vp]))
+            changed |= est.record_one(up, vp)
         if changed:
             self.predictor.set_model(est.model(0))
 

@@ -17,6 +17,7 @@ Frames: NED; positions m, velocities m/s, times s.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 
@@ -59,13 +60,27 @@ class Predictor:
             h.popleft()
 
     def predict(self, t_s: float, pos_ned_m: Vec3, vel_ned_mps: Vec3) -> tuple[Vec3, Vec3]:
-        """Position and velocity at ``t_s + dead time`` (per axis) from the sample at ``t_s``."""
+        """Position and velocity at ``t_s + dead time`` (per axis) from the sample at ``t_s``.
+
+        Only the setpoints acting after ``t_s - dead time`` are flown: the search for the first of them
+        starts at the newest (the stamps increase, as :meth:`record`'s pruning assumes), so a step costs the
+        dead time's setpoints, not the whole kept history's.
+        """
         if self._horizon <= 0.0:
             return pos_ned_m, vel_ned_mps
         m = self.model
         out_p = list(pos_ned_m)
         out_v = list(vel_ned_mps)
-        hist = list(self._history)
+        hist = self._history
+        first = hist[0][0] if hist else t_s
+        j = len(hist) - 1
+        earliest = t_s - self._horizon
+        while j > 0 and hist[j][0] > earliest:
+            j -= 1
+        acting = list(itertools.islice(hist, max(j, 0), None))
+        stamps = [s_j for s_j, _ in acting]
+        ends = [min(end, t_s) for end in stamps[1:]]   # each setpoint is held until the next, the last until t_s
+        ends.append(t_s)
         for axis in range(3):
             theta = self._delay[axis]
             if theta <= 0.0:
@@ -73,12 +88,13 @@ class Predictor:
             p, v = out_p[axis], out_v[axis]
             k, tau = m.gain[axis], m.tau_s[axis]
             start = t_s - theta
-            first = hist[0][0] if hist else t_s
             if first > start:
                 p += v * (min(first, t_s) - start)
-            for j, (s_j, u) in enumerate(hist):
-                end = hist[j + 1][0] if j + 1 < len(hist) else t_s
-                h = min(end, t_s) - max(s_j, start)
+            i = len(stamps) - 1
+            while i > 0 and stamps[i] > start:
+                i -= 1
+            for s_j, end, (_, u) in zip(stamps[i:], ends[i:], acting[i:]):
+                h = end - (s_j if s_j > start else start)
                 if h <= 0.0:
                     continue
                 vss = k * u[axis]

@@ -17,6 +17,7 @@ per axis); the scalar path (:func:`simulate_scalar`, the app's :class:`ControlPa
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -244,6 +245,7 @@ class _BatchReference:
         self.kind = np.asarray(kind_of)[:, None]
         self.axes = np.arange(3)[None, :]
         self.last = ref.shape[1] - 1
+        self._rows: tuple[list, list] | None = None   # the first vehicle's reference as lists, for :meth:`scalar`
 
     def __call__(self, t_s: float, lead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         f = np.clip(round(t_s / self.dt, 9) + np.broadcast_to(lead_s, (self.kind.shape[0], 3)) / self.dt,
@@ -258,9 +260,19 @@ class _BatchReference:
         return out[0], out[1]
 
     def scalar(self, t_s: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        """One vehicle's reference at ``t_s`` (the scalar path asks per look-ahead)."""
-        r, v = self(t_s, np.zeros((1, 3)))
-        return (float(r[0, 0]), float(r[0, 1]), float(r[0, 2])), (float(v[0, 0]), float(v[0, 1]), float(v[0, 2]))
+        """The first vehicle's reference at ``t_s`` (the scalar path asks per look-ahead): :meth:`__call__`'s
+        arithmetic on plain floats, as a numpy call per step costs more than the step's controllers."""
+        if self._rows is None:
+            kind = int(self.kind[0, 0])
+            self._rows = (self.ref[kind].tolist(), self.vref[kind].tolist())
+        f = min(max(round(t_s / self.dt, 9), 0.0), float(self.last))
+        k0 = math.floor(f)
+        k1 = min(k0 + 1, self.last)
+        w = f - k0
+        ref, vref = self._rows
+        r0, r1, v0, v1 = ref[k0], ref[k1], vref[k0], vref[k1]
+        return ((r0[0] + w * (r1[0] - r0[0]), r0[1] + w * (r1[1] - r0[1]), r0[2] + w * (r1[2] - r0[2])),
+                (v0[0] + w * (v1[0] - v0[0]), v0[1] + w * (v1[1] - v0[1]), v0[2] + w * (v1[2] - v0[2])))
 
 
 def replay_compute_us(group: ControllerGroup, e: np.ndarray, edot: np.ndarray, dt_s: float,

@@ -120,6 +120,8 @@ class QuadrotorBody:
                         (pr.iyy_kgm2 - pr.izz_kgm2) / pr.ixx_kgm2, (pr.izz_kgm2 - pr.ixx_kgm2) / pr.iyy_kgm2,
                         (pr.ixx_kgm2 - pr.iyy_kgm2) / pr.izz_kgm2,
                         1.0 / pr.ixx_kgm2, 1.0 / pr.iyy_kgm2, 1.0 / pr.izz_kgm2]
+        self._k: tuple = ()   # _rhs's constants with the wind held now (set by _update_wind)
+        self._sag_on = bool(pr.battery_sag_per_s)
         self._e_half = math.exp(-0.5 * h / pr.motor_tau_s)
         self._e_full = math.exp(-h / pr.motor_tau_s)
         self._ge_on = env.ground_effect.enabled
@@ -265,10 +267,13 @@ class QuadrotorBody:
         phi, th, psi = self._phi, self._th, self._psi
         p, q, r = self._p, self._q, self._r
         sc = pr.rotor_thrust_scale
-        ge = self._ge_ratio(self._z) * self._sag()
+        ge = self._ge_ratio(self._z)
+        if self._sag_on:
+            ge *= self._sag()
+        g1, g2, g3, g4 = sc[0] * ge, sc[1] * ge, sc[2] * ge, sc[3] * ge
         m = self._mot
-        a1, a2, a3, a4 = sc[0] * ge * m[0], sc[1] * ge * m[1], sc[2] * ge * m[2], sc[3] * ge * m[3]
-        c1, c2, c3, c4 = sc[0] * ge * t1, sc[1] * ge * t2, sc[2] * ge * t3, sc[3] * ge * t4
+        a1, a2, a3, a4 = g1 * m[0], g2 * m[1], g3 * m[2], g4 * m[3]
+        c1, c2, c3, c4 = g1 * t1, g2 * t2, g3 * t3, g4 * t4
         arm, kq = pr.arm_m, pr.kq_over_kt_m
         u_t = c1 + c2 + c3 + c4
         u_1 = arm * (c2 - c4)
@@ -283,9 +288,7 @@ class QuadrotorBody:
             airborne = True
             self.on_ground = False
         if airborne:
-            k = self._k_base
-            k[2], k[3], k[4] = self._wind
-            kk = tuple(k)
+            kk = self._k
             eh = self._e_half
             ef = self._e_full
             x0, y0, z0 = self._x, self._y, self._z
@@ -341,6 +344,9 @@ class QuadrotorBody:
             gx, gy, gz = self._gusts.at(self._sub * self._h)
             wx, wy, wz = wx + gx, wy + gy, wz + gz
         self._wind = (wx, wy, wz)
+        k = self._k_base
+        k[2], k[3], k[4] = self._wind
+        self._k = tuple(k)
 
     def _update_noise(self) -> None:
         """Draw the position-noise sample held until the next noise sample time."""

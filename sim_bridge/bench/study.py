@@ -1,7 +1,10 @@
 """Study speed figures for ``esaf2c-study bench``: the whole Monte Carlo and the scalar real-time factor.
 
-``study_full_s``: wall time (s) of ``run`` over all four cases, four controllers, 100 seeds each
-(target <= 60 s on 2 cores; the paper's MATLAB needed 53.68 s for one 30 s ESAF2C run, Table 3).
+``study_full_s``: wall time (s) of ``run`` over all four cases, four controllers, 100 seeds each,
+as ``esaf2c-study run --case all --seeds 100`` flies it: its Dask tasks on a local cluster of one
+worker per core, the cluster's start included (target <= 60 s on 2 cores; the paper's MATLAB needed
+53.68 s for one 30 s ESAF2C run, Table 3). ``study_full_serial_s``: the same tasks one after another
+in this process (``--workers 0``): one core's figure, no target.
 ``sim_realtime_factor``: simulated seconds per wall second of one vehicle with three ESAF2C axis
 controllers on the scalar path the SITL uses, disturbance case, median of 5 seeds (target >= 50). ``quick`` uses a
 2 s horizon and 4 seeds.
@@ -15,16 +18,17 @@ import time
 
 from sim_bridge.study.closed_loop import ControllerGroup, simulate_scalar
 from sim_bridge.study.config import CONTROLLERS, load_study_config
+from sim_bridge.study.distribute import cluster
 from sim_bridge.study.run import run_study
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import load_vehicle_params
 
 #: the figures :func:`suite` returns (``esaf2c-study bench --only`` matches their names)
-FIGURES = ("study_full_s", "sim_realtime_factor")
+FIGURES = ("study_full_s", "study_full_serial_s", "sim_realtime_factor")
 
 
 def suite(quick: bool) -> dict[str, float]:
-    """The two study figures: ``study_full_s`` (s) and ``sim_realtime_factor`` (simulated s / wall s)."""
+    """The study figures: ``study_full_s``, ``study_full_serial_s`` (s) and ``sim_realtime_factor`` (sim s / wall s)."""
     cfg = load_study_config()
     seeds = 100
     if quick:
@@ -32,12 +36,18 @@ def suite(quick: bool) -> dict[str, float]:
         seeds = 4
     params = load_vehicle_params()
     env = load_environment()
+    cases = ["nominal", "sine", "disturbance", "noise"]
     t0 = time.perf_counter()
-    run_study(cfg, ["nominal", "sine", "disturbance", "noise"], CONTROLLERS, seeds, {"nominal": params}, env)
+    with cluster() as client:
+        run_study(cfg, cases, CONTROLLERS, seeds, {"nominal": params}, env, client=client)
     full_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    run_study(cfg, cases, CONTROLLERS, seeds, {"nominal": params}, env)
+    serial_s = time.perf_counter() - t0
     walls = []
     for seed in range(5):
         t0 = time.perf_counter()
         simulate_scalar(cfg, cfg.case("disturbance"), ControllerGroup("esaf2c", 1), seed, params, env)
         walls.append(time.perf_counter() - t0)
-    return {"study_full_s": full_s, "sim_realtime_factor": cfg.timing.duration_s / statistics.median(walls)}
+    return {"study_full_s": full_s, "study_full_serial_s": serial_s,
+            "sim_realtime_factor": cfg.timing.duration_s / statistics.median(walls)}

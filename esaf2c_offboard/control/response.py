@@ -25,6 +25,8 @@ import numpy as np
 
 #: the smallest and largest time constants a fit may report, s (outside: the data say nothing about tau).
 TAU_MIN_S, TAU_MAX_S = 0.01, 10.0
+#: up to this many series :func:`simulate_fopdt` steps on plain floats (numpy's per-step cost would dominate).
+_FEW_SERIES = 16
 
 
 @dataclass(frozen=True)
@@ -78,8 +80,19 @@ def simulate_fopdt(u: np.ndarray, v0: np.ndarray, gain: np.ndarray, tau_s: np.nd
     lo = np.take_along_axis(u, np.clip(idx, 0, n - 1).astype(int), axis=-1)
     hi = np.take_along_axis(u, np.clip(idx - 1, 0, n - 1).astype(int), axis=-1)
     drive = b * ((1.0 - frac) * lo + frac * hi)
-    v = np.empty_like(u)
+    v = np.empty(u.shape)   # C order: its rows are views
     v[..., 0] = v0
+    if v[..., 0].size <= _FEW_SERIES:   # a few series (one vehicle's axes): plain floats, same arithmetic
+        rows = v.reshape(-1, n)
+        for row, a_i, d_i in zip(rows, np.broadcast_to(a[..., 0], v.shape[:-1]).ravel().tolist(),
+                                 drive.reshape(-1, n).tolist()):
+            x = float(row[0])
+            out = [x]
+            for d in d_i[:-1]:
+                x = a_i * x + d
+                out.append(x)
+            row[:] = out
+        return v
     for k in range(n - 1):
         v[..., k + 1] = a[..., 0] * v[..., k] + drive[..., k]
     return v

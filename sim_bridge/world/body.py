@@ -55,12 +55,13 @@ def wrap_pi(a: float) -> float:
     return a - _TWO_PI * math.floor(a * (1.0 / _TWO_PI) + 0.5)
 
 
-def _rhs(vx: float, vy: float, vz: float, phi: float, th: float, psi: float, p: float, q: float, r: float,
-         thrust: float, m1: float, m2: float, m3: float, k: tuple) -> tuple:
-    """Derivatives of (v, euler, rates), eq. (15) plus drag on the air-relative velocity; NED, FRD.
+def _rhs(state: tuple, thrust: float, m1: float, m2: float, m3: float, k: tuple) -> tuple:
+    """Derivatives of ``state`` = (v, euler, rates), eq. (15) plus drag on the air-relative velocity; NED, FRD.
 
     ``k`` = (inv_m, g, wx, wy, wz, (drag_lin / m) xyz, (drag_quad / m) xyz, jx, jy, jz, inv_ixx, inv_iyy, inv_izz).
+    The state comes as one tuple: a call with ``*state`` would not be inlined by the interpreter.
     """
+    vx, vy, vz, phi, th, psi, p, q, r = state
     inv_m, g, wx, wy, wz, dlx, dly, dlz, dqx, dqy, dqz, jx, jy, jz, iix, iiy, iiz = k
     sphi = math.sin(phi)
     cphi = math.cos(phi)
@@ -292,18 +293,18 @@ class QuadrotorBody:
             eh = self._e_half
             ef = self._e_full
             x0, y0, z0 = self._x, self._y, self._z
-            k1 = _rhs(vx, vy, vz, phi, th, psi, p, q, r, u_t + d_t, u_1 + d_1, u_2 + d_2, u_3 + d_3, kk)
+            k1 = _rhs((vx, vy, vz, phi, th, psi, p, q, r), u_t + d_t, u_1 + d_1, u_2 + d_2, u_3 + d_3, kk)
             hh = 0.5 * h
             s1 = (vx + hh * k1[0], vy + hh * k1[1], vz + hh * k1[2], phi + hh * k1[3], th + hh * k1[4],
                   psi + hh * k1[5], p + hh * k1[6], q + hh * k1[7], r + hh * k1[8])
             ut, u1, u2, u3 = u_t + d_t * eh, u_1 + d_1 * eh, u_2 + d_2 * eh, u_3 + d_3 * eh
-            k2 = _rhs(*s1, ut, u1, u2, u3, kk)
+            k2 = _rhs(s1, ut, u1, u2, u3, kk)
             s2 = (vx + hh * k2[0], vy + hh * k2[1], vz + hh * k2[2], phi + hh * k2[3], th + hh * k2[4],
                   psi + hh * k2[5], p + hh * k2[6], q + hh * k2[7], r + hh * k2[8])
-            k3 = _rhs(*s2, ut, u1, u2, u3, kk)
+            k3 = _rhs(s2, ut, u1, u2, u3, kk)
             s3 = (vx + h * k3[0], vy + h * k3[1], vz + h * k3[2], phi + h * k3[3], th + h * k3[4],
                   psi + h * k3[5], p + h * k3[6], q + h * k3[7], r + h * k3[8])
-            k4 = _rhs(*s3, u_t + d_t * ef, u_1 + d_1 * ef, u_2 + d_2 * ef, u_3 + d_3 * ef, kk)
+            k4 = _rhs(s3, u_t + d_t * ef, u_1 + d_1 * ef, u_2 + d_2 * ef, u_3 + d_3 * ef, kk)
             h6 = h / 6.0
             self._x = x0 + h6 * (vx + 2.0 * (s1[0] + s2[0]) + s3[0])
             self._y = y0 + h6 * (vy + 2.0 * (s1[1] + s2[1]) + s3[1])

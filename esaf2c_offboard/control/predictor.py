@@ -81,6 +81,7 @@ class Predictor:
         stamps = [s_j for s_j, _ in acting]
         ends = [min(end, t_s) for end in stamps[1:]]   # each setpoint is held until the next, the last until t_s
         ends.append(t_s)
+        exp = math.exp
         for axis in range(3):
             theta = self._delay[axis]
             if theta <= 0.0:
@@ -98,9 +99,10 @@ class Predictor:
                 if h <= 0.0:
                     continue
                 vss = k * u[axis]
-                a = math.exp(-h / tau)
-                p += vss * h + (v - vss) * tau * (1.0 - a)
-                v = vss + (v - vss) * a
+                a = exp(-h / tau)
+                dv = v - vss
+                p += vss * h + dv * tau * (1.0 - a)
+                v = vss + dv * a
             out_p[axis], out_v[axis] = p, v
         return (out_p[0], out_p[1], out_p[2]), (out_v[0], out_v[1], out_v[2])
 

@@ -55,12 +55,13 @@ def wrap_pi(a: float) -> float:
     return a - _TWO_PI * math.floor(a * (1.0 / _TWO_PI) + 0.5)
 
 
-def _rhs(vx: float, vy: float, vz: float, phi: float, th: float, psi: float, p: float, q: float, r: float,
-         thrust: float, m1: float, m2: float, m3: float, k: tuple) -> tuple:
-    """Derivatives of (v, euler, rates), eq. (15) plus drag on the air-relative velocity; NED, FRD.
+def _rhs(state: tuple, thrust: float, m1: float, m2: float, m3: float, k: tuple) -> tuple:
+    """Derivatives of ``state`` = (v, euler, rates), eq. (15) plus drag on the air-relative velocity; NED, FRD.
 
     ``k`` = (inv_m, g, wx, wy, wz, (drag_lin / m) xyz, (drag_quad / m) xyz, jx, jy, jz, inv_ixx, inv_iyy, inv_izz).
+    The state comes as one tuple: a call with ``*state`` would not be inlined by the interpreter.
     """
+    vx, vy, vz, phi, th, psi, p, q, r = state
     inv_m, g, wx, wy, wz, dlx, dly, dlz, dqx, dqy, dqz, jx, jy, jz, iix, iiy, iiz = k
     sphi = math.sin(phi)
     cphi = math.cos(phi)
@@ -120,6 +121,8 @@ class QuadrotorBody:
                         (pr.iyy_kgm2 - pr.izz_kgm2) / pr.ixx_kgm2, (pr.izz_kgm2 - pr.ixx_kgm2) / pr.iyy_kgm2,
                         (pr.ixx_kgm2 - pr.iyy_kgm2) / pr.izz_kgm2,
                         1.0 / pr.ixx_kgm2, 1.0 / pr.iyy_kgm2, 1.0 / pr.izz_kgm2]
+        self._k: tuple = ()   # _rhs's constants with the wind held now (set by _update_wind)
+        self._sag_on = bool(pr.battery_sag_per_s)
         self._e_half = math.exp(-0.5 * h / pr.motor_tau_s)
         self._e_full = math.exp(-h / pr.motor_tau_s)
         self._ge_on = env.ground_effect.enabled
@@ -265,10 +268,13 @@ class QuadrotorBody:
         phi, th, psi = self._phi, self._th, self._psi
         p, q, r = self._p, self._q, self._r
         sc = pr.rotor_thrust_scale
-        ge = self._ge_ratio(self._z) * self._sag()
+        ge = self._ge_ratio(self._z)
+        if self._sag_on:
+            ge *= self._sag()
+        g1, g2, g3, g4 = sc[0] * ge, sc[1] * ge, sc[2] * ge, sc[3] * ge
         m = self._mot
-        a1, a2, a3, a4 = sc[0] * ge * m[0], sc[1] * ge * m[1], sc[2] * ge * m[2], sc[3] * ge * m[3]
-        c1, c2, c3, c4 = sc[0] * ge * t1, sc[1] * ge * t2, sc[2] * ge * t3, sc[3] * ge * t4
+        a1, a2, a3, a4 = g1 * m[0], g2 * m[1], g3 * m[2], g4 * m[3]
+        c1, c2, c3, c4 = g1 * t1, g2 * t2, g3 * t3, g4 * t4
         arm, kq = pr.arm_m, pr.kq_over_kt_m
         u_t = c1 + c2 + c3 + c4
         u_1 = arm * (c2 - c4)
@@ -283,24 +289,22 @@ class QuadrotorBody:
             airborne = True
             self.on_ground = False
         if airborne:
-            k = self._k_base
-            k[2], k[3], k[4] = self._wind
-            kk = tuple(k)
+            kk = self._k
             eh = self._e_half
             ef = self._e_full
             x0, y0, z0 = self._x, self._y, self._z
-            k1 = _rhs(vx, vy, vz, phi, th, psi, p, q, r, u_t + d_t, u_1 + d_1, u_2 + d_2, u_3 + d_3, kk)
+            k1 = _rhs((vx, vy, vz, phi, th, psi, p, q, r), u_t + d_t, u_1 + d_1, u_2 + d_2, u_3 + d_3, kk)
             hh = 0.5 * h
             s1 = (vx + hh * k1[0], vy + hh * k1[1], vz + hh * k1[2], phi + hh * k1[3], th + hh * k1[4],
                   psi + hh * k1[5], p + hh * k1[6], q + hh * k1[7], r + hh * k1[8])
             ut, u1, u2, u3 = u_t + d_t * eh, u_1 + d_1 * eh, u_2 + d_2 * eh, u_3 + d_3 * eh
-            k2 = _rhs(*s1, ut, u1, u2, u3, kk)
+            k2 = _rhs(s1, ut, u1, u2, u3, kk)
             s2 = (vx + hh * k2[0], vy + hh * k2[1], vz + hh * k2[2], phi + hh * k2[3], th + hh * k2[4],
                   psi + hh * k2[5], p + hh * k2[6], q + hh * k2[7], r + hh * k2[8])
-            k3 = _rhs(*s2, ut, u1, u2, u3, kk)
+            k3 = _rhs(s2, ut, u1, u2, u3, kk)
             s3 = (vx + h * k3[0], vy + h * k3[1], vz + h * k3[2], phi + h * k3[3], th + h * k3[4],
                   psi + h * k3[5], p + h * k3[6], q + h * k3[7], r + h * k3[8])
-            k4 = _rhs(*s3, u_t + d_t * ef, u_1 + d_1 * ef, u_2 + d_2 * ef, u_3 + d_3 * ef, kk)
+            k4 = _rhs(s3, u_t + d_t * ef, u_1 + d_1 * ef, u_2 + d_2 * ef, u_3 + d_3 * ef, kk)
             h6 = h / 6.0
             self._x = x0 + h6 * (vx + 2.0 * (s1[0] + s2[0]) + s3[0])
             self._y = y0 + h6 * (vy + 2.0 * (s1[1] + s2[1]) + s3[1])
@@ -341,6 +345,9 @@ class QuadrotorBody:
             gx, gy, gz = self._gusts.at(self._sub * self._h)
             wx, wy, wz = wx + gx, wy + gy, wz + gz
         self._wind = (wx, wy, wz)
+        k = self._k_base
+        k[2], k[3], k[4] = self._wind
+        self._k = tuple(k)
 
     def _update_noise(self) -> None:
         """Draw the position-noise sample held until the next noise sample time."""

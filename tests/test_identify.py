@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import gzip
+import importlib.util
 import json
 from pathlib import Path
 
@@ -19,6 +21,9 @@ from sim_bridge.world.params import VehicleParams
 
 DT = 0.01
 FIXTURES = Path(__file__).with_name("fixtures")
+_spec = importlib.util.spec_from_file_location("trim_logs", FIXTURES / "trim_logs.py")
+trim_logs = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(trim_logs)
 TINY_STUDY = """
 [timing]
 duration_s = 1.0
@@ -133,25 +138,53 @@ def test_identify_exits_2_on_a_short_a_hover_a_saturated_or_a_foreign_log(tmp_pa
     assert "cannot read" in _exit2(tmp_path, capsys, tmp_path / "missing.ulg")
 
 
-def test_dataflash_reader_takes_the_psc_target_and_actual_velocities_while_guided():
-    """A recorded ArduCopter SITL flight of the app (GUIDED, hover; trimmed to what identify reads)."""
-    s = ident.read_log(FIXTURES / "arducopter-guided-hover.BIN")
-    assert s.u.shape == s.v.shape == (582, 3) and np.all(np.isfinite(s.u)) and np.all(np.isfinite(s.v))
-    assert np.median(np.diff(s.t_v_s)) == pytest.approx(0.1, abs=0.001)   # PSCx at 10 Hz
-    assert s.spans_s[0] == pytest.approx((41.64, 76.47), abs=0.01)          # MODE 4 (GUIDED) -> 9 (LAND)
-    assert s.v[:, 2].min() < -1.0 and s.u[:, 2].min() < -0.8                # climbing: NED z down
-    pieces = ident.on_grid(s, 0.1)
-    assert len(pieces) == 1 and pieces[0][0].shape == (3, 349)
+def unzipped(name: str, tmp_path: Path) -> Path:
+    """A gzipped log fixture (tests/fixtures/trim_logs.py) written out under ``tmp_path``."""
+    out = tmp_path / name.removesuffix(".gz")
+    out.write_bytes(gzip.decompress((FIXTURES / name).read_bytes()))
+    return out
 
 
-def test_ulog_reader_takes_the_offboard_velocity_setpoint_and_the_local_velocity():
-    """A recorded PX4 SIH flight of the app (OFFBOARD, the climb to hover; trimmed to what identify reads)."""
-    s = ident.read_log(FIXTURES / "px4-offboard-hover.ulg")
+def _agree(autopilot: dict, app: dict) -> None:
+    """The time constants fitted from the autopilot's log and from the app's CSV are within 30 % (issue 12)."""
+    for axis in "xyz":
+        assert 1 / 1.3 < autopilot[axis]["tau_s"] / app[axis]["tau_s"] < 1.3
+
+
+def test_dataflash_fits_the_response_to_the_guided_command_as_the_apps_csv_does(tmp_path):
+    """The app's identification flight on ArduCopter SITL: its DataFlash log and the app's CSV of the same flight."""
+    log = unzipped("arducopter-identify.BIN.gz", tmp_path)
+    s = ident.read_log(log)
+    assert s.source.endswith("(GUIP)") and s.spans_s[0] == pytest.approx((41.69, 87.51), abs=0.01)   # GUIDED
+    assert np.median(np.diff(s.t_u_s)) < 0.025 and np.median(np.diff(s.t_v_s)) == pytest.approx(0.1, abs=0.001)
+    assert s.u[:, 2].min() == pytest.approx(-1.0) and s.u[:, 2].max() == pytest.approx(0.7)   # NED: up at 1, down 0.7
+    dataflash = ident.identify([log])["axes"]
+    app = ident.identify([unzipped("arducopter-identify.csv.gz", tmp_path)])["axes"]
+    _agree(dataflash, app)
+    assert all(r["fit_pct"] >= 80.0 for r in (*dataflash.values(), *app.values()))
+    # GUIP is stamped as the setpoint arrives: the link and the app's loop are not in its dead time
+    assert all(dataflash[a]["delay_s"] < app[a]["delay_s"] for a in "xyz")
+    bare = tmp_path / "no-guip.BIN"
+    bare.write_bytes(trim_logs.trim_bin(log.read_bytes(), keep=("PSCN", "PSCE", "PSCD", "MODE")))
+    with pytest.raises(ident.IdentifyError, match="no GUIP velocity targets"):
+        ident.read_log(bare)
+
+
+def test_ulog_fits_z_once_px4s_takeoff_is_over_as_the_apps_csv_does(tmp_path):
+    """The app's identification flight on PX4 SIH: its ULog and the app's CSV of the same flight."""
+    log = unzipped("px4-identify.ulg.gz", tmp_path)
+    s = ident.read_log(log)
     assert s.source.endswith("(vehicle_local_position_setpoint)")           # 10 Hz, trajectory_setpoint 5 Hz
-    assert len(s.t_u_s) == 51 and np.all(np.isfinite(s.u), axis=1).sum() == 31 and len(s.t_v_s) == 626
-    assert len(s.spans_s) == 1 and s.spans_s[0][0] == pytest.approx(5.8, abs=0.01)
-    (u, v), = ident.on_grid(s, 0.008)                                     # NaN setpoints (before OFFBOARD) dropped
-    assert u.shape == (3, 376) and np.all(np.isfinite(u)) and u[2].min() == pytest.approx(-1.0) and v[2].min() < -0.4
+    assert s.spans_s == (pytest.approx((15.22, 57.69), abs=0.01),)          # take-off FLIGHT (OFFBOARD from 10.25 s)
+    assert len(s.t_u_s) == 684 and np.all(np.isfinite(s.u), axis=1).sum() == 515   # NaN setpoints: dropped on the grid
+    ulog = ident.identify([log])["axes"]
+    app = ident.identify([unzipped("px4-identify.csv.gz", tmp_path)])["axes"]
+    _agree(ulog, app)
+    # y fits 67 / 77 %: PX4 SIH's own velocity estimate is poor in y (docs/identify.md)
+    assert all(r[a]["fit_pct"] >= 80.0 for r in (ulog, app) for a in "xz")
+    from_offboard = dataclasses.replace(s, spans_s=((10.25, s.spans_s[0][1]),))   # on the ground and the take-off ramp
+    z = [(u[2], v[2]) for u, v in ident.on_grid(from_offboard, 0.04)]
+    assert ident.identify_axis("z", z, 0.04, ident.Settings())["fit_pct"] < 0.0 < 80.0 < ulog["z"]["fit_pct"]
 
 
 def test_identify_drops_non_finite_samples_and_names_a_malformed_csv(sitl_flights, tmp_path, capsys):

@@ -2,9 +2,9 @@
 
 Reads the app's CSV log (``esaf2c_offboard.log``: ``u_x`` sent, ``vx_mps`` measured, the steps of
 phase ``control``), a PX4 ULog (pyulog: the velocity setpoint against ``vehicle_local_position``
-vx/vy/vz, while ``vehicle_status.nav_state`` is OFFBOARD) or an ArduPilot
-DataFlash log (pymavlink DFReader: PSCN/PSCE/PSCD target velocity TVN/TVE/TVD against VN/VE/VD,
-while the MODE is GUIDED). Each log is put on a uniform grid (setpoint held, velocity interpolated)
+vx/vy/vz, while ``vehicle_status.nav_state`` is OFFBOARD and PX4's take-off is over) or an ArduPilot
+DataFlash log (pymavlink DFReader: the guided velocity command GUIP vX/vY/vZ against PSCN/PSCE/PSCD
+VN/VE/VD, while the MODE is GUIDED). Each log is put on a uniform grid (setpoint held, velocity interpolated)
 and every axis is fitted with the one fitter, :func:`esaf2c_offboard.control.response.fit_fopdt`
 (gain, time constant, dead time). Scoring and uncertainty come from ``blocks`` contiguous blocks of
 the axis's excited span: each block is predicted by the model fitted on the others (held out;
@@ -31,8 +31,9 @@ import numpy as np
 from esaf2c_offboard.control import AXES
 from esaf2c_offboard.control.response import fit_fopdt, fit_pct, simulate_fopdt
 
-#: PX4 vehicle_status.nav_state of OFFBOARD; ArduCopter's GUIDED mode number
-PX4_NAV_OFFBOARD, COPTER_GUIDED = 14, 4
+#: PX4 vehicle_status.nav_state of OFFBOARD and takeoff_status.takeoff_state of FLIGHT; ArduCopter's GUIDED
+#: mode number and its VelAccel sub-mode (GUIP Type)
+PX4_NAV_OFFBOARD, PX4_TAKEOFF_FLIGHT, COPTER_GUIDED, GUIDED_VELACCEL = 14, 5, 4, 4
 
 
 class IdentifyError(ValueError):
@@ -112,14 +113,33 @@ def _ulog_field(d: dict[str, np.ndarray], names: Sequence[str], path: Path, topi
     raise IdentifyError(f"{path}: {topic} has none of the fields {', '.join(names)}")
 
 
+def _state_spans(t_end_s: float, states: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[tuple[float, float], ...]:
+    """The spans up to ``t_end_s`` where every state holds: each (stamps s, flags) holds its last flag from its
+    stamp on, and does not hold before its first stamp."""
+    stamps = np.unique(np.concatenate([t for t, _ in states] + [[t_end_s]]))
+    active = np.ones(len(stamps), bool)
+    for t, flag in states:
+        i = np.searchsorted(t, stamps, side="right") - 1
+        active &= (i >= 0) & np.asarray(flag, bool)[np.maximum(i, 0)]
+    active[-1] = False
+    return _spans(stamps, active)
+
+
 def read_ulog(path: Path) -> Stream:
     """A PX4 ULog: the velocity setpoint (``vehicle_local_position_setpoint`` or ``trajectory_setpoint``
     velocity, whichever is logged more often: PX4's default profile logs them at about 10 and 5 Hz) and
-    ``vehicle_local_position`` vx, vy, vz (NED), while OFFBOARD (``vehicle_status.nav_state``; the whole
-    log without that topic)."""
+    ``vehicle_local_position`` vx, vy, vz (NED), while OFFBOARD (``vehicle_status.nav_state``) and in flight
+    (``takeoff_status.takeoff_state``; each condition is skipped when its topic is not logged).
+
+    In flight, because OFFBOARD starts on the ground: until PX4's take-off state machine reaches FLIGHT, the
+    vehicle is landed, spooling up or in the take-off ramp (``MPC_TKO_RAMP_T``, 3 s), where it cannot follow
+    a vertical setpoint (on PX4 SIH: 2.2 m/s down commanded on the ground, a -1 m/s climb flown at -0.45 m/s),
+    and those seconds alone spoiled the z fit (-41 %).
+    """
     from pyulog import ULog   # here: only this reader needs it
 
-    names = ["trajectory_setpoint", "vehicle_local_position_setpoint", "vehicle_local_position", "vehicle_status"]
+    names = ["trajectory_setpoint", "vehicle_local_position_setpoint", "vehicle_local_position", "vehicle_status",
+             "takeoff_status"]
     try:
         ulog = ULog(str(path), names)
     except Exception as exc:  # noqa: BLE001 - pyulog raises bare Exceptions on foreign files
@@ -134,50 +154,63 @@ def read_ulog(path: Path) -> Stream:
     u = np.stack([_ulog_field(sp, (f"velocity[{i}]", f"v{a}"), path, sp_topic) for i, a in enumerate(AXES)], axis=1)
     v = np.stack([_ulog_field(lp, (f"v{a}",), path, "vehicle_local_position") for a in AXES], axis=1)
     t_u, t_v = sp["timestamp"] * 1e-6, lp["timestamp"] * 1e-6
-    if "vehicle_status" in topics:
-        st = topics["vehicle_status"]
-        t_st = np.append(st["timestamp"] * 1e-6, max(t_u[-1], t_v[-1]))
-        spans = _spans(t_st, np.append(st["nav_state"] == PX4_NAV_OFFBOARD, False))
-    else:
-        spans = ((float(t_v[0]), float(t_v[-1])),)
+    states = [(topics[topic]["timestamp"] * 1e-6, topics[topic][field] == value)
+              for topic, field, value in (("vehicle_status", "nav_state", PX4_NAV_OFFBOARD),
+                                          ("takeoff_status", "takeoff_state", PX4_TAKEOFF_FLIGHT))
+              if topic in topics]
+    spans = _state_spans(max(t_u[-1], t_v[-1]), states) if states else ((float(t_v[0]), float(t_v[-1])),)
     return Stream(f"{path} ({sp_topic})", t_u, u, t_v, v, spans)
 
 
 def read_dataflash(path: Path) -> Stream:
-    """An ArduPilot DataFlash log: PSCN/PSCE/PSCD target velocity (TVN, TVE, TVD) and velocity (VN, VE, VD),
-    while GUIDED (the MODE messages; the whole log without them)."""
+    """An ArduPilot DataFlash log: the guided velocity command (GUIP vX, vY, vZ of type VelAccel, logged as
+    each SET_POSITION_TARGET arrives; ArduCopter's NEU frame, z negated to NED) against the velocity the
+    position controller measures (PSCN/PSCE/PSCD VN, VE, VD: the EKF's, NED), while GUIDED (the MODE
+    messages; the whole log without them).
+
+    Not PSCx TVN/TVE/TVD: that is ArduPilot's own target, the command after its acceleration and jerk
+    shaping, which the vehicle follows within about 60 ms; fitting it identifies only the inner loop, while
+    the app's setpoint goes through the shaping too (ArduCopter SITL: tau 0.06 s against 0.45 s from the
+    app's CSV). A log without GUIP velocity targets (no velocity setpoints flown) cannot identify the vehicle.
+    """
     from pymavlink import DFReader
 
     try:
         log = DFReader.DFReader_binary(str(path), zero_time_base=True)
     except Exception as exc:  # noqa: BLE001 - DFReader raises bare Exceptions on foreign files
         raise IdentifyError(f"{path}: not a readable DataFlash log ({exc})") from None
-    rows: dict[str, list[tuple[float, float, float]]] = {"PSCN": [], "PSCE": [], "PSCD": []}
+    rows: dict[str, list[tuple[float, float]]] = {"PSCN": [], "PSCE": [], "PSCD": []}
+    keys = {"PSCN": "VN", "PSCE": "VE", "PSCD": "VD"}
+    guip: list[tuple[float, float, float, float]] = []
     modes: list[tuple[float, int]] = []
-    keys = {"PSCN": ("TVN", "VN"), "PSCE": ("TVE", "VE"), "PSCD": ("TVD", "VD")}
     while True:
-        m = log.recv_match(type=["PSCN", "PSCE", "PSCD", "MODE"])
+        m = log.recv_match(type=["GUIP", "PSCN", "PSCE", "PSCD", "MODE"])
         if m is None:
             break
         name = m.get_type()
         if name == "MODE":
             modes.append((m.TimeUS * 1e-6, int(m.ModeNum)))
+        elif name == "GUIP":
+            if int(m.Type) == GUIDED_VELACCEL:
+                guip.append((m.TimeUS * 1e-6, float(m.vX), float(m.vY), -float(m.vZ)))
         else:
-            tk, vk = keys[name]
-            rows[name].append((m.TimeUS * 1e-6, float(getattr(m, tk)), float(getattr(m, vk))))
+            rows[name].append((m.TimeUS * 1e-6, float(getattr(m, keys[name]))))
     if not all(rows.values()):
         raise IdentifyError(f"{path}: the log has no PSCN/PSCE/PSCD messages (position controller not logged)")
+    if len(guip) < 2:
+        raise IdentifyError(f"{path}: the log has no GUIP velocity targets (GUIDED velocity setpoints, as "
+                            "the app sends them): nothing to fit the velocity against")
     n = min(len(r) for r in rows.values())
     arr = [np.asarray(rows[k][:n]) for k in ("PSCN", "PSCE", "PSCD")]
-    t = arr[0][:, 0]
-    u = np.stack([a[:, 1] for a in arr], axis=1)
-    v = np.stack([a[:, 2] for a in arr], axis=1)
+    t_v = arr[0][:, 0]
+    v = np.stack([a[:, 1] for a in arr], axis=1)
+    g = np.asarray(guip)
     if modes:
-        spans = _spans(np.array([m[0] for m in modes] + [float(t[-1])]),
+        spans = _spans(np.array([m[0] for m in modes] + [float(t_v[-1])]),
                        np.array([m[1] == COPTER_GUIDED for m in modes] + [False]))
     else:
-        spans = ((float(t[0]), float(t[-1])),)
-    return Stream(str(path), t, u, t, v, spans)
+        spans = ((float(t_v[0]), float(t_v[-1])),)
+    return Stream(f"{path} (GUIP)", g[:, 0], g[:, 1:4], t_v, v, spans)
 
 
 def read_log(path: str | Path) -> Stream:

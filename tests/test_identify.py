@@ -15,6 +15,8 @@ from esaf2c_offboard.config import ConfigError, load_config
 from esaf2c_offboard.mission import Mission
 from sim_bridge import cli as study_cli
 from sim_bridge.study import identify as ident
+from sim_bridge.study.config import load_study_config
+from sim_bridge.study.tune import evaluate
 from sim_bridge.study.vehicle_id import identification_flight, identified_plants, load_vehicle_id
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import VehicleParams
@@ -100,8 +102,11 @@ def test_identify_fits_every_axis_and_sees_50_ms_more_dead_time(sitl_flights, tm
 
 
 def test_identified_plant_responds_like_the_identified_vehicle():
-    ident_ = {a: {"gain": 1.0, "tau_s": 0.6, "delay_s": 0.2, "tau_s_se": 0.03, "delay_s_se": 0.01} for a in "xyz"}
+    ident_ = {a: {"gain": 1.0, "tau_s": 0.6, "delay_s": 0.2, "tau_s_se": 0.1, "delay_s_se": 0.005} for a in "xyz"}
     nominal, corners, check = identified_plants(ident_, VehicleParams(), DT, 0.01, np.geomspace(0.3, 1.0, 4))
+    # two standard errors of the x/y mean (independent fits), not of one axis; the dead time at its 10 ms floor
+    assert check["identified"]["tau_s_2se"] == pytest.approx(2 * 0.1 / np.sqrt(2))
+    assert check["identified"]["delay_s_2se"] == pytest.approx(0.01)
     assert nominal.vel_loop_speed_scale < 1.0 and nominal.cmd_latency_s > 0.0
     for axis in "xy":
         assert check["plant"][axis]["tau_s"] == pytest.approx(0.6, rel=0.1)
@@ -109,6 +114,17 @@ def test_identified_plant_responds_like_the_identified_vehicle():
     slow, fast = corners["id_slow_late"].set, corners["id_fast_early"].set
     assert slow["vel_loop_speed_scale"] < nominal.vel_loop_speed_scale < fast["vel_loop_speed_scale"]
     assert fast["cmd_latency_s"] < nominal.cmd_latency_s < slow["cmd_latency_s"]
+
+
+def test_the_steady_weight_adds_the_steady_windows_rmse_to_the_cost(tmp_path):
+    (tmp_path / "study.toml").write_text(TINY_STUDY)
+    cfg = load_study_config(tmp_path / "study.toml")
+    plants = {"nominal": VehicleParams()}
+    args = ("disturbance", "pid", [{a: {"kp": 1.0} for a in "xyz"}], [50000], plants, load_environment(None))
+    base, rmse = evaluate(cfg, *args)
+    weighted, _ = evaluate(dataclasses.replace(cfg, tune=dataclasses.replace(cfg.tune, steady_weight=2.0)), *args)
+    steady = (weighted - base) / 2.0                       # the RMSE of the steady window [split_s, end], m
+    assert np.all(steady > 0.0) and np.all(steady < rmse)  # the steady window is past the step's transient
 
 
 def _exit2(tmp_path, capsys, log: Path, *extra: str) -> str:
@@ -216,6 +232,7 @@ def test_tune_on_a_vehicle_id_writes_an_app_config_that_flies_as_it_is(tmp_path)
     assert code == 0
     result = json.loads((tmp_path / "t.json").read_text())
     assert result["plants"] == ["nominal", "id_slow_late", "id_slow_early", "id_fast_late", "id_fast_early"]
+    assert result["steady_weight"] == 1.0                    # the hold is scored (vehicle_id.STEADY_WEIGHT)
     assert result["vehicle_id"]["plant"]["x"]["tau_s"] == pytest.approx(0.5, rel=0.1)
     cfg = load_config(out)                                   # esaf2c-offboard -c tuned.toml reads exactly this
     assert cfg.controller.name == "pid" and cfg.loop.response_tau_s == (0.5, 0.5, 0.5)

@@ -17,7 +17,8 @@ from sim_bridge.study.report import format_robustness, format_table, robustness_
 from sim_bridge.study.run import run_study
 from sim_bridge.study.distribute import cluster
 from sim_bridge.study.tune import tune, tuned_toml, tuning_plants
-from sim_bridge.study.vehicle_id import identified_app_toml, identified_plants, load_vehicle_id, response_settings
+from sim_bridge.study.vehicle_id import (STEADY_WEIGHT, identified_app_toml, identified_plants, load_vehicle_id,
+                                        response_settings)
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import load_vehicle_params
 
@@ -208,14 +209,15 @@ def tune_main(args: argparse.Namespace) -> int:
 
 def _identified(cfg: StudyConfig, base: Any, path: str) -> tuple[StudyConfig, Any, dict[str, Any]]:
     """The study config and nominal plant of an identified vehicle: the robust corners as the tuning plants
-    (``sim_bridge.study.vehicle_id``), and the loop's response prior set to the identified one (as the app
+    and the steady window's RMSE in the cost (``sim_bridge.study.vehicle_id``), and the loop's response prior set to the identified one (as the app
     config written will fly it)."""
     ident = load_vehicle_id(path)
     nominal, corners, check = identified_plants(ident, base, cfg.timing.dt_s, cfg.loop.latency_s)
     resp = response_settings(ident)
     loop = dataclasses.replace(cfg.loop, app_set=(*cfg.loop.app_set, *(f"loop.{k}={v}" for k, v in resp.items())))
     cfg = dataclasses.replace(cfg, loop=loop, perturbations={**cfg.perturbations, **corners},
-                              tune=dataclasses.replace(cfg.tune, plants=("nominal", *corners)))
+                              tune=dataclasses.replace(cfg.tune, plants=("nominal", *corners),
+                                                       steady_weight=cfg.tune.steady_weight or STEADY_WEIGHT))
     log.info("identified plant: vel_loop_speed_scale %.3f, cmd_latency_s %.3f; its own fit x tau %.3f s, "
              "delay %.3f s", check["plant"]["vel_loop_speed_scale"], check["plant"]["cmd_latency_s"],
              check["plant"]["x"]["tau_s"], check["plant"]["x"]["delay_s"])

@@ -245,6 +245,8 @@ class TuneSettings:
     bound_margin: float = option(0.01, **_POS)
     tv_weight_s: float = option(0.001, 0.0, doc="cost weight of the steady command variation per second, s")
     limit_weight_m: float = option(0.1, 0.0, doc="cost weight of the steady share at the command limit, m")
+    steady_weight: float = option(0.0, 0.0, doc="cost weight of the steady window's RMSE (0: the study's cost; "
+                                               "tune --vehicle-id uses 1 when 0)")
     plants: tuple[str, ...] = option(("nominal", "latency", "latency100", "vel_loop", "mass", "lossy"), min_len=1,
                                      doc="the plants every parameter set is scored on")
     ranges: dict[str, dict[str, TuneRange]] = option(default_factory=_default_ranges)

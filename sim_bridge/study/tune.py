@@ -7,7 +7,8 @@ of the setpoints lost, +100 ms), and its cost on an axis is, on the worst of tho
 over the seeds of
 
     RMSE (eq. 35, m) + ``tv_weight_s`` x command variation per second in the steady window
-                     + ``limit_weight_m`` x share of the steady window the controller sits at u_max,
+                     + ``limit_weight_m`` x share of the steady window the controller sits at u_max
+                     + ``steady_weight`` x RMSE of the steady window (m; 0 in the study),
 
 so a set that limit-cycles on any plant (a bang-bang command in steady state) never wins on its
 RMSE elsewhere: robust is the worst case here, not the mean (a mean over the plants would dilute a
@@ -94,7 +95,7 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
     traces = simulate(cfg, segments, env)
     split = round(cfg.timing.split_s / cfg.timing.dt_s)
     steady_s = cfg.timing.duration_s - cfg.timing.split_s
-    tw, lw = cfg.tune.tv_weight_s, cfg.tune.limit_weight_m
+    tw, lw, sw = cfg.tune.tv_weight_s, cfg.tune.limit_weight_m, cfg.tune.steady_weight
     np_ = len(plants)
     costs = np.empty((len(candidates), 3))
     rmses = np.empty((len(candidates), 3))
@@ -106,7 +107,8 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
             rmse = np.sqrt(np.mean(err * err, axis=0))                                    # (seeds, 3)
             tv_rate = np.abs(np.diff(tr.u_ned_mps[split:], axis=0)).sum(axis=0) / steady_s
             at_limit = np.mean(np.abs(tr.u_raw_ned_mps[split:]) >= u_max - 1e-6, axis=0)
-            c_runs.append(rmse + tw * tv_rate + lw * at_limit)
+            steady = np.sqrt(np.mean(err[split:] ** 2, axis=0))
+            c_runs.append(rmse + tw * tv_rate + lw * at_limit + sw * steady)
             r_runs.append(rmse)
         rmse = np.concatenate(r_runs).mean(axis=0)
         cost = np.max([c.mean(axis=0) for c in c_runs], axis=0)   # the worst plant's mean over the seeds
@@ -226,6 +228,7 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
             "search_seed": cfg.tune.search_seed,
             "ranges": {p: {"low": r.low, "high": r.high, "log": r.log} for p, r in ranges.items()},
             "plants": list(plants), "tv_weight_s": cfg.tune.tv_weight_s, "limit_weight_m": cfg.tune.limit_weight_m,
+            "steady_weight": cfg.tune.steady_weight,
             "best": {a: {p: best[a][p] for p in ranges} for a in AXES}, "params": {a: dict(best[a]) for a in AXES},
             "cost": cost, "rmse": rmse,
             "on_bound": on_bound, "spread": spread,

@@ -11,7 +11,12 @@ identified horizontal one (mean of x and y; interpolated in log-log), then the c
 makes up the rest of the identified horizontal dead time. z follows the same scale: the plant has one scale for both loops. The gain
 is not mapped: the plant's velocity loop integrates its error (gain 1), and so do PX4's and
 ArduPilot's. The robust plants are the four corners of (time constant, dead time) at two standard
-errors (at least 10 % and 10 ms) around the identified values.
+errors of the horizontal mean (at least 10 % and 10 ms) around the identified values.
+
+The cost adds the steady window's RMSE (``STEADY_WEIGHT`` x, unless the study config sets
+``tune.steady_weight``): the whole run's RMSE is the step's transient, and a dead zone or an adaptation
+that leaves a 3 cm offset in the hold moves it by about 1 %, so the study's cost could not see what
+"settles within 0.03 m" asks for. Weight 1 values the hold as much as the transient.
 """
 
 from __future__ import annotations
@@ -39,6 +44,8 @@ log = logging.getLogger(__name__)
 SCALES = np.geomspace(0.2, 4.0, 10)
 #: the robust corners: standard errors either side, and their floors (relative tau, absolute dead time s)
 SE_FACTOR, TAU_FLOOR, DELAY_FLOOR_S = 2.0, 0.1, 0.01
+#: the cost weight of the steady window's RMSE when tuning on an identified vehicle (see the module docstring)
+STEADY_WEIGHT = 1.0
 _HOVER_NED_M = (0.0, 0.0, -20.0)
 
 
@@ -122,6 +129,15 @@ class PlantMap:
                                    cmd_latency_s=latency)
 
 
+def _se_of_mean(ses: list[float]) -> float:
+    """The standard error of the mean of independent estimates with standard errors ``ses``.
+
+    x and y are fitted on different doublets of the flight, so their errors are independent: the error of
+    their mean is sqrt(sum se^2) / n, not the mean of the errors (which overstates it up to sqrt(2) times
+    and widened the robust corners on the slow SITL vehicle to tau 0.28-1.10 s, delay 0.06-0.42 s)."""
+    return float(np.sqrt(np.sum(np.square(ses)))) / len(ses)
+
+
 def identified_plants(ident: Mapping[str, Mapping[str, float]], base: VehicleParams, dt_s: float,
                       loop_latency_s: float, scales: np.ndarray = SCALES
                       ) -> tuple[VehicleParams, dict[str, Perturbation], dict[str, Any]]:
@@ -130,8 +146,8 @@ def identified_plants(ident: Mapping[str, Mapping[str, float]], base: VehiclePar
     pm = PlantMap(base, dt_s, loop_latency_s, scales)
     tau = float(np.mean([ident[a]["tau_s"] for a in ("x", "y")]))
     delay = float(np.mean([ident[a]["delay_s"] for a in ("x", "y")]))
-    tau_se = max(SE_FACTOR * float(np.mean([ident[a]["tau_s_se"] for a in ("x", "y")])), TAU_FLOOR * tau)
-    delay_se = max(SE_FACTOR * float(np.mean([ident[a]["delay_s_se"] for a in ("x", "y")])), DELAY_FLOOR_S)
+    tau_se = max(SE_FACTOR * _se_of_mean([ident[a]["tau_s_se"] for a in ("x", "y")]), TAU_FLOOR * tau)
+    delay_se = max(SE_FACTOR * _se_of_mean([ident[a]["delay_s_se"] for a in ("x", "y")]), DELAY_FLOOR_S)
     nominal = pm.params(tau, delay)
     corners = {}
     for tname, t in (("slow", tau + tau_se), ("fast", max(tau - tau_se, 0.2 * tau))):
@@ -174,7 +190,8 @@ def identified_app_toml(result: Mapping[str, Any], identified: Mapping[str, Any]
             f"# on the identified vehicle ({identified['path']}): plant vel_loop_speed_scale "
             f"{p['vel_loop_speed_scale']:.3f}, cmd_latency_s {p['cmd_latency_s']:.3f} (its own fit: x tau "
             f"{p['x']['tau_s']:.3f} s, delay {p['x']['delay_s']:.3f} s), plants {', '.join(result['plants'])};",
-            "# training RMSE (m) " + ", ".join(f"{a} {result['rmse'][a]:.4f}" for a in AXES),
+            f"# cost: the study's + {result['steady_weight']:g} x the steady window's RMSE; training RMSE (m) "
+            + ", ".join(f"{a} {result['rmse'][a]:.4f}" for a in AXES),
             "# Fly it: esaf2c-offboard -c THIS_FILE (other sections: the app's defaults, or add them here)."]
     body = {"loop": dict(identified["loop"]),
             "controller": {"name": name, **{a: dict(result["params"][a]) for a in AXES}}}

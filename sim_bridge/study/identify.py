@@ -205,11 +205,9 @@ def read_dataflash(path: Path) -> Stream:
     t_v = arr[0][:, 0]
     v = np.stack([a[:, 1] for a in arr], axis=1)
     g = np.asarray(guip)
-    if modes:
-        spans = _spans(np.array([m[0] for m in modes] + [float(t_v[-1])]),
-                       np.array([m[1] == COPTER_GUIDED for m in modes] + [False]))
-    else:
-        spans = ((float(t_v[0]), float(t_v[-1])),)
+    mode = np.asarray(modes, float).reshape(-1, 2)
+    spans = (_state_spans(float(t_v[-1]), [(mode[:, 0], mode[:, 1] == COPTER_GUIDED)]) if modes
+             else ((float(t_v[0]), float(t_v[-1])),))
     return Stream(f"{path} (GUIP)", g[:, 0], g[:, 1:4], t_v, v, spans)
 
 

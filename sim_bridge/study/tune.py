@@ -7,12 +7,16 @@ of the setpoints lost, +100 ms), and its cost on an axis is, on the worst of tho
 over the seeds of
 
     RMSE (eq. 35, m) + ``tv_weight_s`` x command variation per second in the steady window
-                     + ``limit_weight_m`` x share of the steady window the controller sits at u_max
-                     + ``steady_weight`` x RMSE of the steady window (m; 0 in the study),
+                     + ``limit_weight_m`` x share of the steady window the controller sits at u_max,
 
 so a set that limit-cycles on any plant (a bang-bang command in steady state) never wins on its
 RMSE elsewhere: robust is the worst case here, not the mean (a mean over the plants would dilute a
-cycle on one of them by their number). The search runs in two stages because the axes are not independent: a vehicle whose
+cycle on one of them by their number). To that it adds ``steady_weight`` (0 in the study) x the RMSE
+of the steady window on the first plant (the nominal), averaged over the seeds: a demand on the vehicle
+as identified, not on the worst plant. It serves ``tune --vehicle-id``, whose worst plant is the slow
+and late corner of the identification's uncertainty, where no set holds within a few centimetres in
+gusts (the slow SITL vehicle: 0.055-0.067 m for each set tried), so a steady term inside the worst
+case could not tell the sets apart. The search runs in two stages because the axes are not independent: a vehicle whose
 altitude controller is poor takes off late, and that spoils its x and y errors. Stage z tunes the
 altitude controller with x and y on the starting parameters; stage xy then tunes x and y (flown
 together, scored separately) with z on the stage-z winner. Each stage spends ``1 - local_fraction``
@@ -82,7 +86,8 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
     """Robust cost (the worst plant's mean over the seeds) and mean RMSE (m) per candidate and axis, each (K, 3),
     over ``seeds`` x ``plants``.
 
-    ``plants`` maps a plant name (nominal or a perturbation) to its ``VehicleParams``. A candidate
+    ``plants`` maps a plant name (nominal or a perturbation) to its ``VehicleParams``; the steady term
+    (``steady_weight``) is the first plant's (the nominal), outside the worst case: see the module docstring. A candidate
     maps each axis to its parameter overrides; a run whose numbers are not finite costs infinity.
     All candidates fly in one batch (a Dask task calls this on its share of them).
     """
@@ -107,11 +112,14 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
             rmse = np.sqrt(np.mean(err * err, axis=0))                                    # (seeds, 3)
             tv_rate = np.abs(np.diff(tr.u_ned_mps[split:], axis=0)).sum(axis=0) / steady_s
             at_limit = np.mean(np.abs(tr.u_raw_ned_mps[split:]) >= u_max - 1e-6, axis=0)
-            steady = np.sqrt(np.mean(err[split:] ** 2, axis=0))
-            c_runs.append(rmse + tw * tv_rate + lw * at_limit + sw * steady)
+            c_runs.append(rmse + tw * tv_rate + lw * at_limit)
             r_runs.append(rmse)
         rmse = np.concatenate(r_runs).mean(axis=0)
         cost = np.max([c.mean(axis=0) for c in c_runs], axis=0)   # the worst plant's mean over the seeds
+        if sw > 0.0:
+            first = traces[k * np_]
+            err = first.ref_ned_m[split:, None, :] - first.pos_ned_m[split:]
+            cost = cost + sw * np.sqrt(np.mean(err * err, axis=0)).mean(axis=0)
         rmses[k] = np.where(np.isfinite(rmse), rmse, np.inf)
         costs[k] = np.where(np.isfinite(cost), cost, np.inf)
     return costs, rmses

@@ -13,10 +13,10 @@ is not mapped: the plant's velocity loop integrates its error (gain 1), and so d
 ArduPilot's. The robust plants are the four corners of (time constant, dead time) at two standard
 errors of the horizontal mean (at least 10 % and 10 ms) around the identified values.
 
-The cost adds the steady window's RMSE (``STEADY_WEIGHT`` x, unless the study config sets
-``tune.steady_weight``): the whole run's RMSE is the step's transient, and a dead zone or an adaptation
-that leaves a 3 cm offset in the hold moves it by about 1 %, so the study's cost could not see what
-"settles within 0.03 m" asks for. Weight 1 values the hold as much as the transient.
+The cost adds the nominal plant's steady-window RMSE (``STEADY_WEIGHT`` x, unless the study config
+sets ``tune.steady_weight``; :mod:`.tune`): the whole run's RMSE is the step's transient, and a dead
+zone or an adaptation that leaves a 3 cm offset in the hold moves it by about 1 %, so the study's cost
+could not see whether the vehicle settles. Weight 1 values the hold as much as the transient.
 """
 
 from __future__ import annotations

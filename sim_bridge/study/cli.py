@@ -208,9 +208,9 @@ def tune_main(args: argparse.Namespace) -> int:
 
 
 def _identified(cfg: StudyConfig, base: Any, path: str) -> tuple[StudyConfig, Any, dict[str, Any]]:
-    """The study config and nominal plant of an identified vehicle: the robust corners as the tuning plants
-    and the steady window's RMSE in the cost (``sim_bridge.study.vehicle_id``), and the loop's response prior set to the identified one (as the app
-    config written will fly it)."""
+    """The study config and nominal plant of an identified vehicle: the robust corners as the tuning plants,
+    the steady window's RMSE in the cost (``sim_bridge.study.vehicle_id``), and the loop's response prior
+    set to the identified one (as the app config written will fly it)."""
     ident = load_vehicle_id(path)
     nominal, corners, check = identified_plants(ident, base, cfg.timing.dt_s, cfg.loop.latency_s)
     resp = response_settings(ident)

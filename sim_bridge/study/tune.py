@@ -15,8 +15,9 @@ cycle on one of them by their number). To that it adds ``steady_weight`` (0 in t
 of the steady window on the first plant (the nominal), averaged over the seeds: a demand on the vehicle
 as identified, not on the worst plant. It serves ``tune --vehicle-id``, whose worst plant is the slow
 and late corner of the identification's uncertainty, where no set holds within a few centimetres in
-gusts (the slow SITL vehicle: 0.055-0.067 m for each set tried), so a steady term inside the worst
-case could not tell the sets apart. The search runs in two stages because the axes are not independent: a vehicle whose
+gusts (the slow SITL vehicle: 0.055-0.067 m for a tuned set with its own dead zone, 0.14 / 0.30 m/s
+in x / y, or at 0.05 or 0.01 m/s, against 0.021-0.041 m on the nominal plant), so a steady term
+inside the worst case could not tell the sets apart. The search runs in two stages because the axes are not independent: a vehicle whose
 altitude controller is poor takes off late, and that spoils its x and y errors. Stage z tunes the
 altitude controller with x and y on the starting parameters; stage xy then tunes x and y (flown
 together, scored separately) with z on the stage-z winner. Each stage spends ``1 - local_fraction``
@@ -87,8 +88,8 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
     over ``seeds`` x ``plants``.
 
     ``plants`` maps a plant name (nominal or a perturbation) to its ``VehicleParams``; the steady term
-    (``steady_weight``) is the first plant's (the nominal), outside the worst case: see the module docstring. A candidate
-    maps each axis to its parameter overrides; a run whose numbers are not finite costs infinity.
+    (``steady_weight``) is the first plant's (the nominal), outside the worst case (module docstring).
+    A candidate maps each axis to its parameter overrides; a run whose numbers are not finite costs infinity.
     All candidates fly in one batch (a Dask task calls this on its share of them).
     """
     case = cfg.case(case_name)

@@ -11,7 +11,13 @@ over the seeds of
 
 so a set that limit-cycles on any plant (a bang-bang command in steady state) never wins on its
 RMSE elsewhere: robust is the worst case here, not the mean (a mean over the plants would dilute a
-cycle on one of them by their number). The search runs in two stages because the axes are not independent: a vehicle whose
+cycle on one of them by their number). To that it adds ``steady_weight`` (0 in the study) x the RMSE
+of the steady window on the first plant (the nominal), averaged over the seeds: a demand on the vehicle
+as identified, not on the worst plant. It serves ``tune --vehicle-id``, whose worst plant is the slow
+and late corner of the identification's uncertainty, where no set holds within a few centimetres in
+gusts (the slow SITL vehicle: 0.055-0.067 m for a tuned set with its own dead zone, 0.14 / 0.30 m/s
+in x / y, or at 0.05 or 0.01 m/s, against 0.021-0.041 m on the nominal plant), so a steady term
+inside the worst case could not tell the sets apart. The search runs in two stages because the axes are not independent: a vehicle whose
 altitude controller is poor takes off late, and that spoils its x and y errors. Stage z tunes the
 altitude controller with x and y on the starting parameters; stage xy then tunes x and y (flown
 together, scored separately) with z on the stage-z winner. Each stage spends ``1 - local_fraction``
@@ -81,8 +87,9 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
     """Robust cost (the worst plant's mean over the seeds) and mean RMSE (m) per candidate and axis, each (K, 3),
     over ``seeds`` x ``plants``.
 
-    ``plants`` maps a plant name (nominal or a perturbation) to its ``VehicleParams``. A candidate
-    maps each axis to its parameter overrides; a run whose numbers are not finite costs infinity.
+    ``plants`` maps a plant name (nominal or a perturbation) to its ``VehicleParams``; the steady term
+    (``steady_weight``) is the first plant's (the nominal), outside the worst case (module docstring).
+    A candidate maps each axis to its parameter overrides; a run whose numbers are not finite costs infinity.
     All candidates fly in one batch (a Dask task calls this on its share of them).
     """
     case = cfg.case(case_name)
@@ -94,7 +101,7 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
     traces = simulate(cfg, segments, env)
     split = round(cfg.timing.split_s / cfg.timing.dt_s)
     steady_s = cfg.timing.duration_s - cfg.timing.split_s
-    tw, lw = cfg.tune.tv_weight_s, cfg.tune.limit_weight_m
+    tw, lw, sw = cfg.tune.tv_weight_s, cfg.tune.limit_weight_m, cfg.tune.steady_weight
     np_ = len(plants)
     costs = np.empty((len(candidates), 3))
     rmses = np.empty((len(candidates), 3))
@@ -110,6 +117,10 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
             r_runs.append(rmse)
         rmse = np.concatenate(r_runs).mean(axis=0)
         cost = np.max([c.mean(axis=0) for c in c_runs], axis=0)   # the worst plant's mean over the seeds
+        if sw > 0.0:
+            first = traces[k * np_]
+            err = first.ref_ned_m[split:, None, :] - first.pos_ned_m[split:]
+            cost = cost + sw * np.sqrt(np.mean(err * err, axis=0)).mean(axis=0)
         rmses[k] = np.where(np.isfinite(rmse), rmse, np.inf)
         costs[k] = np.where(np.isfinite(cost), cost, np.inf)
     return costs, rmses
@@ -226,6 +237,7 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
             "search_seed": cfg.tune.search_seed,
             "ranges": {p: {"low": r.low, "high": r.high, "log": r.log} for p, r in ranges.items()},
             "plants": list(plants), "tv_weight_s": cfg.tune.tv_weight_s, "limit_weight_m": cfg.tune.limit_weight_m,
+            "steady_weight": cfg.tune.steady_weight,
             "best": {a: {p: best[a][p] for p in ranges} for a in AXES}, "params": {a: dict(best[a]) for a in AXES},
             "cost": cost, "rmse": rmse,
             "on_bound": on_bound, "spread": spread,

@@ -163,6 +163,15 @@ class Perturbation:
         return getattr(params, key)
 
 
+#: ``slow_loop``: ArduCopter's GUIDED velocity path (V4.7.0-dev SITL, 2 m/s wind). ``esaf2c-study identify`` on the
+#: app's log of the default mission there gave tau 0.65 / 0.68 / 0.90 s and dead time 0.30 / 0.33 / 0.26 s
+#: (x / y / z); ``tune --vehicle-id`` maps the horizontal mean (tau 0.665 s, dead time 0.315 s) onto this plant as
+#: the velocity-loop scale 0.439 and a command latency of 0.177 s (``sim_bridge.study.vehicle_id``; the plant's
+#: own fit is then tau 0.672 s, dead time 0.314 s). Rounded to 0.44 and 0.18 s: a plant like that vehicle, not
+#: a fit of one flight. z takes the same scale (the plant has one for both loops).
+SLOW_LOOP = {"vel_loop_speed_scale": 0.44, "cmd_latency_s": 0.18}
+
+
 def _default_perturbations() -> dict[str, Perturbation]:
     """The plants of the robustness study (paper, Sec. I: "mechanical wear, rotor damage, battery drain")."""
     return {
@@ -173,6 +182,7 @@ def _default_perturbations() -> dict[str, Perturbation]:
         "latency": Perturbation("latency", add={"cmd_latency_s": 0.05}),
         "latency100": Perturbation("latency100", add={"cmd_latency_s": 0.1}),
         "lossy": Perturbation("lossy", setpoint_loss=0.2),
+        "slow_loop": Perturbation("slow_loop", set=dict(SLOW_LOOP)),
     }
 
 
@@ -245,7 +255,8 @@ class TuneSettings:
     bound_margin: float = option(0.01, **_POS)
     tv_weight_s: float = option(0.001, 0.0, doc="cost weight of the steady command variation per second, s")
     limit_weight_m: float = option(0.1, 0.0, doc="cost weight of the steady share at the command limit, m")
-    plants: tuple[str, ...] = option(("nominal", "latency", "latency100", "vel_loop", "mass", "lossy"), min_len=1,
+    plants: tuple[str, ...] = option(("nominal", "latency", "latency100", "vel_loop", "mass", "lossy", "slow_loop"),
+                                     min_len=1,
                                      doc="the plants every parameter set is scored on")
     ranges: dict[str, dict[str, TuneRange]] = option(default_factory=_default_ranges)
 

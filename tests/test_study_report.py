@@ -134,7 +134,8 @@ def test_shipped_study_config_loads_and_keeps_training_seeds_apart():
     assert cfg.case("noise").noise_powers == (1e-6, 1e-5, 1e-4)
     assert not set(cfg.seeds.evaluation(cfg.seeds.eval_max)) & set(cfg.seeds.training())
     assert set(cfg.tune.ranges) == set(CONTROLLERS)
-    assert set(cfg.perturbations) == {"mass", "rotor", "battery", "vel_loop", "latency", "latency100", "lossy", "slow_loop"}
+    assert set(cfg.perturbations) == {"mass", "rotor", "battery", "vel_loop", "latency", "latency100", "lossy",
+                                      "slow_loop"}
     assert set(cfg.tune.plants) <= {"nominal", *cfg.perturbations}
 
 

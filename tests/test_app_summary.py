@@ -50,7 +50,7 @@ def batch_summary(samples: Sequence[Sample], change_times_s: Sequence[float], fi
 
 def test_streaming_summary_equals_the_batch_computation_on_a_recorded_flight(sitl_vehicle):
     # 4x, not 8x: with the defaults tuned with slow_loop, at 8x the online response estimate reached 0.44 / 0.50 s
-    # of dead time on x / y and the first step never settled within its 4 s; at 6x it settled in 2 of 4 runs, at 4x 5 of 5
+    # of dead time on x / y and the first step never settled within its 4 s; at 6x it settled in 2 of 4 runs, 4x: 5 of 5
     sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules={"prearm_delay_s": 0.0})
     cfg = load_config(None, [f'link.url="{sitl.url}"', 'log.dir=""', "link.connect_timeout_s=5.0",
                              "failsafe.position_max_age_s=1.0", "log.settle_s=1.0",

@@ -60,16 +60,6 @@ def free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def free_udp_ports(n: int) -> int:
-    """The first of ``n`` consecutive UDP ports on 127.0.0.1 that nobody holds now (a swarm's ``--url`` names the
-    first, the app binds the next ones)."""
-    for _ in range(50):
-        base = free_udp_port()
-        if base + n <= 65536 and all(_bindable(base + k, socket.SOCK_DGRAM) for k in range(n)):
-            return base
-    raise RuntimeError(f"no {n} consecutive free UDP ports")
-
-
 def free_instance(ports: Callable[[int], list[int]], first: int = 1, last: int = 9) -> int:
     """The first instance number whose ``ports(n)`` are all free for UDP and TCP (other jobs share this machine)."""
     for n in range(first, last + 1):

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from esaf2c_offboard.cli import free_udp_ports
 from real_autopilots import (
     AppRun,
     AutopilotProcess,
@@ -33,7 +34,6 @@ from real_autopilots import (
     Relay,
     ardupilot_process,
     free_udp_port,
-    free_udp_ports,
     max_drift_m,
     px4_process,
     sih_home_east_of,

@@ -201,7 +201,8 @@ async def fly_many(cfg: AppConfig, args: argparse.Namespace, n: int) -> SwarmRes
         log.info("starting the swarm simulator: %s", " ".join(cmd[1:]))
         child = await asyncio.create_subprocess_exec(*cmd, stdin=asyncio.subprocess.DEVNULL, start_new_session=True)
     try:
-        return await fly_swarm(cfg, swarm_urls(cfg, n), make_link, cfg.log.dir or None)
+        return await fly_swarm(cfg, swarm_urls(cfg, n), make_link, cfg.log.dir or None,
+                               keep_samples=bool(args.plot))
     finally:
         if child is not None:
             await _stop_child(child)

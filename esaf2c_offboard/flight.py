@@ -25,7 +25,7 @@ import logging
 import math
 import time
 from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from esaf2c_offboard.config import AppConfig, MissionConfig, Waypoint, controller_params
 from esaf2c_offboard.control import AXES, AxisController, controller_from_config
@@ -34,6 +34,7 @@ from esaf2c_offboard.control.path import ControlPath, VehiclePath
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.log import FlightLog, FlightSummary, Sample, link_columns
+from esaf2c_offboard.metrics import LogHistogram
 from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.phases import Action, Phase
 
@@ -64,7 +65,8 @@ class Failsafe:
 
 @dataclass
 class FlightResult:
-    """How the flight ended: exit code (0 ok, 1 failsafe or error), reason, summary; the steps if its log kept any."""
+    """How the flight ended: exit code (0 ok, 1 failsafe or error), reason, summary; the steps if its log kept any;
+    the histogram of its steps' latency (us; the summary's percentiles come from it)."""
 
     exit_code: int
     exit_reason: str
@@ -72,6 +74,7 @@ class FlightResult:
     landed: bool
     summary: dict
     samples: list[Sample]
+    latency_us: LogHistogram = field(default_factory=LogHistogram)
 
 
 async def wall_deadlines(period_s: float) -> AsyncIterator[float]:
@@ -228,7 +231,7 @@ class Flight:
         m = self.path.model
         summary["response"] = {"gain": list(m.gain), "tau_s": list(m.tau_s), "delay_s": list(m.delay_s),
                                "estimates": self.path.estimates}
-        return FlightResult(code, reason, fs, landed, summary, self.log.samples)
+        return FlightResult(code, reason, fs, landed, summary, self.log.samples, self._summary_stats().latency)
 
     async def _connect(self) -> None:
         self.phase = Phase.CONNECT

@@ -148,8 +148,10 @@ class FlightSummary:
         self._first_n = 0
         self._t_first: float | None = None
         self._t_last = 0.0
+        self._wall_first = self._wall_last = 0.0
         self.n = 0
-        self._latency = metrics.LogHistogram()
+        #: the latency of the counted steps (us): a swarm pools its vehicles' histograms
+        self.latency = metrics.LogHistogram()
 
     def add(self, sample: Sample) -> None:
         """One logged step; only the mission's controlled ones count (phase ``control``, and ``takeoff`` when the
@@ -159,10 +161,12 @@ class FlightSummary:
         t, pos, ref = sample.t_s, sample.pos, sample.ref
         if self._t_first is None:
             self._t_first = t
+            self._wall_first = sample.wall_s
             self._steps = [metrics.StepResponse(pos[i], yf, t) if abs(yf - pos[i]) > 0.05 else None
                            for i, yf in enumerate(self._target)]
         self.n += 1
         self._t_last = t
+        self._wall_last = sample.wall_s
         k = bisect.bisect_right(self._changes, t) - 1
         settled = (t - self._changes[k] if k >= 0 else t) >= self._settle_s
         for i in range(3):
@@ -175,7 +179,7 @@ class FlightSummary:
                 if step is not None:
                     step.add(t, pos[i])
         if sample.latency_us is not None:
-            self._latency.add(sample.latency_us)
+            self.latency.add(sample.latency_us)
 
     def result(self, *, rate_hz: float, counters: dict[str, int], missed_deadlines: int, failsafe: str | None,
                landed: bool, exit_reason: str, controller: str, autopilot: str,
@@ -184,7 +188,8 @@ class FlightSummary:
         ``takeoff`` (the flight's report of it: altitude, in the case, reached, duration) is reported as given."""
         steps = self._steps if self._first_n > 2 else [None, None, None]
         span = self._t_last - self._t_first if self._t_first is not None else 0.0
-        lat = self._latency
+        wall = self._wall_last - self._wall_first
+        lat = self.latency
         return {
             "controller": controller, "autopilot": autopilot,
             "rmse_m": {a: r.value() for a, r in zip(AXES, self._rmse)},
@@ -192,6 +197,7 @@ class FlightSummary:
             "t_r_s": {a: s.rise_time() if s else None for a, s in zip(AXES, steps)},
             "t_s_s": {a: s.settling_time() if s else None for a, s in zip(AXES, steps)},
             "loop_rate_hz": (self.n - 1) / span if span > 0.0 else None, "loop_rate_target_hz": rate_hz,
+            "wall_rate_hz": (self.n - 1) / wall if wall > 0.0 else None,
             "missed_deadlines": missed_deadlines, "steps": self.n,
             "latency_us": {"p50": lat.percentile(50), "p99": lat.percentile(99),
                            "max": lat.max if lat.n else None},

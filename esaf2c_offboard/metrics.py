@@ -181,6 +181,15 @@ class LogHistogram:
         self.min = min(self.min, x)
         self.max = max(self.max, x)
 
+    def merge(self, other: LogHistogram) -> None:
+        """Add ``other``'s values (a histogram of the same bins) to this one."""
+        if len(other._counts) != len(self._counts) or other._lo != self._lo or other._log_r != self._log_r:
+            raise ValueError("LogHistogram.merge: the histograms' bins differ")
+        self._counts += other._counts
+        self.n += other.n
+        self.min = min(self.min, other.min)
+        self.max = max(self.max, other.max)
+
     def _order_statistic(self, cum: np.ndarray, k: int) -> float:
         i = int(np.searchsorted(cum, k, side="right"))
         centre = self._lo * math.exp((i + 0.5) * self._log_r)

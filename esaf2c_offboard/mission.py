@@ -7,6 +7,7 @@ moments the reference jumps or arrives somewhere (the summary's settling windows
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -63,6 +64,7 @@ class Mission:
             here = target
         if not self.segments:
             self.segments.append(Segment(0.0, 0.0, here, here))
+        self._ends_s = [seg.t1_s for seg in self.segments]
         self.duration_s = cfg.sine_duration_s if cfg.kind == "sine" else t
         self.first_target_ned_m = (self.reference(0.0)[0] if cfg.kind == "sine"
                                    else _ned(cfg.points[0].x_m, cfg.points[0].y_m, cfg.points[0].alt_m))
@@ -107,14 +109,13 @@ class Mission:
             pos = (c[0] + a[0] * s, c[1] + a[1] * s, -(c[2] + a[2] * s))
             vel = (a[0] * w * co, a[1] * w * co, -a[2] * w * co)
             return pos, vel
-        seg = self.segments[-1]
-        for candidate in self.segments:
-            if t_s < candidate.t1_s:
-                seg = candidate
-                break
+        segs = self.segments
+        k = bisect.bisect_right(self._ends_s, t_s)   # the first segment not over at t_s, else the last
+        seg = segs[k] if k < len(segs) else segs[-1]
         span = seg.t1_s - seg.t0_s
         frac = min(max((t_s - seg.t0_s) / span, 0.0), 1.0) if span > 0.0 else 1.0
-        pos = tuple(a + (b - a) * frac for a, b in zip(seg.p0, seg.p1))
-        moving = seg.p0 != seg.p1 and 0.0 <= frac < 1.0
-        vel = tuple((b - a) / span if moving else 0.0 for a, b in zip(seg.p0, seg.p1))
-        return (pos[0], pos[1], pos[2]), (vel[0], vel[1], vel[2])
+        (a0, a1, a2), (b0, b1, b2) = seg.p0, seg.p1
+        pos = (a0 + (b0 - a0) * frac, a1 + (b1 - a1) * frac, a2 + (b2 - a2) * frac)
+        if seg.p0 != seg.p1 and 0.0 <= frac < 1.0:
+            return pos, ((b0 - a0) / span, (b1 - a1) / span, (b2 - a2) / span)
+        return pos, (0.0, 0.0, 0.0)

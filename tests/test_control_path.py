@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from esaf2c_offboard.control import CONFIGS, make_batch_controller, make_controller
+from esaf2c_offboard.control.batch import BatchFuzzySlidingModeController
+from esaf2c_offboard.control.factory import controller_config
 from esaf2c_offboard.control.estimator import EstimatorSettings, ResponseEstimator, UniformSampler
 from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.control.path import (
@@ -150,26 +152,50 @@ def test_slew_limit_bounds_the_horizontal_change_in_norm() -> None:
     assert u[2] == pytest.approx(0.04)
 
 
+def _axis_values(name: str, joint: bool) -> dict[str, dict[str, float]]:
+    """The controllers' built-in values (gentle on the crude plant below); for a joint batch, different on each
+    axis (the gains and the universe), so the stacked per-system constants are tested."""
+    gentle = dataclasses.asdict(CONFIGS[name]())
+    if name == "pid":
+        gentle["tau_d"] = 0.05
+    if not joint:
+        return {a: gentle for a in "xyz"}
+    return {a: {**gentle, "beta": gentle["beta"] * (1.0 + 0.3 * k), "lam": gentle["lam"] * (1.0 - 0.2 * k),
+                "universe": gentle["universe"] * (1.0 + 0.5 * k),
+                "set_half_width": gentle["set_half_width"] * (1.0 + 0.5 * k)} for k, a in enumerate("xyz")}
+
+
+def _paths(settings: PathSettings, name: str, n: int, joint: bool) -> tuple[list[ControlPath], BatchControlPath]:
+    """n scalar paths and the batch of n, per axis or (``joint``) one stacked controller for the three axes."""
+    values = _axis_values(name, joint)
+    scalar = [ControlPath(settings, [make_controller(name, a, **values[a]) for a in "xyz"]) for _ in range(n)]
+    if joint:
+        ctrl = BatchFuzzySlidingModeController.stacked([controller_config(name, a, **values[a]) for a in "xyz"], n)
+        return scalar, BatchControlPath(settings, [[], [], []], n, joint=[(slice(0, n), ctrl)])
+    return scalar, BatchControlPath(
+        settings, [[(slice(0, n), make_batch_controller(name, a, n, **values[a]))] for a in "xyz"], n)
+
+
 def _plant_step(p: np.ndarray, v: np.ndarray, u: np.ndarray, tau_s: float = 0.35) -> None:
     for _ in range(10):
         v += (T / 10) * (u - v) / tau_s
         p += (T / 10) * v
 
 
-@pytest.mark.parametrize("name", ["esaf2c", "t1fsmc", "it2fsmc", "pid"])
+@pytest.mark.parametrize(("name", "joint"), [("esaf2c", False), ("t1fsmc", False), ("it2fsmc", False),
+                                             ("pid", False), ("esaf2c", True), ("t1fsmc", True), ("it2fsmc", True)])
 @pytest.mark.parametrize("predict_s", [0.0, 0.05, None])
 @pytest.mark.parametrize("edot", ["velocity", "difference"])
-def test_batch_path_equals_scalar_path(name: str, predict_s: float | None, edot: str) -> None:
-    """The same samples through the scalar and the batch path give the same setpoints to 1e-9.
+def test_batch_path_equals_scalar_path(name: str, joint: bool, predict_s: float | None, edot: str) -> None:
+    """The same samples through the scalar and the batch path give the same setpoints to 1e-9, with a batch
+    controller per axis or (``joint``) one for the three axes.
 
     The controllers fly their built-in values, gentle on this crude plant: a closed loop in a limit cycle
     (the shipped high gains behind a filtered difference of e here) would grow 1e-16 into anything.
     """
     n = 3
     settings = PathSettings(predict_s=predict_s, edot=edot, estimator=EstimatorSettings(first_fit_s=0.5, refit_s=0.5))
-    gentle = dataclasses.asdict(CONFIGS[name]())
-    scalar = [ControlPath(settings, [make_controller(name, a, **gentle) for a in "xyz"]) for _ in range(n)]
-    batch = BatchControlPath(settings, [[(slice(0, n), make_batch_controller(name, a, n, **gentle))] for a in "xyz"], n)
+    scalar, batch = _paths(settings, name, n, joint)
     targets = np.array([[0.7, 0.8, -1.0], [-0.5, 0.2, -1.5], [0.1, -0.9, -0.5]])
 
     def reference(t_m: float, lead: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -191,19 +217,15 @@ def test_batch_path_equals_scalar_path(name: str, predict_s: float | None, edot:
         assert batch.estimator is not None and batch.estimator.updates[0].min() > 0
 
 
-@pytest.mark.parametrize("name", ["esaf2c", "pid"])
+@pytest.mark.parametrize(("name", "joint"), [("esaf2c", False), ("pid", False), ("esaf2c", True)])
 @pytest.mark.parametrize("edot", ["velocity", "difference"])
-def test_masked_batch_steps_equal_each_vehicles_own_path(name: str, edot: str) -> None:
+def test_masked_batch_steps_equal_each_vehicles_own_path(name: str, joint: bool, edot: str) -> None:
     """A swarm's batch steps only the vehicles whose positions arrived, each with its own mission time: every
     vehicle's setpoints equal its own scalar path's on its own steps to 1e-9, however the others step, and a
-    vehicle that did not step keeps its setpoint."""
+    vehicle that did not step keeps its setpoint (a batch controller per axis, or one for the three)."""
     n = 3
     settings = PathSettings(predict_s=None, edot=edot, estimator=EstimatorSettings(first_fit_s=0.5, refit_s=0.5))
-    gentle = dataclasses.asdict(CONFIGS[name]())
-    if name == "pid":
-        gentle["tau_d"] = 0.05
-    scalar = [ControlPath(settings, [make_controller(name, a, **gentle) for a in "xyz"]) for _ in range(n)]
-    batch = BatchControlPath(settings, [[(slice(0, n), make_batch_controller(name, a, n, **gentle))] for a in "xyz"], n)
+    scalar, batch = _paths(settings, name, n, joint)
     targets = np.array([[0.7, 0.8, -1.0], [-0.5, 0.2, -1.5], [0.1, -0.9, -0.5]])
     rng = np.random.default_rng(3)
 

@@ -130,7 +130,8 @@ def fly(swarm, overrides: list[str], scenario=None, timeout_s: float = 60.0):
     """Fly the app's swarm against ``swarm`` (a 3-vehicle swarm SITL in this process)."""
     cfg = load_config(None, ['log.dir=""', "link.connect_timeout_s=5.0", "failsafe.position_max_age_s=1.0",
                              HOVER_5S, "log.settle_s=2.5", *overrides])
-    return asyncio.run(asyncio.wait_for(fly_swarm(cfg, swarm.urls, make_link, scenario=scenario), timeout_s))
+    return asyncio.run(asyncio.wait_for(fly_swarm(cfg, swarm.urls, make_link, scenario=scenario, keep_samples=True),
+                                        timeout_s))
 
 
 async def until_all_flying(sw, alt_m: float = 0.5, timeout_s: float = 30.0) -> None:

@@ -11,12 +11,76 @@ Units: e in m, edot in m/s, u in m/s; arrays of shape (N,).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..fuzzy.batch import clamp, consequents_rm, firing_rm, type_reduce_rm
-from ..fuzzy.rules import N_PARAMS, N_RULES
+from ..fuzzy.rules import N_PARAMS, N_RULES, RuleBase
 from .base import ControllerState, check_batch_step
 from .esaf2c import FuzzyConfig, FuzzyVariant
+
+#: a constant of the update: one for every system, or one per system (N,) in a stacked batch
+Value = float | np.ndarray
+
+
+@dataclass(frozen=True)
+class RowPartition:
+    """A :class:`~esaf2c_offboard.fuzzy.sets.Partition`'s values per system, for a stacked batch (arrays (N,))."""
+
+    universe: np.ndarray
+    half_width: np.ndarray
+    plateau: np.ndarray
+    lower_plateau: np.ndarray
+    type1: bool
+
+
+@dataclass(frozen=True)
+class RowRuleBase:
+    """A rule base whose partition's values differ per system (what :func:`~esaf2c_offboard.fuzzy.batch.firing_rm`
+    reads of a :class:`~esaf2c_offboard.fuzzy.rules.RuleBase`)."""
+
+    partition: RowPartition
+    t_norm: str
+
+
+@dataclass(frozen=True)
+class UpdateConstants:
+    """The config and variant values the update reads (units of :class:`~.esaf2c.FuzzyConfig`)."""
+
+    delta: Value
+    universe: Value
+    beta: Value
+    u_max: Value
+    lam: Value
+    theta_max: Value
+    iota: Value
+    deadzone: Value
+    kappa: Value
+    smooth: bool
+    rule_base: RuleBase | RowRuleBase
+
+    @classmethod
+    def of(cls, configs: Sequence[FuzzyConfig], n: int) -> UpdateConstants:
+        """The constants of one config (floats), or of several stacked (each repeated over its ``n`` systems)."""
+        variants = [FuzzyVariant.of(c) for c in configs]
+        if len({(v.name, v.rule_base.t_norm) for v in variants}) != 1:
+            raise ValueError("a stacked batch needs one controller type and one t-norm, got "
+                             + ", ".join(f"{v.name} ({v.rule_base.t_norm})" for v in variants))
+
+        def per_row(values: list[float]) -> Value:
+            return values[0] if len(values) == 1 else np.repeat(np.asarray(values, dtype=float), n)
+
+        parts = [v.rule_base.partition for v in variants]
+        rule_base: RuleBase | RowRuleBase = variants[0].rule_base if len(configs) == 1 else RowRuleBase(
+            RowPartition(*(per_row([getattr(p, f) for p in parts])  # type: ignore[arg-type]
+                           for f in ("universe", "half_width", "plateau", "lower_plateau")), parts[0].type1),
+            variants[0].rule_base.t_norm)
+        return cls(**{f: per_row([float(getattr(c, f)) for c in configs])
+                      for f in ("delta", "universe", "beta", "u_max", "lam", "theta_max")},
+                   **{f: per_row([float(getattr(v, f)) for v in variants]) for f in ("iota", "deadzone", "kappa")},
+                   smooth=variants[0].smooth, rule_base=rule_base)
 
 
 class BatchFuzzySlidingModeController:
@@ -30,7 +94,20 @@ class BatchFuzzySlidingModeController:
         self.name = self.variant.name
         self.axis = axis
         self.n = n
+        self._k = UpdateConstants.of([config], n)
         self.reset()
+
+    @classmethod
+    def stacked(cls, configs: Sequence[FuzzyConfig], n: int, axes: str = "xyz") -> BatchFuzzySlidingModeController:
+        """One batch of ``len(configs) * n`` systems: config k (axis ``axes[k]``) flies systems k n to (k + 1) n - 1.
+
+        One controller type and t-norm; the other values may differ per config. A swarm flies its vehicles'
+        three axes as one batch: the update costs a numpy call per operation whatever the batch size, so one
+        call over 3 N systems takes about half the time of three over N (a swarm's latency).
+        """
+        ctrl = cls(configs[0], n * len(configs), axes)
+        ctrl._k = UpdateConstants.of(list(configs), n)
+        return ctrl
 
     @property
     def params(self) -> np.ndarray:
@@ -65,8 +142,7 @@ class BatchFuzzySlidingModeController:
         dt, so they stay as they were.
         """
         e, edot = check_batch_step(e, edot, dt, self.n)
-        c = self.config
-        v = self.variant
+        c = v = self._k
         n = self.n
         s = c.delta * e
         s += edot

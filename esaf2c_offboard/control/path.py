@@ -210,6 +210,9 @@ class BatchStep:
 
 #: which vehicles each batch controller of one axis flies: (index into the N vehicles, controller)
 AxisPlan = Sequence[tuple[slice | np.ndarray, BatchAxisController]]
+#: batch controllers each flying the three axes of some vehicles at once (``BatchFuzzySlidingModeController.stacked``):
+#: (which vehicles, the controller), its systems the vehicles' x, then their y, then their z
+JointPlan = Sequence[tuple[slice | np.ndarray, BatchAxisController]]
 #: the batch reference: (mission time s, scalar or (N,), look-ahead (N, 3) s) -> reference position and velocity (N, 3)
 BatchReference = Callable[[float | np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -228,12 +231,14 @@ class BatchControlPath:
     """
 
     def __init__(self, settings: PathSettings, plans: Sequence[AxisPlan], n: int,
-                 fit_phase: np.ndarray | None = None) -> None:
-        """``fit_phase``: see :class:`~.estimator.ResponseEstimator` (``phase``)."""
+                 fit_phase: np.ndarray | None = None, joint: JointPlan = ()) -> None:
+        """``fit_phase``: see :class:`~.estimator.ResponseEstimator` (``phase``). ``joint``: vehicles whose three
+        axes one controller flies (one update instead of three), in addition to ``plans``."""
         if len(plans) != 3:
             raise ValueError(f"BatchControlPath needs a plan per axis (x, y, z), got {len(plans)}")
         self.settings = settings
         self.plans = [list(p) for p in plans]
+        self.joint = list(joint)
         self.n = n
         self.predictor = BatchPredictor(n, settings.initial_model(), settings.period_s,
                                         settings.estimator.max_delay_s)
@@ -256,11 +261,13 @@ class BatchControlPath:
 
     def step(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, mission_t_s: float | np.ndarray,
              reference: BatchReference, dt_s: np.ndarray | None = None,
-             which: np.ndarray | None = None) -> BatchStep:
+             which: np.ndarray | None = None, refit: bool = True) -> BatchStep:
         """One period for the N vehicles from their samples (N, 3) at mission time ``mission_t_s`` (one, or (N,)).
 
         ``dt_s`` (N,) the controllers' step per vehicle (default: ``period_s``); ``which`` (N,) the vehicles
         stepped (default: all): the others' rows of the result are not meaningful and their state is kept.
+        ``refit`` False leaves the online estimate's refits due at this step to :meth:`refit`, which must come
+        before the next step (then every number is the same): a swarm refits once its setpoints are out.
         """
         s = self.settings
         pred = self.predictor
@@ -279,15 +286,29 @@ class BatchControlPath:
             ea, eda = e[:, a], edot[:, a]
             for idx, ctrl in plan:
                 u_raw[idx, a] = ctrl.update(ea[idx], eda[idx], dt if isinstance(dt, float) else dt[idx])
+        for idx, ctrl in self.joint:
+            ej, edj = e[idx].T, edot[idx].T   # (3, m): x of every vehicle, then y, then z
+            dtj = dt if isinstance(dt, float) else np.tile(dt[idx], 3)
+            u_raw[idx] = ctrl.update(ej.ravel(), edj.ravel(), dtj).reshape(ej.shape).T
         u = shape_setpoints(u_raw, self.last, dt, s)
         if which is not None:
             u[~which] = self.last[~which]
         self.last = u
         pred.record(u, which)
-        if self.estimator is not None and self.estimator.record(u, vel_ned_mps, which):
-            est = self.estimator
-            pred.set_model(est.gain, est.tau_s, est.delay_s)
+        if self.estimator is not None:
+            self.estimator.record(u, vel_ned_mps, which, refit=False)
+            if refit:
+                self.refit()
         return BatchStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u)
+
+    def refit(self) -> bool:
+        """The online estimate's refits left due by :meth:`step` (``refit`` False), and the prediction's new
+        models; True when some model changed."""
+        est = self.estimator
+        if est is None or not est.refit():
+            return False
+        self.predictor.set_model(est.gain, est.tau_s, est.delay_s)
+        return True
 
     def _difference(self, e: np.ndarray, dt: float | np.ndarray, which: np.ndarray | None) -> np.ndarray:
         """The low-pass filtered difference of e (N, 3), zero at a vehicle's first step, as :meth:`ControlPath._difference`."""

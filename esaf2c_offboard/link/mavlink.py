@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections.abc import Callable
 from typing import Any
 
 from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, forced_flavour
@@ -103,6 +104,7 @@ class MavlinkLink:
         self.target_system = 0
         self.target_component = 0
         self._seq = SequenceTracker()
+        self._handlers: dict[str, Callable[[Any, int], None] | None] = {}   # message type -> its _on_ handler
         self._transport: asyncio.BaseTransport | None = None
         self._peer: tuple[str, int] | None = None
         self._vehicle_addr: tuple[str, int] | None = None  # UDP: where the locked vehicle's HEARTBEAT came from
@@ -273,7 +275,10 @@ class MavlinkLink:
             return
         counters.messages += 1
         self._seq.observe(msg.get_seq(), counters)
-        handler = getattr(self, f"_on_{kind.lower()}", None)
+        try:
+            handler = self._handlers[kind]
+        except KeyError:
+            handler = self._handlers[kind] = getattr(self, f"_on_{kind.lower()}", None)
         if handler is not None:
             handler(msg, rx_ns)
 

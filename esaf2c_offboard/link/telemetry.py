@@ -114,8 +114,7 @@ class PositionValidator:
     def check(self, pos: Position, counters: LinkCounters) -> str:
         """``"ok"``, ``"restart"``, ``"reset"`` (accepted, see the class) or why it was not: ``"nonfinite"``,
         ``"backwards"``, ``"jump"`` (each counted), ``"pending"`` (the first track, not yet confirmed)."""
-        values = pos.pos_ned_m + pos.vel_ned_mps + (pos.t_s,)
-        if not all(math.isfinite(v) for v in values):
+        if not all(map(math.isfinite, pos.pos_ned_m + pos.vel_ned_mps + (pos.t_s,))):
             counters.rejected_nonfinite += 1
             return "nonfinite"
         last, cand = self.last, self._candidate

@@ -28,6 +28,8 @@ import numpy as np
 from esaf2c_offboard.config import AppConfig, SwarmConfig, controller_params
 from esaf2c_offboard.control import AXES
 from esaf2c_offboard.control.base import BatchAxisController, ControllerState
+from esaf2c_offboard.control.batch import BatchFuzzySlidingModeController
+from esaf2c_offboard.control.esaf2c import FuzzyConfig
 from esaf2c_offboard.control.factory import batch_controller_from_config
 from esaf2c_offboard.control.path import BatchControlPath, VehiclePath
 from esaf2c_offboard.flight import ZERO, Flight, FlightError, _Step, wall_deadlines
@@ -82,18 +84,27 @@ class Swarm:
         self.separation_holds = 0
         self.flights: list[SwarmFlight] = []
         self.landing_all: str | None = None
-        #: one batch controller per axis across the vehicles, and the batch form of the control path
-        self.axis_controllers: list[BatchAxisController] = [
-            batch_controller_from_config(controller_params(cfg, a), n, a) for a in AXES]
+        #: the batch controllers across the vehicles (one for the three axes of a fuzzy controller, else one per
+        #: axis), and the batch form of the control path
+        configs = [controller_params(cfg, a) for a in AXES]
         settings = cfg.loop.path_settings(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2)
-        self.path = BatchControlPath(settings, [[(slice(None), c)] for c in self.axis_controllers], n,
-                                     fit_phase=fit_phases(n, settings.estimator.refit_s, settings.period_s))
+        phases = fit_phases(n, settings.estimator.refit_s, settings.period_s)
+        self.axis_controllers: list[BatchAxisController]
+        if all(isinstance(c, FuzzyConfig) for c in configs) and len({(type(c), c.t_norm) for c in configs}) == 1:
+            self.axis_controllers = [BatchFuzzySlidingModeController.stacked(configs, n)]  # type: ignore[arg-type]
+            self.path = BatchControlPath(settings, [[], [], []], n, fit_phase=phases,
+                                         joint=[(slice(None), self.axis_controllers[0])])
+        else:
+            self.axis_controllers = [batch_controller_from_config(c, n, a) for c, a in zip(configs, AXES)]
+            self.path = BatchControlPath(settings, [[(slice(None), c)] for c in self.axis_controllers], n,
+                                         fit_phase=phases)
         self.batch_steps = 0    # batch steps of the control path, and the vehicle steps they held
         self.vehicle_steps = 0
         self._pending: list[tuple[SwarmFlight, _Step]] = []
         self._unlogged: list[tuple[SwarmFlight, _Step, Vec3, float | None, Phase]] = []
         self._states: list[list[ControllerState]] | None = None
         self._conflict = np.zeros(n, dtype=bool)
+        self._suspect = np.zeros(n, dtype=bool)
         self._least = np.full(n, math.inf)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._scheduled = False
@@ -146,7 +157,9 @@ class Swarm:
     def controller_states(self) -> list[list[ControllerState]]:
         """Per axis, every vehicle's controller state after its last step (read once per batch step, for the logs)."""
         if self._states is None:
-            self._states = [c.states() for c in self.axis_controllers]
+            states = [s for c in self.axis_controllers for s in c.states()]   # x of every vehicle, then y, then z
+            n = self.n
+            self._states = [states[a * n:(a + 1) * n] for a in range(3)]
         return self._states
 
     # -- the batched control steps ---------------------------------------------------------
@@ -243,6 +256,9 @@ class Swarm:
             f._on_tick(pos, fresh, tick_s)   # a control step ends in :meth:`SwarmFlight._control_step`
         if self._pending:
             self._step_batch(self._pending)
+            if self.path.refit():   # after the sends: a refit is not in their latency
+                for f, _ in self._pending:
+                    f._log_model()
             self._pending = []
         for f, step, sent, latency, phase in self._unlogged:
             f._record(step.t_m, step.pos, step.u_raw, sent, latency, phase, step.ref, step.e, step.edot)
@@ -262,17 +278,20 @@ class Swarm:
             pos[i], vel[i], t_m[i], dt[i] = st.pos.pos_ned_m, st.pos.vel_ned_mps, st.t_m, st.dt
 
         def reference(t_s: np.ndarray, ahead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            ref, ref_vel = np.zeros((n, 3)), np.zeros((n, 3))
+            """Each stepped vehicle's reference, axis a ``ahead_s[i, a]`` ahead (one evaluation per distinct time)."""
+            rows = [[0.0] * 6] * n
+            ts, ahead = t_s.tolist(), ahead_s.tolist()
             for f, _ in steps:
                 i = f.index
-                seen: dict[float, tuple[Vec3, Vec3]] = {}
-                for a, d in enumerate(ahead_s[i].tolist()):
-                    if d not in seen:
-                        seen[d] = f._reference(float(t_s[i]) + d)
-                    ref[i, a], ref_vel[i, a] = seen[d][0][a], seen[d][1][a]
-            return ref, ref_vel
+                t, (dx, dy, dz) = ts[i], ahead[i]
+                rx = f._reference(t + dx)
+                ry = rx if dy == dx else f._reference(t + dy)
+                rz = rx if dz == dx else ry if dz == dy else f._reference(t + dz)
+                rows[i] = [rx[0][0], ry[0][1], rz[0][2], rx[1][0], ry[1][1], rz[1][2]]
+            both = np.array(rows)
+            return both[:, :3], both[:, 3:]
 
-        out = self.path.step(pos, vel, t_m, reference, dt, which)
+        out = self.path.step(pos, vel, t_m, reference, dt, which, refit=False)
         self._states = None
         self.batch_steps += 1
         self.vehicle_steps += len(steps)
@@ -282,12 +301,15 @@ class Swarm:
         self.flying[which] = True
         limit = np.where([f._braking for f in self.flights], RELEASE_MARGIN, 1.0) * self.scfg.min_separation_m
         self._conflict, self._least = separations(self.pos, self.vel, self.flying, limit, self.scfg.horizon_s)
+        fs_cfg = self.cfg.failsafe   # the vehicles whose runaway check can trip, in one pass (the rest pass it)
+        with np.errstate(invalid="ignore"):
+            self._suspect = ~((np.abs(out.u_raw) <= fs_cfg.runaway_u_mps).all(axis=1)
+                              & (np.abs(out.e) <= fs_cfg.max_error_m).all(axis=1))
         ref, e, edot, u_raw, u = (a.tolist() for a in (out.ref, out.e, out.edot, out.u_raw, out.u))
         for f, st in steps:
             i = f.index
             st.ref, st.e, st.edot, st.u_raw, st.u = (tuple(ref[i]), tuple(e[i]), tuple(edot[i]),  # type: ignore[assignment]
                                                      tuple(u_raw[i]), tuple(u[i]))
-            f._log_model()
             for stage in f.POST:
                 if stage(f, st):
                     break
@@ -395,6 +417,11 @@ class SwarmFlight(Flight):
         if first:
             self.swarm.vehicle_failsafe(self.index, reason)
 
+    def _check_runaway(self, step: _Step) -> bool:
+        """:meth:`Flight._check_runaway`, run only when the batch step flagged this vehicle (a non-finite or
+        too large output or error: the same limits, so the same outcome)."""
+        return bool(self.swarm._suspect[self.index]) and super()._check_runaway(step)
+
     def _check_separation(self, step: _Step) -> bool:
         """Separation guard: a predicted distance to another vehicle under ``swarm.min_separation_m`` within
         ``swarm.horizon_s`` (every pair checked once per batch step, :func:`separations`): zero velocity (brake,
@@ -418,4 +445,4 @@ class SwarmFlight(Flight):
         sw._unlogged.append((self, step, sent, None, Phase.SEPARATION))
         return True
 
-    POST = (Flight._check_runaway, _check_separation, Flight._send)
+    POST = (_check_runaway, _check_separation, Flight._send)

@@ -50,13 +50,26 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
                 horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Every flying vehicle against every other (rows of (N, 3) common-frame arrays), in one pass: whether a
     closest approach within ``horizon_s`` (both moving straight at their velocities) comes under its ``min_m``
-    (one, or (N,)), and the least distance now (m; inf with no other vehicle flying). Both (N,)."""
+    (one, or (N,)), and the least distance now (m; inf with no other vehicle flying). Both (N,).
+
+    The closest approach of a pair is at t = clip(-dp.dv / dv.dv, 0, horizon), its squared distance
+    dp.dp + 2 t dp.dv + t^2 dv.dv: three dot products per pair, no (N, N, 3) norms."""
     n = len(flying)
-    dp = pos_ned_m[None, :, :] - pos_ned_m[:, None, :]   # [i, j]: j as i sees it
-    dv = vel_ned_mps[None, :, :] - vel_ned_mps[:, None, :]
+    conflict, least = np.zeros(n, dtype=bool), np.full(n, np.inf)
+    idx = np.flatnonzero(flying)
+    if len(idx) < 2:
+        return conflict, least
+    p, v = pos_ned_m[idx], vel_ned_mps[idx]
+    dp = p[None, :, :] - p[:, None, :]   # [i, j]: j as i sees it
+    dv = v[None, :, :] - v[:, None, :]
+    pp = np.einsum("ijk,ijk->ij", dp, dp)
+    pv = np.einsum("ijk,ijk->ij", dp, dv)
     vv = np.einsum("ijk,ijk->ij", dv, dv)
-    t = np.clip(-np.einsum("ijk,ijk->ij", dp, dv) / np.where(vv > 0.0, vv, 1.0), 0.0, horizon_s)
-    pair = flying[:, None] & flying[None, :] & ~np.eye(n, dtype=bool)
-    ahead = np.where(pair, np.linalg.norm(dp + dv * t[:, :, None], axis=2), np.inf)
-    now = np.where(pair, np.linalg.norm(dp, axis=2), np.inf)
-    return (ahead < np.broadcast_to(min_m, (n,))[:, None]).any(axis=1), now.min(axis=1)
+    t = np.clip(-pv / np.where(vv > 0.0, vv, 1.0), 0.0, horizon_s)
+    ahead = pp + t * (2.0 * pv + t * vv)
+    np.fill_diagonal(ahead, np.inf)
+    np.fill_diagonal(pp, np.inf)
+    limit = np.broadcast_to(min_m, (n,))[idx]
+    conflict[idx] = (ahead < (limit * limit)[:, None]).any(axis=1)
+    least[idx] = np.sqrt(pp.min(axis=1))
+    return conflict, least

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
+import gc
 import math
 import signal
 from collections.abc import Awaitable, Callable, Sequence
@@ -65,10 +66,14 @@ def vehicle_count(cfg: AppConfig, vehicles: int | None) -> int:
 
 async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[AppConfig], VehicleLink],
                     log_dir: str | None = None,
-                    scenario: Callable[[Swarm], Awaitable[None]] | None = None) -> SwarmResult:
+                    scenario: Callable[[Swarm], Awaitable[None]] | None = None,
+                    keep_samples: bool = False) -> SwarmResult:
     """Fly every vehicle at once (links already reachable at ``urls``); Ctrl-C / SIGTERM land all.
 
     ``scenario(swarm)`` runs alongside once the links are open (tests, scripts); it is cancelled at the end.
+    ``keep_samples``: each result keeps its steps (for the top view, :func:`plot_top_view`). Decision: off by
+    default, as a single flight without ``--plot``: 50 vehicles at 100 Hz keep 5000 objects a second, which
+    grow memory and Python's full garbage collections (28 ms pauses, in the swarm's latency) with the flight.
     """
     n = len(urls)
     if cfg.link.backend == "mavsdk":
@@ -78,7 +83,7 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
     links = [make_link(replace(cfg, link=replace(cfg.link, url=u))) for u in urls]
     for i, link in enumerate(links):
         path = Path(log_dir) / f"flight-{stamp}-{cfg.controller.name}-v{i}.csv" if log_dir else None
-        SwarmFlight(cfg, link, FlightLog(path, cfg.log.flush_s), swarm, i)
+        SwarmFlight(cfg, link, FlightLog(path, cfg.log.flush_s, keep_samples=keep_samples), swarm, i)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, swarm.request_stop, sig.name)
@@ -86,6 +91,10 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
     try:
         for link in links:
             await link.open()
+        # Decision: what exists now (modules, config, links, the flights) lives as long as the process, so it is
+        # frozen out of Python's full garbage collections: one over it took 16-29 ms here, a pause in every
+        # vehicle's latency; in flight they scan only what the flight made.
+        gc.freeze()
         clock = asyncio.create_task(swarm.run_clock())
         side = asyncio.create_task(scenario(swarm)) if scenario else None
         results = list(await asyncio.gather(*(f.run() for f in swarm.flights)))
@@ -109,11 +118,9 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
 
 def swarm_summary(swarm: Swarm, results: Sequence[FlightResult]) -> dict[str, Any]:
     """The swarm summary: each vehicle's summary, the least separation seen, the pooled loop rate and latency."""
-    lat = metrics.LogHistogram()   # pooled over the vehicles, as each flight's own summary bins its latency
+    lat = metrics.LogHistogram()   # pooled over the vehicles' steps
     for r in results:
-        for s in r.samples:
-            if s.phase == Phase.CONTROL and s.latency_us is not None:
-                lat.add(s.latency_us)
+        lat.merge(r.latency_us)
     rates = [r.summary["loop_rate_hz"] for r in results if r.summary.get("loop_rate_hz")]
     bad = [f"vehicle {i}: {r.exit_reason}" for i, r in enumerate(results) if r.exit_code != 0]
     return {

@@ -32,14 +32,6 @@ LATENCY_N = 50
 log = logging.getLogger(__name__)
 
 
-def _wall_rate_hz(result: Any) -> float:
-    """Control steps per wall second over a vehicle's mission."""
-    from esaf2c_offboard.phases import Phase
-
-    wall = [s.wall_s for s in result.samples if s.phase == Phase.CONTROL]
-    return (len(wall) - 1) / (wall[-1] - wall[0]) if len(wall) > 1 and wall[-1] > wall[0] else 0.0
-
-
 def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
     """Fly ``n`` vehicles against a swarm SITL child for ``hold_s`` of hover; the swarm summary plus wall rates."""
     from esaf2c_offboard.cli import free_udp_ports, make_link
@@ -88,7 +80,7 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
     s["sitl_cpu_share"] = (child.ru_utime + child.ru_stime - child0.ru_utime - child0.ru_stime) / (
         time.monotonic() - wall0)
     s["steady"] = steady
-    s["wall_rate_hz"] = [_wall_rate_hz(r) for r in result.results]
+    s["wall_rate_hz"] = [v["wall_rate_hz"] or 0.0 for v in s["vehicles"]]
     return s
 
 

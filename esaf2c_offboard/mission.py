@@ -11,6 +11,8 @@ import bisect
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from esaf2c_offboard.config import MissionConfig
 
 Vec3 = tuple[float, float, float]
@@ -119,3 +121,56 @@ class Mission:
         if seg.p0 != seg.p1 and 0.0 <= frac < 1.0:
             return pos, ((b0 - a0) / span, (b1 - a1) / span, (b2 - a2) / span)
         return pos, (0.0, 0.0, 0.0)
+
+
+class MissionTable:
+    """The references of N vehicles' missions at once, each axis at its own time (a swarm's batch step).
+
+    :meth:`Mission.reference` vectorised: every mission's segments padded (with its last one) into (N, S)
+    arrays, a sine mission's constants per row. The same arithmetic on the same numbers, so the same
+    references, up to the last bit of numpy's sine and cosine against the math module's. ``shift_ned_m``
+    (N, 3) is added to each row's position (the local frame's resets, see ``Flight._reference``).
+    """
+
+    def __init__(self, missions: list[Mission | None], shift_ned_m: list[Vec3]) -> None:
+        self.missions, self.shifts = missions, shift_ned_m   # what it was made of
+        n = len(missions)
+        width = max((len(m.segments) for m in missions if m is not None), default=1)
+        rest = Segment(0.0, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        segs = [(m.segments if m is not None else [rest]) for m in missions]
+        segs = [s + [s[-1]] * (width - len(s)) for s in segs]
+        self.t0 = np.array([[g.t0_s for g in s] for s in segs])
+        self.t1 = np.array([[g.t1_s for g in s] for s in segs])
+        self.p0 = np.array([[g.p0 for g in s] for s in segs])   # (N, S, 3)
+        self.p1 = np.array([[g.p1 for g in s] for s in segs])
+        self.moving = (self.p0 != self.p1).any(axis=2)
+        self.sine = np.array([m is not None and m.kind == "sine" for m in missions])
+        cfgs = [m.cfg if m is not None and m.kind == "sine" else None for m in missions]
+        self.centre = np.array([c.sine_center_m if c else (0.0, 0.0, 0.0) for c in cfgs])
+        self.amplitude = np.array([c.sine_amplitude_m if c else (0.0, 0.0, 0.0) for c in cfgs])
+        self.omega = np.array([2.0 * math.pi / c.sine_period_s if c else 0.0 for c in cfgs])[:, None]
+        self.shift = np.array(shift_ned_m, dtype=float).reshape(n, 3)
+        self._rows = np.arange(n)[:, None]
+        self._axes = np.arange(3)[None, :]
+
+    def reference(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Position (NED, m) and velocity (m/s), (N, 3): row i's axis a at its mission time ``t_s[i, a]``."""
+        k = np.minimum((t_s[:, :, None] >= self.t1[:, None, :]).sum(axis=2), self.t1.shape[1] - 1)
+        rows, axes = self._rows, self._axes
+        t0, t1 = self.t0[rows, k], self.t1[rows, k]
+        a, b = self.p0[rows, k, axes], self.p1[rows, k, axes]
+        span = t1 - t0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            frac = np.where(span > 0.0, np.clip((t_s - t0) / span, 0.0, 1.0), 1.0)
+            vel = np.where(self.moving[rows, k] & (frac >= 0.0) & (frac < 1.0), (b - a) / span, 0.0)
+        pos = a + (b - a) * frac
+        if self.sine.any():
+            wt = self.omega * t_s
+            s, co = np.sin(wt), np.cos(wt)
+            sp = self.centre + self.amplitude * s
+            sp[:, 2] = -sp[:, 2]
+            sv = self.amplitude * self.omega * co
+            sv[:, 2] = -sv[:, 2]
+            pos = np.where(self.sine[:, None], sp, pos)
+            vel = np.where(self.sine[:, None], sv, vel)
+        return pos + self.shift, vel

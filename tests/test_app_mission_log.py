@@ -6,6 +6,7 @@ import csv
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -14,7 +15,7 @@ from esaf2c_offboard.config import MissionConfig, Waypoint, load_config
 from esaf2c_offboard.control import AXES, make_controller
 from esaf2c_offboard.control.path import ControlPath, PathSettings
 from esaf2c_offboard.log import FlightLog, FlightSummary, Sample
-from esaf2c_offboard.mission import Mission
+from esaf2c_offboard.mission import Mission, MissionTable
 
 
 def test_case1_reference_steps_to_the_point_then_to_1_2_m_after_5_s_in_ned():
@@ -46,6 +47,33 @@ def test_sine_velocity_reference_is_the_derivative_of_the_position_reference(t):
     for i in range(3):
         assert (p1[i] - p0[i]) / h == pytest.approx(v[i], abs=1e-3)
     assert -p0[2] == pytest.approx(1.0 + 0.2 * math.sin(2 * math.pi * t / 7.0))
+
+
+def test_mission_table_gives_each_vehicles_own_reference_at_each_axis_time():
+    """A swarm's table of missions (hover, waypoints, sine, identify, none; local-frame shifts) gives what each
+    vehicle's own Mission gives, each axis at its own time, before, during and after the mission."""
+    cfg = load_config().mission
+    missions = [
+        Mission(cfg, (0.0, 0.0, 0.0)),
+        Mission(MissionConfig(kind="waypoints", points=(Waypoint(1.0, 0.0, 1.0, 2.0), Waypoint(1.0, 2.0, 1.5, 1.0)),
+                              cruise_mps=0.5), (0.3, -0.2, -1.0)),
+        Mission(MissionConfig(kind="sine", sine_period_s=7.0), (0.0, 0.0, 0.0)),
+        Mission(load_config(None, ['mission.kind="identify"']).mission, (0.0, 0.0, -1.0)),
+        None,
+    ]
+    shifts = [(0.0, 0.0, 0.0), (0.5, -0.25, 0.1), (0.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, 0.0)]
+    table = MissionTable(missions, shifts)
+    rng = np.random.default_rng(5)
+    worst = 0.0
+    for _ in range(400):
+        t = rng.uniform(-1.0, 45.0, (len(missions), 3))
+        pos, vel = table.reference(t)
+        for i, m in enumerate(missions):
+            for a in range(3):
+                p, v = m.reference(float(t[i, a])) if m is not None else ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+                worst = max(worst, abs(pos[i, a] - p[a] - shifts[i][a]), abs(vel[i, a] - v[a]))
+    assert worst < 1e-12
+    assert pos[1].tolist() != pos[0].tolist()
 
 
 def test_edot_as_a_filtered_difference_converges_to_the_slope_of_a_ramp():

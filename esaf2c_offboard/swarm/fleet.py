@@ -36,7 +36,7 @@ from esaf2c_offboard.flight import ZERO, Flight, FlightError, _Step, wall_deadli
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.log import FlightLog
-from esaf2c_offboard.mission import Mission
+from esaf2c_offboard.mission import Mission, MissionTable
 from esaf2c_offboard.phases import Action, Phase
 from esaf2c_offboard.swarm.formation import (
     Vec3,
@@ -105,6 +105,7 @@ class Swarm:
         self._states: list[list[ControllerState]] | None = None
         self._conflict = np.zeros(n, dtype=bool)
         self._suspect = np.zeros(n, dtype=bool)
+        self._table: MissionTable | None = None
         self._least = np.full(n, math.inf)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._scheduled = False
@@ -266,6 +267,16 @@ class Swarm:
         for f, *_ in ticks:
             f._tick.set()
 
+    def _mission_table(self) -> MissionTable:
+        """Every vehicle's reference as one table (what each flight's ``_reference`` gives), made again when a
+        vehicle's track (take-off, mission) or its local frame's shift changed."""
+        tracks = [f.track for f in self.flights]
+        shifts = [f._reference_shift() for f in self.flights]
+        table = self._table
+        if table is None or shifts != table.shifts or any(a is not b for a, b in zip(tracks, table.missions)):
+            table = self._table = MissionTable(tracks, shifts)
+        return table
+
     def _step_batch(self, steps: list[tuple[SwarmFlight, _Step]]) -> None:
         """One batch step of the control path for the vehicles of ``steps`` (their checks before it passed), then
         each vehicle's checks after it, the separation guard and the send."""
@@ -277,19 +288,10 @@ class Swarm:
             which[i] = True
             pos[i], vel[i], t_m[i], dt[i] = st.pos.pos_ned_m, st.pos.vel_ned_mps, st.t_m, st.dt
 
+        table = self._mission_table()
+
         def reference(t_s: np.ndarray, ahead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            """Each stepped vehicle's reference, axis a ``ahead_s[i, a]`` ahead (one evaluation per distinct time)."""
-            rows = [[0.0] * 6] * n
-            ts, ahead = t_s.tolist(), ahead_s.tolist()
-            for f, _ in steps:
-                i = f.index
-                t, (dx, dy, dz) = ts[i], ahead[i]
-                rx = f._reference(t + dx)
-                ry = rx if dy == dx else f._reference(t + dy)
-                rz = rx if dz == dx else ry if dz == dy else f._reference(t + dz)
-                rows[i] = [rx[0][0], ry[0][1], rz[0][2], rx[1][0], ry[1][1], rz[1][2]]
-            both = np.array(rows)
-            return both[:, :3], both[:, 3:]
+            return table.reference(t_s[:, None] + ahead_s)
 
         out = self.path.step(pos, vel, t_m, reference, dt, which, refit=False)
         self._states = None

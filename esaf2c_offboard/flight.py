@@ -592,7 +592,9 @@ class Flight:
             self._control_output(step)
             for stage in self.POST:
                 if stage(self, step):
-                    return
+                    break
+            if self.path.estimate():   # once the setpoint is out: the online estimate is not in its latency
+                self._log_model()
 
     def _begin_step(self, pos: Position, fresh: bool, tick_s: float) -> _Step | None:
         """The stages of :attr:`PRE` on a position: the step for the control path, or None when one ended it."""
@@ -720,9 +722,9 @@ class Flight:
         """The control path on the step's position: e and edot on the state predicted over the loop's dead time
         against :meth:`_reference`, the three controllers' output ``u_raw`` and the shaped setpoint ``u``."""
         pos = step.pos
-        out = self.path.step(pos.t_s, pos.pos_ned_m, pos.vel_ned_mps, step.t_m, self._reference, step.dt)
+        out = self.path.step(pos.t_s, pos.pos_ned_m, pos.vel_ned_mps, step.t_m, self._reference, step.dt,
+                             estimate=False)
         step.ref, step.e, step.edot, step.u_raw, step.u = out.ref, out.e, out.edot, out.u_raw, out.u
-        self._log_model()
 
     def _log_model(self) -> None:
         """Log the velocity response each time an online estimate changes it."""

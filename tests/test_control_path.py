@@ -188,7 +188,8 @@ def _plant_step(p: np.ndarray, v: np.ndarray, u: np.ndarray, tau_s: float = 0.35
 @pytest.mark.parametrize("edot", ["velocity", "difference"])
 def test_batch_path_equals_scalar_path(name: str, joint: bool, predict_s: float | None, edot: str) -> None:
     """The same samples through the scalar and the batch path give the same setpoints to 1e-9, with a batch
-    controller per axis or (``joint``) one for the three axes.
+    controller per axis or (``joint``) one for the three axes, the scalar path's online estimate made after
+    the step (as the app does) and the batch's within it.
 
     The controllers fly their built-in values, gentle on this crude plant: a closed loop in a limit cycle
     (the shipped high gains behind a filtered difference of e here) would grow 1e-16 into anything.
@@ -206,9 +207,10 @@ def test_batch_path_equals_scalar_path(name: str, joint: bool, predict_s: float 
     worst = 0.0
     for k in range(600):
         step = batch.step(p, v, k * T, reference)
-        for i, path in enumerate(scalar):
+        for i, path in enumerate(scalar):   # the app's way: the online estimate once the setpoint is out
             out = path.step(k * T, tuple(p[i]), tuple(v[i]), k * T,
-                            lambda t, i=i: (tuple(targets[i]), (0.0, 0.0, 0.0)), T)
+                            lambda t, i=i: (tuple(targets[i]), (0.0, 0.0, 0.0)), T, estimate=False)
+            path.estimate()
             worst = max(worst, float(np.abs(np.subtract(out.u, step.u[i])).max()))
         lag.append(step.u.copy())
         _plant_step(p, v, lag.pop(0))
@@ -222,7 +224,8 @@ def test_batch_path_equals_scalar_path(name: str, joint: bool, predict_s: float 
 def test_masked_batch_steps_equal_each_vehicles_own_path(name: str, joint: bool, edot: str) -> None:
     """A swarm's batch steps only the vehicles whose positions arrived, each with its own mission time: every
     vehicle's setpoints equal its own scalar path's on its own steps to 1e-9, however the others step, and a
-    vehicle that did not step keeps its setpoint (a batch controller per axis, or one for the three)."""
+    vehicle that did not step keeps its setpoint (a batch controller per axis, or one for the three; the batch's
+    online estimate made after the step, as a swarm does)."""
     n = 3
     settings = PathSettings(predict_s=None, edot=edot, estimator=EstimatorSettings(first_fit_s=0.5, refit_s=0.5))
     scalar, batch = _paths(settings, name, n, joint)
@@ -252,7 +255,8 @@ def test_masked_batch_steps_equal_each_vehicles_own_path(name: str, joint: bool,
             continue
         before = batch.last.copy()
         t_m = steps * T + start
-        out = batch.step(p, v, t_m, reference, np.full(n, T), which)
+        out = batch.step(p, v, t_m, reference, np.full(n, T), which, estimate=False)   # a swarm's way
+        batch.estimate()
         for i, path in enumerate(scalar):
             if not which[i]:
                 masked += 1

@@ -65,7 +65,6 @@ class ResponseEstimator:
         self.delay_s = full * np.asarray(prior.delay_s, float)
         self.fit_pct = np.full((n, 3), np.nan)
         self.updates = np.zeros((n, 3), dtype=int)
-        self._due = np.zeros(n, dtype=bool)   # vehicles marked for a refit not made yet
 
     def reset(self, which: np.ndarray | None = None) -> None:
         """Drop the window (a gap in the samples: what follows does not continue what was)."""
@@ -74,14 +73,8 @@ class ResponseEstimator:
         else:
             self._count[which] = 0
 
-    def record(self, u_ned_mps: np.ndarray, vel_ned_mps: np.ndarray, which: np.ndarray | None = None,
-               refit: bool = True) -> bool:
-        """One period's setpoints and velocities (N, 3); True when a refit changed some model.
-
-        ``refit`` False only marks the vehicles due for a refit; :meth:`refit` fits them later (a swarm fits
-        after its setpoints are out, so a fit is not in their latency). Their models are the same as long as
-        :meth:`refit` comes before the next record.
-        """
+    def record(self, u_ned_mps: np.ndarray, vel_ned_mps: np.ndarray, which: np.ndarray | None = None) -> bool:
+        """One period's setpoints and velocities (N, 3); True when a refit changed some model."""
         slot = None
         if which is None:
             slot = self._count % self.length
@@ -96,18 +89,11 @@ class ResponseEstimator:
         due = (late >= 0) & (late % self._every == 0)
         if which is not None:
             due &= which
-        self._due |= due
-        return self.refit() if refit else False
-
-    def refit(self) -> bool:
-        """Fit the vehicles marked due by :meth:`record`; True when a refit changed some model."""
-        due = self._due
         if not due.any():
             return False
         changed = False
         for size in np.unique(np.minimum(self._count[due], self.length)):
             changed |= self._refit(due & (np.minimum(self._count, self.length) == size), int(size))
-        due[:] = False
         return changed
 
     def record_one(self, u_ned_mps: tuple[float, float, float], vel_ned_mps: tuple[float, float, float]) -> bool:

@@ -120,6 +120,7 @@ class ControlPath:
         self.last: Vec3 = ZERO
         self._e_prev: Vec3 | None = None
         self._d: Vec3 = ZERO
+        self._unestimated: tuple[float, Vec3, Vec3] | None = None
 
     @property
     def model(self) -> ResponseModel:
@@ -133,6 +134,7 @@ class ControlPath:
 
     def reset(self) -> None:
         """After a pause in control (the vehicle flew itself): no setpoint in flight, no derivative kick, from rest."""
+        self.estimate()   # a step's estimate left for later belongs before the reset
         self.predictor.reset()
         self._sampler.reset()
         if self.estimator is not None:
@@ -142,8 +144,10 @@ class ControlPath:
         self._d = ZERO
 
     def step(self, t_s: float, pos_ned_m: Vec3, vel_ned_mps: Vec3, mission_t_s: float,
-             reference: Callable[[float], tuple[Vec3, Vec3]], dt_s: float) -> PathStep:
-        """One step from the sample taken at vehicle time ``t_s`` (mission time ``mission_t_s``), ``dt_s`` after the last."""
+             reference: Callable[[float], tuple[Vec3, Vec3]], dt_s: float, estimate: bool = True) -> PathStep:
+        """One step from the sample taken at vehicle time ``t_s`` (mission time ``mission_t_s``), ``dt_s`` after the last.
+
+        ``estimate`` False leaves the online estimate's part of the step to :meth:`estimate`."""
         s = self.settings
         pos_hat, vel_hat = self.predictor.predict(t_s, pos_ned_m, vel_ned_mps)
         delay = self.predictor.delay_s
@@ -163,7 +167,9 @@ class ControlPath:
         self.last = u
         self.predictor.record(t_s, u)
         if self.estimator is not None:
-            self._estimate(t_s, u, vel_ned_mps)
+            self._unestimated = (t_s, u, vel_ned_mps)
+            if estimate:
+                self.estimate()
         return PathStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u)
 
     def hold(self, u_ned_mps: Vec3) -> None:
@@ -181,7 +187,12 @@ class ControlPath:
         self._e_prev = e
         return self._d
 
-    def _estimate(self, t_s: float, u: Vec3, v: Vec3) -> None:
+    def estimate(self) -> bool:
+        """:meth:`BatchControlPath.estimate` of this vehicle: the last step's samples on the estimator's grid."""
+        if self._unestimated is None:
+            return False
+        t_s, u, v = self._unestimated
+        self._unestimated = None
         est = self.estimator
         assert est is not None
         points, restarted = self._sampler.add(t_s, u, v)
@@ -192,6 +203,7 @@ class ControlPath:
             changed |= est.record_one(up, vp)
         if changed:
             self.predictor.set_model(est.model(0))
+        return changed
 
 
 @dataclass(frozen=True)
@@ -248,9 +260,11 @@ class BatchControlPath:
         self._e_prev = np.zeros((n, 3))
         self._e_seen = np.zeros(n, dtype=bool)   # per vehicle: a first e is known (the difference edot)
         self._d = np.zeros((n, 3))
+        self._unestimated: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
 
     def reset(self, which: np.ndarray | None = None) -> None:
         """:meth:`ControlPath.reset` for every vehicle, or only where ``which`` (N,) is True."""
+        self.estimate()
         rows = slice(None) if which is None else which
         self.predictor.reset(which)
         if self.estimator is not None:
@@ -261,13 +275,12 @@ class BatchControlPath:
 
     def step(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, mission_t_s: float | np.ndarray,
              reference: BatchReference, dt_s: np.ndarray | None = None,
-             which: np.ndarray | None = None, refit: bool = True) -> BatchStep:
+             which: np.ndarray | None = None, estimate: bool = True) -> BatchStep:
         """One period for the N vehicles from their samples (N, 3) at mission time ``mission_t_s`` (one, or (N,)).
 
         ``dt_s`` (N,) the controllers' step per vehicle (default: ``period_s``); ``which`` (N,) the vehicles
         stepped (default: all): the others' rows of the result are not meaningful and their state is kept.
-        ``refit`` False leaves the online estimate's refits due at this step to :meth:`refit`, which must come
-        before the next step (then every number is the same): a swarm refits once its setpoints are out.
+        ``estimate`` False leaves the online estimate's part of the step to :meth:`estimate` (see there).
         """
         s = self.settings
         pred = self.predictor
@@ -296,16 +309,23 @@ class BatchControlPath:
         self.last = u
         pred.record(u, which)
         if self.estimator is not None:
-            self.estimator.record(u, vel_ned_mps, which, refit=False)
-            if refit:
-                self.refit()
+            self._unestimated = (u.copy(), np.array(vel_ned_mps, dtype=float), None if which is None else which.copy())
+            if estimate:
+                self.estimate()
         return BatchStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u)
 
-    def refit(self) -> bool:
-        """The online estimate's refits left due by :meth:`step` (``refit`` False), and the prediction's new
-        models; True when some model changed."""
+    def estimate(self) -> bool:
+        """The online estimate's part of the last step (its samples; a refit when one is due), left by
+        :meth:`step` with ``estimate`` False; True when it changed a model. Before the next step every number is
+        the same as inline: the app and a swarm run it once the setpoints are out (a refit of 8 vehicles took
+        3 ms, a one-vehicle one 0.3 ms, in their latency)."""
+        if self._unestimated is None:
+            return False
+        u, v, which = self._unestimated
+        self._unestimated = None
         est = self.estimator
-        if est is None or not est.refit():
+        assert est is not None
+        if not est.record(u, v, which):
             return False
         self.predictor.set_model(est.gain, est.tau_s, est.delay_s)
         return True

@@ -257,7 +257,7 @@ class Swarm:
             f._on_tick(pos, fresh, tick_s)   # a control step ends in :meth:`SwarmFlight._control_step`
         if self._pending:
             self._step_batch(self._pending)
-            if self.path.refit():   # after the sends: a refit is not in their latency
+            if self.path.estimate():   # after the sends: a refit is not in their latency
                 for f, _ in self._pending:
                     f._log_model()
             self._pending = []
@@ -293,7 +293,7 @@ class Swarm:
         def reference(t_s: np.ndarray, ahead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return table.reference(t_s[:, None] + ahead_s)
 
-        out = self.path.step(pos, vel, t_m, reference, dt, which, refit=False)
+        out = self.path.step(pos, vel, t_m, reference, dt, which, estimate=False)
         self._states = None
         self.batch_steps += 1
         self.vehicle_steps += len(steps)

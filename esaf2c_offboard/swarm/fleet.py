@@ -4,10 +4,10 @@ Each vehicle keeps the single-vehicle state machine and failsafes (its own link,
 flying the mission about its formation slot in the common frame (``formation``). Its control steps
 are batched: the swarm steps once every vehicle has a new position, or ``swarm.gather_s`` after the
 first new one (:meth:`Swarm.position_arrived`). A step runs each vehicle's checks before the control
-path (``Flight.PRE``), then one :class:`BatchControlPath` step over the vehicles that passed (one
-batched controller per axis, each vehicle with its own dt and mission time, the others untouched),
-then each vehicle's checks after it, the separation guard and the send (``POST``); the steps are
-logged once every setpoint is out. Between positions a swarm clock ticks the vehicles whose
+path (``Flight.PRE``), then one :class:`BatchControlPath` step over the vehicles that passed (a fuzzy
+controller's three axes as one stacked batch, PID one batch per axis; each vehicle with its own dt and
+mission time, the others untouched), then each vehicle's checks after it, the separation guard and the
+send (``POST``); the online estimate and the logs follow once every setpoint is out. Between positions a swarm clock ticks the vehicles whose
 positions stopped, so their stale failsafe runs as in a single flight.
 What the swarm adds: every vehicle waits for all homes before it flies (the frame is fixed
 once); the separation guard; a vehicle's failsafe lands the others when

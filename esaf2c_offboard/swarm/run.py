@@ -103,6 +103,7 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
                 raise side.exception()  # type: ignore[misc]
             side.cancel()
     finally:
+        gc.unfreeze()
         if clock is not None:
             clock.cancel()
         for sig in (signal.SIGINT, signal.SIGTERM):

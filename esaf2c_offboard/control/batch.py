@@ -103,7 +103,8 @@ class BatchFuzzySlidingModeController:
 
         One controller type and t-norm; the other values may differ per config. A swarm flies its vehicles'
         three axes as one batch: the update costs a numpy call per operation whatever the batch size, so one
-        call over 3 N systems takes about half the time of three over N (a swarm's latency).
+        call over 3 N systems takes about half the time of three over N (a swarm's latency). Its ``config`` and
+        ``variant`` are the first config's; the update reads every config's values.
         """
         ctrl = cls(configs[0], n * len(configs), axes)
         ctrl._k = UpdateConstants.of(list(configs), n)

@@ -280,7 +280,8 @@ class BatchControlPath:
 
         ``dt_s`` (N,) the controllers' step per vehicle (default: ``period_s``); ``which`` (N,) the vehicles
         stepped (default: all): the others' rows of the result are not meaningful and their state is kept.
-        ``estimate`` False leaves the online estimate's part of the step to :meth:`estimate` (see there).
+        ``estimate`` False leaves the online estimate's part of the step to :meth:`estimate` (see there); ``vel_ned_mps``
+        and ``which`` are read then, so they must not change before.
         """
         s = self.settings
         pred = self.predictor
@@ -309,7 +310,8 @@ class BatchControlPath:
         self.last = u
         pred.record(u, which)
         if self.estimator is not None:
-            self._unestimated = (u.copy(), np.array(vel_ned_mps, dtype=float), None if which is None else which.copy())
+            # deferred, a copy of u: a hold before estimate() writes into self.last (u); the caller's arrays are read
+            self._unestimated = (u if estimate else u.copy(), vel_ned_mps, which)
             if estimate:
                 self.estimate()
         return BatchStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u)

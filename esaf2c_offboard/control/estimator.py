@@ -92,8 +92,9 @@ class ResponseEstimator:
         if not due.any():
             return False
         changed = False
-        for size in np.unique(np.minimum(self._count[due], self.length)):
-            changed |= self._refit(due & (np.minimum(self._count, self.length) == size), int(size))
+        sizes = np.minimum(self._count, self.length)
+        for size in sorted(set(sizes[due].tolist())):   # not np.unique: its first call imports numpy.ma (20 ms)
+            changed |= self._refit(due & (sizes == size), size)
         return changed
 
     def record_one(self, u_ned_mps: tuple[float, float, float], vel_ned_mps: tuple[float, float, float]) -> bool:

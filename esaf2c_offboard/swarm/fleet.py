@@ -104,6 +104,7 @@ class Swarm:
         self._unlogged: list[tuple[SwarmFlight, _Step, Vec3, float | None, Phase]] = []
         self._states: list[list[ControllerState]] | None = None
         self._conflict = np.zeros(n, dtype=bool)
+        self._braking = np.zeros(n, dtype=bool)   # braking for the separation guard, until it clears
         self._suspect = np.zeros(n, dtype=bool)
         self._table: MissionTable | None = None
         self._least = np.full(n, math.inf)
@@ -281,12 +282,14 @@ class Swarm:
         """One batch step of the control path for the vehicles of ``steps`` (their checks before it passed), then
         each vehicle's checks after it, the separation guard and the send."""
         n = self.n
+        idx = [f.index for f, _ in steps]
         which = np.zeros(n, dtype=bool)
+        which[idx] = True
         pos, vel, t_m, dt = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n), np.zeros(n)
-        for f, st in steps:
-            i = f.index
-            which[i] = True
-            pos[i], vel[i], t_m[i], dt[i] = st.pos.pos_ned_m, st.pos.vel_ned_mps, st.t_m, st.dt
+        pos[idx] = [st.pos.pos_ned_m for _, st in steps]
+        vel[idx] = [st.pos.vel_ned_mps for _, st in steps]
+        t_m[idx] = [st.t_m for _, st in steps]
+        dt[idx] = [st.dt for _, st in steps]
 
         table = self._mission_table()
 
@@ -301,17 +304,21 @@ class Swarm:
         self.pos[which] = pos[which] + np.asarray(self.offsets)[which]
         self.vel[which] = vel[which]
         self.flying[which] = True
-        limit = np.where([f._braking for f in self.flights], RELEASE_MARGIN, 1.0) * self.scfg.min_separation_m
+        limit = np.where(self._braking, RELEASE_MARGIN, 1.0) * self.scfg.min_separation_m
         self._conflict, self._least = separations(self.pos, self.vel, self.flying, limit, self.scfg.horizon_s)
+        self.min_separation_m = min(self.min_separation_m, float(self._least[idx].min()))
         fs_cfg = self.cfg.failsafe   # the vehicles whose runaway check can trip, in one pass (the rest pass it)
         with np.errstate(invalid="ignore"):
             self._suspect = ~((np.abs(out.u_raw) <= fs_cfg.runaway_u_mps).all(axis=1)
                               & (np.abs(out.e) <= fs_cfg.max_error_m).all(axis=1))
-        ref, e, edot, u_raw, u = (a.tolist() for a in (out.ref, out.e, out.edot, out.u_raw, out.u))
-        for f, st in steps:
-            i = f.index
-            st.ref, st.e, st.edot, st.u_raw, st.u = (tuple(ref[i]), tuple(e[i]), tuple(edot[i]),  # type: ignore[assignment]
-                                                     tuple(u_raw[i]), tuple(u[i]))
+        # the common step (nothing suspect, no conflict, not braking) goes straight to the send
+        checked = (self._suspect | self._conflict | self._braking)[idx].tolist()
+        rows = [map(tuple, a[idx].tolist()) for a in (out.ref, out.e, out.edot, out.u_raw, out.u)]
+        for (f, st), check, ref, e, edot, u_raw, u in zip(steps, checked, *rows):
+            st.ref, st.e, st.edot, st.u_raw, st.u = ref, e, edot, u_raw, u
+            if not check:
+                f._send(st)
+                continue
             for stage in f.POST:
                 if stage(f, st):
                     break
@@ -326,7 +333,6 @@ class SwarmFlight(Flight):
         self.index = index
         super().__init__(cfg, link, flight_log)
         self.separation_holds = 0
-        self._braking = False
         #: True while the swarm's clock ticks this vehicle (its flight's ticker runs)
         self.ticking = False
         self.tick_wall_s = 0.0
@@ -430,18 +436,18 @@ class SwarmFlight(Flight):
         then hold) until it clears by ``RELEASE_MARGIN``; each hold is logged and counted. Both vehicles of a
         conflict see it, so both brake."""
         sw = self.swarm
-        sw.min_separation_m = min(sw.min_separation_m, float(sw._least[self.index]))
-        if not sw._conflict[self.index]:
-            if self._braking:
-                log.info("vehicle %d: separation clear, resuming", self.index)
-                self._braking = False
+        i = self.index
+        if not sw._conflict[i]:
+            if sw._braking[i]:
+                log.info("vehicle %d: separation clear, resuming", i)
+                sw._braking[i] = False
             return False
-        if not self._braking:
-            self._braking = True
+        if not sw._braking[i]:
+            sw._braking[i] = True
             self.separation_holds += 1
             sw.separation_holds += 1
             log.warning("vehicle %d: predicted separation under %.2f m (now %.2f m): braking and holding",
-                        self.index, sw.scfg.min_separation_m, sw._least[self.index])
+                        i, sw.scfg.min_separation_m, sw._least[i])
         self.path.hold(ZERO)
         sent, _ = self.link.send_velocity_ned(ZERO)
         sw._unlogged.append((self, step, sent, None, Phase.SEPARATION))

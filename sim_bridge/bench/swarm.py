@@ -8,7 +8,9 @@ N``, real time, LOCAL_POSITION_NED at 100 Hz), loop on each vehicle's clock at 1
   1 % missed deadlines and at least 99 control steps per wall second (so a SITL that fell behind real time
   does not pass for a held loop); the search stops at the first N that fails (target >= 50).
 - ``swarm_latency_p99_us``: the p99 over all vehicles of LOCAL_POSITION_NED received to setpoint sent, N = 50
-  (target <= 5000).
+  (target <= 5000): the median of :data:`LATENCY_RUNS` flights' p99s. Decision: one 12 s flight's p99 rests on
+  its worst 600 steps, and back-to-back flights of the same code here gave 3.5 to 5.3 ms (once 10 ms, a stall
+  of the shared machine); the median of three is the figure of the code, not of one stall.
 - ``swarm_step_cpu_us``: CPU time of the app's process per control step of one vehicle while every vehicle
   flies the mission (receive and parse everything the vehicles stream, the checks, the batch step, the guard,
   send, log), at N = 50: 1e4 / this bounds the vehicles one free core holds at 100 Hz, whatever the load of
@@ -21,6 +23,7 @@ import asyncio
 import logging
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -29,6 +32,8 @@ from typing import Any
 FIGURES = ("swarm_vehicles_100hz", "swarm_latency_p99_us", "swarm_step_cpu_us", "swarm_batch_size")
 SIZES = (10, 25, 50, 100, 200)
 LATENCY_N = 50
+#: flights at N = LATENCY_N whose p99 latencies' median is ``swarm_latency_p99_us``
+LATENCY_RUNS = 3
 log = logging.getLogger(__name__)
 
 
@@ -95,6 +100,7 @@ def suite(quick: bool) -> dict[str, float]:
     hold_s = 4.0 if quick else 10.0
     out: dict[str, float] = {}
     best = 0
+    at_latency_n: list[dict[str, Any]] = []
     for n in SIZES:
         t0 = time.monotonic()
         s = fly_swarm_once(n, hold_s)
@@ -103,23 +109,26 @@ def suite(quick: bool) -> dict[str, float]:
                  s["exit"], 100 * worst, min(s["wall_rate_hz"], default=0.0), s["latency_us"]["p99"],
                  time.monotonic() - t0)
         if n == LATENCY_N:
-            _at_latency_n(s, out)
+            at_latency_n.append(s)
         if not held(s):
             break
         best = n
     out["swarm_vehicles_100hz"] = float(best)
-    if "swarm_latency_p99_us" not in out:
-        _at_latency_n(fly_swarm_once(LATENCY_N, hold_s), out)
+    while len(at_latency_n) < LATENCY_RUNS:
+        at_latency_n.append(fly_swarm_once(LATENCY_N, hold_s))
+    _at_latency_n(at_latency_n, out)
     return out
 
 
-def _at_latency_n(s: dict[str, Any], out: dict[str, float]) -> None:
-    """The figures of the run at N = LATENCY_N."""
-    if s["latency_us"]["p99"] is not None:
-        out["swarm_latency_p99_us"] = float(s["latency_us"]["p99"])
-    if s["steady"]:
-        out["swarm_step_cpu_us"] = s["steady"]["cpu_us"]
-        out["swarm_batch_size"] = s["steady"]["batch"]
+def _at_latency_n(runs: list[dict[str, Any]], out: dict[str, float]) -> None:
+    """The figures of the flights at N = LATENCY_N: the median of their p99 latencies, the first one's CPU."""
+    p99s = [s["latency_us"]["p99"] for s in runs if s["latency_us"]["p99"] is not None]
+    log.info("swarm of %d: p99 latencies %s us", LATENCY_N, ", ".join(f"{p:.0f}" for p in p99s))
+    if p99s:
+        out["swarm_latency_p99_us"] = float(statistics.median(p99s))
+    if runs[0]["steady"]:
+        out["swarm_step_cpu_us"] = runs[0]["steady"]["cpu_us"]
+        out["swarm_batch_size"] = runs[0]["steady"]["batch"]
 
 
 if __name__ == "__main__":

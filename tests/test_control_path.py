@@ -273,3 +273,47 @@ def test_masked_batch_steps_equal_each_vehicles_own_path(name: str, joint: bool,
     assert worst < 1e-9
     assert masked > 100 and held == masked
     assert batch.estimator is not None and batch.estimator.updates[2].sum() > 0
+
+
+@pytest.mark.parametrize(("name", "joint"), [("esaf2c", True), ("pid", False)])
+@pytest.mark.parametrize("predict_s", [0.05, None])
+def test_batch_path_equals_scalar_path_on_a_slower_stream(name: str, joint: bool, predict_s: float | None) -> None:
+    """Positions one, two or three periods apart (a stream slower than the loop), and now and then a gap over
+    MAX_GAP_S: the batch path holds the last setpoint over the periods between, as the scalar path's stamps and
+    grid do, so both give the same setpoints to 1e-9; and the online estimate still comes. Without the hold (each
+    step one period to the prediction and the estimate, the controllers still given the true dt) the two part:
+    the check that this test can fail."""
+    n = 3
+    settings = PathSettings(predict_s=predict_s, estimator=EstimatorSettings(first_fit_s=0.5, refit_s=0.5))
+    targets = np.array([[0.7, 0.8, -1.0], [-0.5, 0.2, -1.5], [0.1, -0.9, -0.5]])
+
+    def reference(t_m: np.ndarray, lead: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return targets + 0.0 * lead, np.zeros((n, 3))
+
+    def fly(held: bool) -> tuple[float, ControlPath, BatchControlPath]:
+        scalar, batch = _paths(settings, name, n, joint)
+        if not held:
+            batch._held_periods = lambda dt_s, which: None   # type: ignore[method-assign]
+        rng = np.random.default_rng(5)
+        p, v = np.zeros((n, 3)), np.zeros((n, 3))
+        t = np.zeros(n)                     # each vehicle's clock: its stamps
+        worst = 0.0
+        for k in range(400):
+            periods = rng.choice([1, 1, 2, 3], size=n) if k % 97 else np.array([1, 12, 2])
+            dt = periods * T if k else np.full(n, T)
+            t = t + dt if k else t
+            out = batch.step(p, v, t, reference, dt, np.ones(n, dtype=bool), estimate=False)
+            batch.estimate()
+            for i, path in enumerate(scalar):
+                mine = path.step(float(t[i]), tuple(p[i]), tuple(v[i]), float(t[i]),
+                                 lambda _t, i=i: (tuple(targets[i]), (0.0, 0.0, 0.0)), float(dt[i]))
+                worst = max(worst, float(np.abs(np.subtract(mine.u, out.u[i])).max()))
+            _plant_step(p, v, out.u)
+        return worst, scalar[0], batch
+
+    worst, scalar0, batch = fly(held=True)
+    assert worst < 1e-9
+    if predict_s is None:
+        assert batch.estimator is not None and batch.estimator.updates[0].min() > 0
+        assert scalar0.estimates > 0
+    assert fly(held=False)[0] > 1e-4

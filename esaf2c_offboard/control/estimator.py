@@ -141,6 +141,10 @@ class ResponseEstimator:
         return ResponseModel(tuple(self.gain[i]), tuple(self.tau_s[i]), tuple(self.delay_s[i]))  # type: ignore[arg-type]
 
 
+#: a gap between samples over this (s) restarts the estimator's grid (:class:`UniformSampler`, the batch path)
+MAX_GAP_S = 0.1
+
+
 class UniformSampler:
     """Irregular samples (stamp, setpoint, velocity) of one vehicle onto a grid of ``period_s``.
 
@@ -148,7 +152,7 @@ class UniformSampler:
     is interpolated between its stamps. A gap over ``max_gap_s`` restarts the grid (and says so).
     """
 
-    def __init__(self, period_s: float, max_gap_s: float = 0.1) -> None:
+    def __init__(self, period_s: float, max_gap_s: float = MAX_GAP_S) -> None:
         self.period_s = period_s
         self.max_gap_s = max_gap_s
         self._last: tuple[float, tuple[float, float, float], tuple[float, float, float]] | None = None

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .base import AxisController, BatchAxisController
-from .estimator import EstimatorSettings, ResponseEstimator, UniformSampler
+from .estimator import MAX_GAP_S, EstimatorSettings, ResponseEstimator, UniformSampler
 from .limits import VelocityLimits, slew, slew_batch
 from .predictor import BatchPredictor, Predictor
 from .response import ResponseModel
@@ -237,9 +237,13 @@ class BatchControlPath:
 
     A swarm steps only the vehicles whose position arrived (``which``), each with its own dt and
     mission time: the others keep their controller state, their setpoints in flight and their last
-    setpoint, so a vehicle's numbers do not depend on when the others step. Decision: the prediction
-    and the online estimate count a vehicle's own steps as periods (they assume its position stream
-    at the loop's rate, which the app requests), while the controllers take the dt of its clock.
+    setpoint, so a vehicle's numbers do not depend on when the others step. A step ``dt_s`` of k
+    periods (a stream slower than the loop, a lost position) held the last setpoint k periods: the
+    prediction flies it over k slots and the online estimate gets the k - 1 grid points between, the
+    setpoint held and the velocity interpolated, as the scalar path's :class:`UniformSampler` makes
+    them (a gap over ``MAX_GAP_S`` restarts the estimate). Decision: k is dt rounded to whole periods
+    (the batch's slots are periods), so the two forms agree to 1e-9 when the stamps are whole periods
+    apart and within half a period of a stamp's jitter otherwise.
     """
 
     def __init__(self, settings: PathSettings, plans: Sequence[AxisPlan], n: int,
@@ -259,8 +263,12 @@ class BatchControlPath:
         self.last = np.zeros((n, 3))
         self._e_prev = np.zeros((n, 3))
         self._e_seen = np.zeros(n, dtype=bool)   # per vehicle: a first e is known (the difference edot)
+        self._sampled = np.zeros(n, dtype=bool)  # per vehicle: a step since the start or a reset (dt means a gap)
+        self._v_prev = np.zeros((n, 3))          # and its velocity sample then (m/s)
         self._d = np.zeros((n, 3))
-        self._unestimated: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
+        #: the last step's part for :meth:`estimate`: (u, v, which, the periods held and what was held, dt or None)
+        self._unestimated: tuple[np.ndarray, np.ndarray, np.ndarray | None,
+                                 tuple[np.ndarray, np.ndarray, np.ndarray] | None] | None = None
 
     def reset(self, which: np.ndarray | None = None) -> None:
         """:meth:`ControlPath.reset` for every vehicle, or only where ``which`` (N,) is True."""
@@ -271,6 +279,7 @@ class BatchControlPath:
             self.estimator.reset(which)
         self.last[rows] = 0.0
         self._e_seen[rows] = False
+        self._sampled[rows] = False
         self._d[rows] = 0.0
 
     def step(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, mission_t_s: float | np.ndarray,
@@ -285,6 +294,11 @@ class BatchControlPath:
         """
         s = self.settings
         pred = self.predictor
+        held = self._held_periods(dt_s, which)
+        u_held = None
+        if held is not None:
+            u_held = pred.newest.copy()
+            pred.hold(held)
         pos_hat, vel_hat = pred.predict(pos_ned_m, vel_ned_mps)
         ref, ref_vel = reference(mission_t_s, pred.delay_s)
         e = ref - pos_hat
@@ -311,10 +325,21 @@ class BatchControlPath:
         pred.record(u, which)
         if self.estimator is not None:
             # deferred, a copy of u: a hold before estimate() writes into self.last (u); the caller's arrays are read
-            self._unestimated = (u if estimate else u.copy(), vel_ned_mps, which)
+            gaps = None if held is None or u_held is None or dt_s is None else (held, u_held, dt_s)
+            self._unestimated = (u if estimate else u.copy(), vel_ned_mps, which, gaps)
             if estimate:
                 self.estimate()
+        self._sampled |= True if which is None else which
         return BatchStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u)
+
+    def _held_periods(self, dt_s: np.ndarray | None, which: np.ndarray | None) -> np.ndarray | None:
+        """Per vehicle, the periods beyond one its last setpoint was held before this step (dt in whole periods,
+        0 at a first step); None when every one is 0."""
+        if dt_s is None:
+            return None
+        stepped = self._sampled if which is None else which & self._sampled
+        held = np.where(stepped, np.rint(np.asarray(dt_s) / self.settings.period_s) - 1.0, 0.0).astype(int)
+        return held if held.max(initial=0) > 0 else None
 
     def estimate(self) -> bool:
         """The online estimate's part of the last step (its samples; a refit when one is due), left by
@@ -323,11 +348,25 @@ class BatchControlPath:
         3 ms, a one-vehicle one 0.3 ms, in their latency)."""
         if self._unestimated is None:
             return False
-        u, v, which = self._unestimated
+        u, v, which, gaps = self._unestimated
         self._unestimated = None
         est = self.estimator
         assert est is not None
-        if not est.record(u, v, which):
+        changed = False
+        if gaps is not None:   # the grid points a slower step skipped (see the class docstring)
+            held, u_held, dt_s = gaps
+            restart = (held > 0) & (np.asarray(dt_s) > MAX_GAP_S + 1e-9)
+            if restart.any():
+                est.reset(restart)
+                held = np.where(restart, 0, held)
+            v_prev = self._v_prev
+            for j in range(1, int(held.max(initial=0)) + 1):
+                w = (j / (held + 1.0))[:, None]
+                changed |= est.record(u_held, v_prev + w * (v - v_prev), held >= j)
+        rows = slice(None) if which is None else which
+        self._v_prev[rows] = v[rows]
+        changed |= est.record(u, v, which)
+        if not changed:
             return False
         self.predictor.set_model(est.gain, est.tau_s, est.delay_s)
         return True

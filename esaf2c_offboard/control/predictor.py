@@ -174,6 +174,19 @@ class BatchPredictor:
         self._u[0, which] = u_ned_mps[which]
         self._count[which] += 1
 
+    @property
+    def newest(self) -> np.ndarray:
+        """The setpoints (N, 3) recorded last (zeros before any)."""
+        return self._u[0]
+
+    def hold(self, periods: np.ndarray) -> None:
+        """The last setpoints stayed in effect ``periods`` (N,) more periods than one (a position stream slower
+        than the loop): they fill as many more slots, as :class:`Predictor` flies a setpoint until the next stamp."""
+        for j in range(min(int(periods.max(initial=0)), self.slots)):
+            rows = periods > j
+            self._u[1:, rows] = self._u[:-1, rows]
+            self._count[rows] += 1
+
     def predict(self, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Position and velocity (N, 3) one dead time after the samples (N, 3) of this period."""
         if not np.any(self.delay_s > 0.0):

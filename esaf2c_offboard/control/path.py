@@ -295,9 +295,9 @@ class BatchControlPath:
         s = self.settings
         pred = self.predictor
         held = self._held_periods(dt_s, which)
-        u_held = None
+        gaps = None   # for the estimate: the periods held, the setpoints held over them, each vehicle's dt
         if held is not None:
-            u_held = pred.newest.copy()
+            gaps = (held, pred.newest.copy(), np.asarray(dt_s))
             pred.hold(held)
         pos_hat, vel_hat = pred.predict(pos_ned_m, vel_ned_mps)
         ref, ref_vel = reference(mission_t_s, pred.delay_s)
@@ -325,11 +325,10 @@ class BatchControlPath:
         pred.record(u, which)
         if self.estimator is not None:
             # deferred, a copy of u: a hold before estimate() writes into self.last (u); the caller's arrays are read
-            gaps = None if held is None or u_held is None or dt_s is None else (held, u_held, dt_s)
             self._unestimated = (u if estimate else u.copy(), vel_ned_mps, which, gaps)
             if estimate:
                 self.estimate()
-        self._sampled |= True if which is None else which
+        self._sampled[slice(None) if which is None else which] = True
         return BatchStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u)
 
     def _held_periods(self, dt_s: np.ndarray | None, which: np.ndarray | None) -> np.ndarray | None:
@@ -355,7 +354,7 @@ class BatchControlPath:
         changed = False
         if gaps is not None:   # the grid points a slower step skipped (see the class docstring)
             held, u_held, dt_s = gaps
-            restart = (held > 0) & (np.asarray(dt_s) > MAX_GAP_S + 1e-9)
+            restart = (held > 0) & (dt_s > MAX_GAP_S + 1e-9)
             if restart.any():
                 est.reset(restart)
                 held = np.where(restart, 0, held)

@@ -311,13 +311,13 @@ class Swarm:
         with np.errstate(invalid="ignore"):
             self._suspect = ~((np.abs(out.u_raw) <= fs_cfg.runaway_u_mps).all(axis=1)
                               & (np.abs(out.e) <= fs_cfg.max_error_m).all(axis=1))
-        # the common step (nothing suspect, no conflict, not braking) goes straight to the send
+        # the common step (not suspect, no conflict, not braking) passes the checks: POST's last stage only
         checked = (self._suspect | self._conflict | self._braking)[idx].tolist()
         rows = [map(tuple, a[idx].tolist()) for a in (out.ref, out.e, out.edot, out.u_raw, out.u)]
         for (f, st), check, ref, e, edot, u_raw, u in zip(steps, checked, *rows):
             st.ref, st.e, st.edot, st.u_raw, st.u = ref, e, edot, u_raw, u
             if not check:
-                f._send(st)
+                f.POST[-1](f, st)
                 continue
             for stage in f.POST:
                 if stage(f, st):

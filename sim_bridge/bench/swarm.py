@@ -9,7 +9,7 @@ N``, real time, LOCAL_POSITION_NED at 100 Hz), loop on each vehicle's clock at 1
   does not pass for a held loop); the search stops at the first N that fails (target >= 50).
 - ``swarm_latency_p99_us``: the p99 over all vehicles of LOCAL_POSITION_NED received to setpoint sent, N = 50
   (target <= 5000): the median of :data:`LATENCY_RUNS` flights' p99s. Decision: one 12 s flight's p99 rests on
-  its worst 600 steps, and back-to-back flights of the same code here gave 3.5 to 5.3 ms (once 10 ms, a stall
+  its worst 600 steps, and back-to-back flights of the same code here gave 3.5 to 5.6 ms (once 10 ms, a stall
   of the shared machine); the median of three is the figure of the code, not of one stall.
 - ``swarm_step_cpu_us``: CPU time of the app's process per control step of one vehicle while every vehicle
   flies the mission (receive and parse everything the vehicles stream, the checks, the batch step, the guard,

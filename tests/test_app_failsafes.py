@@ -39,7 +39,9 @@ def test_stale_position_can_land_instead(sitl_vehicle):
 
     async def scenario(flight: Flight) -> None:
         await until_mission_time(flight, 1.0)
-        await asyncio.to_thread(sitl.cut_link, 1.5, "tx")
+        # 3 s, as above: with 1.5 s a loaded machine (a SITL behind its speed, the app's clock extrapolating with
+        # the speed it measured) once left the stale spell under stale_zero_s (seen in CI's whole suite)
+        await asyncio.to_thread(sitl.cut_link, 3.0, "tx")
 
     result, _ = fly(sitl, [HOVER_6S, "failsafe.position_max_age_s=0.3", 'failsafe.stale_action="land"'], scenario)
     assert result.failsafe == "stale_position" and result.exit_code == 1 and result.landed

@@ -1,4 +1,4 @@
-"""``esaf2c-study``: the offline study (``run``, ``tune``, ``identify``) and the speed figures (``bench``).
+"""``esaf2c-study``: the offline study (``run``, ``tune``, ``identify``, ``floor``) and the speed figures (``bench``).
 
 ``run`` and ``tune`` are ``sim_bridge.study.cli``'s, ``bench`` is ``sim_bridge.bench.core``'s. This module
 sits above both: the benches time the study, so the command that offers the two lives over them.
@@ -11,14 +11,15 @@ import logging
 from collections.abc import Callable
 
 from sim_bridge.bench import core as bench
-from sim_bridge.study.cli import (add_identify_arguments, add_run_arguments, add_tune_arguments, identify_main,
-                                  run_main, tune_main)
+from sim_bridge.study.cli import (add_floor_arguments, add_identify_arguments, add_run_arguments, add_tune_arguments,
+                                  floor_main, identify_main, run_main, tune_main)
 
 #: subcommand -> (its options, its main, what it does)
 SUBCOMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int], str]] = {
     "run": (add_run_arguments, run_main, "fly the paper's cases for several controllers and seeds"),
     "tune": (add_tune_arguments, tune_main, "search a controller's parameters with a fixed budget"),
     "identify": (add_identify_arguments, identify_main, "fit the vehicle's velocity response from flight logs"),
+    "floor": (add_floor_arguments, floor_main, "the best a controller could do on the step: an optimised command's RMSE"),
     "bench": (bench.add_arguments, bench.main, "measure the speed figures (medians, microseconds)"),
 }
 

@@ -287,3 +287,49 @@ def identify_main(args: argparse.Namespace) -> int:
               f"({r['duration_s']:.0f} s)")
     print(f"wrote {args.out}")
     return 0
+
+
+def add_floor_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``esaf2c-study floor``."""
+    add_loop_arguments(parser)
+    parser.add_argument("--config", default=None, help="study TOML (default configs/study.toml)")
+    parser.add_argument("--vehicle", default=None, help="vehicle parameters TOML (default: the plant's)")
+    parser.add_argument("--environment", default=None, help="environment TOML (default: the plant's; wind is off)")
+    parser.add_argument("--plant", default="nominal", help="nominal or a perturbation from the config")
+    parser.add_argument("--knot-s", type=float, default=0.1, help="time between the command's knots, s")
+    parser.add_argument("--window-s", type=float, default=4.0, help="the optimised stretch of the step, s")
+    parser.add_argument("--max-iter", type=int, default=200, help="L-BFGS-B iterations at most")
+    parser.add_argument("--from-hover", action="store_true",
+                        help="start hovering at the step's altitude (the app's mission after its take-off)")
+    parser.add_argument("--json", default=None, help="write the floor as JSON here")
+
+
+def floor_main(args: argparse.Namespace) -> int:
+    """Run ``esaf2c-study floor``; exit code 2 on bad input."""
+    from sim_bridge.study.floor import floor_report, step_floor
+
+    try:
+        cfg = with_loop(load_study_config(args.config), args)
+        base = load_vehicle_params(args.vehicle)
+        if args.plant != "nominal" and args.plant not in cfg.perturbations:
+            raise ValueError(f"unknown plant {args.plant!r}; known: nominal, {', '.join(cfg.perturbations)}")
+        if args.max_iter < 1:
+            raise ValueError(f"--max-iter must be >= 1, got {args.max_iter}")
+        params = base if args.plant == "nominal" else cfg.perturbations[args.plant].apply(base)
+        floor = step_floor(cfg, params, load_environment(args.environment), knot_s=args.knot_s,
+                           window_s=args.window_s, max_iter=args.max_iter, from_hover=args.from_hover)
+    except ValueError as exc:
+        print(f"esaf2c-study floor: {exc}", file=sys.stderr)
+        return 2
+    doc = floor_report(floor, params, cfg)
+    r = floor.rmse_m
+    print(f"step floor on plant {args.plant}{' from hover' if args.from_hover else ''}: RMSE x {r['x']:.4f} m, y {r['y']:.4f} m (sum of squares "
+          f"{doc['xy_sum_of_squares_m2']:.5f} m^2; straight at the norm limit, no vehicle: "
+          f"{doc['kinematic_xy_sum_of_squares_m2']:.5f}); {floor.iterations} iterations, {floor.message}")
+    if args.json:
+        try:
+            Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
+        except OSError as exc:
+            print(f"esaf2c-study floor: cannot write the output: {exc}", file=sys.stderr)
+            return 2
+    return 0

@@ -134,7 +134,7 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
     powers = [p for s, sz in zip(segments, sizes) for p in (s.noise_power or (0.0,) * sz)] if noisy else None
     windy = [s.case.wind for s in segments for _ in s.seeds]
     penv = environment_for(CaseSpec("", "step", any(windy), ()), env)
-    with_latency = {id(p): _with_loop_latency(cfg, p) for p in plist}
+    with_latency = {id(p): with_loop_latency(cfg, p) for p in plist}
     plist = [with_latency[id(p)] for p in plist]
     same = all(p is plist[0] for p in plist)
     quad = QuadrotorBatch(plist[0] if same else plist, penv, seeds, noise_power=powers,
@@ -190,7 +190,7 @@ def simulate_scalar(cfg: StudyConfig, case: CaseSpec, group: ControllerGroup, se
     (m^2 s) sets the position noise when the case has noise.
     """
     t, ref, vref = reference_ned(cfg, case.reference)
-    quad = Quadrotor(_with_loop_latency(cfg, params), environment_for(case, env, noise_power), seed)
+    quad = Quadrotor(with_loop_latency(cfg, params), environment_for(case, env, noise_power), seed)
     dt = cfg.timing.dt_s
     path = ControlPath(cfg.loop.path_settings(dt), group.make_scalar())
     reference = _BatchReference(ref[None], vref[None], np.zeros(1, dtype=int), dt).scalar
@@ -221,7 +221,7 @@ def simulate_scalar(cfg: StudyConfig, case: CaseSpec, group: ControllerGroup, se
     return trace, np.asarray(compute_ns, dtype=float) / 1e3
 
 
-def _with_loop_latency(cfg: StudyConfig, params: Any) -> Any:
+def with_loop_latency(cfg: StudyConfig, params: Any) -> Any:
     """``params`` with the app loop's latency added to the command latency (rounded to the plant's sub-step)."""
     if cfg.loop.latency_s == 0.0:
         return params

@@ -57,6 +57,7 @@ def test_the_floor_lies_above_the_kinematic_bound_and_rises_on_a_slower_velocity
     (["--plant", "heavy"], "unknown plant 'heavy'"),
     (["--knot-s", "0"], "knot_s"),
     (["--max-iter", "0"], "--max-iter"),
+    (["--plant", "lossy"], "loses setpoints"),
     (["--app-set", "loop.nosuch=1"], "nosuch"),
 ])
 def test_floor_cli_rejects_bad_input_with_exit_2(argv, says, capsys):

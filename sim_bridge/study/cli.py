@@ -315,6 +315,8 @@ def floor_main(args: argparse.Namespace) -> int:
             raise ValueError(f"unknown plant {args.plant!r}; known: nominal, {', '.join(cfg.perturbations)}")
         if args.max_iter < 1:
             raise ValueError(f"--max-iter must be >= 1, got {args.max_iter}")
+        if args.plant != "nominal" and cfg.perturbations[args.plant].setpoint_loss > 0.0:
+            raise ValueError(f"plant {args.plant!r} loses setpoints on the link; the floor's command has no link")
         params = base if args.plant == "nominal" else cfg.perturbations[args.plant].apply(base)
         floor = step_floor(cfg, params, load_environment(args.environment), knot_s=args.knot_s,
                            window_s=args.window_s, max_iter=args.max_iter, from_hover=args.from_hover)

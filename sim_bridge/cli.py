@@ -19,7 +19,7 @@ SUBCOMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable
     "run": (add_run_arguments, run_main, "fly the paper's cases for several controllers and seeds"),
     "tune": (add_tune_arguments, tune_main, "search a controller's parameters with a fixed budget"),
     "identify": (add_identify_arguments, identify_main, "fit the vehicle's velocity response from flight logs"),
-    "floor": (add_floor_arguments, floor_main, "the best a controller could do on the step: an optimised command's RMSE"),
+    "floor": (add_floor_arguments, floor_main, "the best a controller could do on the step (an optimised command)"),
     "bench": (bench.add_arguments, bench.main, "measure the speed figures (medians, microseconds)"),
 }
 

@@ -28,7 +28,7 @@ def floors():
 
 
 def test_the_floor_flies_within_the_paths_limits_and_ends_on_the_target(floors):
-    cfg, _, floor, _ = floors
+    floor = floors[2]
     u = floor.command_ned_mps
     assert u.shape == (250, 3) and np.isfinite(u).all()
     assert np.hypot(u[:, 0], u[:, 1]).max() <= 1.0 + 1e-9   # max_vel_xy_mps, on the norm
@@ -50,7 +50,8 @@ def test_the_floor_lies_above_the_kinematic_bound_and_rises_on_a_slower_velocity
     # ... and a velocity loop half as fast more again
     assert sum(r * r for r in slow.rmse_m.values()) > 1.15 * ss
     doc = floor_report(floor, base, cfg)
-    assert doc["xy_sum_of_squares_m2"] == pytest.approx(ss) and doc["kinematic_xy_sum_of_squares_m2"] == pytest.approx(kin)
+    assert doc["xy_sum_of_squares_m2"] == pytest.approx(ss)
+    assert doc["kinematic_xy_sum_of_squares_m2"] == pytest.approx(kin)
 
 
 @pytest.mark.parametrize("argv, says", [

@@ -325,7 +325,8 @@ def floor_main(args: argparse.Namespace) -> int:
         return 2
     doc = floor_report(floor, params, cfg)
     r = floor.rmse_m
-    print(f"step floor on plant {args.plant}{' from hover' if args.from_hover else ''}: RMSE x {r['x']:.4f} m, y {r['y']:.4f} m (sum of squares "
+    start = " from hover" if args.from_hover else ""
+    print(f"step floor on plant {args.plant}{start}: RMSE x {r['x']:.4f} m, y {r['y']:.4f} m (sum of squares "
           f"{doc['xy_sum_of_squares_m2']:.5f} m^2; straight at the norm limit, no vehicle: "
           f"{doc['kinematic_xy_sum_of_squares_m2']:.5f}); {floor.iterations} iterations, {floor.message}")
     if args.json:

@@ -27,7 +27,7 @@ from scipy.optimize import minimize
 
 from esaf2c_offboard.control.limits import slew_batch
 from sim_bridge.autopilot.plant import QuadrotorBatch
-from sim_bridge.study.closed_loop import with_loop_latency, environment_for
+from sim_bridge.study.closed_loop import environment_for, with_loop_latency
 from sim_bridge.study.config import StudyConfig
 from sim_bridge.study.references import reference_ned
 from sim_bridge.world.environment import EnvironmentConfig
@@ -69,7 +69,7 @@ def step_floor(cfg: StudyConfig, params: VehicleParams, env: EnvironmentConfig, 
     mission starts after its take-off, so the step is the horizontal one only.
     """
     dt = cfg.timing.dt_s
-    steps = int(round(window_s / dt))
+    steps = round(window_s / dt)
     t, ref, _ = reference_ned(cfg, "step")
     if not 0 < steps < t.size or not dt <= knot_s <= window_s:
         raise ValueError(f"floor: need dt <= knot_s <= window_s < the run ({t.size * dt:g} s), got knot_s "

@@ -24,11 +24,11 @@ def floors():
     base = load_vehicle_params()
     slow = dataclasses.replace(base, vel_kp_xy_ps=base.vel_kp_xy_ps / 2, vel_ki_xy_ps2=base.vel_ki_xy_ps2 / 2)
     env = load_environment()
-    return cfg, base, step_floor(cfg, base, env, **COARSE), step_floor(cfg, slow, env, **COARSE)
+    return cfg, step_floor(cfg, base, env, **COARSE), step_floor(cfg, slow, env, **COARSE)
 
 
 def test_the_floor_flies_within_the_paths_limits_and_ends_on_the_target(floors):
-    floor = floors[2]
+    floor = floors[1]
     u = floor.command_ned_mps
     assert u.shape == (250, 3) and np.isfinite(u).all()
     assert np.hypot(u[:, 0], u[:, 1]).max() <= 1.0 + 1e-9   # max_vel_xy_mps, on the norm
@@ -40,7 +40,7 @@ def test_the_floor_flies_within_the_paths_limits_and_ends_on_the_target(floors):
 
 
 def test_the_floor_lies_above_the_kinematic_bound_and_rises_on_a_slower_velocity_loop(floors):
-    cfg, base, floor, slow = floors
+    cfg, floor, slow = floors
     run_s = cfg.timing.n_steps * cfg.timing.dt_s
     kin = kinematic_floor_j((0.7, 0.8), 1.0) / run_s
     ss = sum(r * r for r in floor.rmse_m.values())
@@ -49,7 +49,7 @@ def test_the_floor_lies_above_the_kinematic_bound_and_rises_on_a_slower_velocity
     assert 1.5 * kin < ss < 3.0 * kin
     # ... and a velocity loop half as fast more again
     assert sum(r * r for r in slow.rmse_m.values()) > 1.15 * ss
-    doc = floor_report(floor, base, cfg)
+    doc = floor_report(floor)
     assert doc["xy_sum_of_squares_m2"] == pytest.approx(ss)
     assert doc["kinematic_xy_sum_of_squares_m2"] == pytest.approx(kin)
 

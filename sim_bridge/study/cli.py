@@ -323,7 +323,7 @@ def floor_main(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"esaf2c-study floor: {exc}", file=sys.stderr)
         return 2
-    doc = floor_report(floor, params, cfg)
+    doc = floor_report(floor)
     r = floor.rmse_m
     start = " from hover" if args.from_hover else ""
     print(f"step floor on plant {args.plant}{start}: RMSE x {r['x']:.4f} m, y {r['y']:.4f} m (sum of squares "

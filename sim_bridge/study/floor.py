@@ -51,7 +51,12 @@ class Floor:
     iterations: int
     converged: bool
     message: str
-    from_hover: bool = False
+    from_hover: bool
+    #: the kinematic bound's x^2 + y^2 (:func:`kinematic_floor_j` over the run), m^2
+    kinematic_xy_sum_of_squares_m2: float
+    #: what it flew: the plant's command latency (the loop's included) and velocity-loop gains, the limits
+    plant: dict[str, float]
+    limits: dict[str, float]
 
 
 def kinematic_floor_j(target_ne_m: tuple[float, float], xy_limit_mps: float) -> float:
@@ -122,20 +127,17 @@ def step_floor(cfg: StudyConfig, params: VehicleParams, env: EnvironmentConfig, 
     return Floor(rmse_m={a: math.sqrt(float(j[0, i]) / run_s) for i, a in enumerate("xy")},
                  window_j_m2s={a: float(j[0, i]) for i, a in enumerate("xy")}, command_ned_mps=sent,
                  terminal_error_m=math.sqrt(float(terminal[0])), iterations=int(res.nit), converged=bool(res.success),
-                 message=str(res.message), from_hover=from_hover)
+                 message=str(res.message), from_hover=from_hover,
+                 kinematic_xy_sum_of_squares_m2=kinematic_floor_j((float(end[0]), float(end[1])),
+                                                                  limits.xy_mps) / run_s,
+                 plant={"cmd_latency_s": plant.cmd_latency_s, "vel_kp_xy_ps": params.vel_kp_xy_ps,
+                        "vel_ki_xy_ps2": params.vel_ki_xy_ps2},
+                 limits={**dataclasses.asdict(limits), "max_accel_mps2": settings.max_accel_mps2})
 
 
-def floor_report(floor: Floor, params: VehicleParams, cfg: StudyConfig) -> dict[str, object]:
+def floor_report(floor: Floor) -> dict[str, object]:
     """The JSON of ``esaf2c-study floor``: the floor, the kinematic bound, the plant and limits it flew."""
-    _, ref, _ = reference_ned(cfg, "step")
-    settings = cfg.loop.path_settings(cfg.timing.dt_s)
-    limits = settings.limits
-    run_s = cfg.timing.n_steps * cfg.timing.dt_s
-    kin = kinematic_floor_j((float(ref[0][0]), float(ref[0][1])), limits.xy_mps)
-    return {"rmse_floor_m": floor.rmse_m, "from_hover": floor.from_hover, "window_j_m2s": floor.window_j_m2s,
-            "xy_sum_of_squares_m2": sum(r * r for r in floor.rmse_m.values()),
-            "kinematic_xy_sum_of_squares_m2": kin / run_s, "terminal_error_m": floor.terminal_error_m,
-            "iterations": floor.iterations, "converged": floor.converged, "message": floor.message,
-            "plant": {"cmd_latency_s": with_loop_latency(cfg, params).cmd_latency_s,
-                      "vel_kp_xy_ps": params.vel_kp_xy_ps, "vel_ki_xy_ps2": params.vel_ki_xy_ps2},
-            "limits": dataclasses.asdict(limits), "max_accel_mps2": settings.max_accel_mps2}
+    doc = {f.name: getattr(floor, f.name) for f in dataclasses.fields(floor) if f.name != "command_ned_mps"}
+    doc["rmse_floor_m"] = doc.pop("rmse_m")
+    doc["xy_sum_of_squares_m2"] = sum(r * r for r in floor.rmse_m.values())
+    return doc

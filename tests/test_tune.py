@@ -29,6 +29,7 @@ train_first = 50000
 train_count = 2
 [tune]
 case = "disturbance"
+budget = 4
 local_fraction = 0.5
 [tune.ranges.esaf2c]
 lam = { low = 0.5, high = 20.0, log = true }
@@ -64,13 +65,14 @@ def test_local_hypercube_stays_in_its_box_and_the_cube():
 
 
 def _tune_cli(tmp_path: Path, *extra: str) -> tuple[int, Path]:
-    """``esaf2c-study tune`` on the tiny study config for esaf2c, budget 4: (exit code, output TOML)."""
+    """``esaf2c-study tune`` on the tiny study config for esaf2c, at its ``tune.budget`` (4, no ``--budget``):
+    (exit code, output TOML)."""
     cfg_path = tmp_path / "study.toml"
     cfg_path.write_text(TINY_TOML)
     out = tmp_path / "tuned.toml"
     parser = argparse.ArgumentParser()
     cli.add_tune_arguments(parser)
-    args = ["--controller", "esaf2c", "--budget", "4", "--config", str(cfg_path), "--out", str(out),
+    args = ["--controller", "esaf2c", "--config", str(cfg_path), "--out", str(out),
             "--json", str(tmp_path / "t.json"), "--no-progress", "--workers", "0", *extra]
     return cli.tune_main(parser.parse_args(args)), out
 

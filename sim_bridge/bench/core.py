@@ -41,7 +41,8 @@ log = logging.getLogger(__name__)
 Suite = Callable[[bool], dict[str, float]]
 
 #: modules of other engineers, each with ``suite(quick: bool) -> dict[str, float]``.
-SUITES = ["sim_bridge.bench.study", "sim_bridge.bench.app", "sim_bridge.bench.memory", "sim_bridge.bench.swarm"]
+SUITES = ["sim_bridge.bench.study", "sim_bridge.bench.app", "sim_bridge.bench.memory", "sim_bridge.bench.swarm",
+          "sim_bridge.bench.tune"]
 
 #: figure -> (comparison, bound) it should meet; printed next to the value.
 TARGETS: dict[str, tuple[str, float]] = {
@@ -51,6 +52,7 @@ TARGETS: dict[str, tuple[str, float]] = {
     "eiasc_core_speedup_vs_pyit2fls": (">=", 3.0),
     "it2_eval_speedup_vs_pyit2fls": (">=", 5.0),
     "study_full_s": ("<=", 60.0),
+    "tune_robust_s": ("<=", 900.0),
     "sim_realtime_factor": (">=", 50.0),
     "app_latency_p50_us": ("<=", 500.0),
     "app_latency_p99_us": ("<=", 3000.0),

@@ -139,7 +139,8 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma list of the plants every set is scored on (default: the config's tune.plants)")
     parser.add_argument("--controller", required=True,
                         help=f"one of {', '.join(CONTROLLERS)}, a comma list, or all (one file for all of them)")
-    parser.add_argument("--budget", type=int, required=True, help="parameter sets tried per axis")
+    parser.add_argument("--budget", type=int, default=None,
+                        help="parameter sets tried per axis (default: the config's tune.budget)")
     parser.add_argument("--case", default=None, help="case to tune on (default: the config's tune.case)")
     parser.add_argument("--config", default=None, help="study TOML (default configs/study.toml)")
     parser.add_argument("--params", default=None, help="starting parameters TOML for the axes not being tuned")
@@ -168,6 +169,7 @@ def tune_main(args: argparse.Namespace) -> int:
             cfg, params, identified = _identified(cfg, params, args.vehicle_id)
         cfg = with_loop(cfg, args)
         case = args.case or cfg.tune.case
+        budget = args.budget if args.budget is not None else cfg.tune.budget
         given = load_controller_params(args.params)
         env = load_environment(args.environment)
         fixed = tuple(p.strip() for p in args.fix.split(",") if p.strip())
@@ -175,12 +177,12 @@ def tune_main(args: argparse.Namespace) -> int:
         results = []
         with cluster(args.scheduler, args.workers) as client:
             for name in names:
-                results.append(tune(cfg, name, args.budget, case, params, env, given.get(name, {}),
+                results.append(tune(cfg, name, budget, case, params, env, given.get(name, {}),
                                     progress=not args.no_progress, fixed=fixed, client=client, plants=plants))
     except ValueError as exc:
         print(f"esaf2c-study tune: {exc}", file=sys.stderr)
         return 2
-    command = f"esaf2c-study tune --controller {args.controller} --budget {args.budget} --case {case}"
+    command = f"esaf2c-study tune --controller {args.controller} --budget {budget} --case {case}"
     for flag, value in (("--config", args.config), ("--params", args.params), ("--vehicle", args.vehicle),
                         ("--vehicle-id", args.vehicle_id), ("--environment", args.environment),
                         ("--fix", ",".join(fixed)), ("--plants", args.plants), ("--app-config", args.app_config)):
@@ -202,7 +204,7 @@ def tune_main(args: argparse.Namespace) -> int:
         print(f"esaf2c-study tune: cannot write the output: {exc}", file=sys.stderr)
         return 2
     for result in results:
-        _print_result(result, args.budget)
+        _print_result(result, budget)
     print(f"wrote {out}")
     return 0
 

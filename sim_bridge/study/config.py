@@ -249,6 +249,7 @@ class TuneSettings:
     """The tuner's settings (see ``configs/study.toml``)."""
 
     case: str = option("disturbance", doc="the case the tuner flies by default")
+    budget: int = option(16, 2, doc="parameter sets tried per axis by default (tune --budget)")
     search_seed: int = option(7)
     local_fraction: float = option(0.5, 0.0, 1.0, hi_open=True)
     local_width: float = option(0.15, **_POS)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import re
@@ -99,7 +100,8 @@ def test_tiny_budget_tune_returns_parameters_in_range_and_a_toml_that_loads(tmp_
 
 def test_without_the_chattering_weight_the_best_rmse_beats_every_random_set(tmp_path: Path):
     cfg_path = tmp_path / "study.toml"
-    cfg_path.write_text(TINY_TOML.replace('local_fraction = 0.5', 'local_fraction = 0.5\ntv_weight_s = 0.0\nlimit_weight_m = 0.0'))
+    cfg_path.write_text(TINY_TOML.replace('local_fraction = 0.5', 'local_fraction = 0.5\ntv_weight_s = 0.0\nlimit_weight_m = 0.0\n'
+                                                        'calm_weight = 0.0'))
     cfg = load_study_config(cfg_path)
     params = load_vehicle_params()
     result = tune.tune(cfg, "pid", 4, "disturbance", params, load_environment(),
@@ -108,6 +110,26 @@ def test_without_the_chattering_weight_the_best_rmse_beats_every_random_set(tmp_
         assert result["cost"][axis] == result["rmse"][axis]
         assert result["rmse"][axis] <= result["spread"][axis]["p10"] + 1e-12
     assert set(result["on_bound"]) == set(AXES)
+
+
+def test_the_calm_term_costs_a_dead_zone_that_holds_the_vehicle_off_its_target_in_calm_air(tmp_path: Path):
+    (tmp_path / "study.toml").write_text("[timing]\nduration_s = 10.0\ndt_s = 0.01\nsplit_s = 7.0\n")
+    cfg = load_study_config(tmp_path / "study.toml")
+    without = dataclasses.replace(cfg, tune=dataclasses.replace(cfg.tune, calm_weight=0.0))
+    args = ("disturbance", "esaf2c", [{a: {"deadzone": dz} for a in AXES} for dz in (0.01, 0.3)], [50000],
+            {"nominal": load_vehicle_params()}, load_environment())
+    calm = tune.evaluate(cfg, *args)[0] - tune.evaluate(without, *args)[0]   # (sets, axes), m
+    assert np.all(calm > 0.0)
+    # x and y settle inside 7 s; a 0.3 m/s dead zone holds them centimetres off (the calm term 0.09 against 0.015 m
+    # at 0.01 m/s, most of which is the approach's share at the limit)
+    assert np.all(calm[1, :2] > calm[0, :2] + 0.03)
+
+
+def test_a_calm_case_the_config_lacks_is_named_before_any_flight(tmp_path: Path):
+    cfg = load_study_config(None)
+    cfg = dataclasses.replace(cfg, cases={"disturbance": cfg.cases["disturbance"]})
+    with pytest.raises(ValueError, match=r"tune.calm_case: 'nominal' is not one of the cases disturbance"):
+        tune.tune(cfg, "pid", 4, "disturbance", load_vehicle_params(), load_environment())
 
 
 @pytest.mark.parametrize("argv, needle", [

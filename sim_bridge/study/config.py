@@ -249,15 +249,18 @@ class TuneSettings:
     """The tuner's settings (see ``configs/study.toml``)."""
 
     case: str = option("disturbance", doc="the case the tuner flies by default")
-    budget: int = option(16, 2, doc="parameter sets tried per axis by default (tune --budget)")
+    budget: int = option(32, 2, doc="parameter sets tried per axis by default (tune --budget)")
     search_seed: int = option(7)
     local_fraction: float = option(0.5, 0.0, 1.0, hi_open=True)
     local_width: float = option(0.15, **_POS)
     bound_margin: float = option(0.01, **_POS)
-    tv_weight_s: float = option(0.001, 0.0, doc="cost weight of the steady command variation per second, s")
-    limit_weight_m: float = option(0.1, 0.0, doc="cost weight of the steady share at the command limit, m")
+    tv_weight_s: float = option(0.01, 0.0, doc="cost weight of the steady command variation per second, s")
+    limit_weight_m: float = option(0.15, 0.0, doc="cost weight of the run's share at the command limit, m")
     steady_weight: float = option(0.0, 0.0, doc="cost weight of the steady window's RMSE (0: the study's cost; "
                                                "tune --vehicle-id uses 1 when 0)")
+    calm_weight: float = option(1.0, 0.0, doc="cost weight of the calm-air terms on the first plant "
+                                            "(its steady RMSE, command variation and share at the limit)")
+    calm_case: str = option("nominal", doc="the calm-air case those terms fly (a step without wind)")
     plants: tuple[str, ...] = option(("nominal", "latency", "latency100", "vel_loop", "mass", "lossy", "slow_loop"),
                                      min_len=1,
                                      doc="the plants every parameter set is scored on")

@@ -3,21 +3,32 @@
 The budget K is the number of parameter sets tried per axis. Each set flies the app's control path
 on every training seed (kept apart from the evaluation seeds) of one case on every plant of
 ``tune.plants`` (default: nominal, +50 ms latency, a velocity loop half as fast, +15 % mass, a fifth
-of the setpoints lost, +100 ms), and its cost on an axis is, on the worst of those plants, the mean
-over the seeds of
+of the setpoints lost, +100 ms), and its cost on an axis is, each term's mean over the seeds on the
+worst plant for that term,
 
-    RMSE (eq. 35, m) + ``tv_weight_s`` x command variation per second in the steady window
-                     + ``limit_weight_m`` x share of the steady window the controller sits at u_max,
+    max RMSE (eq. 35, m) + ``tv_weight_s`` x max command variation per second in the steady window
+                         + ``limit_weight_m`` x max share of the run the controller sits at u_max,
 
 so a set that limit-cycles on any plant (a bang-bang command in steady state) never wins on its
 RMSE elsewhere: robust is the worst case here, not the mean (a mean over the plants would dilute a
-cycle on one of them by their number). To that it adds ``steady_weight`` (0 in the study) x the RMSE
+cycle on one of them by their number). Decision: the worst of each term, not the worst plant's sum,
+because the plant with the largest RMSE (the slowest) is seldom the one that cycles, and a cycle on
+another plant then cost nothing (T1-FSMC's y at budget 32 sat 2.7 s of 20 at the limit on the nominal
+plant and won). And the share at the limit is the whole run's, not the steady window's: the take-off
+and the step's approach at the limit count too, so a near bang-bang approach (ESAF2C's z at budget 32,
+2.7 s at the limit for 3 mm of RMSE) pays for the margin it gives away (0.15 m per run: 5 mm a second). To that it adds ``steady_weight`` (0 in the study) x the RMSE
 of the steady window on the first plant (the nominal), averaged over the seeds: a demand on the vehicle
 as identified, not on the worst plant. It serves ``tune --vehicle-id``, whose worst plant is the slow
 and late corner of the identification's uncertainty, where no set holds within a few centimetres in
 gusts (the slow SITL vehicle: 0.055-0.067 m for a tuned set with its own dead zone, 0.14 / 0.30 m/s
 in x / y, or at 0.05 or 0.01 m/s, against 0.021-0.041 m on the nominal plant), so a steady term
-inside the worst case could not tell the sets apart. The search runs in two stages because the axes are not independent: a vehicle whose
+inside the worst case could not tell the sets apart. And it adds ``calm_weight`` x the same three terms
+flown in calm air (``calm_case``, the step without wind) on the first plant, with the steady window's RMSE
+for the whole run's: the worst case flies gusts on perturbed plants, so without it a set that holds off
+the target in calm air (a dead zone), swings in hover or chatters there is never seen (budget 32 found such
+sets for ESAF2C's z, 3.9 cm off, and IT2-FSMC's y, 0.14 m swings). Decision: the calm step's steady RMSE,
+not its whole run's, because a dead zone's offset is a few centimetres under the take-off's 0.2 m.
+The search runs in two stages because the axes are not independent: a vehicle whose
 altitude controller is poor takes off late, and that spoils its x and y errors. Stage z tunes the
 altitude controller with x and y on the starting parameters; stage xy then tunes x and y (flown
 together, scored separately) with z on the stage-z winner. Each stage spends ``1 - local_fraction``
@@ -84,7 +95,8 @@ def hypercube(d: int, n: int, seed: int, centre: np.ndarray | None = None, width
 
 def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[Mapping[str, Mapping[str, Any]]],
              seeds: Sequence[int], plants: Mapping[str, Any], env: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Robust cost (the worst plant's mean over the seeds) and mean RMSE (m) per candidate and axis, each (K, 3),
+    """Robust cost (each term's worst plant, of its mean over the seeds) and mean RMSE (m) per candidate and axis,
+    each (K, 3),
     over ``seeds`` x ``plants``.
 
     ``plants`` maps a plant name (nominal or a perturbation) to its ``VehicleParams``; the steady term
@@ -95,35 +107,44 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
     case = cfg.case(case_name)
     seeds = tuple(seeds)
     s = len(seeds)
-    powers = case.seed_noise_powers(s)
-    segments = [Segment(case, ControllerGroup(name, s, cand), seeds, params, pname, powers, _loss(cfg, pname))
-                for cand in candidates for pname, params in plants.items()]
+    t = cfg.tune
+    first, first_params = next(iter(plants.items()))
+    calm = [cfg.case(t.calm_case)] if t.calm_weight > 0.0 else []
+    flights = [(case, p, v) for p, v in plants.items()] + [(c, first, first_params) for c in calm]
+    segments = [Segment(c, ControllerGroup(name, s, cand), seeds, v, p, c.seed_noise_powers(s), _loss(cfg, p))
+                for cand in candidates for c, p, v in flights]
     traces = simulate(cfg, segments, env)
     split = round(cfg.timing.split_s / cfg.timing.dt_s)
     steady_s = cfg.timing.duration_s - cfg.timing.split_s
-    tw, lw, sw = cfg.tune.tv_weight_s, cfg.tune.limit_weight_m, cfg.tune.steady_weight
-    np_ = len(plants)
     costs = np.empty((len(candidates), 3))
     rmses = np.empty((len(candidates), 3))
     for k, cand in enumerate(candidates):
         u_max = np.array([controller_config(name, a, **dict(cand.get(a, {}))).u_max for a in AXES])
-        c_runs, r_runs = [], []
-        for tr in traces[k * np_:(k + 1) * np_]:
-            err = tr.ref_ned_m[:, None, :] - tr.pos_ned_m
-            rmse = np.sqrt(np.mean(err * err, axis=0))                                    # (seeds, 3)
-            tv_rate = np.abs(np.diff(tr.u_ned_mps[split:], axis=0)).sum(axis=0) / steady_s
-            at_limit = np.mean(np.abs(tr.u_raw_ned_mps[split:]) >= u_max - 1e-6, axis=0)
-            c_runs.append(rmse + tw * tv_rate + lw * at_limit)
-            r_runs.append(rmse)
-        rmse = np.concatenate(r_runs).mean(axis=0)
-        cost = np.max([c.mean(axis=0) for c in c_runs], axis=0)   # the worst plant's mean over the seeds
-        if sw > 0.0:
-            first = traces[k * np_]
-            err = first.ref_ned_m[split:, None, :] - first.pos_ned_m[split:]
-            cost = cost + sw * np.sqrt(np.mean(err * err, axis=0)).mean(axis=0)
+        runs = [_terms(tr, split, steady_s, u_max) for tr in traces[k * len(flights):(k + 1) * len(flights)]]
+        windy = runs[:len(plants)]
+        rmse = np.concatenate([r for r, *_ in windy]).mean(axis=0)
+        # each term's worst plant, of the means over the seeds
+        worst = [np.max([term.mean(axis=0) for term in terms], axis=0) for terms in zip(*windy)]
+        cost = worst[0] + t.tv_weight_s * worst[2] + t.limit_weight_m * worst[3]
+        if t.steady_weight > 0.0:
+            cost = cost + t.steady_weight * windy[0][1].mean(axis=0)
+        for _, steady, tv, lim in runs[len(plants):]:
+            cost = cost + t.calm_weight * (steady + t.tv_weight_s * tv + t.limit_weight_m * lim).mean(axis=0)
         rmses[k] = np.where(np.isfinite(rmse), rmse, np.inf)
         costs[k] = np.where(np.isfinite(cost), cost, np.inf)
     return costs, rmses
+
+
+def _terms(tr: Any, split: int, steady_s: float, u_max: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A run's cost terms per seed and axis, each (seeds, 3): the whole run's RMSE (m), the steady window's RMSE
+    (m), its command variation per second (m/s per s) and the whole run's share at the command limit."""
+    err = tr.ref_ned_m[:, None, :] - tr.pos_ned_m
+    rmse = np.sqrt(np.mean(err * err, axis=0))
+    steady = np.sqrt(np.mean(err[split:] * err[split:], axis=0))
+    tv_rate = np.abs(np.diff(tr.u_ned_mps[split:], axis=0)).sum(axis=0) / steady_s
+    at_limit = np.mean(np.abs(tr.u_raw_ned_mps) >= u_max - 1e-6, axis=0)
+    return rmse, steady, tv_rate, at_limit
 
 
 def _loss(cfg: StudyConfig, plant: str) -> float:
@@ -173,6 +194,9 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
     if budget < 2:
         raise ValueError(f"budget must be >= 2 parameter sets, got {budget}")
     cfg.case(case_name)
+    if cfg.tune.calm_weight > 0.0 and cfg.tune.calm_case not in cfg.cases:
+        raise ValueError(f"tune.calm_case: {cfg.tune.calm_case!r} is not one of the cases {', '.join(cfg.cases)} "
+                         "(or set tune.calm_weight = 0)")
     ranges = dict(cfg.tune.ranges.get(name, {}))
     if not ranges:
         raise ValueError(f"no search ranges for {name!r} in the study config ([tune.ranges.{name}])")
@@ -237,7 +261,7 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
             "search_seed": cfg.tune.search_seed,
             "ranges": {p: {"low": r.low, "high": r.high, "log": r.log} for p, r in ranges.items()},
             "plants": list(plants), "tv_weight_s": cfg.tune.tv_weight_s, "limit_weight_m": cfg.tune.limit_weight_m,
-            "steady_weight": cfg.tune.steady_weight,
+            "steady_weight": cfg.tune.steady_weight, "calm_weight": cfg.tune.calm_weight, "calm_case": cfg.tune.calm_case,
             "best": {a: {p: best[a][p] for p in ranges} for a in AXES}, "params": {a: dict(best[a]) for a in AXES},
             "cost": cost, "rmse": rmse,
             "on_bound": on_bound, "spread": spread,
@@ -286,8 +310,10 @@ def tuned_toml(results: Sequence[Mapping[str, Any]], command: str) -> str:
     head.append(f"# case {r0['case']} on the plants {', '.join(r0['plants'])}, budget {r0['budget']} parameter sets "
                 f"per axis, training seeds {seeds[0]}..{seeds[-1]}, search seed {r0['search_seed']};")
     head.append("# every parameter of each controller as it was flown (4 significant digits), so the file flies as it is.")
-    head.append(f"# cost = on the worst plant, the mean over the seeds of RMSE + {r0['tv_weight_s']:g} s x steady command "
-                f"variation per second + {r0['limit_weight_m']:g} m x steady share at the command limit (docs/study.md).")
+    head.append(f"# cost = each term's worst plant, of the mean over the seeds: RMSE + {r0['tv_weight_s']:g} s x steady "
+                f"command variation per second + {r0['limit_weight_m']:g} m x share of the run at the command limit,")
+    head.append(f"# + {r0['calm_weight']:g} x those terms in calm air ({r0['calm_case']}, the steady RMSE) on the first plant "
+                "(docs/study.md).")
     body = {}
     for r in results:
         head.append(f"# {r['controller']}: training RMSE (m) " + ", ".join(f"{a} {r['rmse'][a]:.4f}" for a in AXES))

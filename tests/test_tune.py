@@ -100,8 +100,8 @@ def test_tiny_budget_tune_returns_parameters_in_range_and_a_toml_that_loads(tmp_
 
 def test_without_the_chattering_weight_the_best_rmse_beats_every_random_set(tmp_path: Path):
     cfg_path = tmp_path / "study.toml"
-    cfg_path.write_text(TINY_TOML.replace('local_fraction = 0.5', 'local_fraction = 0.5\ntv_weight_s = 0.0\nlimit_weight_m = 0.0\n'
-                                                        'calm_weight = 0.0'))
+    weights = "tv_weight_s = 0.0\nlimit_weight_m = 0.0\ncalm_weight = 0.0"
+    cfg_path.write_text(TINY_TOML.replace("local_fraction = 0.5", "local_fraction = 0.5\n" + weights))
     cfg = load_study_config(cfg_path)
     params = load_vehicle_params()
     result = tune.tune(cfg, "pid", 4, "disturbance", params, load_environment(),
@@ -125,7 +125,7 @@ def test_the_calm_term_costs_a_dead_zone_that_holds_the_vehicle_off_its_target_i
     assert np.all(calm[1, :2] > calm[0, :2] + 0.03)
 
 
-def test_a_calm_case_the_config_lacks_is_named_before_any_flight(tmp_path: Path):
+def test_a_calm_case_the_config_lacks_is_named_before_any_flight():
     cfg = load_study_config(None)
     cfg = dataclasses.replace(cfg, cases={"disturbance": cfg.cases["disturbance"]})
     with pytest.raises(ValueError, match=r"tune.calm_case: 'nominal' is not one of the cases disturbance"):

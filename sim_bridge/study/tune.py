@@ -16,9 +16,9 @@ because the plant with the largest RMSE (the slowest) is seldom the one that cyc
 another plant then cost nothing (T1-FSMC's y at budget 32 sat 2.7 s of 20 at the limit on the nominal
 plant and won). And the share at the limit is the whole run's, not the steady window's: the take-off
 and the step's approach at the limit count too, so a near bang-bang approach (ESAF2C's z at budget 32,
-2.7 s at the limit for 3 mm of RMSE) pays for the margin it gives away (0.15 m per run: 5 mm a second). To that it adds ``steady_weight`` (0 in the study) x the RMSE
-of the steady window on the first plant (the nominal), averaged over the seeds: a demand on the vehicle
-as identified, not on the worst plant. It serves ``tune --vehicle-id``, whose worst plant is the slow
+2.7 s at the limit for 3 mm of RMSE) pays for the margin it gives away (0.15 m per run: 5 mm a second).
+To that it adds ``steady_weight`` (0 in the study) x the RMSE of the steady window on the first
+plant (the nominal), averaged over the seeds: a demand on the vehicle as identified, not on the worst plant. It serves ``tune --vehicle-id``, whose worst plant is the slow
 and late corner of the identification's uncertainty, where no set holds within a few centimetres in
 gusts (the slow SITL vehicle: 0.055-0.067 m for a tuned set with its own dead zone, 0.14 / 0.30 m/s
 in x / y, or at 0.05 or 0.01 m/s, against 0.021-0.041 m on the nominal plant), so a steady term
@@ -95,9 +95,8 @@ def hypercube(d: int, n: int, seed: int, centre: np.ndarray | None = None, width
 
 def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[Mapping[str, Mapping[str, Any]]],
              seeds: Sequence[int], plants: Mapping[str, Any], env: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Robust cost (each term's worst plant, of its mean over the seeds) and mean RMSE (m) per candidate and axis,
-    each (K, 3),
-    over ``seeds`` x ``plants``.
+    """Robust cost (each term's worst plant, of its mean over the seeds; module docstring) and mean RMSE (m) per
+    candidate and axis, each (K, 3), over ``seeds`` x ``plants`` (and the calm-air flight).
 
     ``plants`` maps a plant name (nominal or a perturbation) to its ``VehicleParams``; the steady term
     (``steady_weight``) is the first plant's (the nominal), outside the worst case (module docstring).

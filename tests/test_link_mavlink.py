@@ -11,7 +11,7 @@ from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.autopilot import ARDUPILOT, PX4
 from esaf2c_offboard.link.mavlink import MavlinkLink
 from esaf2c_offboard.link.telemetry import VelocityLimits
-from esaf2c_offboard.link.wire import DIALECT, setup_signing
+from esaf2c_offboard.link.wire import DIALECT, parse_bytes, reset_parser, setup_signing
 
 PX4_OFFBOARD = PX4.custom_mode("OFFBOARD")
 
@@ -205,6 +205,25 @@ def test_garbage_datagram_does_not_swallow_the_next_valid_one_and_bad_crc_is_cou
         await link.close()
 
     asyncio.run(go())
+
+
+def test_parse_bytes_gives_what_pymavlinks_parse_buffer_gives():
+    """One frame, two, a frame with junk or a truncated frame after it, junk before one, nothing: the same
+    messages (type, fields) and the same bytes left in the parser as pymavlink's own ``parse_buffer``."""
+    tx = DIALECT.MAVLink(None, srcSystem=1, srcComponent=1)
+    pos = bytes(DIALECT.MAVLink_local_position_ned_message(10, 1.0, 2.0, 3.0, 0.1, 0.2, 0.3).pack(tx))
+    hb = bytes(DIALECT.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3).pack(tx))
+    cases = [pos, pos + hb, pos + b"\x00\x01junk", pos + hb[:7], b"junk" + pos, b"", hb + pos + hb]
+    for data in cases:
+        ours, theirs = (DIALECT.MAVLink(None) for _ in range(2))
+        ours.robust_parsing = theirs.robust_parsing = True
+        got = parse_bytes(ours, data)
+        want = theirs.parse_buffer(data) or []
+        assert [(m.get_type(), m.to_dict()) for m in got] == [(m.get_type(), m.to_dict()) for m in want], data
+        assert ours.buf_len() == theirs.buf_len()
+        reset_parser(ours)
+    assert [m.get_type() for m in parse_bytes(DIALECT.MAVLink(None), hb + pos + hb)] == [
+        "HEARTBEAT", "LOCAL_POSITION_NED", "HEARTBEAT"]
 
 
 def test_lost_duplicate_and_reordered_packets_are_counted():

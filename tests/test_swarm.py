@@ -65,15 +65,39 @@ def test_separation_sees_a_head_on_pair_but_not_a_parallel_one() -> None:
     parallel = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     conflict, least = separations(pos, head_on, flying, 1.5, 1.0)
     assert conflict.tolist() == [True, True, False]
-    assert least.tolist() == [3.0, 3.0, 20.0]
+    assert least == pytest.approx([3.0, 3.0, 20.0], abs=1e-12)
     conflict, least = separations(pos, parallel, flying, 1.5, 1.0)
-    assert conflict.tolist() == [False, False, False] and least[0] == 3.0
+    assert conflict.tolist() == [False, False, False] and least[0] == pytest.approx(3.0, abs=1e-12)
     conflict, least = separations(pos, head_on, np.array([True, False, False]), 1.5, 1.0)
     assert conflict.tolist() == [False, False, False] and least[0] == math.inf
     # a braking vehicle's wider release limit (per vehicle) sees the pair that the plain limit clears
     wide = np.array([[0.0, 0.0, 0.0], [0.0, -0.5, 0.0], [0.0, 0.0, 0.0]])
     assert separations(pos, wide, flying, np.array([1.5, 1.5, 1.5]), 1.0)[0].tolist() == [False, False, False]
     assert separations(pos, wide, flying, np.array([3.0, 1.5, 1.5]), 1.0)[0].tolist() == [True, False, False]
+
+
+def test_separation_equals_the_pair_by_pair_closest_approach() -> None:
+    """The Gram-matrix form against each pair's own closest approach, on a swarm 1 km from the common origin."""
+    rng = np.random.default_rng(3)
+    n, horizon_s = 40, 1.0
+    pos = np.array([1000.0, -800.0, -5.0]) + rng.uniform(-6.0, 6.0, (n, 3))
+    vel = rng.normal(0.0, 2.0, (n, 3))
+    flying = rng.random(n) > 0.2
+    limit = rng.uniform(0.5, 2.5, n)
+    conflict, least = separations(pos, vel, flying, limit, horizon_s)
+    for i in range(n):
+        others = [j for j in range(n) if flying[j] and j != i]
+        if not flying[i] or not others:
+            assert not conflict[i] and least[i] == math.inf
+            continue
+        closest = []
+        for j in others:
+            dp, dv = pos[j] - pos[i], vel[j] - vel[i]
+            t = min(max(-(dp @ dv) / (dv @ dv), 0.0), horizon_s)
+            closest.append(float(np.linalg.norm(dp + t * dv)))
+        assert least[i] == pytest.approx(min(float(np.linalg.norm(pos[j] - pos[i])) for j in others), abs=1e-9)
+        assert conflict[i] == (min(closest) < limit[i])
+    assert 0 < conflict.sum() < flying.sum()   # the draw holds both outcomes
 
 
 def test_swarm_urls_follow_the_ports_of_vehicle_zero() -> None:

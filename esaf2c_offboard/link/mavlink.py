@@ -26,7 +26,7 @@ from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, 
 from esaf2c_offboard.link.telemetry import Position, PositionValidator, SequenceTracker, VelocityLimits
 from esaf2c_offboard.link.url import LinkUrl, parse_url
 from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
-from esaf2c_offboard.link.wire import DIALECT, reset_parser, setup_signing, unknown_header
+from esaf2c_offboard.link.wire import DIALECT, parse_bytes, reset_parser, setup_signing, unknown_header
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +235,7 @@ class MavlinkLink:
     def _parse(self, data: bytes, addr: tuple[str, int] | None) -> None:
         rx_ns = time.perf_counter_ns()
         try:
-            msgs = self.mav.parse_buffer(data) or []
+            msgs = parse_bytes(self.mav, data)
         except DIALECT.MAVError as exc:
             self.state.counters.bad_data += 1
             log.debug("undecodable data: %s", exc)

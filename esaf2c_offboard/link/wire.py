@@ -35,6 +35,19 @@ def reset_parser(mav: Any) -> None:
     mav.have_prefix_error = False
 
 
+def parse_bytes(mav: Any, data: bytes) -> list[Any]:
+    """The messages ``mav`` completes with ``data``: pymavlink's ``parse_buffer``, less its last call, on an
+    empty buffer (which returns nothing), so a datagram of one frame costs one call of its parser, not two."""
+    m = mav.parse_char(data)
+    msgs = []
+    while m is not None:
+        msgs.append(m)
+        if mav.buf_len() == 0:
+            break
+        m = mav.parse_char(b"")
+    return msgs
+
+
 def parse_datagram(mav: Any, data: bytes) -> tuple[list[Any], bool]:
     """Parse one UDP datagram on its own with parser ``mav``: (messages, truncated).
 
@@ -44,7 +57,7 @@ def parse_datagram(mav: Any, data: bytes) -> tuple[list[Any], bool]:
     which counts them.
     """
     reset_parser(mav)
-    msgs = mav.parse_buffer(data) or []
+    msgs = parse_bytes(mav, data)
     return msgs, mav.buf_len() > 0
 
 

@@ -53,23 +53,26 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     (one, or (N,)), and the least distance now (m; inf with no other vehicle flying). Both (N,).
 
     The closest approach of a pair is at t = clip(-dp.dv / dv.dv, 0, horizon), its squared distance
-    dp.dp + 2 t dp.dv + t^2 dv.dv: three dot products per pair, no (N, N, 3) norms."""
+    dp.dp + 2 t dp.dv + t^2 dv.dv. The three pair products come from Gram matrices,
+    (pj - pi).(qj - qi) = pj.qj + pi.qi - pi.qj - pj.qi, about the swarm's mean position (so the cancellation
+    costs ~1e-12 m^2 at 100 m, against the 1 m^2 that matter): three (N, 3) x (3, N) products, no (N, N, 3)."""
     n = len(flying)
     conflict, least = np.zeros(n, dtype=bool), np.full(n, np.inf)
     idx = np.flatnonzero(flying)
     if len(idx) < 2:
         return conflict, least
     p, v = pos_ned_m[idx], vel_ned_mps[idx]
-    dp = p[None, :, :] - p[:, None, :]   # [i, j]: j as i sees it
-    dv = v[None, :, :] - v[:, None, :]
-    pp = np.einsum("ijk,ijk->ij", dp, dp)
-    pv = np.einsum("ijk,ijk->ij", dp, dv)
-    vv = np.einsum("ijk,ijk->ij", dv, dv)
+    p = p - p.mean(axis=0)
+    gp, gv, gx = p @ p.T, v @ v.T, p @ v.T   # gx[i, j] = pi.vj
+    sp, sv, sx = gp.diagonal(), gv.diagonal(), gx.diagonal()
+    pp = sp[:, None] + sp[None, :] - 2.0 * gp
+    vv = sv[:, None] + sv[None, :] - 2.0 * gv
+    pv = sx[:, None] + sx[None, :] - gx - gx.T
     t = np.clip(-pv / np.where(vv > 0.0, vv, 1.0), 0.0, horizon_s)
     ahead = pp + t * (2.0 * pv + t * vv)
     np.fill_diagonal(ahead, np.inf)
     np.fill_diagonal(pp, np.inf)
     limit = np.broadcast_to(min_m, (n,))[idx]
     conflict[idx] = (ahead < (limit * limit)[:, None]).any(axis=1)
-    least[idx] = np.sqrt(pp.min(axis=1))
+    least[idx] = np.sqrt(np.maximum(pp.min(axis=1), 0.0))
     return conflict, least

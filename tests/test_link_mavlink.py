@@ -11,7 +11,7 @@ from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.autopilot import ARDUPILOT, PX4
 from esaf2c_offboard.link.mavlink import MavlinkLink
 from esaf2c_offboard.link.telemetry import VelocityLimits
-from esaf2c_offboard.link.wire import DIALECT, parse_bytes, reset_parser, setup_signing
+from esaf2c_offboard.link.wire import DIALECT, parse_bytes, setup_signing
 
 PX4_OFFBOARD = PX4.custom_mode("OFFBOARD")
 
@@ -221,7 +221,6 @@ def test_parse_bytes_gives_what_pymavlinks_parse_buffer_gives():
         want = theirs.parse_buffer(data) or []
         assert [(m.get_type(), m.to_dict()) for m in got] == [(m.get_type(), m.to_dict()) for m in want], data
         assert ours.buf_len() == theirs.buf_len()
-        reset_parser(ours)
     assert [m.get_type() for m in parse_bytes(DIALECT.MAVLink(None), hb + pos + hb)] == [
         "HEARTBEAT", "LOCAL_POSITION_NED", "HEARTBEAT"]
 

@@ -36,8 +36,9 @@ def reset_parser(mav: Any) -> None:
 
 
 def parse_bytes(mav: Any, data: bytes) -> list[Any]:
-    """The messages ``mav`` completes with ``data``: pymavlink's ``parse_buffer``, less its last call, on an
-    empty buffer (which returns nothing), so a datagram of one frame costs one call of its parser, not two."""
+    """The messages ``mav`` completes with ``data``, as pymavlink's ``parse_buffer`` gives them. That one calls
+    its parser once more after the last message even when the buffer is empty (which returns nothing); this
+    stops there, so a datagram of one frame costs one parser call, not two."""
     m = mav.parse_char(data)
     msgs = []
     while m is not None:

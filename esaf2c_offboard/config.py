@@ -22,7 +22,7 @@ from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.control.path import PathSettings
 from esaf2c_offboard.control.response import ResponseModel
 from esaf2c_offboard.link import BACKENDS, FLAVOURS
-from esaf2c_offboard.link.url import DEFAULT_URL, parse_url
+from esaf2c_offboard.link.url import DEFAULT_URL, parse_address, parse_url
 from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.phases import Action
 from esaf2c_offboard.tomlconfig import ConfigError, build, merge, option, parse_override, read_toml
@@ -31,6 +31,15 @@ __all__ = ["AppConfig", "ConfigError", "config_from_dict", "dump_config", "load_
 
 
 _opt = option
+
+
+def _vehicle_address(value: Any) -> str:
+    """``link.vehicle_address``: "" or "HOST:PORT" with HOST an IP address."""
+    if not isinstance(value, str):
+        raise TypeError(f'expected "HOST:PORT" or "", got {value!r}')
+    if value:
+        parse_address(value)
+    return value
 
 
 @dataclass(frozen=True)
@@ -50,6 +59,10 @@ class LinkConfig:
     connect_timeout_s: float = _opt(30.0, 0.0, 3600.0, lo_open=True, doc="wait for the vehicle, wall s")
     command_timeout_s: float = _opt(0.5, 0.0, 10.0, lo_open=True, doc="COMMAND_ACK wait per try, wall s")
     command_retries: int = _opt(3, 1, 20, doc="tries per command")
+    vehicle_address: str = _opt("", parse=_vehicle_address,
+                                doc='"HOST:PORT" (IP): only the vehicle there is heard; "" = the first autopilot heard')
+    identity_window_s: float = _opt(1.5, 0.0, 60.0,
+                                    doc="wall s at most that connect listens for a second source claiming the vehicle")
 
 
 def _dead_time(value: Any) -> float | str:

@@ -105,7 +105,9 @@ async def _settle(pred, timeout_s: float = 2.0) -> bool:
 
 
 async def _locked(peer: Peer, **kw) -> MavlinkLink:
+    """A link locked to ``peer``: two HEARTBEATs, so the identity window ends on the second."""
     link = await _pair(peer, **kw)
+    peer.send(peer.heartbeat())
     peer.send(peer.heartbeat())
     await link.connect(2.0)
     return link
@@ -405,7 +407,7 @@ def test_serial_link_reads_and_writes_a_uart_here_a_pty():
     assert any(m.get_type() == "HEARTBEAT" for m in rx.parse_buffer(out) or [])
 
 
-def test_the_vehicles_ids_from_another_udp_port_are_dropped_and_counted_as_foreign_address():
+def test_the_vehicles_ids_from_another_udp_port_are_dropped_and_counted_as_foreign_source():
     async def go():
         peer = Peer(system=1)
         link = await _locked(peer)
@@ -427,7 +429,8 @@ def test_the_vehicles_ids_from_another_udp_port_are_dropped_and_counted_as_forei
         return c, state, len(forged)
 
     c, state, n = asyncio.run(go())
-    assert c.foreign_address == n and c.foreign_system == 0
+    assert c.foreign_source == n and c.foreign_address == 0 and c.foreign_system == 0
+    assert "127.0.0.1" in state.source_conflict and "link.vehicle_address" in state.source_conflict
     assert state.mode == "OFFBOARD" and state.restarts == 0 and state.position.pos_ned_m[0] == pytest.approx(0.11)
     assert (c.rejected_nonfinite, c.rejected_jump, c.rejected_backwards, c.lost) == (0, 0, 0, 0)
 
@@ -465,4 +468,4 @@ def test_px4_development_and_unknown_message_ids_count_as_unknown_not_as_bad_dat
     c, unknown = asyncio.run(go())
     assert c.unknown_msgid == unknown == 20
     assert (c.bad_data, c.bad_crc, c.lost, c.duplicates, c.reordered) == (0, 0, 0, 0, 0)
-    assert c.messages == 1 + 2 * 5  # HEARTBEAT, then CURRENT_MODE and LOCAL_POSITION_NED decoded
+    assert c.messages == 2 + 2 * 5  # two HEARTBEATs, then CURRENT_MODE and LOCAL_POSITION_NED decoded

@@ -7,8 +7,20 @@ component of the first autopilot HEARTBEAT, or ``target_system``, and on UDP the
 host and port, that HEARTBEAT came from) is listened to; everything else is dropped and
 counted. Positions are LOCAL_POSITION_NED (NED, m, m/s).
 
-The address lock keeps a sender on another port from passing for the vehicle by copying its
-ids; it does not stop one that can send from the vehicle's address (a host on its network
+Identity: a source claims the vehicle when it sends the vehicle's system id with its component id, or an
+autopilot HEARTBEAT with its system id. On ``udpin`` a claimant from another address than the locked one is
+dropped and counted (``foreign_source``) and, unless the identity is certain, sets
+``VehicleState.source_conflict``, the line the flight refuses to arm with. The identity is certain with
+``vehicle_address`` (only that address is ever heard; nothing else can lock) or with signing that rejects
+unsigned packets (a second source that signs is the vehicle through a second path). Decision, the identity
+window: :meth:`MavlinkLink.connect` returns only after the locked source's second HEARTBEAT (one heartbeat
+period, in the vehicle's own time, so a sped-up SITL is not slowed), or ``identity_window_s`` wall seconds
+after the first (1.5 s: MAVLink's heartbeat is 1 Hz, so any other source sending heartbeats, let alone its
+position streams, is heard in it). Conflicts heard later are set all the same; before arming the flight
+refuses on them, in flight it keeps the locked source and the counter counts the other. ``udpout`` (a
+connected socket hears only its peer), TCP and serial carry one source each; this link cannot see two there.
+
+The address lock does not stop a sender that can send from the vehicle's address (a host on its network
 spoofing UDP, a process on the companion computer): MAVLink 2 signing (``signing_key``) does.
 A vehicle whose MAVLink endpoint moves to another port mid-flight (a restarted router) is no
 longer heard: its position goes stale and the stale-position failsafe acts.
@@ -24,7 +36,7 @@ from typing import Any
 
 from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, forced_flavour
 from esaf2c_offboard.link.telemetry import Position, PositionValidator, SequenceTracker, VelocityLimits
-from esaf2c_offboard.link.url import LinkUrl, parse_url
+from esaf2c_offboard.link.url import LinkUrl, format_address, parse_address, parse_url
 from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 from esaf2c_offboard.link.wire import DIALECT, parse_bytes, reset_parser, setup_signing, unknown_header
 
@@ -53,6 +65,10 @@ class _Writer:
 class _Datagrams(asyncio.DatagramProtocol):
     def __init__(self, link: MavlinkLink) -> None:
         self._link = link
+        self.closed = asyncio.Event()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.closed.set()
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         self._link._on_datagram(data, addr)
@@ -78,7 +94,8 @@ class MavlinkLink:
     ``signing_key`` (32 bytes) signs everything sent (MAVLink 2 signing) and rejects
     unsigned incoming packets unless ``accept_unsigned``. ``limits`` is the final guard of
     every velocity setpoint. ``autopilot`` is ``"auto"`` (from the HEARTBEAT), ``"px4"`` or
-    ``"ardupilot"``.
+    ``"ardupilot"``. ``vehicle_address`` (``"HOST:PORT"``, ``link.vehicle_address``) is the only UDP source
+    heard; ``identity_window_s`` bounds the identity window (wall s, see the module docstring).
     """
 
     def __init__(self, url: str | LinkUrl, *, source_system: int = 1,
@@ -86,8 +103,11 @@ class MavlinkLink:
                  target_system: int = 0, signing_key: bytes | None = None, accept_unsigned: bool = False,
                  limits: VelocityLimits | None = None, max_jump_m: float = 1.0, confirm_samples: int = 3,
                  heartbeat_hz: float = 1.0, command_timeout_s: float = 0.5, command_retries: int = 3,
-                 autopilot: str = "auto") -> None:
+                 autopilot: str = "auto", vehicle_address: str = "", identity_window_s: float = 1.5) -> None:
         self.url = parse_url(url) if isinstance(url, str) else url
+        self._pinned = parse_address(vehicle_address) if vehicle_address else None
+        self._identity_certain = self._pinned is not None or (signing_key is not None and not accept_unsigned)
+        self.identity_window_s = identity_window_s
         self._forced_autopilot = forced_flavour(autopilot)
         self.mav = DIALECT.MAVLink(_Writer(self), srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
@@ -106,9 +126,12 @@ class MavlinkLink:
         self._seq = SequenceTracker()
         self._handlers: dict[str, Callable[[Any, int], None] | None] = {}   # message type -> its _on_ handler
         self._transport: asyncio.BaseTransport | None = None
+        self._protocol: asyncio.BaseProtocol | None = None
         self._peer: tuple[str, int] | None = None
         self._vehicle_addr: tuple[str, int] | None = None  # UDP: where the locked vehicle's HEARTBEAT came from
         self._locked = asyncio.Event()
+        self._identified = asyncio.Event()   # the identity window is over (second HEARTBEAT of the locked source)
+        self._locked_heartbeats = 0
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._heartbeat_task: asyncio.Task[None] | None = None
 
@@ -118,11 +141,12 @@ class MavlinkLink:
         loop = asyncio.get_running_loop()
         u = self.url
         if u.kind == "udpin":
-            self._transport, _ = await loop.create_datagram_endpoint(
+            self._transport, self._protocol = await loop.create_datagram_endpoint(
                 lambda: _Datagrams(self), local_addr=(u.host, u.port))
+            self._peer = self._pinned
         elif u.kind == "udpout":
             self._peer = (u.host, u.port)
-            self._transport, _ = await loop.create_datagram_endpoint(
+            self._transport, self._protocol = await loop.create_datagram_endpoint(
                 lambda: _Datagrams(self), remote_addr=(u.host, u.port))
         elif u.kind == "tcp":
             self._transport, _ = await loop.create_connection(lambda: _Stream(self), u.host, u.port)
@@ -143,19 +167,31 @@ class MavlinkLink:
         sock = self._transport.get_extra_info("sockname")
         return int(sock[1]) if sock else 0
 
+    @property
+    def vehicle_source(self) -> str | None:
+        """The locked vehicle's UDP source as ``HOST:PORT``; None before the lock and on TCP and serial."""
+        return format_address(self._vehicle_addr) if self._vehicle_addr is not None else None
+
     async def connect(self, timeout_s: float) -> Autopilot:
-        """Open if needed and wait for the vehicle's HEARTBEAT; returns its flavour."""
+        """Open if needed, wait for the vehicle's HEARTBEAT and then the identity window (module docstring);
+        returns its flavour. A second source heard meanwhile is in ``state.source_conflict``, not raised."""
         if self._transport is None:
             await self.open()
         try:
             await asyncio.wait_for(self._locked.wait(), timeout_s)
         except TimeoutError:
-            raise TimeoutError(f"no autopilot HEARTBEAT on {self.url} within {timeout_s:g} s") from None
+            where = f" from {format_address(self._pinned)} (link.vehicle_address)" if self._pinned else ""
+            raise TimeoutError(f"no autopilot HEARTBEAT on {self.url}{where} within {timeout_s:g} s") from None
+        if not self._identity_certain and self.url.kind == "udpin":
+            try:
+                await asyncio.wait_for(self._identified.wait(), self.identity_window_s)
+            except TimeoutError:
+                log.debug("identity window of %g s over without a second HEARTBEAT", self.identity_window_s)
         assert self.state.autopilot is not None
         return self.state.autopilot
 
     async def close(self) -> None:
-        """Stop the heartbeat and close the transport."""
+        """Stop the heartbeat and close the transport; a UDP port is free again when this returns."""
         if self._heartbeat_task is not None:
             self._heartbeat_task.cancel()
             try:
@@ -166,6 +202,8 @@ class MavlinkLink:
         if self._transport is not None:
             self._transport.close()
             self._transport = None
+            if isinstance(self._protocol, _Datagrams):
+                await asyncio.wait_for(self._protocol.closed.wait(), 1.0)
 
     # -- sending -----------------------------------------------------------------------
     def _write(self, buf: bytes) -> None:
@@ -261,12 +299,14 @@ class MavlinkLink:
             return
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
         if not self._locked.is_set():
-            if kind == "HEARTBEAT":
+            if kind == "HEARTBEAT" and (self._pinned is None or addr == self._pinned):
                 self._try_lock(msg, src_sys, src_comp, addr)
             if not self._locked.is_set():
+                if addr is not None and self._pinned is not None and addr != self._pinned:
+                    counters.foreign_address += 1
                 return
         if addr is not None and addr != self._vehicle_addr:
-            counters.foreign_address += 1
+            self._from_elsewhere(msg, kind, src_sys, src_comp, addr)
             return
         if src_sys != self.target_system:
             counters.foreign_system += 1
@@ -297,6 +337,21 @@ class MavlinkLink:
             return
         self._seq.observe(header.seq, self.state.counters)
 
+    def _from_elsewhere(self, msg: Any, kind: str, src_sys: int, src_comp: int, addr: tuple[str, int]) -> None:
+        """A message from another address than the locked vehicle's: a claimant of the vehicle (its ids, or an
+        autopilot HEARTBEAT with its system id) is ``foreign_source`` and, unless the identity is certain, a
+        source conflict; anything else is ``foreign_address``."""
+        counters = self.state.counters
+        claims = src_sys == self.target_system and (src_comp == self.target_component or (
+            kind == "HEARTBEAT" and msg.type not in _NOT_VEHICLES and msg.autopilot != DIALECT.MAV_AUTOPILOT_INVALID))
+        if not claims:
+            counters.foreign_address += 1
+            return
+        counters.foreign_source += 1
+        if not self._identity_certain and self._vehicle_addr is not None:
+            self.state.note_second_source(src_sys, format_address(self._vehicle_addr), format_address(addr))
+            self._identified.set()
+
     def _try_lock(self, msg: Any, src_sys: int, src_comp: int, addr: tuple[str, int] | None) -> None:
         flavour = autopilot_from_heartbeat(msg.autopilot)
         if msg.type in _NOT_VEHICLES or msg.autopilot == DIALECT.MAV_AUTOPILOT_INVALID:
@@ -318,6 +373,9 @@ class MavlinkLink:
         self._locked.set()
 
     def _on_heartbeat(self, msg: Any, rx_ns: int) -> None:
+        self._locked_heartbeats += 1
+        if self._locked_heartbeats >= 2:
+            self._identified.set()
         self.state.on_heartbeat(int(msg.custom_mode), int(msg.base_mode))
 
     def _on_extended_sys_state(self, msg: Any, rx_ns: int) -> None:

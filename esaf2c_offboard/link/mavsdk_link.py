@@ -6,6 +6,15 @@ HEARTBEAT, LOCAL_POSITION_NED (with its time_boot_ms, so the vehicle clock works
 the pymavlink backend), EXTENDED_SYS_STATE and STATUSTEXT come through MAVSDK's
 MavlinkDirect plugin, and commands through its ``send_command`` (MAVSDK retries and waits
 for the COMMAND_ACK). MAVSDK's own timers run on the wall clock. Signing is not offered.
+
+Identity: MAVSDK merges every source of one system id and tells nobody where a message came from, so it
+can neither lock to one source nor see two. Decision: on ``udpin`` this backend first listens on the port
+itself (a :class:`~esaf2c_offboard.link.mavlink.MavlinkLink`, through its identity window) before MAVSDK
+binds it; a second source claiming the vehicle heard there, or a vehicle heard elsewhere than
+``link.vehicle_address``, sets ``state.source_conflict`` and the flight refuses to arm. A source that starts
+claiming the vehicle after that window is not seen: fly ``link.backend = "pymavlink"`` with
+``link.vehicle_address`` or signing where a forger may appear in flight. ``udpout``, TCP and serial carry one
+source each.
 """
 
 from __future__ import annotations
@@ -23,13 +32,17 @@ from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
 from mavsdk.logging import log_subscribe
 
 from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, forced_flavour
+from esaf2c_offboard.link.mavlink import MavlinkLink
 from esaf2c_offboard.link.telemetry import Position, PositionValidator, VelocityLimits
-from esaf2c_offboard.link.url import LinkUrl, parse_url
+from esaf2c_offboard.link.url import LinkUrl, format_address, parse_address, parse_url
 from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 from esaf2c_offboard.link.wire import DIALECT
 
 log = logging.getLogger(__name__)
 _AUTOPILOT = DIALECT.MAV_COMP_ID_AUTOPILOT1  # the component MAVSDK's commands go to
+#: the advice of this backend's source conflict: it cannot drop the other source, the pymavlink one can
+_MAVSDK_ADVICE = ('link.backend = "mavsdk" cannot drop either: use link.backend = "pymavlink" with '
+                  'link.vehicle_address = "HOST:PORT", or remove the other source')
 
 
 def _mavsdk_log(level: Any, message: str, file: str | None, line: int) -> bool:
@@ -49,10 +62,15 @@ class MavsdkLink:
 
     def __init__(self, url: str | LinkUrl, *, source_system: int = 1, target_system: int = 0,
                  limits: VelocityLimits | None = None, max_jump_m: float = 1.0, confirm_samples: int = 3,
-                 autopilot: str = "auto") -> None:
+                 autopilot: str = "auto", vehicle_address: str = "", identity_window_s: float = 1.5) -> None:
         self.url = parse_url(url) if isinstance(url, str) else url
         if self.url.kind == "udpin" and self.url.port == 0:
             raise ValueError("the mavsdk backend needs a fixed UDP port (udpin://HOST:PORT with PORT > 0)")
+        self.vehicle_address = format_address(parse_address(vehicle_address)) if vehicle_address else ""
+        self._listener: MavlinkLink | None = None
+        if self.url.kind == "udpin":
+            self._listener = MavlinkLink(self.url, source_system=source_system, target_system=target_system,
+                                         autopilot=autopilot, identity_window_s=identity_window_s)
         self._forced_autopilot = forced_flavour(autopilot)
         self.source_system = source_system
         self.want_system = target_system
@@ -70,7 +88,14 @@ class MavsdkLink:
         self._locked = asyncio.Event()
 
     async def open(self) -> None:
-        """Start MAVSDK (its mavsdk_server) on the URL, so that a ``udpin`` port listens before the vehicle talks."""
+        """Bind a ``udpin`` port for the identity window (MAVSDK takes it over in :meth:`connect`), or start
+        MAVSDK (its mavsdk_server) on any other URL."""
+        if self._listener is not None:
+            await self._listener.open()
+            return
+        await self._start_mavsdk()
+
+    async def _start_mavsdk(self) -> None:
         log_subscribe(_mavsdk_log)
         self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
         await self._mavsdk.add_any_connection(mavsdk_url(self.url))
@@ -81,9 +106,12 @@ class MavsdkLink:
         return self.url.port if self.url.kind == "udpin" else 0
 
     async def connect(self, timeout_s: float) -> Autopilot:
-        """Open if needed, wait for the first autopilot and its HEARTBEAT; returns its flavour."""
-        if self._mavsdk is None:
+        """Open if needed, check the vehicle's identity on ``udpin`` (module docstring), then wait for MAVSDK's
+        first autopilot and its HEARTBEAT; returns its flavour."""
+        if self._mavsdk is None and (self._listener is None or self._listener.local_port == 0):
             await self.open()
+        if self._listener is not None:
+            await self._check_identity(timeout_s)
         assert self._mavsdk is not None
         self._system = await self._mavsdk.first_autopilot(timeout_s=timeout_s)
         if self._system is None:
@@ -102,8 +130,30 @@ class MavsdkLink:
         assert self.state.autopilot is not None
         return self.state.autopilot
 
+    async def _check_identity(self, timeout_s: float) -> None:
+        """Listen through the identity window with pymavlink, then hand the port to MAVSDK."""
+        listener = self._listener
+        assert listener is not None
+        try:
+            await listener.connect(timeout_s)
+        finally:
+            await listener.close()
+            self._listener = None
+        heard, system = listener.vehicle_source, listener.target_system
+        conflict = listener.state.source_conflict
+        if conflict is not None:
+            self.state.source_conflict = conflict.rsplit("; ", 1)[0] + "; " + _MAVSDK_ADVICE
+        elif self.vehicle_address and heard is not None and heard != self.vehicle_address:
+            self.state.source_conflict = (f"vehicle system {system} heard at {heard}, not at link.vehicle_address = "
+                                          f"{self.vehicle_address}; {_MAVSDK_ADVICE}")
+        if self.state.source_conflict is not None:
+            log.warning("%s", self.state.source_conflict)
+        await self._start_mavsdk()
+
     async def close(self) -> None:
         """Stop the subscriptions and MAVSDK."""
+        if self._listener is not None:
+            await self._listener.close()
         for task in self._tasks + list(self._pending):
             task.cancel()
         if self._tasks or self._pending:

@@ -27,7 +27,12 @@ class Position:
 
 @dataclass
 class LinkCounters:
-    """Counts of what arrived and what was thrown away; reported in the log and summary."""
+    """Counts of what arrived and what was thrown away; reported in the log and summary.
+
+    ``foreign_source``: messages claiming the vehicle (its system id, and its component id or an autopilot's
+    HEARTBEAT) from another address than the locked one, dropped; ``foreign_address``: anything else from
+    another address; ``foreign_system``: other system ids from the vehicle's address.
+    """
 
     datagrams: int = 0
     messages: int = 0
@@ -36,6 +41,7 @@ class LinkCounters:
     bad_signature: int = 0
     foreign_system: int = 0
     foreign_address: int = 0
+    foreign_source: int = 0
     unknown_msgid: int = 0
     lost: int = 0
     reordered: int = 0

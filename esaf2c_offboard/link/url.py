@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 from dataclasses import dataclass
 
 DEFAULT_URL = "udpin://0.0.0.0:14540"
@@ -71,3 +72,32 @@ def parse_url(url: str) -> LinkUrl:
     if scheme != "udpin" and port == 0:
         raise ValueError(f"connection string {url!r}: {scheme} needs a non-zero port")
     return LinkUrl(scheme, host=host, port=port)
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``"HOST:PORT"`` (``link.vehicle_address``) as the (host, port) a UDP datagram's source reads; ValueError
+    naming what is wrong.
+
+    Decision: HOST is an IP address, not a name: a datagram's source is an address, and a name would need a
+    lookup at every start whose answer may differ from what the vehicle sends from. IPv6 as ``[::1]:14580``.
+    """
+    host, sep, port_text = text.rpartition(":")
+    host = host.removeprefix("[").removesuffix("]")
+    if not sep or not host:
+        raise ValueError(f"vehicle address {text!r}: expected HOST:PORT, HOST an IP address")
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        raise ValueError(f"vehicle address {text!r}: {host!r} is not an IP address") from None
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ValueError(f"vehicle address {text!r}: port {port_text!r} is not a number") from None
+    if not 0 < port <= 65535:
+        raise ValueError(f"vehicle address {text!r}: port {port} is outside 1-65535")
+    return str(ip), port
+
+
+def format_address(addr: tuple[str, int]) -> str:
+    """A UDP source (host, port) as ``HOST:PORT``, as ``link.vehicle_address`` is written (IPv6 in brackets)."""
+    return f"[{addr[0]}]:{addr[1]}" if ":" in addr[0] else f"{addr[0]}:{addr[1]}"

@@ -27,6 +27,8 @@ vehicle_log = logging.getLogger("esaf2c_offboard.vehicle")
 CommandSender = Callable[..., Awaitable[int | None]]
 #: A time stamp this far behind the clock (vehicle s) is a late message, not the clock (a restart shows in positions).
 _LATE_STAMP_S = 5.0
+#: what :meth:`VehicleState.note_second_source` advises by default: the settings that pick one source
+PICK_ONE_SOURCE = 'set link.vehicle_address = "HOST:PORT" to the vehicle\'s address, or sign the link (link.signing_key)'
 #: Accepted positions kept for the control loop until it steps on them; older ones beyond are dropped (missed).
 POSITION_BACKLOG = 8
 
@@ -56,6 +58,8 @@ class VehicleState:
     statustexts: deque[str] = field(default_factory=lambda: deque(maxlen=50))
     #: the last finite HOME_POSITION: latitude, longitude (deg), altitude AMSL (m); None before one
     home: tuple[float, float, float] | None = None
+    #: set once a second source claims the vehicle (see :meth:`note_second_source`): the one line to refuse with
+    source_conflict: str | None = None
     #: called after each accepted position (a swarm batches the vehicles whose positions arrived together)
     on_position: Callable[[], None] | None = field(default=None, repr=False)
     _position_event: asyncio.Event = field(default_factory=asyncio.Event, repr=False)
@@ -89,6 +93,15 @@ class VehicleState:
                      reset_counter)
             self.validator.announce_reset()
         self.odometry_reset_counter = reset_counter
+
+    def note_second_source(self, system: int, locked: str, other: str, advice: str = PICK_ONE_SOURCE) -> None:
+        """A source at ``other`` claims vehicle ``system``, which the link locked at ``locked``: sets
+        :attr:`source_conflict` (the first pair heard is kept), the line the flight refuses to arm with, ending
+        with ``advice`` (the settings that pick one)."""
+        if self.source_conflict is not None:
+            return
+        self.source_conflict = f"two sources claim vehicle system {system}: {locked} (heard first) and {other}; {advice}"
+        log.warning("%s", self.source_conflict)
 
     def accept_position(self, pos: Position) -> None:
         """Validate a LOCAL_POSITION_NED; an accepted one (a restart's or a reset's too) sets the clock and the

@@ -1,0 +1,159 @@
+"""Vehicle identity over real UDP on 127.0.0.1: the SITL as the real vehicle, a forger with its ids beside it."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+
+import pytest
+
+from esaf2c_offboard.config import load_config
+from esaf2c_offboard.flight import Flight
+from esaf2c_offboard.link.mavlink import MavlinkLink
+from esaf2c_offboard.link.url import format_address, parse_address
+from esaf2c_offboard.link.wire import DIALECT
+
+FORGED_NED_M = (50.0, -50.0, -80.0)
+
+
+class Forger:
+    """A socket of its own sending pymavlink-encoded HEARTBEATs and LOCAL_POSITION_NEDs with the vehicle's ids."""
+
+    def __init__(self, target_port: int, system: int = 1) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.address = format_address(self.sock.getsockname())
+        self.target = ("127.0.0.1", target_port)
+        self.mav = DIALECT.MAVLink(None, srcSystem=system, srcComponent=1)
+        self.t_ms = 1000
+        self.sent = 0
+
+    def claim(self) -> None:
+        """One HEARTBEAT (PX4 in OFFBOARD, armed) and one position 10 ms on from the last."""
+        self.t_ms += 10
+        for msg in (self.mav.heartbeat_encode(DIALECT.MAV_TYPE_QUADROTOR, DIALECT.MAV_AUTOPILOT_PX4, 129, 6 << 16,
+                                              DIALECT.MAV_STATE_ACTIVE),
+                    self.mav.local_position_ned_encode(self.t_ms, *FORGED_NED_M, 0.0, 0.0, 0.0)):
+            self.sock.sendto(msg.pack(self.mav), self.target)
+            self.sent += 1
+
+    async def keep_claiming(self, period_s: float = 0.02) -> None:
+        while True:
+            self.claim()
+            await asyncio.sleep(period_s)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _port(url: str) -> int:
+    return int(url.rsplit(":", 1)[1])
+
+
+def test_forger_heard_first_beside_the_sitl_is_a_conflict_naming_both_addresses(sitl_vehicle):
+    sitl = sitl_vehicle(lockstep=True)
+    vehicle = format_address(sitl.vehicle_address)
+
+    async def go():
+        link = MavlinkLink(sitl.url)
+        await link.open()
+        forger = Forger(link.local_port)
+        forger.claim()
+        connecting = asyncio.create_task(link.connect(5.0))
+        while link.vehicle_source is None:       # the forger's HEARTBEAT locked the link
+            await asyncio.sleep(0.005)
+        sitl.advance(0.3)                        # the real vehicle speaks: its streams claim the same system
+        await asyncio.wait_for(connecting, 5.0)  # the conflict ends the identity window at once
+        await link.close()
+        forger.close()
+        return link, forger.address
+
+    link, forger = asyncio.run(go())
+    line = link.state.source_conflict
+    assert line is not None and "\n" not in line
+    assert f"{forger} (heard first) and {vehicle}" in line
+    assert 'link.vehicle_address = "HOST:PORT"' in line and "link.signing_key" in line
+    assert link.vehicle_source == forger and link.state.counters.foreign_source > 0
+
+
+def test_with_vehicle_address_the_real_vehicle_flies_and_lands_beside_a_forger(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="px4", speed=5.0)
+    vehicle = format_address(sitl.vehicle_address)
+    cfg = load_config(None, [f'link.url="{sitl.url}"', 'log.dir=""', "link.connect_timeout_s=5.0",
+                             f'link.vehicle_address="{vehicle}"', "failsafe.position_max_age_s=1.0",
+                             "mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=3.0}]"])
+
+    async def go():
+        link = MavlinkLink(cfg.link.url, vehicle_address=cfg.link.vehicle_address,
+                           limits=cfg.vehicle.velocity_limits())
+        await link.open()
+        forger = Forger(link.local_port)
+        claiming = asyncio.create_task(forger.keep_claiming())
+        try:
+            result = await asyncio.wait_for(Flight(cfg, link).run(), 40.0)
+        finally:
+            claiming.cancel()
+            await link.close()
+            forger.close()
+        return result, link
+
+    result, link = asyncio.run(go())
+    assert result.exit_code == 0 and result.landed, result.exit_reason
+    assert link.vehicle_source == vehicle and link.state.source_conflict is None
+    c = link.state.counters
+    assert c.foreign_source > 100 and c.rejected_jump == 0   # the forger's 50 m away track never reached the track
+    assert sitl.counters["setpoints_accepted"] > 100 and sitl.state().landed
+
+
+def test_vehicle_address_that_never_speaks_times_out_naming_it():
+    async def go():
+        link = MavlinkLink("udpin://127.0.0.1:0", vehicle_address="127.0.0.1:9")
+        await link.open()
+        forger = Forger(link.local_port)
+        forger.claim()
+        try:
+            with pytest.raises(TimeoutError, match=r"from 127\.0\.0\.1:9 \(link\.vehicle_address\)"):
+                await link.connect(0.3)
+        finally:
+            await link.close()
+            forger.close()
+        return link.state.counters
+
+    c = asyncio.run(go())
+    assert c.foreign_address == 2 and c.messages == 0
+
+
+@pytest.mark.parametrize(("text", "problem"), [("localhost:14580", "not an IP address"), ("127.0.0.1", "HOST:PORT"),
+                                               ("127.0.0.1:0", "outside 1-65535"), ("127.0.0.1:x", "not a number")])
+def test_vehicle_address_must_be_an_ip_and_a_port(text, problem):
+    with pytest.raises(ValueError, match=problem):
+        parse_address(text)
+
+
+def test_vehicle_address_reads_as_a_datagrams_source():
+    assert parse_address("127.0.0.1:14580") == ("127.0.0.1", 14580)
+    assert format_address(parse_address("[::1]:14580")) == "[::1]:14580"
+
+
+def test_mavsdk_backend_refuses_when_a_forger_claims_the_vehicle_in_its_identity_window(sitl_vehicle):
+    from esaf2c_offboard.link.mavsdk_link import MavsdkLink
+
+    sitl = sitl_vehicle(autopilot="px4", speed=5.0)
+
+    async def go():
+        link = MavsdkLink(sitl.url)
+        await link.open()
+        forger = Forger(_port(sitl.url))
+        claiming = asyncio.create_task(forger.keep_claiming())
+        try:
+            await link.connect(10.0)
+        finally:
+            claiming.cancel()
+            await link.close()
+            forger.close()
+        return link, forger.address
+
+    link, forger = asyncio.run(go())
+    line = link.state.source_conflict
+    assert line is not None and forger in line and format_address(sitl.vehicle_address) in line
+    assert 'link.backend = "pymavlink"' in line

@@ -6,7 +6,7 @@ native binding). Frames: MAVLink local NED (m, m/s); times: the vehicle's clock 
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 from esaf2c_offboard.link.autopilot import ARDUPILOT, FLAVOURS, PX4, Autopilot
 from esaf2c_offboard.link.telemetry import (
@@ -17,6 +17,9 @@ from esaf2c_offboard.link.telemetry import (
 )
 from esaf2c_offboard.link.url import DEFAULT_URL, LinkUrl, parse_url
 from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
+
+if TYPE_CHECKING:   # the mission package reads the config, which reads this package's names
+    from esaf2c_offboard.mission.items import MissionItem
 
 BACKENDS = ("pymavlink", "mavsdk")
 
@@ -54,6 +57,11 @@ class VehicleLink(Protocol):
     def send_velocity_ned(self, v_ned_mps: tuple[float, float, float]) -> tuple[tuple[float, float, float], int]:
         """Send one velocity-only setpoint (NED, m/s, yaw held) through the final guard: (what was sent, its
         ``perf_counter_ns``)."""
+        ...
+
+    async def download_mission(self, timeout_s: float) -> list[MissionItem]:
+        """The mission stored on the vehicle, in order, within ``timeout_s`` wall s (``link.mission_protocol``);
+        ``MissionDownloadError`` naming the step that failed."""
         ...
 
 

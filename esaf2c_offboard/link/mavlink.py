@@ -35,10 +35,12 @@ from collections.abc import Callable
 from typing import Any
 
 from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, forced_flavour
+from esaf2c_offboard.link.mission_protocol import MissionDownload, MissionDownloadError
 from esaf2c_offboard.link.telemetry import Position, PositionValidator, SequenceTracker, VelocityLimits
 from esaf2c_offboard.link.url import LinkUrl, format_address, parse_address, parse_url
 from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 from esaf2c_offboard.link.wire import DIALECT, parse_bytes, reset_parser, setup_signing, unknown_header
+from esaf2c_offboard.mission.items import MissionItem
 
 log = logging.getLogger(__name__)
 
@@ -134,6 +136,7 @@ class MavlinkLink:
         self._locked_heartbeats = 0
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._heartbeat_task: asyncio.Task[None] | None = None
+        self._mission: MissionDownload | None = None
 
     # -- lifecycle ---------------------------------------------------------------------
     async def open(self) -> None:
@@ -256,6 +259,18 @@ class MavlinkLink:
             return None
         finally:
             self._acks.pop(command, None)
+
+    async def download_mission(self, timeout_s: float) -> list[MissionItem]:
+        """The mission stored on the vehicle (``mission_protocol``), each try ``command_timeout_s``, each step
+        ``command_retries`` tries, all within ``timeout_s`` wall s; MissionDownloadError names what failed."""
+        if self._mission is not None:
+            raise MissionDownloadError("mission download: one is running already")
+        self._mission = MissionDownload(self.mav, (self.target_system, self.target_component),
+                                        self.command_timeout_s, self.command_retries)
+        try:
+            return await self._mission.run(timeout_s)
+        finally:
+            self._mission = None
 
     # -- receiving ---------------------------------------------------------------------
     def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
@@ -389,6 +404,12 @@ class MavlinkLink:
         fut = self._acks.get(int(msg.command))
         if fut is not None and not fut.done() and msg.result != DIALECT.MAV_RESULT_IN_PROGRESS:
             fut.set_result(int(msg.result))
+
+    def _on_mission_count(self, msg: Any, rx_ns: int) -> None:
+        if self._mission is not None:
+            self._mission.feed(msg)
+
+    _on_mission_item_int = _on_mission_ack = _on_mission_count
 
     def _on_system_time(self, msg: Any, rx_ns: int) -> None:
         self.state.observe_time(msg.time_boot_ms / 1000.0)

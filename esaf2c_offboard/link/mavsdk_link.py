@@ -28,15 +28,18 @@ from typing import Any
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkMessage
+from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
 from mavsdk.logging import log_subscribe
 
 from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, forced_flavour
 from esaf2c_offboard.link.mavlink import MavlinkLink
+from esaf2c_offboard.link.mission_protocol import MissionDownloadError, item_from_message
 from esaf2c_offboard.link.telemetry import Position, PositionValidator, VelocityLimits
 from esaf2c_offboard.link.url import LinkUrl, format_address, parse_address, parse_url
 from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 from esaf2c_offboard.link.wire import DIALECT
+from esaf2c_offboard.mission.items import MissionItem
 
 log = logging.getLogger(__name__)
 _AUTOPILOT = DIALECT.MAV_COMP_ID_AUTOPILOT1  # the component MAVSDK's commands go to
@@ -196,6 +199,20 @@ class MavsdkLink:
             return int(json.loads(ack.fields_json)["result"])
         except (ValueError, KeyError, TypeError):
             return None
+
+    async def download_mission(self, timeout_s: float) -> list[MissionItem]:
+        """The mission stored on the vehicle, through MAVSDK's ``mission_raw.download_mission()`` (MAVSDK retries
+        on its own timers), within ``timeout_s`` wall s; MissionDownloadError names what failed."""
+        assert self._system is not None
+        plugin = MissionRawAsync(self._system)
+        try:
+            items = await asyncio.wait_for(plugin.download_mission(), timeout_s)
+        except TimeoutError:
+            await plugin.cancel_mission_download()
+            raise MissionDownloadError(f"mission download (mavsdk): not done within {timeout_s:g} s") from None
+        except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own MissionRawError for a failed download
+            raise MissionDownloadError(f"mission download (mavsdk): {exc}") from None
+        return [item_from_message(m) for m in items]
 
     # -- receiving -----------------------------------------------------------------------
     async def _subscribe(self, name: str, handler: Any) -> None:

@@ -1,4 +1,5 @@
-"""What the SITL vehicle does with what it receives: commands, mode changes, setpoints, parameters, time sync.
+"""What the SITL vehicle does with what it receives: commands, mode changes, setpoints, parameters, time sync,
+the mission protocol (``sitl.mission``).
 
 One handler per MAVLink message id (:data:`RECEIVERS`) and one per MAV_CMD (:data:`COMMANDS`); a
 command is answered with COMMAND_ACK (UNSUPPORTED for one we do not know), a refused value is
@@ -17,6 +18,7 @@ from typing import Any, Protocol
 from esaf2c_offboard.link.wire import DIALECT
 from sim_bridge.autopilot.modes import px4_custom_mode
 from sim_bridge.autopilot.rules import FORCE_MAGIC, MavResult, Setpoint, Vehicle, VehicleRules
+from sim_bridge.sitl import mission
 from sim_bridge.sitl.config import MAX_STREAM_HZ, SitlConfig
 from sim_bridge.sitl.endpoint import COMPONENT_ID, Endpoint
 from sim_bridge.sitl.messages import ENCODERS
@@ -68,6 +70,7 @@ class Host(Protocol):
     rules: VehicleRules
     t_s: float
     counters: Counter[str]
+    mission: mission.MissionStore
 
     def set_rules(self, rules: VehicleRules) -> None:
         """Put new autopilot rules in force."""
@@ -263,10 +266,13 @@ def _timesync(host: Host, ep: Endpoint, msg: Any) -> None:
         ep.tx.timesync_send(int(host.vehicle.boot_time_s(host.t_s) * 1e9), msg.ts1)
 
 
-def _mission_request_list(host: Host, ep: Endpoint, msg: Any) -> None:
-    """No mission here: MISSION_COUNT 0."""
-    if _for_us(host, msg):
-        ep.tx.mission_count_send(msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type)
+def _mission(handler: Callable[[mission.MissionStore, Any, Any], Any]) -> Receiver:
+    """A mission protocol message for us, to its handler in ``sitl.mission`` (counted in ``rx_mission``)."""
+    def receive(host: Host, ep: Endpoint, msg: Any) -> None:
+        if _for_us(host, msg):
+            host.counters["rx_mission"] += 1
+            handler(host.mission, ep.tx, msg)
+    return receive
 
 
 def _param_request_list(host: Host, ep: Endpoint, msg: Any) -> None:
@@ -325,5 +331,11 @@ RECEIVERS: dict[int, Receiver] = {
     DIALECT.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: _param_request_list,
     DIALECT.MAVLINK_MSG_ID_PARAM_REQUEST_READ: _param_request_read,
     DIALECT.MAVLINK_MSG_ID_PARAM_SET: _param_set,
-    DIALECT.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: _mission_request_list,
+    DIALECT.MAVLINK_MSG_ID_MISSION_COUNT: _mission(mission.on_count),
+    DIALECT.MAVLINK_MSG_ID_MISSION_ITEM_INT: _mission(mission.on_item),
+    DIALECT.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: _mission(mission.on_request_list),
+    DIALECT.MAVLINK_MSG_ID_MISSION_REQUEST_INT: _mission(mission.on_request),
+    DIALECT.MAVLINK_MSG_ID_MISSION_REQUEST: _mission(mission.on_request),
+    DIALECT.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: _mission(mission.on_clear_all),
+    DIALECT.MAVLINK_MSG_ID_MISSION_ACK: _mission(lambda store, tx, msg: None),
 }

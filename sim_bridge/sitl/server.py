@@ -27,6 +27,7 @@ from sim_bridge.sitl.config import SitlConfig
 from sim_bridge.sitl.endpoint import Endpoint
 from sim_bridge.sitl.faults import FaultInjector
 from sim_bridge.sitl.messages import ENCODERS
+from sim_bridge.sitl.mission import MissionStore, home_item
 from sim_bridge.world.environment import EnvironmentConfig, load_environment
 from sim_bridge.world.params import VehicleParams, load_vehicle_params
 
@@ -96,6 +97,10 @@ class Sitl:
         self.estimator_resets = 0
         self.rx_faults = FaultInjector(config.faults, config.seed * 2 + 1)
         self.tx_faults = FaultInjector(config.faults, config.seed * 2 + 2)
+        home = config.home
+        #: the stored mission (``sitl.mission``); ArduPilot's item 0 is the home
+        self.mission = MissionStore(home_item(home.lat_deg, home.lon_deg, home.alt_amsl_m)
+                                    if config.autopilot == "ardupilot" else None)
         self._queue: list[tuple[float, int, Callable[[], None]]] = []
         self._queue_seq = 0
         self.endpoints: list[Endpoint] = []

@@ -421,9 +421,13 @@ class MavlinkLink:
         self.state.on_odometry_reset_counter(int(msg.reset_counter))
 
     def _on_home_position(self, msg: Any, rx_ns: int) -> None:
-        home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
-        if abs(home[0]) <= 90.0 and abs(home[1]) <= 180.0 and (home[0], home[1]) != (0.0, 0.0):
-            self.state.home = home
+        self.state.on_home_position(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+
+    def _on_gps_global_origin(self, msg: Any, rx_ns: int) -> None:
+        self.state.on_gps_origin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+
+    def _on_global_position_int(self, msg: Any, rx_ns: int) -> None:
+        self.state.on_global_position(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
 
     def _on_local_position_ned(self, msg: Any, rx_ns: int) -> None:
         self.state.accept_position(Position(msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z),

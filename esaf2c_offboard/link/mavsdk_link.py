@@ -124,7 +124,9 @@ class MavsdkLink:
         for name, handler in (("HEARTBEAT", self._on_heartbeat), ("LOCAL_POSITION_NED", self._on_position),
                               ("EXTENDED_SYS_STATE", self._on_extended_sys_state),
                               ("STATUSTEXT", self._on_statustext), ("ATTITUDE", self._on_attitude),
-                              ("ODOMETRY", self._on_odometry)):
+                              ("ODOMETRY", self._on_odometry), ("HOME_POSITION", self._on_home_position),
+                              ("GPS_GLOBAL_ORIGIN", self._on_gps_global_origin),
+                              ("GLOBAL_POSITION_INT", self._on_global_position_int)):
             self._tasks.append(asyncio.create_task(self._subscribe(name, handler)))
         try:
             await asyncio.wait_for(self._locked.wait(), timeout_s)
@@ -254,6 +256,15 @@ class MavsdkLink:
 
     def _on_odometry(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
         self.state.on_odometry_reset_counter(int(f["reset_counter"]))
+
+    def _on_home_position(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
+        self.state.on_home_position(int(f["latitude"]) * 1e-7, int(f["longitude"]) * 1e-7, int(f["altitude"]) * 1e-3)
+
+    def _on_gps_global_origin(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
+        self.state.on_gps_origin(int(f["latitude"]) * 1e-7, int(f["longitude"]) * 1e-7, int(f["altitude"]) * 1e-3)
+
+    def _on_global_position_int(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
+        self.state.on_global_position(int(f["lat"]) * 1e-7, int(f["lon"]) * 1e-7, int(f["alt"]) * 1e-3)
 
     def _on_position(self, msg: Any, f: dict[str, Any], rx_ns: int) -> None:
         self.state.accept_position(Position(int(f["time_boot_ms"]) / 1000.0,

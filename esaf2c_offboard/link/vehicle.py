@@ -29,6 +29,8 @@ CommandSender = Callable[..., Awaitable[int | None]]
 _LATE_STAMP_S = 5.0
 #: what :meth:`VehicleState.note_second_source` advises by default: the settings that pick one source
 PICK_ONE_SOURCE = 'set link.vehicle_address = "HOST:PORT" to the vehicle\'s address, or sign the link (link.signing_key)'
+#: the mean earth radius of the flat-earth conversions, m
+EARTH_RADIUS_M = 6_371_000.0
 #: Accepted positions kept for the control loop until it steps on them; older ones beyond are dropped (missed).
 POSITION_BACKLOG = 8
 
@@ -56,8 +58,14 @@ class VehicleState:
     odometry_reset_counter: int | None = None
     counters: LinkCounters = field(default_factory=LinkCounters)
     statustexts: deque[str] = field(default_factory=lambda: deque(maxlen=50))
-    #: the last finite HOME_POSITION: latitude, longitude (deg), altitude AMSL (m); None before one
+    #: the vehicle's home: latitude, longitude (deg), altitude AMSL (m); None before one (``link.home``)
     home: tuple[float, float, float] | None = None
+    #: which message gave :attr:`home`: "HOME_POSITION", "GPS_GLOBAL_ORIGIN" or "GLOBAL_POSITION_INT"
+    home_source: str | None = None
+    #: the last GPS_GLOBAL_ORIGIN (the local frame's origin): lat, lon (deg), alt AMSL (m)
+    gps_origin: tuple[float, float, float] | None = None
+    #: the local frame's origin from the first GLOBAL_POSITION_INT less the local position then (flat earth)
+    first_global_origin: tuple[float, float, float] | None = None
     #: set once a second source claims the vehicle (see :meth:`note_second_source`): the one line to refuse with
     source_conflict: str | None = None
     #: called after each accepted position (a swarm batches the vehicles whose positions arrived together)
@@ -93,6 +101,26 @@ class VehicleState:
                      reset_counter)
             self.validator.announce_reset()
         self.odometry_reset_counter = reset_counter
+
+    def on_home_position(self, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> None:
+        """A HOME_POSITION: the home, when it is a place on earth (not 0, 0)."""
+        if _on_earth(lat_deg, lon_deg):
+            self.home, self.home_source = (lat_deg, lon_deg, alt_amsl_m), "HOME_POSITION"
+
+    def on_gps_origin(self, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> None:
+        """A GPS_GLOBAL_ORIGIN: kept for :func:`link.home.wait_for_home`'s fallback."""
+        if _on_earth(lat_deg, lon_deg):
+            self.gps_origin = (lat_deg, lon_deg, alt_amsl_m)
+
+    def on_global_position(self, lat_deg: float, lon_deg: float, alt_amsl_m: float) -> None:
+        """A GLOBAL_POSITION_INT: the first one after a valid local position gives the local frame's origin
+        (the global position less the local one, flat earth: metres over a take-off field)."""
+        if self.first_global_origin is not None or self.position is None or not _on_earth(lat_deg, lon_deg):
+            return
+        n, e, d = self.position.pos_ned_m
+        lat0 = lat_deg - math.degrees(n / EARTH_RADIUS_M)
+        lon0 = lon_deg - math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(lat_deg))))
+        self.first_global_origin = (lat0, lon0, alt_amsl_m + d)
 
     def note_second_source(self, system: int, locked: str, other: str, advice: str = PICK_ONE_SOURCE) -> None:
         """A source at ``other`` claims vehicle ``system``, which the link locked at ``locked``: sets
@@ -166,6 +194,11 @@ class VehicleState:
         return self._unstepped.popleft() if self._unstepped else None
 
 
+def _on_earth(lat_deg: float, lon_deg: float) -> bool:
+    return (math.isfinite(lat_deg) and math.isfinite(lon_deg) and abs(lat_deg) <= 90.0 and abs(lon_deg) <= 180.0
+            and (lat_deg, lon_deg) != (0.0, 0.0))
+
+
 class VehicleCommands:
     """The commands both backends send the same way, on the backend's ``send`` (COMMAND_LONG -> MAV_RESULT)."""
 
@@ -194,6 +227,10 @@ class VehicleCommands:
         """MAV_CMD_NAV_TAKEOFF to ``alt_m`` above home (ArduCopter in GUIDED), yaw and place unchanged (NaN)."""
         nan = math.nan
         return await self._accepted(DIALECT.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, alt_m)
+
+    async def request_message(self, msg_id: int) -> bool:
+        """MAV_CMD_REQUEST_MESSAGE for message ``msg_id`` (sent once, after the ACK); True when accepted."""
+        return await self._accepted(DIALECT.MAV_CMD_REQUEST_MESSAGE, float(msg_id))
 
     async def request_rates(self, position_hz: float, stop: tuple[str, ...] = ()) -> None:
         """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``position_hz``, EXTENDED_SYS_STATE at 5 Hz, and the

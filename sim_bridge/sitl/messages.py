@@ -156,6 +156,11 @@ def _home_position(s: Telemetry, mav: Any) -> None:
                            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, boot_us(s))
 
 
+def _gps_global_origin(s: Telemetry, mav: Any) -> None:
+    lat, lon = _latlon(s, 0.0, 0.0)
+    mav.gps_global_origin_send(lat, lon, round(s.config.home.alt_amsl_m * 1000.0), boot_us(s))
+
+
 def _autopilot_version(s: Telemetry, mav: Any) -> None:
     major, minor = _VERSIONS[s.config.autopilot]
     version = major << 24 | minor << 16 | _FIRMWARE_OFFICIAL
@@ -172,6 +177,7 @@ ENCODERS: dict[int, Encoder] = {
     DIALECT.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _global_position_int,
     DIALECT.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _autopilot_version,
     DIALECT.MAVLINK_MSG_ID_HOME_POSITION: _home_position,
+    DIALECT.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: _gps_global_origin,
     DIALECT.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: _extended_sys_state,
     DIALECT.MAVLINK_MSG_ID_ODOMETRY: _odometry,
 }

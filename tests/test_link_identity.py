@@ -120,7 +120,7 @@ def test_vehicle_address_that_never_speaks_times_out_naming_it():
         return link.state.counters
 
     c = asyncio.run(go())
-    assert c.foreign_address == 2 and c.messages == 0
+    assert c.foreign_address == 2 and c.foreign_source == 0 and c.messages == 0
 
 
 @pytest.mark.parametrize(("text", "problem"), [("localhost:14580", "not an IP address"), ("127.0.0.1", "HOST:PORT"),

@@ -429,7 +429,7 @@ def test_the_vehicles_ids_from_another_udp_port_are_dropped_and_counted_as_forei
         return c, state, len(forged)
 
     c, state, n = asyncio.run(go())
-    assert c.foreign_source == n and c.foreign_address == 0 and c.foreign_system == 0
+    assert c.foreign_source == c.foreign_address == n and c.foreign_system == 0
     assert "127.0.0.1" in state.source_conflict and "link.vehicle_address" in state.source_conflict
     assert state.mode == "OFFBOARD" and state.restarts == 0 and state.position.pos_ned_m[0] == pytest.approx(0.11)
     assert (c.rejected_nonfinite, c.rejected_jump, c.rejected_backwards, c.lost) == (0, 0, 0, 0)

@@ -353,14 +353,14 @@ class MavlinkLink:
         self._seq.observe(header.seq, self.state.counters)
 
     def _from_elsewhere(self, msg: Any, kind: str, src_sys: int, src_comp: int, addr: tuple[str, int]) -> None:
-        """A message from another address than the locked vehicle's: a claimant of the vehicle (its ids, or an
-        autopilot HEARTBEAT with its system id) is ``foreign_source`` and, unless the identity is certain, a
-        source conflict; anything else is ``foreign_address``."""
+        """A message from another address than the locked vehicle's, counted ``foreign_address``; a claimant of
+        the vehicle (its ids, or an autopilot HEARTBEAT with its system id) also ``foreign_source`` and, unless
+        the identity is certain, a source conflict."""
         counters = self.state.counters
+        counters.foreign_address += 1
         claims = src_sys == self.target_system and (src_comp == self.target_component or (
             kind == "HEARTBEAT" and msg.type not in _NOT_VEHICLES and msg.autopilot != DIALECT.MAV_AUTOPILOT_INVALID))
         if not claims:
-            counters.foreign_address += 1
             return
         counters.foreign_source += 1
         if not self._identity_certain and self._vehicle_addr is not None:

@@ -29,9 +29,9 @@ class Position:
 class LinkCounters:
     """Counts of what arrived and what was thrown away; reported in the log and summary.
 
-    ``foreign_source``: messages claiming the vehicle (its system id, and its component id or an autopilot's
-    HEARTBEAT) from another address than the locked one, dropped; ``foreign_address``: anything else from
-    another address; ``foreign_system``: other system ids from the vehicle's address.
+    ``foreign_address``: everything from another address than the locked vehicle's, dropped; ``foreign_source``:
+    those of them that claim the vehicle (its system id, and its component id or an autopilot's HEARTBEAT);
+    ``foreign_system``: other system ids from the vehicle's address.
     """
 
     datagrams: int = 0

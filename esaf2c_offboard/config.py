@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import tomli_w
 
 from esaf2c_offboard.control import AXES, NAMES, controller_config
@@ -24,6 +25,8 @@ from esaf2c_offboard.control.response import ResponseModel
 from esaf2c_offboard.link import BACKENDS, FLAVOURS
 from esaf2c_offboard.link.url import DEFAULT_URL, parse_url
 from esaf2c_offboard.link.wire import DIALECT
+from esaf2c_offboard.mission import TRAJECTORY_KINDS, Mission, PlanError, TrajectoryError
+from esaf2c_offboard.mission.trajectory import check_feasible
 from esaf2c_offboard.phases import Action
 from esaf2c_offboard.tomlconfig import ConfigError, build, merge, option, parse_override, read_toml
 
@@ -82,6 +85,10 @@ class LoopConfig:
                                                         doc="the velocity response (prior): dead time x, y, z, s")
     estimate_window_s: float = _opt(4.0, 0.5, 60.0, doc='"auto": the span of setpoints and velocities fitted, s')
     estimate_min_fit_pct: float = _opt(80.0, 0.0, 100.0, doc='"auto": a fit is used when it explains this much, %')
+    feedforward: float = _opt(1.0, 0.0, 2.0, doc="gain of the reference's velocity added to every controller's "
+                              "output, 0 = off (a hover's reference velocity is 0)")
+    feedforward_accel: float = _opt(1.0, 0.0, 5.0, doc="the acceleration term: that velocity read this many "
+                                    "velocity-response time constants further ahead (v_ref + k tau a_ref), 0 = off")
 
     def path_settings(self, limits: VelocityLimits, max_accel_mps2: float) -> PathSettings:
         """What the control path flies with: these fields and the vehicle's setpoint limits."""
@@ -91,7 +98,7 @@ class LoopConfig:
             model=ResponseModel(self.response_gain, self.response_tau_s, self.response_delay_s),
             estimator=EstimatorSettings(window_s=self.estimate_window_s, min_fit_pct=self.estimate_min_fit_pct,
                                         max_delay_s=self.predict_max_s),
-            period_s=1.0 / self.rate_hz)
+            period_s=1.0 / self.rate_hz, feedforward=self.feedforward, feedforward_accel=self.feedforward_accel)
 
 
 @dataclass(frozen=True)
@@ -138,7 +145,8 @@ class MissionConfig:
     each ``identify_rest_s`` apart, back at ``points[0]``, then land (see ``esaf2c_offboard.mission``).
     """
 
-    kind: str = _opt("hover", choices=("hover", "sine", "waypoints", "identify"), doc="reference type")
+    kind: str = _opt("hover", choices=("hover", "sine", "waypoints", "identify", *TRAJECTORY_KINDS),
+                     doc="reference type (trajectory: trajectory_file; circle, figure8, helix: the shape_* keys)")
     points: tuple[Waypoint, ...] = _opt(CASE1_POINTS, min_len=1, doc="hover points / waypoints")
     cruise_mps: float = _opt(0.5, 0.0, 20.0, lo_open=True, doc="waypoints: reference speed between points, m/s")
     sine_center_m: tuple[float, float, float] = _opt((0.0, 0.0, 1.0), doc="sine: centre x, y, alt (m)")
@@ -153,6 +161,32 @@ class MissionConfig:
                                   doc="identify: each half of the first doublet, s (the next ones alternate with half of it)")
     identify_repeats: int = _opt(3, 1, 20, doc="identify: doublets per axis, alternating in sign")
     identify_rest_s: float = _opt(2.0, 0.0, 60.0, doc="identify: hold at the start point after each doublet, s")
+    trajectory_file: str = _opt("", doc="trajectory: CSV t_s,x_m,y_m,alt_m[,vx_mps,vy_mps,vz_mps][,ax_mps2,ay_mps2,"
+                                "az_mps2] (NED velocities, vz down); x, y relative to its first point, placed at "
+                                "the take-off point; alt_m up in the local frame")
+    shape_size_m: tuple[float, float] = _opt((2.4, 1.2), 0.0, 1e3, lo_open=True,
+                                             doc="circle, figure8, helix: extent north, east (m); circle: diameters")
+    shape_period_s: float = _opt(14.0, 0.0, 1e4, lo_open=True, doc="circle, figure8, helix: one lap, s")
+    shape_laps: int = _opt(3, 1, 1000, doc="circle, figure8, helix: laps")
+    shape_ramp_s: float = _opt(2.0, 0.0, 600.0, doc="circle, figure8, helix: from rest to the lap's pace and back, s")
+    shape_alt_m: float = _opt(1.0, 0.0, 1e4, lo_open=True, doc="circle, figure8, helix: altitude of the start, m")
+    helix_climb_m: float = _opt(0.6, -1e4, 1e4, doc="helix: altitude gained over all laps (negative: down), m")
+    hold_end_s: float = _opt(2.0, 0.0, 1e5, doc="trajectory, shapes, plan, vehicle: hold the last point, s")
+    plan: str = _opt("", doc="a QGroundControl .plan file to fly instead of kind (its home = the local origin)")
+    source: str = _opt("config", choices=("config", "vehicle"),
+                       doc="vehicle: fly the mission uploaded to the autopilot (downloaded before take-off)")
+    route_accel_mps2: float = _opt(1.0, 0.0, 100.0, lo_open=True,
+                                   doc="plan, vehicle: the largest acceleration of the route's corners and stops, m/s^2")
+
+    def flown_kind(self) -> str:
+        """What flies: "vehicle" (``source``), "plan" (a ``plan`` file), else ``kind``."""
+        if self.source == "vehicle":
+            return "vehicle"
+        return "plan" if self.plan else self.kind
+
+    def uses_points(self) -> bool:
+        """True when ``points`` are flown (hover, waypoints, identify)."""
+        return self.flown_kind() in ("hover", "waypoints", "identify")
 
     def identify_excursion_m(self) -> float:
         """identify: how far the reference goes from ``points[0]`` along an axis, m."""
@@ -282,10 +316,11 @@ def _check(cfg: AppConfig) -> None:
         f = cfg.failsafe
         inside = (f.fence_north_m[0] < p.x_m < f.fence_north_m[1] and f.fence_east_m[0] < p.y_m < f.fence_east_m[1]
                   and p.alt_m < f.fence_alt_max_m)
-        if not inside and cfg.mission.kind != "sine":
+        if not inside and cfg.mission.uses_points():
             raise ConfigError(f"mission.points[{i}]: outside the geofence (failsafe.fence_*)")
     if cfg.mission.kind == "identify":
         _check_identify(cfg)
+    _check_trajectory(cfg)
     for axis in AXES:
         controller_params(cfg, axis)
 
@@ -308,6 +343,42 @@ def _check_identify(cfg: AppConfig) -> None:
             raise ConfigError(f"mission.identify_amplitude_mps x identify_step_s: the {a} excursion of {r:g} m from "
                               f"points[0] ({c:g} m) leaves [{lo:g}, {hi:g}] m (failsafe.fence_*, or {IDENTIFY_MIN_ALT_M:g} m "
                               "above ground)")
+
+
+def _check_trajectory(cfg: AppConfig) -> None:
+    """A trajectory, shape or plan mission: readable, inside the vehicle's limits and the geofence, at load.
+
+    The key named is the one to change: the file's, or ``mission.shape_*`` for a shape. Decision: the fence
+    is checked as if the take-off were at the home (a trajectory is flown about the take-off point).
+    """
+    m, v = cfg.mission, cfg.vehicle
+    kind = m.flown_kind()
+    if m.source == "vehicle" and m.plan:
+        raise ConfigError('mission.plan: a plan file and mission.source = "vehicle" exclude each other')
+    if kind in ("hover", "sine", "waypoints", "identify", "vehicle"):
+        return
+    key = {"trajectory": "mission.trajectory_file", "plan": "mission.plan"}.get(kind, "mission.shape_*")
+    if kind == "trajectory" and not m.trajectory_file:
+        raise ConfigError('mission.trajectory_file: mission.kind = "trajectory" needs a CSV file')
+    if kind in ("circle", "figure8", "helix") and m.shape_ramp_s > m.shape_laps * m.shape_period_s:
+        raise ConfigError(f"mission.shape_ramp_s: {m.shape_ramp_s:g} s is longer than the laps "
+                          f"({m.shape_laps} x {m.shape_period_s:g} s)")
+    try:
+        mission = Mission(m, (0.0, 0.0, 0.0))
+        assert mission.trajectory is not None
+        check_feasible(mission.trajectory, v.max_vel_xy_mps, v.max_vel_up_mps, v.max_vel_down_mps, v.max_accel_mps2)
+    except (TrajectoryError, PlanError) as exc:
+        raise ConfigError(f"{key}: {exc}") from None
+    f = cfg.failsafe
+    t = np.union1d(np.arange(0.0, mission.trajectory.t_end_s, 0.01), mission.trajectory.pos.x)
+    p = mission.trajectory.state(t)[0] + mission.offset_ned_m
+    out = np.flatnonzero((p[:, 0] <= f.fence_north_m[0]) | (p[:, 0] >= f.fence_north_m[1])
+                         | (p[:, 1] <= f.fence_east_m[0]) | (p[:, 1] >= f.fence_east_m[1])
+                         | (-p[:, 2] >= f.fence_alt_max_m) | (-p[:, 2] <= 0.0))
+    if out.size:
+        k = int(out[0])
+        raise ConfigError(f"{key}: at t = {t[k]:.2f} s the trajectory is at NED {p[k, 0]:.2f} {p[k, 1]:.2f} "
+                          f"{p[k, 2]:.2f} m, outside the geofence (failsafe.fence_*) or not above the ground")
 
 
 def controller_params(cfg: AppConfig, axis: str) -> Any:

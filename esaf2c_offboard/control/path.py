@@ -13,6 +13,11 @@ One step, per NED axis:
    ahead (the mission is known in advance, so the response does not lag it by the dead time);
    edot from the reported velocity or a low-pass filtered difference of e (``edot``);
 3. the axis controllers (ESAF2C, IT2-FSMC, T1-FSMC or PID): u_raw = controller.update(e, edot, dt);
+   every controller alike then gets the feed-forward u_ff = feedforward * v_ref(t + d + feedforward_accel *
+   tau), the reference's velocity one dead time d plus a share of the velocity response's time constant tau
+   ahead (to first order v_ref(t + d) + feedforward_accel * tau * a_ref(t + d): the inverse of the
+   first-order-plus-dead-time response, gain taken as 1), so a moving reference is tracked, not chased;
+   a hover's v_ref is 0, so its setpoints do not change;
 4. shaping (:mod:`.limits`): each step's change limited to ``max_accel_mps2 * dt`` (the horizontal
    change in norm, as PX4's MPC_ACC_HOR), then the setpoint to the velocity limits (the horizontal
    speed in norm, as MPC_XY_VEL_MAX).
@@ -46,7 +51,11 @@ class PathSettings:
     ``predict_s``: the dead time to compensate (s), 0 = off, None = estimated online ("auto"),
     starting from ``model``'s dead time. ``model``: the velocity response the prediction flies
     through (with a fixed ``predict_s`` its dead time is replaced by ``predict_s``). ``period_s``:
-    the nominal control period (the batch form's step, the online estimator's grid).
+    the nominal control period (the batch form's step, the online estimator's grid). ``feedforward``:
+    the gain of the reference's velocity added to the controllers' output, 0 = off; ``feedforward_accel``:
+    how many of the response's time constants further ahead that velocity is read (the acceleration term).
+    Decision: the model's gain is not divided out (an autopilot's velocity loop holds a unit gain, and an
+    online gain estimate would scale the feed-forward with its noise).
     """
 
     limits: VelocityLimits = field(default_factory=VelocityLimits)
@@ -57,6 +66,8 @@ class PathSettings:
     model: ResponseModel = field(default_factory=ResponseModel)
     estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
     period_s: float = 0.01
+    feedforward: float = 1.0
+    feedforward_accel: float = 1.0
 
     def __post_init__(self) -> None:
         if self.edot not in EDOT_SOURCES:
@@ -91,8 +102,8 @@ class PathStep:
     """What one step of the path computed (NED): the controllers' inputs and outputs and the prediction.
 
     ``ref``/``ref_vel`` the reference one dead time ahead (m, m/s), ``pos_hat``/``vel_hat`` the predicted
-    state, ``e``/``edot`` the controller inputs, ``u_raw`` the controller outputs and ``u`` the shaped
-    setpoint (m/s).
+    state, ``e``/``edot`` the controller inputs, ``u_raw`` the controller outputs, ``u`` the shaped
+    setpoint of ``u_raw + u_ff`` and ``u_ff`` the feed-forward (m/s).
     """
 
     ref: Vec3
@@ -103,6 +114,7 @@ class PathStep:
     edot: Vec3
     u_raw: Vec3
     u: Vec3
+    u_ff: Vec3 = ZERO
 
 
 class ControlPath:
@@ -163,14 +175,22 @@ class ControlPath:
         u_raw = (cx.update(e[0], edot[0], dt_s), cy.update(e[1], edot[1], dt_s), cz.update(e[2], edot[2], dt_s))
         if not all(math.isfinite(v) for v in u_raw):
             return PathStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, self.last)
-        u = shape_setpoint(u_raw, self.last, dt_s, s)
+        ff = ZERO
+        if s.feedforward != 0.0:
+            tau = self.predictor.model.tau_s
+            lead = (delay[0] + s.feedforward_accel * tau[0], delay[1] + s.feedforward_accel * tau[1],
+                    delay[2] + s.feedforward_accel * tau[2])
+            vff = {d: reference(mission_t_s + d)[1] for d in set(lead)}
+            k = s.feedforward
+            ff = (k * vff[lead[0]][0], k * vff[lead[1]][1], k * vff[lead[2]][2])
+        u = shape_setpoint((u_raw[0] + ff[0], u_raw[1] + ff[1], u_raw[2] + ff[2]), self.last, dt_s, s)
         self.last = u
         self.predictor.record(t_s, u)
         if self.estimator is not None:
             self._unestimated = (t_s, u, vel_ned_mps)
             if estimate:
                 self.estimate()
-        return PathStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u)
+        return PathStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u, ff)
 
     def hold(self, u_ned_mps: Vec3) -> None:
         """A setpoint was sent outside :meth:`step` (zero velocity while the position is stale)."""
@@ -218,6 +238,7 @@ class BatchStep:
     edot: np.ndarray
     u_raw: np.ndarray
     u: np.ndarray
+    u_ff: np.ndarray
 
 
 #: which vehicles each batch controller of one axis flies: (index into the N vehicles, controller)
@@ -318,7 +339,10 @@ class BatchControlPath:
             ej, edj = e[idx].T, edot[idx].T   # (3, m): x of every vehicle, then y, then z
             dtj = dt if isinstance(dt, float) else np.tile(dt[idx], 3)
             u_raw[idx] = ctrl.update(ej.ravel(), edj.ravel(), dtj).reshape(ej.shape).T
-        u = shape_setpoints(u_raw, self.last, dt, s)
+        ff = np.zeros((self.n, 3))
+        if s.feedforward != 0.0:
+            ff = s.feedforward * reference(mission_t_s, pred.delay_s + s.feedforward_accel * pred.tau_s)[1]
+        u = shape_setpoints(u_raw + ff, self.last, dt, s)
         if which is not None:
             u[~which] = self.last[~which]
         self.last = u
@@ -329,7 +353,7 @@ class BatchControlPath:
             if estimate:
                 self.estimate()
         self._sampled[slice(None) if which is None else which] = True
-        return BatchStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u)
+        return BatchStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u, ff)
 
     def _held_periods(self, dt_s: np.ndarray | None, which: np.ndarray | None) -> np.ndarray | None:
         """Per vehicle, the periods beyond one its last setpoint was held before this step (dt in whole periods,

@@ -1,4 +1,5 @@
-"""Mission references as functions of mission time: hover steps, a sine, waypoints, identification (pure).
+"""Mission references as functions of mission time: hover steps, a sine, waypoints, identification,
+trajectories (a CSV, a shape), a QGroundControl plan or the vehicle's own mission (pure but the file readers).
 
 ``reference(t_s) -> (pos_ned_m, vel_ned_mps)`` in local NED (z down; config altitudes are
 up, ``z = -alt_m``). Mission time 0 is the first control step. ``change_times_s`` are the
@@ -8,18 +9,94 @@ moments the reference jumps or arrives somewhere (the summary's settling windows
 from __future__ import annotations
 
 import bisect
+import functools
 import math
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from esaf2c_offboard.config import MissionConfig
+from .plan import PlanError, Route, mission_from_items, read_plan, route_trajectory
+from .trajectory import Trajectory, TrajectoryError, read_trajectory_csv, shape_samples
+
+if TYPE_CHECKING:
+    from esaf2c_offboard.config import MissionConfig
+
+__all__ = [
+    "TRAJECTORY_KINDS",
+    "Mission",
+    "MissionTable",
+    "PlanError",
+    "Route",
+    "Segment",
+    "Trajectory",
+    "TrajectoryError",
+    "base_trajectory",
+    "mission_from_items",
+    "plan_route",
+]
 
 Vec3 = tuple[float, float, float]
+#: the kinds flown as a trajectory about the take-off point: a CSV file or a built-in shape
+TRAJECTORY_KINDS = ("trajectory", "circle", "figure8", "helix")
 
 
 def _ned(x_m: float, y_m: float, alt_m: float) -> Vec3:
     return (x_m, y_m, -alt_m)
+
+
+def base_trajectory(cfg: MissionConfig) -> Trajectory:
+    """The trajectory of a ``TRAJECTORY_KINDS`` mission about its own origin (NED, m); TrajectoryError if bad.
+
+    Read or built once per process and file version (path, modification time and size), so what the config
+    check accepted is what flies and every vehicle of a swarm shares one (``MissionTable`` evaluates it once).
+    """
+    if cfg.kind == "trajectory":
+        path = Path(cfg.trajectory_file)
+        try:
+            st = path.stat()
+        except OSError as exc:
+            raise TrajectoryError(f"{path}: cannot read: {exc.strerror}") from None
+        return _csv_trajectory(str(path.resolve()), st.st_mtime_ns, st.st_size)
+    return _shape_trajectory(cfg.kind, tuple(cfg.shape_size_m), cfg.shape_period_s, cfg.shape_laps, cfg.shape_ramp_s,
+                             cfg.shape_alt_m, cfg.helix_climb_m)
+
+
+@functools.lru_cache(maxsize=8)
+def _csv_trajectory(path: str, _mtime_ns: int, _size: int) -> Trajectory:
+    return read_trajectory_csv(path)
+
+
+@functools.lru_cache(maxsize=8)
+def _shape_trajectory(shape: str, size_m: tuple[float, ...], period_s: float, laps: int, ramp_s: float,
+                      alt_m: float, climb_m: float) -> Trajectory:
+    return Trajectory.from_samples(*shape_samples(shape, size_m, period_s, laps, ramp_s, alt_m, climb_m))
+
+
+def plan_route(cfg: MissionConfig) -> Route:
+    """The route of ``mission.plan`` about its planned home; its speed the plan's, at most ``cruise_mps``.
+
+    Decision: the plan's planned home is the local frame's origin (QGC places it where the vehicle stands;
+    the vehicle's local frame starts at its home); ``cruise_mps`` caps the plan's speed, since QGC writes a
+    ``hoverSpeed`` of 5 m/s by default, too fast for a small vehicle indoors.
+    """
+    path = Path(cfg.plan)
+    try:
+        st = path.stat()
+    except OSError as exc:
+        raise PlanError(f"{path}: cannot read: {exc.strerror}") from None
+    return _plan_route(str(path.resolve()), st.st_mtime_ns, st.st_size, cfg.cruise_mps)
+
+
+@functools.lru_cache(maxsize=8)
+def _plan_route(path: str, _mtime_ns: int, _size: int, cruise_mps: float) -> Route:
+    plan = read_plan(path)
+    speed = min(plan.speed_mps, cruise_mps) if plan.speed_mps is not None else cruise_mps
+    try:
+        return mission_from_items(plan.items, plan.home_lat_lon_alt, speed)
+    except PlanError as exc:
+        raise PlanError(f"{path}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -39,13 +116,29 @@ class Mission:
     Waypoints: it travels from the start position to each point at ``cruise_mps``, then holds.
     Sine: centre + amplitude * sin(2 pi t / period) per axis for ``sine_duration_s``.
     Identify: see :meth:`_identify`.
+    Trajectory, circle, figure8, helix: :func:`base_trajectory` moved so that its first point is over the
+    start (``start_ned_m``, where the take-off ends); its altitudes are the file's or ``shape_alt_m`` (local
+    frame, up), its x and y relative to its first point. Decision: about the take-off point, not the home,
+    so a shape or a planner's path flies from wherever the vehicle stands, without a jump at mission start.
+    Plan (``mission.plan``) and the vehicle's mission (``mission.source = "vehicle"``, the downloaded items
+    made a ``route`` by :func:`mission_from_items`): the route's points in the local frame about the home,
+    from the start at the take-off altitude (:func:`route_trajectory`). Each ends holding its last point for
+    ``hold_end_s``.
     """
 
-    def __init__(self, cfg: MissionConfig, start_ned_m: Vec3) -> None:
-        self.kind = cfg.kind
+    def __init__(self, cfg: MissionConfig, start_ned_m: Vec3, route: Route | None = None) -> None:
+        self.kind = cfg.flown_kind()
         self.cfg = cfg
         self.segments: list[Segment] = []
         self.change_times_s: list[float] = [0.0]
+        #: trajectory kinds: what is flown, and the shift of its positions (NED, m)
+        self.trajectory: Trajectory | None = None
+        self.offset_ned_m = np.zeros(3)
+        #: plan and vehicle missions: the route's points (NED, m) and the mission times the reference is there
+        self.waypoints_ned_m: list[Vec3] = []
+        if self.kind in (*TRAJECTORY_KINDS, "plan", "vehicle"):
+            self._fly_trajectory(cfg, start_ned_m, route)
+            return
         t = 0.0
         here = start_ned_m
         if cfg.kind == "identify":
@@ -70,6 +163,29 @@ class Mission:
         self.duration_s = cfg.sine_duration_s if cfg.kind == "sine" else t
         self.first_target_ned_m = (self.reference(0.0)[0] if cfg.kind == "sine"
                                    else _ned(cfg.points[0].x_m, cfg.points[0].y_m, cfg.points[0].alt_m))
+
+    def _fly_trajectory(self, cfg: MissionConfig, start_ned_m: Vec3, route: Route | None) -> None:
+        """A trajectory kind, a plan or the vehicle's mission (``route``, required then); see the class docstring."""
+        if self.kind in TRAJECTORY_KINDS:
+            traj = base_trajectory(cfg)
+            first = traj.start_ned_m()
+            self.offset_ned_m = np.array([start_ned_m[0] - first[0], start_ned_m[1] - first[1], 0.0])
+        else:
+            if route is None and self.kind == "vehicle":
+                raise ValueError('mission.source = "vehicle": the mission downloaded from the vehicle is needed '
+                                 "(Mission(cfg, start, route=mission_from_items(...)))")
+            route = route if route is not None else plan_route(cfg)
+            traj = route_trajectory(route, (start_ned_m[0], start_ned_m[1], -route.takeoff_alt_m),
+                                    cfg.route_accel_mps2)
+            self.waypoints_ned_m = [p.ned_m for p in route.points]
+            knots = traj.pos.x
+            self.change_times_s += [float(t) for t in knots[1:]]
+        self.trajectory = traj
+        self.duration_s = traj.t_end_s + cfg.hold_end_s
+        p = traj.start_ned_m() + self.offset_ned_m
+        self.first_target_ned_m = (float(p[0]), float(p[1]), float(p[2]))
+        self.segments.append(Segment(0.0, 0.0, self.first_target_ned_m, self.first_target_ned_m))
+        self._ends_s = [0.0]
 
     def _identify(self, cfg: MissionConfig) -> float:
         """The identification flight's segments; returns its duration (s).
@@ -105,6 +221,13 @@ class Mission:
 
     def reference(self, t_s: float) -> tuple[Vec3, Vec3]:
         """Reference position (NED, m) and velocity (NED, m/s) at mission time ``t_s``."""
+        if self.trajectory is not None:
+            tr = self.trajectory
+            inside = 0.0 <= t_s <= tr.t_end_s
+            tc = min(max(t_s, 0.0), tr.t_end_s)
+            p = tr.pos(tc) + self.offset_ned_m
+            v = tr.vel(tc) if inside else (0.0, 0.0, 0.0)
+            return (float(p[0]), float(p[1]), float(p[2])), (float(v[0]), float(v[1]), float(v[2]))
         if self.kind == "sine":
             c, a, w = self.cfg.sine_center_m, self.cfg.sine_amplitude_m, 2.0 * math.pi / self.cfg.sine_period_s
             s, co = math.sin(w * t_s), math.cos(w * t_s)
@@ -127,7 +250,7 @@ class MissionTable:
     """The references of N vehicles' missions at once, each axis at its own time (a swarm's batch step).
 
     :meth:`Mission.reference` vectorised: every mission's segments padded (with its last one) into (N, S)
-    arrays, a sine mission's constants per row. The same arithmetic on the same numbers, so the same
+    arrays, a sine mission's constants per row, the rows of a trajectory they share in one spline call. The same arithmetic on the same numbers, so the same
     references, up to the last bit of numpy's sine and cosine against the math module's. ``shift_ned_m``
     (N, 3) is added to each row's position (the local frame's resets, see ``Flight._reference``).
     """
@@ -150,6 +273,14 @@ class MissionTable:
         self.amplitude = np.array([c.sine_amplitude_m if c else (0.0, 0.0, 0.0) for c in cfgs])
         self.omega = np.array([2.0 * math.pi / c.sine_period_s if c else 0.0 for c in cfgs])[:, None]
         self.shift = np.array(shift_ned_m, dtype=float).reshape(n, 3)
+        #: trajectory missions, by the trajectory they share: (rows, the trajectory, their offsets (m, 3))
+        groups: dict[int, tuple[Trajectory, list[int], list[np.ndarray]]] = {}
+        for i, m in enumerate(missions):
+            if m is not None and m.trajectory is not None:
+                group = groups.setdefault(id(m.trajectory), (m.trajectory, [], []))
+                group[1].append(i)
+                group[2].append(m.offset_ned_m)
+        self.trajectories = [(np.array(rows), tr, np.array(offsets)) for tr, rows, offsets in groups.values()]
         self._rows = np.arange(n)[:, None]
         self._axes = np.arange(3)[None, :]
 
@@ -173,4 +304,9 @@ class MissionTable:
             sv[:, 2] = -sv[:, 2]
             pos = np.where(self.sine[:, None], sp, pos)
             vel = np.where(self.sine[:, None], sv, vel)
+        for rows, tr, offset in self.trajectories:
+            t = t_s[rows]                                  # (m, 3): each row's axis at its own time
+            tp, tv, _ = tr.state(t)                         # (m, 3, 3): every axis at each of those times
+            pos[rows] = np.einsum("maa->ma", tp) + offset
+            vel[rows] = np.einsum("maa->ma", tv)
         return pos + self.shift, vel

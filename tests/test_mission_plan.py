@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -114,3 +115,19 @@ def test_cli_exits_2_with_one_line_on_a_bad_file_and_never_takes_off(tmp_path: P
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("esaf2c-offboard: config error: mission.")
     assert "line 3" in lines[0] or "not a QGroundControl plan" in lines[0]
+
+
+
+def test_plan_flies_on_the_sitl_passing_every_waypoint_within_20_cm(tmp_path: Path) -> None:
+    """The CLI flies the plan on the SITL (its own process, gusts on, 3x real time) and lands."""
+    proc = subprocess.run([sys.executable, "-m", "esaf2c_offboard", "--sitl", "--speed", "3", "--set",
+                           f'mission.plan="{PLAN}"', "--set", "mission.hold_end_s=0.5", "--set",
+                           f'log.dir="{tmp_path}"'], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "landed yes" in proc.stdout
+    (log,) = tmp_path.glob("*.csv")
+    with log.open() as f:
+        rows = [r for r in csv.DictReader(f) if r["phase"] == "control"]
+    flown = np.array([[float(r["x_m"]), float(r["y_m"]), float(r["z_m"])] for r in rows])
+    for p in mission_from_items(read_plan(PLAN).items, HOME, 0.5).points:
+        assert np.linalg.norm(flown - np.array(p.ned_m), axis=1).min() < 0.2, p

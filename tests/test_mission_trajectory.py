@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +13,7 @@ import pytest
 
 from esaf2c_offboard.config import ConfigError, MissionConfig, load_config
 from esaf2c_offboard.mission import Mission, MissionTable
-from esaf2c_offboard.mission.trajectory import TrajectoryError, read_trajectory_csv
+from esaf2c_offboard.mission.trajectory import TrajectoryError, read_trajectory_csv, shape_samples
 
 
 def _write(tmp_path: Path, text: str, name: str = "traj.csv") -> Path:
@@ -131,3 +134,19 @@ def test_mission_table_serves_trajectories_as_each_mission_does(tmp_path: Path) 
                 p, v = m.reference(float(t[i, a]))
                 assert pos[i, a] == pytest.approx(p[a] + shifts[i][a], abs=1e-12)
                 assert vel[i, a] == pytest.approx(v[a], abs=1e-12)
+
+
+def test_csv_figure8_is_tracked_on_the_sitl_in_gusts_within_5_cm(tmp_path: Path) -> None:
+    """A figure-8 lap from a CSV (positions and velocities) flown by the CLI on the SITL (gusts on, 3x) and landed."""
+    t, p, v, _ = shape_samples("figure8", (2.4, 1.2), 14.0, 1, 2.0, 1.0, 0.0, step_s=0.1)
+    rows = ["t_s,x_m,y_m,alt_m,vx_mps,vy_mps,vz_mps"] + [
+        f"{tk:.2f},{x:.6f},{y:.6f},{-z:.6f},{vx:.6f},{vy:.6f},{vz:.6f}" for tk, (x, y, z), (vx, vy, vz) in zip(t, p, v)]
+    path = _write(tmp_path, "\n".join(rows) + "\n")
+    summary = tmp_path / "summary.json"
+    proc = subprocess.run([sys.executable, "-m", "esaf2c_offboard", "--sitl", "--speed", "3", "--set",
+                           'mission.kind="trajectory"', "--set", f'mission.trajectory_file="{path}"', "--set",
+                           'log.dir=""', "--summary-json", str(summary)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(summary.read_text())
+    assert result["landed"] and result["mission_time_s"] > 17.0
+    assert all(v <= 0.05 for v in result["rmse_m"].values()), result["rmse_m"]

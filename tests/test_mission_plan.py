@@ -109,7 +109,7 @@ def test_cli_exits_2_with_one_line_on_a_bad_file_and_never_takes_off(tmp_path: P
     args = ["--set", override.format(bad=bad)]
     if "trajectory" in override:
         args += ["--set", f'mission.trajectory_file="{csv}"']
-    proc = subprocess.run([sys.executable, "-m", "esaf2c_offboard", "--sitl", *args], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "esaf2c_offboard", "--sitl", *args], capture_output=True, text=True, check=False,
                           timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
@@ -122,7 +122,7 @@ def test_plan_flies_on_the_sitl_passing_every_waypoint_within_20_cm(tmp_path: Pa
     """The CLI flies the plan on the SITL (its own process, gusts on, 3x real time) and lands."""
     proc = subprocess.run([sys.executable, "-m", "esaf2c_offboard", "--sitl", "--speed", "3", "--set",
                            f'mission.plan="{PLAN}"', "--set", "mission.hold_end_s=0.5", "--set",
-                           f'log.dir="{tmp_path}"'], capture_output=True, text=True, timeout=120)
+                           f'log.dir="{tmp_path}"'], capture_output=True, text=True, check=False, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "landed yes" in proc.stdout
     (log,) = tmp_path.glob("*.csv")

@@ -1,0 +1,102 @@
+"""The lean install: the app and the SITL need none of the study's packages; the study says which extra it needs."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from esaf2c_offboard.extras import EXTRAS, MissingExtra, require, require_extra
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY_ONLY = ("dask", "distributed", "matplotlib", "tqdm", "pyulog")
+
+#: a ``sitecustomize`` that refuses the study's packages in every Python started with it on the path (the SITL
+#: child the app starts inherits it), as if they were not installed
+BLOCKER = f"""
+import sys
+
+
+class _Refuse:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] in {STUDY_ONLY!r}:
+            raise ModuleNotFoundError(f"No module named {{name!r}}", name=name)
+        return None
+
+
+sys.meta_path.insert(0, _Refuse())
+"""
+
+
+def project_name(requirement: str) -> str:
+    """``"dask[distributed]>=2024.8; extra == 'study'"`` -> ``"dask"`` (lower case)."""
+    match = re.match(r"[A-Za-z0-9._-]+", requirement)
+    assert match is not None, requirement
+    return match.group(0).lower().replace("_", "-")
+
+
+@pytest.fixture
+def without_study(tmp_path: Path) -> dict[str, str]:
+    """An environment in which Python (and every child it starts) cannot import the study's packages."""
+    site = tmp_path / "block"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(BLOCKER, encoding="utf-8")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(site), str(ROOT)])
+    probe = subprocess.run([sys.executable, "-c", "import matplotlib"], check=False, env=env, capture_output=True, timeout=30)
+    assert probe.returncode != 0, "the blocker did not block"
+    return env
+
+
+def test_the_base_requirements_hold_none_of_the_study_packages():
+    requires = importlib.metadata.requires("esaf2c-offboard") or []
+    base = {project_name(r) for r in requires if "extra ==" not in r}
+    assert base == {"numpy", "scipy", "pymavlink", "mavsdk", "tomli-w"}
+    assert not base & set(STUDY_ONLY)
+
+
+def test_the_study_extra_brings_the_study_packages_and_the_test_extra_includes_it():
+    requires = importlib.metadata.requires("esaf2c-offboard") or []
+    study = {project_name(r) for r in requires if re.search(r"""extra\s*==\s*['"]study['"]""", r)}
+    test = {project_name(r) for r in requires if re.search(r"""extra\s*==\s*['"]test['"]""", r)}
+    assert study == {"dask", "matplotlib", "tqdm", "pyulog"}
+    assert "esaf2c-offboard" in test                        # [test] = [study] + the test tools
+    assert set(EXTRAS["study"]) == set(STUDY_ONLY)          # dask[distributed] brings the distributed module
+
+
+def test_require_names_the_extra_of_a_module_that_is_not_installed():
+    assert require("json", "study") is json
+    with pytest.raises(MissingExtra, match=re.escape("pip install 'esaf2c-offboard[study]'")):
+        require("no_such_module_esaf2c", "study")
+
+
+def test_require_extra_passes_when_the_study_is_installed():
+    require_extra("study", "esaf2c-study")
+
+
+def test_the_study_command_without_the_extra_exits_2_with_one_line_naming_it(without_study):
+    code = "import sys; from sim_bridge.cli import main; sys.exit(main(['run']))"
+    done = subprocess.run([sys.executable, "-c", code], check=False, env=without_study, capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1, done.stderr
+    assert "[study]" in lines[0] and "pip install 'esaf2c-offboard[study]'" in lines[0]
+    assert "Traceback" not in done.stderr
+
+
+def test_the_app_flies_the_sitl_without_the_study_packages(without_study, tmp_path):
+    summary = tmp_path / "summary.json"
+    cmd = [sys.executable, "-m", "esaf2c_offboard", "--sitl", "--speed", "10", "--no-gusts",
+           "--set", "mission.points=[{x_m=0.3, y_m=0.0, alt_m=0.8, hold_s=2.0}]", "--summary-json", str(summary)]
+    done = subprocess.run(cmd, check=False, env=without_study, cwd=tmp_path, capture_output=True, text=True, timeout=90)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(summary.read_text())
+    assert result["exit"] == "ok" and result["landed"] is True
+    assert result["mission_time_s"] == pytest.approx(2.0, abs=0.1)

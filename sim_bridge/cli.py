@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         require_extra("study", "esaf2c-study")
     except MissingExtra as exc:
-        sys.stderr.write(f"esaf2c-study: error: {exc}\n")
+        sys.stderr.write(f"{exc}\n")
         return 2
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,

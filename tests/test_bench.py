@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import random
+import re
 
 import pytest
 
@@ -34,7 +36,7 @@ def run_cli(*argv: str) -> int:
 
 def test_quick_bench_writes_positive_finite_core_figures(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    assert run_cli("--quick", "--only", "core", "--json", str(out)) == 0
+    assert run_cli("--quick", "--runs", "1", "--only", "core", "--json", str(out)) == 0
     figures = json.loads(out.read_text())
     assert CORE_KEYS <= set(figures)
     for key, value in figures.items():
@@ -45,9 +47,10 @@ def test_quick_bench_writes_positive_finite_core_figures(tmp_path, capsys):
 
 def test_only_prefix_selects_figures(tmp_path):
     out = tmp_path / "b.json"
-    assert run_cli("--quick", "--only", "type_reduce", "--json", str(out)) == 0
+    assert run_cli("--quick", "--runs", "1", "--only", "type_reduce", "--json", str(out)) == 0
     assert set(json.loads(out.read_text())) == {"type_reduce_eiasc_us", "type_reduce_km_us"}
     assert run_cli("--quick", "--only", "no_such_figure") == 2
+    assert run_cli("--quick", "--runs", "0", "--only", "type_reduce") == 2
 
 
 def test_registered_suites_run_and_bad_values_are_rejected():
@@ -63,6 +66,45 @@ def test_registered_suites_run_and_bad_values_are_rejected():
     finally:
         bench._REGISTRY.pop(name)
         bench._FIGURES.pop(name)
+
+
+@pytest.fixture
+def three_run_suite():
+    """A registered suite whose figure is 1.0, 5.0, 2.0 on its first three runs, and 600.0 for a target."""
+    values = iter([1.0, 5.0, 2.0])
+    bench.register("test_table", lambda quick: {"test_table_us": next(values), "study_full_s": 600.0},
+                   ("test_table_us", "study_full_s"))
+    yield
+    bench._REGISTRY.pop("test_table")
+    bench._FIGURES.pop("test_table")
+
+
+def test_each_figure_is_the_median_of_the_runs_with_their_spread(three_run_suite, capsys):
+    assert bench.summarise(bench.run_repeated(3, quick=True, only="test_table")) == {
+        "test_table_us": (2.0, 4.0), "study_full_s": (600.0, 0.0)}
+    assert bench.summarise([{"a_us": 3.0}]) == {"a_us": (3.0, 0.0)}
+
+
+def test_the_table_file_carries_date_machine_commit_median_and_spread(three_run_suite, tmp_path, capsys):
+    table, out = tmp_path / "sub" / "bench.md", tmp_path / "bench.json"
+    assert run_cli("--quick", "--only", "test_table", "--table", str(table), "--json", str(out)) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].split() == ["figure", "median", "spread", "target"]
+    assert [line.split()[:3] for line in printed[1:]] == [["study_full_s", "600.000", "0.000"],
+                                                          ["test_table_us", "2.000", "4.000"]]
+    assert json.loads(out.read_text()) == {"test_table_us": 2.0, "study_full_s": 600.0}   # medians, as before
+    text = table.read_text()
+    assert re.search(r"^- date: 20\d\d-[01]\d-[0-3]\d \d\d:\d\d UTC$", text, re.MULTILINE)
+    assert re.search(rf"^- machine: .+, {os.cpu_count()} CPUs, ", text, re.MULTILINE)
+    commit = r"^- commit: ([0-9a-f]{40}( \+local changes)?|unknown \(not a git checkout\))$"
+    assert re.search(commit, text, re.MULTILINE)
+    assert "- runs: 3 (quick" in text
+    assert "| `test_table_us` | 2.000 | 4.000 |  |  |" in text
+    assert "| `study_full_s` | 600.000 | 0.000 | <= 60 | MISSED |" in text
+
+
+def test_the_commit_is_none_outside_a_git_checkout(tmp_path):
+    assert bench.git_commit(tmp_path) is None
 
 
 def test_pyit2fls_pipeline_computes_the_same_evaluation_as_ours():

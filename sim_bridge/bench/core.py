@@ -1,5 +1,9 @@
 """``esaf2c-study bench``: speed figures of the fuzzy core and the controllers, medians of repeated runs.
 
+The selected suites run ``--runs`` times (3 by default) one after the other; each figure printed is the
+median of those runs with its spread (max - min). ``--table FILE`` writes them as a dated Markdown table
+with the machine and the commit, so the docs need not carry run-by-run figures.
+
 Each figure is a median over repeats of the mean time per call (microseconds unless the
 name says ``_ns_``). pyit2fls 0.9.0 is timed in the same run on the same inputs, alternating
 with ours repeat by repeat so that machine load hits both alike; a ratio is the median of the
@@ -12,12 +16,16 @@ skipped with a warning.
 from __future__ import annotations
 
 import argparse
+import datetime
 import importlib
 import json
 import logging
 import math
+import os
+import platform
 import random
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -276,35 +284,116 @@ def run(quick: bool = False, only: str | None = None) -> dict[str, float]:
     return figures
 
 
-def format_table(figures: dict[str, float]) -> str:
-    """The figures as an aligned text table with their targets."""
-    width = max((len(k) for k in figures), default=10)
-    lines = [f"{'figure':<{width}}  {'value':>12}  target"]
-    for key in sorted(figures):
-        target = ""
-        if key in TARGETS:
-            op, bound = TARGETS[key]
-            ok = figures[key] <= bound if op == "<=" else figures[key] >= bound
-            target = f"{op} {bound:g}  {'ok' if ok else 'MISSED'}"
-        lines.append(f"{key:<{width}}  {figures[key]:>12.3f}  {target}")
+def run_repeated(runs: int, quick: bool = False, only: str | None = None) -> list[dict[str, float]]:
+    """:func:`run` ``runs`` times, one after the other (each run all its suites, so machine load spreads alike)."""
+    return [run(quick=quick, only=only) for _ in range(runs)]
+
+
+def summarise(runs: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
+    """Figure -> (median, spread) over the runs; the spread is max - min, 0 for one run.
+
+    Decision: the spread is the range, not a standard deviation: with three runs it is what a reader checks
+    (did one run differ?) and needs no distribution assumed.
+    """
+    values: dict[str, list[float]] = {}
+    for figures in runs:
+        for key, value in figures.items():
+            values.setdefault(key, []).append(float(value))
+    return {key: (statistics.median(v), max(v) - min(v)) for key, v in values.items()}
+
+
+def _target(key: str, value: float) -> tuple[str, str]:
+    """(``"<= 25"``, ``"ok"`` or ``"MISSED"``) for a figure with a target, else two empty strings."""
+    if key not in TARGETS:
+        return "", ""
+    op, bound = TARGETS[key]
+    ok = value <= bound if op == "<=" else value >= bound
+    return f"{op} {bound:g}", "ok" if ok else "MISSED"
+
+
+def format_table(summary: dict[str, tuple[float, float]]) -> str:
+    """The figures (median, spread) as an aligned text table with their targets."""
+    width = max((len(k) for k in summary), default=10)
+    lines = [f"{'figure':<{width}}  {'median':>12}  {'spread':>10}  target"]
+    for key in sorted(summary):
+        median, spread = summary[key]
+        bound, verdict = _target(key, median)
+        lines.append(f"{key:<{width}}  {median:>12.3f}  {spread:>10.3f}  {bound}  {verdict}".rstrip())
     return "\n".join(lines)
+
+
+def git_commit(where: Path) -> str | None:
+    """The commit checked out at ``where`` (with ``+local changes`` when the tree differs), or None outside git."""
+    def git(*argv: str) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(where), *argv], capture_output=True, text=True, timeout=10,
+                                  check=False)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    if not commit:
+        return None
+    return commit + (" +local changes" if git("status", "--porcelain", "--untracked-files=no") else "")
+
+
+def machine() -> dict[str, str]:
+    """What the figures were measured on: platform, CPU count, processor, Python."""
+    return {"platform": platform.platform(), "cpus": str(os.cpu_count() or "unknown"),
+            "processor": platform.processor() or platform.machine(), "python": platform.python_version()}
+
+
+def format_markdown(summary: dict[str, tuple[float, float]], runs: int, quick: bool, when: datetime.datetime,
+                    host: dict[str, str], commit: str | None) -> str:
+    """The dated Markdown table ``--table`` writes: when, on what, which code, then median and spread per figure."""
+    lines = ["# esaf2c-study bench", "",
+             f"- date: {when.strftime('%Y-%m-%d %H:%M %Z').strip()}",
+             f"- machine: {host['platform']}, {host['cpus']} CPUs, {host['processor']}, Python {host['python']}",
+             f"- commit: {commit or 'unknown (not a git checkout)'}",
+             (f"- runs: {runs}{' (quick: few repeats, noisy)' if quick else ''}; median and spread (max - min) "
+              "over the runs"), "",
+             "| figure | median | spread | target | |",
+             "|---|---:|---:|---|---|"]
+    for key in sorted(summary):
+        median, spread = summary[key]
+        bound, verdict = _target(key, median)
+        lines.append(f"| `{key}` | {median:.3f} | {spread:.3f} | {bound} | {verdict} |")
+    return "\n".join(lines) + "\n"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``bench`` subcommand's options."""
-    parser.add_argument("--json", type=Path, metavar="PATH", help="also write the figures as a JSON object")
+    parser.add_argument("--json", type=Path, metavar="PATH", help="also write the figures (medians) as a JSON object")
+    parser.add_argument("--table", type=Path, metavar="FILE",
+                        help="also write a dated Markdown table: date, machine, commit, median and spread per figure")
+    parser.add_argument("--runs", type=int, default=3, metavar="N",
+                        help="run the selected suites N times, one after the other; each figure is their median "
+                             "(default 3)")
     parser.add_argument("--quick", action="store_true", help="few repeats (smoke test, numbers are noisy)")
     parser.add_argument("--only", metavar="PREFIX", help="only the figures or suites whose name starts with PREFIX")
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run the benchmarks, print the table (stdout), write the JSON; exit 2 when ``--only`` matches nothing."""
-    figures = run(quick=args.quick, only=args.only)
-    if not figures:
+    """Run the benchmarks, print the table (stdout), write the JSON and the Markdown table.
+
+    Exit 2 when ``--only`` matches nothing or ``--runs`` is below 1.
+    """
+    if args.runs < 1:
+        sys.stderr.write(f"bench: --runs must be at least 1, got {args.runs}\n")
+        return 2
+    summary = summarise(run_repeated(args.runs, quick=args.quick, only=args.only))
+    if not summary:
         sys.stderr.write(f"bench: no figure matches --only {args.only!r}\n")
         return 2
-    print(format_table(figures))
+    print(format_table(summary))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        medians = {key: median for key, (median, _) in summary.items()}
+        args.json.write_text(json.dumps(medians, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    if args.table is not None:
+        args.table.parent.mkdir(parents=True, exist_ok=True)
+        text = format_markdown(summary, args.runs, args.quick, datetime.datetime.now(datetime.UTC),
+                               machine(), git_commit(Path(__file__).resolve().parent))
+        args.table.write_text(text, encoding="utf-8")
     return 0

@@ -236,6 +236,18 @@ class SwarmConfig:
     offsets: tuple[SlotOffset, ...] = _opt((), doc="offsets: one slot per vehicle")
     min_separation_m: float = _opt(1.5, 0.1, 100.0, doc="predicted distance below which both brake and hold, m")
     horizon_s: float = _opt(1.0, 0.0, 10.0, doc="separation guard: prediction horizon, s")
+    avoidance: bool = _opt(True, doc="reciprocal collision avoidance (ORCA) of the setpoints; the guard stays under it")
+    avoid_horizon_s: float = _opt(2.0, 0.1, 30.0, doc="avoidance: the time ahead a velocity must keep clear, s")
+    avoid_margin_m: float = _opt(0.2, 0.0, 10.0, doc="avoidance: kept on top of min_separation_m (slew lag), m")
+    avoid_neighbours: int = _opt(6, 1, 12, doc="avoidance: the nearest vehicles each one avoids")
+    avoid_right_turn_deg: float = _opt(15.0, 0.0, 60.0, doc="avoidance: a constrained vehicle's preferred velocity "
+                                       "turned this far to its right, deg (breaks symmetric conflicts)")
+    avoid_vertical_weight: float = _opt(3.0, 1.0, 100.0, doc="avoidance: a vertical change of velocity costs this many "
+                                        "times a horizontal one (1 = isotropic)")
+    transit_speed_mps: float = _opt(0.8, 0.05, 20.0, doc="cruise speed of the transit to a slot, m/s")
+    transit_accel_mps2: float = _opt(0.5, 0.05, 20.0, doc="acceleration of the transit's reference, m/s^2")
+    slot_tolerance_m: float = _opt(0.3, 0.01, 100.0, doc="a vehicle within this of its slot has reached it, m")
+    max_hold_s: float = _opt(10.0, 0.0, 3600.0, lo_open=True, doc="braked longer than this in all = failed, s")
     on_vehicle_failsafe: str = _opt("own", choices=("own", "land_all"), doc="a vehicle's failsafe: itself or all")
     stagger_s: float = _opt(0.0, 0.0, 60.0, doc="take-off and landing of vehicle i delayed i x this, s")
     home_timeout_s: float = _opt(10.0, 0.1, 600.0, doc="wait for every vehicle's HOME_POSITION, vehicle s")

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 
@@ -76,3 +78,135 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     conflict[idx] = (ahead < (limit * limit)[:, None]).any(axis=1)
     least[idx] = np.sqrt(np.maximum(pp.min(axis=1), 0.0))
     return conflict, least
+
+
+def home_conflicts(homes: Sequence[tuple[float, float, float]], min_m: float) -> list[str]:
+    """One line per pair of vehicles whose homes (lat, lon deg, alt AMSL m) are under ``min_m`` apart horizontally
+    (several instances left at one simulator default home): the swarm refuses them before take-off, as their
+    separation is undefined. Empty when every pair is far enough apart."""
+    if len(homes) < 2:
+        return []
+    ne = np.asarray(home_offsets_ned(homes))[:, :2]
+    d = np.hypot(*(ne[:, None, :] - ne[None, :, :]).transpose(2, 0, 1))
+    lines = []
+    for i, j in zip(*np.nonzero(np.triu(d < min_m, 1))):
+        hi, hj = homes[int(i)], homes[int(j)]
+        lines.append(f"vehicles {int(i)} and {int(j)} report homes {d[i, j]:.2f} m apart (under "
+                     f"swarm.min_separation_m = {min_m:g} m): {hi[0]:.7f}, {hi[1]:.7f} and {hj[0]:.7f}, {hj[1]:.7f}")
+    return lines
+
+
+def transit_reference(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps: float, accel_mps2: float,
+                      t_s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each vehicle's reference (N, 3) from its start to its slot, ``t_s`` (one, or (N,)) s after the transit began:
+    a straight line at the cruise ``speed_mps``, reached and left at ``accel_mps2`` (a trapezoid; a triangle when
+    the leg is short), then the slot. Position m and velocity m/s, NED. A far slot is flown to at a speed the
+    vehicle follows, so its error (and its controller's output) stays small and no runaway check trips."""
+    start = np.asarray(start_ned_m, dtype=float)
+    leg = np.asarray(slot_ned_m, dtype=float) - start
+    length = np.linalg.norm(leg, axis=1)
+    cruise = np.minimum(speed_mps, np.sqrt(accel_mps2 * length))   # the triangle's peak when the leg is short
+    ramp = cruise / accel_mps2                                      # s
+    total = np.where(cruise > 0.0, length / np.where(cruise > 0.0, cruise, 1.0) + ramp, 0.0)
+    t = np.clip(np.broadcast_to(np.asarray(t_s, dtype=float), length.shape), 0.0, total)
+    up = np.minimum(t, ramp)
+    down = np.clip(t - (total - ramp), 0.0, ramp)
+    dist = 0.5 * accel_mps2 * up * up + cruise * (np.minimum(t, total - ramp) - up) + (cruise * down
+                                                                                      - 0.5 * accel_mps2 * down * down)
+    speed = np.where(t < ramp, accel_mps2 * t, np.where(t > total - ramp, accel_mps2 * (total - t), cruise))
+    unit = leg / np.where(length > 0.0, length, 1.0)[:, None]
+    return start + dist[:, None] * unit, speed[:, None] * unit
+
+
+def transit_duration_s(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps: float,
+                       accel_mps2: float) -> np.ndarray:
+    """How long each vehicle's :func:`transit_reference` takes (N,), s."""
+    length = np.linalg.norm(np.asarray(slot_ned_m, dtype=float) - np.asarray(start_ned_m, dtype=float), axis=1)
+    cruise = np.minimum(speed_mps, np.sqrt(accel_mps2 * length))
+    return np.where(cruise > 0.0, length / np.where(cruise > 0.0, cruise, 1.0) + cruise / accel_mps2, 0.0)
+
+
+class SlotFailure(Enum):
+    """Why a vehicle of a swarm failed its slot (the swarm then exits 1, never ok)."""
+
+    NOT_REACHED = "slot not reached"
+    HELD = "braked too long"
+
+
+@dataclass(frozen=True)
+class SlotOutcome:
+    """One vehicle's slot at the end of its hold: ``reached`` (within ``swarm.slot_tolerance_m`` then), the time
+    since which it has been there (s of its mission, None if not there), its distance then (m), the time the
+    separation guard held it braked and the avoidance changed its setpoints (s), those as step counts, and the
+    failure if any."""
+
+    vehicle: int
+    reached: bool
+    time_to_slot_s: float | None
+    distance_m: float
+    held_s: float
+    avoiding_s: float
+    guard_steps: int
+    avoid_steps: int
+    failure: SlotFailure | None
+
+    def line(self, max_hold_s: float) -> str:
+        """The failure as a line naming the vehicle ('' when it has none)."""
+        if self.failure is SlotFailure.NOT_REACHED:
+            return f"vehicle {self.vehicle}: slot not reached ({self.distance_m:.2f} m from it at the end of its hold)"
+        if self.failure is SlotFailure.HELD:
+            return f"vehicle {self.vehicle}: braked {self.held_s:.1f} s, over swarm.max_hold_s = {max_hold_s:g} s"
+        return ""
+
+
+class SlotTracker:
+    """Per vehicle of a swarm, while it flies its mission: whether and since when it is at its slot, and how long
+    the guard and the avoidance acted on it (pure; fed once per batch step). Slots and positions in the common
+    frame, NED m."""
+
+    def __init__(self, n: int, tolerance_m: float, max_hold_s: float) -> None:
+        self.tolerance_m = tolerance_m
+        self.max_hold_s = max_hold_s
+        self.since_s = np.full(n, np.nan)   # mission time of the last entry into the tolerance, s
+        self.distance_m = np.full(n, np.inf)
+        self.held_s = np.zeros(n)
+        self.avoiding_s = np.zeros(n)
+        self.guard_steps = np.zeros(n, dtype=int)
+        self.avoid_steps = np.zeros(n, dtype=int)
+
+    def update(self, which: np.ndarray, t_s: np.ndarray | float, pos_ned_m: np.ndarray, slot_ned_m: np.ndarray,
+               dt_s: np.ndarray | float, braked: np.ndarray, avoiding: np.ndarray) -> None:
+        """One step of the vehicles ``which`` (N,): mission times (s), positions and slots (N, 3), the step (s), whether
+        the guard braked them and whether the avoidance changed their setpoints (N,)."""
+        n = len(which)
+        t = np.broadcast_to(np.asarray(t_s, dtype=float), (n,))
+        dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (n,))
+        dist = np.linalg.norm(pos_ned_m - slot_ned_m, axis=1)
+        inside = dist <= self.tolerance_m
+        self.since_s = np.where(which & inside & np.isnan(self.since_s), t, self.since_s)
+        self.since_s = np.where(which & ~inside, np.nan, self.since_s)
+        self.distance_m = np.where(which, dist, self.distance_m)
+        self.held_s += np.where(which & braked, dt, 0.0)
+        self.avoiding_s += np.where(which & avoiding, dt, 0.0)
+        self.guard_steps += which & braked
+        self.avoid_steps += which & avoiding
+
+    def outcomes(self) -> list[SlotOutcome]:
+        """Every vehicle's outcome now (call it at the end of the hold)."""
+        out = []
+        for i in range(len(self.since_s)):
+            since = float(self.since_s[i])
+            reached = not math.isnan(since)
+            failure = (SlotFailure.HELD if self.held_s[i] > self.max_hold_s
+                       else None if reached else SlotFailure.NOT_REACHED)
+            out.append(SlotOutcome(i, reached, since if reached else None, float(self.distance_m[i]),
+                                   float(self.held_s[i]), float(self.avoiding_s[i]), int(self.guard_steps[i]),
+                                   int(self.avoid_steps[i]), failure))
+        return out
+
+
+def swarm_exit(outcomes: Sequence[SlotOutcome], max_hold_s: float) -> tuple[int, str]:
+    """The swarm's exit code and reason from its vehicles' outcomes: 0 and "ok" when every vehicle reached its
+    slot and none was braked longer than ``max_hold_s``; otherwise 1 and one line per failed vehicle."""
+    lines = [o.line(max_hold_s) for o in outcomes if o.failure is not None]
+    return (1, "; ".join(lines)) if lines else (0, "ok")

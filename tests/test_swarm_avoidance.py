@@ -1,140 +1,149 @@
-"""The swarm's avoidance, transit and slot outcome, proved in pure closed loop (no SITL, no clock).
-
-The closed loop is the study's (``sim_bridge/study/closed_loop.py``): the app's batch control path flies the
-project's batch plant, here with every vehicle's transit to its slot as the reference and the avoidance
-between the path and the plant. Dead time is emulated both ways: the plant's command latency delays each
-setpoint, and the path and the avoidance see positions some steps old. Nominal: 20 ms of setpoint latency and
-10 ms of position age; "4x" (a loaded machine) 80 ms and 40 ms. Scenarios fly side by side in one batch, 1 km
-apart (beyond every neighbour radius), so each is its own swarm.
+"""The swarm's avoidance, transit and slot outcome: pure checks, and proof in the pure closed loop of
+:mod:`sim_bridge.bench.avoidance` (the app's batch control path flying the batch plant, with setpoints delayed
+and positions aged; no SITL, no clock).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
-from esaf2c_offboard.config import SwarmConfig
-from esaf2c_offboard.control import AXES, make_batch_controller
-from esaf2c_offboard.control.limits import VelocityLimits
-from esaf2c_offboard.control.path import BatchControlPath, PathSettings
 from esaf2c_offboard.swarm.avoidance import AvoidanceSettings, avoid
 from esaf2c_offboard.swarm.formation import (
     SlotFailure,
     SlotTracker,
     home_conflicts,
-    separations,
     swarm_exit,
     transit_duration_s,
     transit_reference,
 )
-from sim_bridge.autopilot.plant import QuadrotorBatch
-from sim_bridge.world.environment import EnvironmentConfig
-from sim_bridge.world.params import VehicleParams
-
-DT_S = 0.01
-CONTROLLER = "esaf2c"
-LATENCY_S, AGE_STEPS = 0.02, 1          # nominal dead time: setpoint latency, position age (steps of DT_S)
-MIN_SEP_M = 1.5
-LIMITS = VelocityLimits(2.0, 1.0, 0.7)
-TRANSIT_MPS, TRANSIT_MPS2 = 1.5, 0.5
-SETTINGS = AvoidanceSettings(radius_m=MIN_SEP_M, limits=LIMITS, period_s=DT_S)
-TOLERANCE_M, MAX_HOLD_S, SETTLE_S = 0.3, 10.0, 6.0
+from sim_bridge.bench.avoidance import MIN_SEP_M, Result, Scenario, fly, grid
 
 
-@dataclass
-class Scenario:
-    """Spawns and slots (n, 3) NED m, the dead-time factor, vehicles held at rest (a failsafe), the north fence."""
-
-    spawn: np.ndarray
-    slots: np.ndarray
-    scale: int = 1
-    held: tuple[int, ...] = ()
-    fence_north_m: float = math.inf
+def permuted(seed: int) -> np.ndarray:
+    """A 4 x 4 grid's slots (4 m apart) in a seeded random order."""
+    g = grid(16)
+    return g[np.random.default_rng(seed).permutation(16)]
 
 
-@dataclass
-class Result:
-    """A scenario's least separation over the flight (m), its largest tracking error (m) and its outcomes."""
-
-    least_m: float
-    max_error_m: float
-    exit: tuple[int, str]
-    reached: list[bool]
-    failures: dict[int, SlotFailure]
-    miss_m: np.ndarray
-
-
-def grid(n: int, spacing_m: float = 4.0) -> np.ndarray:
-    """n points of a grid ceil(sqrt(n)) columns wide, ``spacing_m`` apart, at 1 m altitude (NED m)."""
-    cols = math.ceil(math.sqrt(n))
-    return np.array([[(i // cols) * spacing_m, (i % cols) * spacing_m, -1.0] for i in range(n)])
+HEAD_ON = (np.array([[0.0, 0.0, -1.0], [8.0, 0.0, -1.0]]), np.array([[8.0, 0.0, -1.0], [0.0, 0.0, -1.0]]))
+FOUR_WAY = (np.array([[6.0, 0.0, -1.0], [0.0, 6.0, -1.0], [-6.0, 0.0, -1.0], [0.0, -6.0, -1.0]]),
+            np.array([[-6.0, 0.0, -1.0], [0.0, -6.0, -1.0], [6.0, 0.0, -1.0], [0.0, 6.0, -1.0]]))
+SCENARIOS = {
+    "head_on_1x": Scenario(*HEAD_ON, 1),
+    "head_on_4x": Scenario(*HEAD_ON, 4),
+    "four_way_1x": Scenario(*FOUR_WAY, 1),
+    "four_way_4x": Scenario(*FOUR_WAY, 4),
+    "grid_seed2": Scenario(grid(16), permuted(2), 4),
+    "blocked": Scenario(grid(4), grid(4) + np.array([[0.0, 8.0, 0.0]] * 3 + [[20.0, 0.0, 0.0]]), 1, held=(1,),
+                        fence_north_m=10.0),
+}
 
 
-def fly(scenarios: list[Scenario]) -> list[Result]:
-    """Fly every scenario in one lockstep batch until every transit has ended plus ``SETTLE_S``."""
-    sizes = [len(s.spawn) for s in scenarios]
-    owner = np.repeat(np.arange(len(scenarios)), sizes)
-    shift = np.zeros((len(owner), 3))
-    shift[:, 0] = owner * 1000.0
-    spawn = np.concatenate([s.spawn for s in scenarios]) + shift
-    slots = np.concatenate([s.slots for s in scenarios]) + shift
-    fence = np.concatenate([np.full(len(s.spawn), s.fence_north_m) for s in scenarios]) + shift[:, 0]
-    n = len(owner)
-    scale = np.repeat([s.scale for s in scenarios], sizes)
-    held = np.zeros(n, dtype=bool)
-    held[[int(np.sum(sizes[:k])) + i for k, s in enumerate(scenarios) for i in s.held]] = True
-    latency_s, age = LATENCY_S * scale, AGE_STEPS * scale
-    params = [dataclasses.replace(VehicleParams(), cmd_latency_s=round(lat, 3)) for lat in latency_s]
-    quad = QuadrotorBatch(params, EnvironmentConfig(), list(range(n)), pos_ned_m=spawn)
-    settings = PathSettings(limits=LIMITS, max_accel_mps2=SETTINGS.max_accel_mps2, predict_s=0.0, period_s=DT_S)
-    plans = [[(slice(0, n), make_batch_controller(CONTROLLER, a, n))] for a in AXES]
-    path = BatchControlPath(settings, plans, n)
-    dead = np.repeat((latency_s + age * DT_S)[:, None], 3, axis=1)
-    path.predictor.set_model(np.ones((n, 3)), np.full((n, 3), 0.3), dead)
+@pytest.fixture(scope="module")
+def flown() -> dict[str, Result]:
+    """Every scenario, flown once in one batch (30 vehicles)."""
+    return dict(zip(SCENARIOS, fly(list(SCENARIOS.values()))))
 
-    def reference(t_s: float, lead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ref, vel = transit_reference(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, t_s + lead_s[:, 0])
-        beyond = ref[:, 0] > fence
-        ref[:, 0] = np.minimum(ref[:, 0], fence)
-        vel[beyond] = 0.0
-        return ref, vel
 
-    steps = int((transit_duration_s(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2).max() + SETTLE_S) / DT_S)
-    lag = int(age.max()) + 1
-    pos_hist = np.repeat(quad.pos_ned_m[None], lag, axis=0)
-    vel_hist = np.zeros((lag, n, 3))
-    rows = np.arange(n)
-    tracker = SlotTracker(n, TOLERANCE_M, MAX_HOLD_S)
-    least = np.full(len(scenarios), np.inf)
-    max_err = np.zeros(len(scenarios))
-    flying = np.ones(n, dtype=bool)
-    for k in range(steps):
-        t = k * DT_S
-        pos_hist[k % lag], vel_hist[k % lag] = quad.pos_ned_m, quad.vel_ned_mps
-        seen = (k - np.minimum(age, k)) % lag
-        pos, vel = pos_hist[seen, rows], vel_hist[seen, rows]
-        sent = path.last.copy()
-        out = path.step(pos, vel, t, reference)
-        step = avoid(pos, vel, out.u_raw, sent, flying, SETTINGS, latency_s, age * DT_S)
-        u = np.where(held[:, None], 0.0, step.u_safe)
-        path.last[:] = u
-        quad.step(u, DT_S)
-        true = quad.pos_ned_m
-        _, near = separations(true, quad.vel_ned_mps, flying, MIN_SEP_M, 0.0)
-        np.minimum.at(least, owner, near)
-        np.maximum.at(max_err, owner, np.linalg.norm(out.e, axis=1))
-        tracker.update(flying, t, true, slots, DT_S, held, step.adjusted)
-    outcomes = tracker.outcomes()
-    results = []
-    for k in range(len(scenarios)):
-        mine = [o for o in outcomes if owner[o.vehicle] == k]
-        first = mine[0].vehicle
-        mine = [dataclasses.replace(o, vehicle=o.vehicle - first) for o in mine]
-        results.append(Result(float(least[k]), float(max_err[k]), swarm_exit(mine, MAX_HOLD_S),
-                              [o.reached for o in mine], {o.vehicle: o.failure for o in mine if o.failure},
-                              quad.pos_ned_m[owner == k] - slots[owner == k]))
-    return results
+@pytest.mark.parametrize("name", [k for k in SCENARIOS if k != "blocked"])
+def test_every_vehicle_reaches_its_slot_and_keeps_its_separation(flown: dict[str, Result], name: str) -> None:
+    r = flown[name]
+    assert r.exit == (0, "ok"), f"{name}: {r.exit[1]}; misses {np.round(r.miss_m, 2).tolist()}"
+    assert all(r.reached)
+    assert r.least_m >= 0.8 * MIN_SEP_M, f"{name}: least separation {r.least_m:.2f} m"
+
+
+@pytest.mark.parametrize("name", ["head_on_1x", "head_on_4x"])
+def test_a_head_on_pair_passes_within_the_runaway_error_bound(flown: dict[str, Result], name: str) -> None:
+    assert flown[name].max_error_m < 5.0, f"{name}: tracking error {flown[name].max_error_m:.1f} m"
+
+
+def test_a_held_vehicle_and_a_slot_beyond_the_fence_are_named_and_the_others_arrive(flown: dict[str, Result]) -> None:
+    r = flown["blocked"]
+    code, reason = r.exit
+    assert code == 1
+    assert "vehicle 1:" in reason and "vehicle 3: slot not reached" in reason
+    assert "vehicle 0" not in reason and "vehicle 2" not in reason
+    assert r.reached == [True, False, True, False]
+    assert r.failures[3] is SlotFailure.NOT_REACHED
+
+
+SETTINGS = AvoidanceSettings(radius_m=MIN_SEP_M)
+
+
+def test_a_head_on_pair_turns_each_to_its_own_right_and_slows() -> None:
+    pos = np.array([[0.0, 0.0, -1.0], [4.0, 0.0, -1.0]])
+    vel = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    step = avoid(pos, vel, vel, vel, np.ones(2, dtype=bool), SETTINGS)
+    assert step.adjusted.tolist() == [True, True]
+    north_bound, south_bound = step.u_safe
+    assert north_bound[1] > 0.03 and south_bound[1] < -0.03  # east for the one flying north, west for the other
+                                                              # (a 0.04 m/s slew step from the last setpoint)
+    assert north_bound[0] < 1.0 and south_bound[0] > -1.0
+    np.testing.assert_allclose(north_bound, -south_bound, atol=1e-12)
+
+
+def test_vehicles_clear_of_each_other_get_the_path_shaping_unchanged() -> None:
+    pos = grid(9, 10.0)
+    ask = np.tile([[3.0, 0.0, 0.0]], (9, 1))
+    last = np.tile([[0.5, 0.0, 0.0]], (9, 1))
+    step = avoid(pos, last, ask, last, np.ones(9, dtype=bool), SETTINGS)
+    assert not step.adjusted.any()
+    np.testing.assert_allclose(step.u_safe, [[0.54, 0.0, 0.0]] * 9)   # slewed 4 m/s^2 x 0.01 s from the last
+
+
+def test_two_vehicles_at_one_spot_part_east_and_west_by_index_and_a_nan_ask_holds() -> None:
+    pos = np.zeros((3, 3))
+    pos[2] = (50.0, 0.0, 0.0)
+    ask = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [np.nan, 0.0, 0.0]])
+    last = np.zeros((3, 3))
+    step = avoid(pos, last, ask, last, np.ones(3, dtype=bool), SETTINGS)
+    assert step.u_safe[0, 1] > 0.0 > step.u_safe[1, 1]
+    np.testing.assert_array_equal(step.u_safe[2], [0.0, 0.0, 0.0])
+
+
+def test_an_old_position_and_a_long_dead_time_act_earlier() -> None:
+    pos = np.array([[0.0, 0.0, -1.0], [6.0, 0.0, -1.0]])
+    vel = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    fresh = avoid(pos, vel, vel, vel, np.ones(2, dtype=bool), dataclasses.replace(SETTINGS, horizon_s=1.5))
+    late = avoid(pos, vel, vel, vel, np.ones(2, dtype=bool), dataclasses.replace(SETTINGS, horizon_s=1.5), 0.3, 0.2)
+    assert not fresh.adjusted.any() and late.adjusted.all()
+
+
+def test_the_transit_cruises_at_its_speed_and_stops_at_the_slot() -> None:
+    start = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
+    slot = np.array([[10.0, 0.0, -1.0], [0.2, 0.0, -1.0]])
+    total = transit_duration_s(start, slot, 1.0, 0.5)
+    assert total[0] == pytest.approx(12.0)               # 10 m at 1 m/s plus the ramps' 2 s
+    pos, vel = transit_reference(start, slot, 1.0, 0.5, 6.0)
+    np.testing.assert_allclose(pos[0], [5.0, 0.0, -1.0])
+    np.testing.assert_allclose(vel[0], [1.0, 0.0, 0.0])
+    assert vel[1, 0] == 0.0 and pos[1, 0] == pytest.approx(0.2)   # a short leg: a triangle, done by then
+    end, still = transit_reference(start, slot, 1.0, 0.5, np.array([30.0, 30.0]))
+    np.testing.assert_allclose(end, slot)
+    np.testing.assert_array_equal(still, 0.0)
+
+
+def test_vehicles_reporting_one_home_are_named_with_their_homes() -> None:
+    homes = [(47.3977420, 8.5455940, 488.0), (47.3977420, 8.5455940, 488.4), (47.3977420, 8.5456470, 488.0)]
+    lines = home_conflicts(homes, 1.5)
+    assert len(lines) == 1
+    assert lines[0].startswith("vehicles 0 and 1 report homes 0.00 m apart") and "47.3977420, 8.5455940" in lines[0]
+    assert home_conflicts(homes[::2], 1.5) == []
+
+
+def test_a_vehicle_braked_longer_than_max_hold_fails_even_at_its_slot() -> None:
+    tracker = SlotTracker(2, 0.3, 10.0)
+    slots = np.zeros((2, 3))
+    both = np.ones(2, dtype=bool)
+    for k in range(1200):
+        tracker.update(both, k * 0.01, slots + [[0.1, 0.0, 0.0], [0.0, 0.0, 0.0]], slots, 0.01,
+                       np.array([False, k < 1100]), np.array([k < 50, False]))
+    first, second = tracker.outcomes()
+    assert first.reached and first.failure is None and first.time_to_slot_s == 0.0 and first.avoid_steps == 50
+    assert second.failure is SlotFailure.HELD and second.held_s == pytest.approx(11.0)
+    assert swarm_exit([first, second], 10.0) == (1, "vehicle 1: braked 11.0 s, over swarm.max_hold_s = 10 s")
+    assert swarm_exit([first], 10.0) == (0, "ok")

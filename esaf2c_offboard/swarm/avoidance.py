@@ -41,8 +41,8 @@ Decisions:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from functools import lru_cache
+from dataclasses import dataclass, field
+from functools import cache
 from itertools import combinations
 
 import numpy as np
@@ -65,7 +65,7 @@ class AvoidanceSettings:
     neighbours: int = 6
     right_turn_rad: float = 0.26
     vertical_weight: float = 3.0
-    limits: VelocityLimits = VelocityLimits()
+    limits: VelocityLimits = field(default_factory=VelocityLimits)
     max_accel_mps2: float = 4.0
     period_s: float = 0.01
 
@@ -77,10 +77,9 @@ class AvoidanceSettings:
                    vehicle.max_accel_mps2, period_s)
 
     @property
-    def reach_m(self) -> float:
-        """The distance beyond which two vehicles cannot meet within the horizon at full speed (m)."""
-        return self.radius_m + self.margin_m + 2.0 * self.horizon_s * max(self.limits.xy_mps, self.limits.up_mps,
-                                                                           self.limits.down_mps)
+    def top_speed_mps(self) -> float:
+        """The fastest a vehicle may fly in any direction within the limits (m/s)."""
+        return math.hypot(self.limits.xy_mps, max(self.limits.up_mps, self.limits.down_mps))
 
 
 @dataclass(frozen=True)
@@ -120,9 +119,10 @@ def avoid(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, u_raw_ned_mps: np.ndar
            + np.broadcast_to(np.asarray(age_s, dtype=float), (n,)))[idx]
     v = vel_ned_mps[idx]
     p = pos_ned_m[idx] + v * tau[:, None]
-    nb, valid = _neighbours(p, min(s.neighbours, len(idx) - 1), s.reach_m)
+    nb, d2 = _neighbours(p, min(s.neighbours, len(idx) - 1))
     grow = 0.5 * s.max_accel_mps2 * tau * tau
     radius = s.radius_m + s.margin_m + grow[:, None] + grow[nb]
+    valid = d2 < (radius + 2.0 * s.horizon_s * s.top_speed_mps) ** 2   # the others cannot meet it within the horizon
     normal, point = _orca_planes(p, v, nb, radius, s, idx)
     bound = np.where(valid, np.einsum("mkc,mkc->mk", normal, point), -np.inf)
     pref = pref[idx]
@@ -149,8 +149,8 @@ def avoid(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, u_raw_ned_mps: np.ndar
     return AvoidanceStep(u, adjusted, unresolved)
 
 
-def _neighbours(p: np.ndarray, k: int, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Each row's k nearest other rows (M, k) and whether each is within ``reach_m`` (M, k), from the Gram matrix
+def _neighbours(p: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's k nearest other rows (M, k) and their squared distances (M, k; m^2), from the Gram matrix
     about the mean (as :func:`~.formation.separations`)."""
     q = p - p.mean(axis=0)
     g = q @ q.T
@@ -158,7 +158,7 @@ def _neighbours(p: np.ndarray, k: int, reach_m: float) -> tuple[np.ndarray, np.n
     d2 = sq[:, None] + sq[None, :] - 2.0 * g
     np.fill_diagonal(d2, np.inf)
     nb = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < len(p) - 1 else np.argsort(d2, axis=1)[:, :k]
-    return nb, np.take_along_axis(d2, nb, axis=1) < reach_m * reach_m
+    return nb, np.take_along_axis(d2, nb, axis=1)
 
 
 def _orca_planes(p: np.ndarray, v: np.ndarray, nb: np.ndarray, radius: np.ndarray, s: AvoidanceSettings,
@@ -214,7 +214,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _subsets(k: int) -> tuple[np.ndarray, np.ndarray]:
     """The pairs (P, 2) and triples (T, 3) of k half-spaces."""
     pairs = np.array(list(combinations(range(k), 2)), dtype=int).reshape(-1, 2)

@@ -15,6 +15,7 @@ from esaf2c_offboard.swarm.formation import (
     SlotFailure,
     SlotTracker,
     home_conflicts,
+    separations,
     swarm_exit,
     transit_duration_s,
     transit_reference,
@@ -37,7 +38,7 @@ SCENARIOS = {
     "four_way_1x": Scenario(*FOUR_WAY, 1),
     "four_way_4x": Scenario(*FOUR_WAY, 4),
     "grid_seed2": Scenario(grid(16), permuted(2), 4),
-    "blocked": Scenario(grid(4), grid(4) + np.array([[0.0, 8.0, 0.0]] * 3 + [[20.0, 0.0, 0.0]]), 1, held=(1,),
+    "blocked": Scenario(grid(4), grid(4) + np.array([[0.0, -8.0, 0.0]] * 3 + [[20.0, -8.0, 0.0]]), 1, held=(1,),
                         fence_north_m=10.0),
 }
 
@@ -147,3 +148,13 @@ def test_a_vehicle_braked_longer_than_max_hold_fails_even_at_its_slot() -> None:
     assert second.failure is SlotFailure.HELD and second.held_s == pytest.approx(11.0)
     assert swarm_exit([first, second], 10.0) == (1, "vehicle 1: braked 11.0 s, over swarm.max_hold_s = 10 s")
     assert swarm_exit([first], 10.0) == (0, "ok")
+
+
+def test_the_guard_predicts_from_positions_carried_over_their_age() -> None:
+    pos = np.array([[0.0, 0.0, -1.0], [4.0, 0.0, -1.0]])
+    vel = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    flying = np.ones(2, dtype=bool)
+    fresh, least = separations(pos, vel, flying, 1.5, 1.0)
+    late, least_late = separations(pos, vel, flying, 1.5, 1.0, np.array([0.4, 0.4]))
+    assert not fresh.any() and late.all()           # 4 m closing at 2 m/s: 2 m in 1 s; 1.2 m from 0.4 s later
+    np.testing.assert_allclose([least, least_late], 4.0)

@@ -49,10 +49,14 @@ def formation_slots(cfg: SwarmConfig, n: int) -> list[Vec3]:
 
 
 def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarray, min_m: np.ndarray | float,
-                horizon_s: float) -> tuple[np.ndarray, np.ndarray]:
+                horizon_s: float, lead_s: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Every flying vehicle against every other (rows of (N, 3) common-frame arrays), in one pass: whether a
     closest approach within ``horizon_s`` (both moving straight at their velocities) comes under its ``min_m``
     (one, or (N,)), and the least distance now (m; inf with no other vehicle flying). Both (N,).
+
+    ``lead_s`` (one, or (N,)): each position's age plus the dead time before a brake acts, s; the prediction
+    starts from the positions carried that far at their velocities, so a late step does not let a pair creep
+    closer (the least distance "now" stays that of the measured positions).
 
     The closest approach of a pair is at t = clip(-dp.dv / dv.dv, 0, horizon), its squared distance
     dp.dp + 2 t dp.dv + t^2 dv.dv. The three pair products come from Gram matrices,
@@ -64,7 +68,9 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     if len(idx) < 2:
         return conflict, least
     p, v = pos_ned_m[idx], vel_ned_mps[idx]
-    p = p - p.mean(axis=0)
+    now = p - p.mean(axis=0)
+    lead = np.broadcast_to(np.asarray(lead_s, dtype=float), (n,))[idx]
+    p = now + v * lead[:, None] if np.any(lead) else now
     gp, gv, gx = p @ p.T, v @ v.T, p @ v.T   # gx[i, j] = pi.vj
     sp, sv, sx = gp.diagonal(), gv.diagonal(), gx.diagonal()
     pp = sp[:, None] + sp[None, :] - 2.0 * gp
@@ -73,6 +79,10 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     t = np.clip(-pv / np.where(vv > 0.0, vv, 1.0), 0.0, horizon_s)
     ahead = pp + t * (2.0 * pv + t * vv)
     np.fill_diagonal(ahead, np.inf)
+    if p is not now:
+        g = now @ now.T
+        d = g.diagonal()
+        pp = d[:, None] + d[None, :] - 2.0 * g
     np.fill_diagonal(pp, np.inf)
     limit = np.broadcast_to(min_m, (n,))[idx]
     conflict[idx] = (ahead < (limit * limit)[:, None]).any(axis=1)
@@ -96,34 +106,65 @@ def home_conflicts(homes: Sequence[tuple[float, float, float]], min_m: float) ->
     return lines
 
 
-def transit_reference(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps: float, accel_mps2: float,
-                      t_s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each vehicle's reference (N, 3) from its start to its slot, ``t_s`` (one, or (N,)) s after the transit began:
-    a straight line at the cruise ``speed_mps``, reached and left at ``accel_mps2`` (a trapezoid; a triangle when
-    the leg is short), then the slot. Position m and velocity m/s, NED. A far slot is flown to at a speed the
-    vehicle follows, so its error (and its controller's output) stays small and no runaway check trips."""
-    start = np.asarray(start_ned_m, dtype=float)
-    leg = np.asarray(slot_ned_m, dtype=float) - start
-    length = np.linalg.norm(leg, axis=1)
-    cruise = np.minimum(speed_mps, np.sqrt(accel_mps2 * length))   # the triangle's peak when the leg is short
-    ramp = cruise / accel_mps2                                      # s
-    total = np.where(cruise > 0.0, length / np.where(cruise > 0.0, cruise, 1.0) + ramp, 0.0)
-    t = np.clip(np.broadcast_to(np.asarray(t_s, dtype=float), length.shape), 0.0, total)
+def _leg(length_m: np.ndarray, speed_mps: float, accel_mps2: float,
+         t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A trapezoid along each leg (N,): distance (m) and speed (m/s) ``t_s`` (N,) s after its start, and its
+    duration (s); a triangle when the leg is too short to reach ``speed_mps``."""
+    cruise = np.minimum(speed_mps, np.sqrt(accel_mps2 * length_m))
+    ramp = cruise / accel_mps2
+    total = np.where(cruise > 0.0, length_m / np.where(cruise > 0.0, cruise, 1.0) + ramp, 0.0)
+    t = np.clip(t_s, 0.0, total)
     up = np.minimum(t, ramp)
     down = np.clip(t - (total - ramp), 0.0, ramp)
-    dist = 0.5 * accel_mps2 * up * up + cruise * (np.minimum(t, total - ramp) - up) + (cruise * down
-                                                                                      - 0.5 * accel_mps2 * down * down)
+    dist = (0.5 * accel_mps2 * up * up + cruise * (np.minimum(t, total - ramp) - up)
+            + cruise * down - 0.5 * accel_mps2 * down * down)
     speed = np.where(t < ramp, accel_mps2 * t, np.where(t > total - ramp, accel_mps2 * (total - t), cruise))
+    return dist, np.where(t_s < total, speed, 0.0), total
+
+
+def transit_reference(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps: float, accel_mps2: float,
+                      t_s: float | np.ndarray, up_m: np.ndarray | float = 0.0,
+                      climb_mps: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Each vehicle's reference (N, 3) from its start to its slot, ``t_s`` (one, or (N,)) s after the transit began:
+    up ``up_m`` (one, or (N,); its transit layer), a straight line at the cruise ``speed_mps``, down to the slot;
+    each leg a trapezoid reached and left at ``accel_mps2`` (the vertical ones at ``climb_mps``, default the
+    cruise speed), then the slot. Position m and velocity m/s, NED. A far slot is flown to at a speed the vehicle
+    follows, so its error (and its controller's output) stays small and no runaway check trips."""
+    start = np.asarray(start_ned_m, dtype=float)
+    leg = np.asarray(slot_ned_m, dtype=float) - start
+    n = len(start)
+    t = np.broadcast_to(np.asarray(t_s, dtype=float), (n,))
+    rise = np.broadcast_to(np.asarray(up_m, dtype=float), (n,))
+    vz = speed_mps if climb_mps is None else climb_mps
+    climb, climb_v, t1 = _leg(rise, vz, accel_mps2, t)
+    length = np.linalg.norm(leg, axis=1)
+    dist, speed, t2 = _leg(length, speed_mps, accel_mps2, t - t1)
+    drop, drop_v, _ = _leg(rise, vz, accel_mps2, t - t1 - t2)
     unit = leg / np.where(length > 0.0, length, 1.0)[:, None]
-    return start + dist[:, None] * unit, speed[:, None] * unit
+    pos = start + dist[:, None] * unit
+    pos[:, 2] -= climb - drop
+    vel = speed[:, None] * unit
+    vel[:, 2] += np.where(t < t1, -climb_v, drop_v)
+    return pos, vel
 
 
-def transit_duration_s(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps: float,
-                       accel_mps2: float) -> np.ndarray:
+def transit_duration_s(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps: float, accel_mps2: float,
+                       up_m: np.ndarray | float = 0.0, climb_mps: float | None = None) -> np.ndarray:
     """How long each vehicle's :func:`transit_reference` takes (N,), s."""
-    length = np.linalg.norm(np.asarray(slot_ned_m, dtype=float) - np.asarray(start_ned_m, dtype=float), axis=1)
-    cruise = np.minimum(speed_mps, np.sqrt(accel_mps2 * length))
-    return np.where(cruise > 0.0, length / np.where(cruise > 0.0, cruise, 1.0) + cruise / accel_mps2, 0.0)
+    start = np.asarray(start_ned_m, dtype=float)
+    length = np.linalg.norm(np.asarray(slot_ned_m, dtype=float) - start, axis=1)
+    rise = np.broadcast_to(np.asarray(up_m, dtype=float), length.shape)
+    never = np.full(length.shape, np.inf)
+    vz = speed_mps if climb_mps is None else climb_mps
+    return 2.0 * _leg(rise, vz, accel_mps2, never)[2] + _leg(length, speed_mps, accel_mps2, never)[2]
+
+
+def transit_layers_m(n: int, layers: int, spacing_m: float) -> np.ndarray:
+    """Each vehicle's transit layer above its slot's altitude (N,), m: vehicle i flies ``(i % layers) x spacing_m``
+    up, so half the crossing pairs of a grid (its reversal's every pair) meet a layer apart. Decision: by index
+    (deterministic, no planning); ``spacing_m`` above the avoidance's radius keeps two layers out of each other's
+    way."""
+    return (np.arange(n) % layers) * spacing_m
 
 
 class SlotFailure(Enum):

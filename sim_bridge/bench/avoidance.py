@@ -105,7 +105,7 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
     dead = np.repeat((latency_s + age * DT_S)[:, None], 3, axis=1)
     path.predictor.set_model(np.ones((n, 3)), np.full((n, 3), 0.3), dead)
 
-    def reference(t_s: float, lead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def reference(t_s: float | np.ndarray, lead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ref, vel = transit_reference(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, t_s + lead_s[:, 0])
         beyond = ref[:, 0] > fence
         ref[:, 0] = np.minimum(ref[:, 0], fence)
@@ -132,6 +132,7 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
         step = avoid(pos, vel, out.u_raw, sent, flying, SETTINGS, latency_s, age * DT_S)
         u = np.where(held[:, None], 0.0, step.u_safe)
         path.last[:] = u
+        path.predictor.newest[:] = u   # the setpoints in flight are the ones sent, not the path's
         quad.step(u, DT_S)
         true = quad.pos_ned_m
         _, near = separations(true, quad.vel_ned_mps, flying, MIN_SEP_M, 0.0)

@@ -246,6 +246,9 @@ class SwarmConfig:
                                         "times a horizontal one (1 = isotropic)")
     transit_speed_mps: float = _opt(0.8, 0.05, 20.0, doc="cruise speed of the transit to a slot, m/s")
     transit_accel_mps2: float = _opt(0.5, 0.05, 20.0, doc="acceleration of the transit's reference, m/s^2")
+    transit_layers: int = _opt(2, 1, 10, doc="transit: vehicle i flies (1 + i % layers) x transit_layer_m above its "
+                               "slot (keep the top under failsafe.fence_alt_max_m)")
+    transit_layer_m: float = _opt(1.8, 0.0, 100.0, doc="transit: height between layers, m (over the avoidance radius)")
     slot_tolerance_m: float = _opt(0.3, 0.01, 100.0, doc="a vehicle within this of its slot has reached it, m")
     max_hold_s: float = _opt(10.0, 0.0, 3600.0, lo_open=True, doc="braked longer than this in all = failed, s")
     on_vehicle_failsafe: str = _opt("own", choices=("own", "land_all"), doc="a vehicle's failsafe: itself or all")

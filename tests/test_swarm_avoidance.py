@@ -18,6 +18,7 @@ from esaf2c_offboard.swarm.formation import (
     separations,
     swarm_exit,
     transit_duration_s,
+    transit_layers_m,
     transit_reference,
 )
 from sim_bridge.bench.avoidance import MIN_SEP_M, Result, Scenario, fly, grid
@@ -37,7 +38,8 @@ SCENARIOS = {
     "head_on_4x": Scenario(*HEAD_ON, 4),
     "four_way_1x": Scenario(*FOUR_WAY, 1),
     "four_way_4x": Scenario(*FOUR_WAY, 4),
-    "grid_seed2": Scenario(grid(16), permuted(2), 4),
+    "grid_reversed": Scenario(grid(16), grid(16)[::-1].copy(), 4, layers=2),
+    **{f"grid_seed{k}": Scenario(grid(16), permuted(k), 4, layers=2) for k in (1, 2, 3)},
     "blocked": Scenario(grid(4), grid(4) + np.array([[0.0, -8.0, 0.0]] * 3 + [[20.0, -8.0, 0.0]]), 1, held=(1,),
                         fence_north_m=10.0),
 }
@@ -45,10 +47,11 @@ SCENARIOS = {
 
 @pytest.fixture(scope="module")
 def flown() -> dict[str, Result]:
-    """Every scenario, flown once in one batch (30 vehicles)."""
+    """Every scenario, flown once in one batch (78 vehicles; a minute on a quiet machine, minutes on a loaded one)."""
     return dict(zip(SCENARIOS, fly(list(SCENARIOS.values()))))
 
 
+@pytest.mark.timeout(900)
 @pytest.mark.parametrize("name", [k for k in SCENARIOS if k != "blocked"])
 def test_every_vehicle_reaches_its_slot_and_keeps_its_separation(flown: dict[str, Result], name: str) -> None:
     r = flown[name]
@@ -158,3 +161,17 @@ def test_the_guard_predicts_from_positions_carried_over_their_age() -> None:
     late, least_late = separations(pos, vel, flying, 1.5, 1.0, np.array([0.4, 0.4]))
     assert not fresh.any() and late.all()           # 4 m closing at 2 m/s: 2 m in 1 s; 1.2 m from 0.4 s later
     np.testing.assert_allclose([least, least_late], 4.0)
+
+
+def test_a_layered_transit_climbs_crosses_and_comes_down_to_the_slot() -> None:
+    start = np.array([[0.0, 0.0, -1.0], [0.0, 4.0, -1.0]])
+    slot = np.array([[8.0, 4.0, -1.0], [8.0, 0.0, -1.0]])
+    up = transit_layers_m(2, 2, 2.0)
+    np.testing.assert_array_equal(up, [2.0, 4.0])
+    total = transit_duration_s(start, slot, 1.0, 0.5, up, 0.5)
+    assert total[1] - total[0] == pytest.approx(2 * 2.0 / 0.5)   # 2 m more up and down at 0.5 m/s
+    mid, _ = transit_reference(start, slot, 1.0, 0.5, total / 2, up, 0.5)
+    np.testing.assert_allclose(mid[:, 2], [-3.0, -5.0])
+    end, still = transit_reference(start, slot, 1.0, 0.5, total, up, 0.5)
+    np.testing.assert_allclose(end, slot, atol=1e-12)
+    np.testing.assert_array_equal(still, 0.0)

@@ -254,7 +254,7 @@ def _closest(want: np.ndarray, normal: np.ndarray, bound: np.ndarray) -> tuple[n
         usable.append(ok)
     cand = np.concatenate(cands, axis=1)
     ok = np.concatenate(usable, axis=1)
-    worst = (b[:, None, :] - np.einsum("mcd,mkd->mck", cand, normal)).max(axis=2)
+    worst = (b[:, None, :] - cand @ normal.transpose(0, 2, 1)).max(axis=2)
     gap = cand - want[:, None, :]
     dist = np.where(ok & (worst <= 1e-9), np.einsum("mcd,mcd->mc", gap, gap), np.inf)
     left = ~np.isfinite(dist.min(axis=1))

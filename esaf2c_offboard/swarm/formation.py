@@ -160,11 +160,13 @@ def transit_duration_s(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mp
 
 
 def transit_layers_m(n: int, layers: int, spacing_m: float) -> np.ndarray:
-    """Each vehicle's transit layer above its slot's altitude (N,), m: vehicle i flies ``(i % layers) x spacing_m``
-    up, so half the crossing pairs of a grid (its reversal's every pair) meet a layer apart. Decision: by index
-    (deterministic, no planning); ``spacing_m`` above the avoidance's radius keeps two layers out of each other's
-    way."""
-    return (np.arange(n) % layers) * spacing_m
+    """Each vehicle's transit height above its slot's altitude (N,), m: vehicle i flies ``(1 + i % layers) x
+    spacing_m`` up. Decision: by index (deterministic, no planning), and never at the slots' own height, so a
+    vehicle in transit passes over those already at their slots and meets only a share of the others (a 4 x 4
+    grid's reversal, every pair meeting in the middle, jammed in one layer and in two layers counted from the
+    slots' height, and reached every slot this way); ``spacing_m`` above the avoidance's radius keeps two layers
+    out of each other's way."""
+    return (1 + np.arange(n) % layers) * spacing_m
 
 
 class SlotFailure(Enum):

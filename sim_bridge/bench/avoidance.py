@@ -33,6 +33,7 @@ from esaf2c_offboard.swarm.formation import (
     separations,
     swarm_exit,
     transit_duration_s,
+    transit_layers_m,
     transit_reference,
 )
 from sim_bridge.autopilot.plant import QuadrotorBatch
@@ -47,7 +48,7 @@ CONTROLLER = "esaf2c"
 LATENCY_S, AGE_STEPS = 0.02, 1          # nominal dead time: setpoint latency, position age (steps of DT_S)
 MIN_SEP_M = 1.5
 LIMITS = VelocityLimits(2.0, 1.0, 0.7)
-TRANSIT_MPS, TRANSIT_MPS2 = 1.5, 0.5
+TRANSIT_MPS, TRANSIT_MPS2, LAYER_M = 1.5, 0.5, 1.8
 SETTINGS = AvoidanceSettings(radius_m=MIN_SEP_M, limits=LIMITS, period_s=DT_S)
 TOLERANCE_M, MAX_HOLD_S = 0.3, 10.0
 HOLD_S, SETTLE_MAX_S = 2.0, 25.0        # the flight ends once every vehicle held its slot this long, or this late
@@ -55,13 +56,15 @@ HOLD_S, SETTLE_MAX_S = 2.0, 25.0        # the flight ends once every vehicle hel
 
 @dataclass
 class Scenario:
-    """Spawns and slots (n, 3) NED m, the dead-time factor, vehicles held at rest (a failsafe), the north fence."""
+    """Spawns and slots (n, 3) NED m, the dead-time factor, vehicles held at rest (a failsafe), the north fence, the
+    transit layers (``LAYER_M`` apart)."""
 
     spawn: np.ndarray
     slots: np.ndarray
     scale: int = 1
     held: tuple[int, ...] = ()
     fence_north_m: float = math.inf
+    layers: int = 1
 
 
 @dataclass
@@ -93,6 +96,7 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
     slots = np.concatenate([s.slots for s in scenarios]) + shift
     fence = np.concatenate([np.full(len(s.spawn), s.fence_north_m) for s in scenarios]) + shift[:, 0]
     n = len(owner)
+    up = np.concatenate([transit_layers_m(len(s.spawn), s.layers, LAYER_M) for s in scenarios])
     scale = np.repeat([s.scale for s in scenarios], sizes)
     held = np.zeros(n, dtype=bool)
     held[[int(np.sum(sizes[:k])) + i for k, s in enumerate(scenarios) for i in s.held]] = True
@@ -106,13 +110,13 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
     path.predictor.set_model(np.ones((n, 3)), np.full((n, 3), 0.3), dead)
 
     def reference(t_s: float | np.ndarray, lead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ref, vel = transit_reference(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, t_s + lead_s[:, 0])
+        ref, vel = transit_reference(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, t_s + lead_s[:, 0], up, LIMITS.up_mps)
         beyond = ref[:, 0] > fence
         ref[:, 0] = np.minimum(ref[:, 0], fence)
         vel[beyond] = 0.0
         return ref, vel
 
-    transit_s = float(transit_duration_s(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2).max())
+    transit_s = float(transit_duration_s(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, up, LIMITS.up_mps).max())
     steps = int((transit_s + SETTLE_MAX_S) / DT_S)
     lag = int(age.max()) + 1
     pos_hist = np.repeat(quad.pos_ned_m[None], lag, axis=0)
@@ -173,9 +177,10 @@ def step_us(n: int, repeats: int) -> float:
 
 
 def crossing(n: int, seed: int) -> Scenario:
-    """n vehicles given a seeded random permutation of their grid's slots (4 m apart), nominal dead time."""
+    """n vehicles given a seeded random permutation of their grid's slots (4 m apart), nominal dead time, two
+    transit layers."""
     g = grid(n)
-    return Scenario(g, g[np.random.default_rng(seed).permutation(n)], 1)
+    return Scenario(g, g[np.random.default_rng(seed).permutation(n)], 1, layers=2)
 
 
 def suite(quick: bool) -> dict[str, float]:

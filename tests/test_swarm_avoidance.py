@@ -10,6 +10,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from esaf2c_offboard.control.path import PathSettings, shape_setpoints
 from esaf2c_offboard.swarm.avoidance import AvoidanceSettings, avoid
 from esaf2c_offboard.swarm.formation import (
     SlotFailure,
@@ -92,11 +93,12 @@ def test_a_head_on_pair_turns_each_to_its_own_right_and_slows() -> None:
 
 def test_vehicles_clear_of_each_other_get_the_path_shaping_unchanged() -> None:
     pos = grid(9, 10.0)
-    ask = np.tile([[3.0, 0.0, 0.0]], (9, 1))
+    ask = np.tile([[3.0, 3.0, 0.0]], (9, 1))
     last = np.tile([[0.5, 0.0, 0.0]], (9, 1))
     step = avoid(pos, last, ask, last, np.ones(9, dtype=bool), SETTINGS)
     assert not step.adjusted.any()
-    np.testing.assert_allclose(step.u_safe, [[0.54, 0.0, 0.0]] * 9)   # slewed 4 m/s^2 x 0.01 s from the last
+    path = shape_setpoints(ask, last, 0.01, PathSettings())   # slewed 4 m/s^2 x 0.01 s from the last, then limited
+    np.testing.assert_allclose(step.u_safe, path, atol=1e-15)
 
 
 def test_two_vehicles_at_one_spot_part_east_and_west_by_index_and_a_nan_ask_holds() -> None:

@@ -106,9 +106,10 @@ def avoid(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, u_raw_ned_mps: np.ndar
     grid jammed on it."""
     s = settings
     raw = np.asarray(u_raw_ned_mps, dtype=float)
-    pref = s.limits.clamp_batch(np.where(np.isfinite(raw), raw, last_ned_mps))
+    ask = np.where(np.isfinite(raw), raw, last_ned_mps)
     dv = s.max_accel_mps2 * s.period_s
-    u = s.limits.clamp_batch(slew_batch(pref, last_ned_mps, dv))
+    u = s.limits.clamp_batch(slew_batch(ask, last_ned_mps, dv))   # the path's shaping (shape_setpoints)
+    pref = s.limits.clamp_batch(ask)
     n = len(u)
     adjusted = np.zeros(n, dtype=bool)
     unresolved = np.zeros(n, dtype=bool)

@@ -130,7 +130,7 @@ def test_shipped_study_config_equals_the_built_in_defaults():
 
 def test_shipped_study_config_loads_and_keeps_training_seeds_apart():
     cfg = load_study_config()
-    assert set(cfg.cases) == {"nominal", "sine", "disturbance", "noise"}
+    assert set(cfg.cases) == {"nominal", "sine", "disturbance", "noise", "tracking"}
     assert cfg.case("noise").noise_powers == (1e-6, 1e-5, 1e-4)
     assert not set(cfg.seeds.evaluation(cfg.seeds.eval_max)) & set(cfg.seeds.training())
     assert set(cfg.tune.ranges) == set(CONTROLLERS)

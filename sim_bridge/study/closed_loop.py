@@ -6,8 +6,8 @@ compensation is on, give ``e`` and ``edot`` per axis (NED, m and m/s) against th
 dead time ahead; the controllers give ``u_raw``; the slew and velocity limits give the setpoint,
 which reaches the plant after the loop's latency (``[loop] latency_s`` on top of the plant's own
 command latency) unless the link loses it (a perturbation's ``setpoint_loss``: the vehicle keeps
-the last one). The vehicle starts landed at the origin, as the paper's take-off; altitude is
-``-z``. Every controller learns from zero in every run. The Monte-Carlo path (:func:`simulate`)
+the last one). The vehicle starts where its reference says (``references.start_ned_m``): landed at
+the origin, as the paper's take-off, or in hover at the figure-8's first point; altitude is ``-z``. Every controller learns from zero in every run. The Monte-Carlo path (:func:`simulate`)
 flies every case, plant, controller and seed in lockstep in one
 :class:`~sim_bridge.autopilot.plant.QuadrotorBatch` on one
 :class:`~esaf2c_offboard.control.path.BatchControlPath` (each controller type one batched controller
@@ -29,7 +29,7 @@ from esaf2c_offboard.control import AXES, make_batch_controller, make_controller
 from esaf2c_offboard.control.path import BatchControlPath, ControlPath
 from sim_bridge.autopilot.plant import Quadrotor, QuadrotorBatch
 from sim_bridge.study.config import CaseSpec, StudyConfig
-from sim_bridge.study.references import reference_ned
+from sim_bridge.study.references import reference_ned, start_ned_m
 from sim_bridge.world.environment import EnvironmentConfig
 
 
@@ -137,7 +137,8 @@ def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConf
     with_latency = {id(p): with_loop_latency(cfg, p) for p in plist}
     plist = [with_latency[id(p)] for p in plist]
     same = all(p is plist[0] for p in plist)
-    quad = QuadrotorBatch(plist[0] if same else plist, penv, seeds, noise_power=powers,
+    starts = np.array([start_ned_m(cfg.reference, k) for k in kinds])[kind_of]
+    quad = QuadrotorBatch(plist[0] if same else plist, penv, seeds, pos_ned_m=starts, noise_power=powers,
                           wind_on=None if all(windy) or not any(windy) else windy)
     plans: list[list[tuple[slice | np.ndarray, Any]]] = []
     for axis in AXES:
@@ -190,7 +191,8 @@ def simulate_scalar(cfg: StudyConfig, case: CaseSpec, group: ControllerGroup, se
     (m^2 s) sets the position noise when the case has noise.
     """
     t, ref, vref = reference_ned(cfg, case.reference)
-    quad = Quadrotor(with_loop_latency(cfg, params), environment_for(case, env, noise_power), seed)
+    quad = Quadrotor(with_loop_latency(cfg, params), environment_for(case, env, noise_power), seed,
+                     start_ned_m(cfg.reference, case.reference))
     dt = cfg.timing.dt_s
     path = ControlPath(cfg.loop.path_settings(dt), group.make_scalar())
     reference = _BatchReference(ref[None], vref[None], np.zeros(1, dtype=int), dt).scalar

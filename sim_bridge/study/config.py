@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from esaf2c_offboard.config import CASE1_POINTS, AppConfig, MissionConfig, load_config
-from esaf2c_offboard.control.path import PathSettings
 from esaf2c_offboard.control import AXES, NAMES, controller_config
+from esaf2c_offboard.control.path import PathSettings
 from esaf2c_offboard.tomlconfig import ConfigError, build, option, read_toml, validate
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "study.toml"
@@ -26,8 +26,10 @@ CONTROLLERS = tuple(sorted(NAMES, key=list(PAPER_NAMES).index))
 
 
 _POS = {"lo": 0.0, "lo_open": True}
+#: the references a case can fly: Case 1's step, its sine, and the tracking case's figure-8
+REFERENCE_KINDS = ("step", "sine", "figure8")
 _TAKEOFF, _ALT_STEP = CASE1_POINTS
-_SINE = MissionConfig()
+_MISSION = MissionConfig()
 
 
 @dataclass(frozen=True)
@@ -64,9 +66,35 @@ class SineReference:
     """Sine reference (paper Fig. 8 gives no numbers), the app's default sine mission: amplitudes x, y,
     altitude (m), the altitude it oscillates about (m, up), period (s)."""
 
-    amplitude_m: tuple[float, float, float] = option(_SINE.sine_amplitude_m)
-    alt_offset_m: float = option(_SINE.sine_center_m[2])
-    period_s: float = option(_SINE.sine_period_s, **_POS)
+    amplitude_m: tuple[float, float, float] = option(_MISSION.sine_amplitude_m)
+    alt_offset_m: float = option(_MISSION.sine_center_m[2])
+    period_s: float = option(_MISSION.sine_period_s, **_POS)
+
+
+@dataclass(frozen=True)
+class Figure8Reference:
+    """The tracking case's figure-8, the app's ``mission.kind = "figure8"`` (``shape_samples``): extent north,
+    east (m), one lap (s), laps, the smoothstep ramp from rest and back (s) and the altitude (m, up).
+
+    Decision: 2 laps, not the app's 3, so that laps x period + ramp = 30 s fits the study's one run length
+    (every case of a batch shares it) and the RMSE covers the whole trajectory; size, lap and ramp are the app's.
+    """
+
+    size_m: tuple[float, float] = option(tuple(_MISSION.shape_size_m), 0.0, lo_open=True)
+    period_s: float = option(_MISSION.shape_period_s, **_POS)
+    laps: int = option(2, 1)
+    ramp_s: float = option(_MISSION.shape_ramp_s, 0.0)
+    alt_m: float = option(_MISSION.shape_alt_m, **_POS)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.ramp_s > self.laps * self.period_s:
+            raise ValueError(f"ramp_s {self.ramp_s:g} s is longer than the laps ({self.laps} x {self.period_s:g} s)")
+
+    @property
+    def duration_s(self) -> float:
+        """The trajectory's length: laps x period + ramp (s)."""
+        return self.laps * self.period_s + self.ramp_s
 
 
 @dataclass(frozen=True)
@@ -75,17 +103,19 @@ class References:
 
     step: StepReference = option(default_factory=StepReference)
     sine: SineReference = option(default_factory=SineReference)
+    figure8: Figure8Reference = option(default_factory=Figure8Reference)
 
 
 @dataclass(frozen=True)
 class CaseSpec:
     """One scenario: which reference, whether wind blows, the position-noise powers (m^2 s) it holds.
 
-    ``name`` is its key in ``[cases]`` (:class:`StudyConfig` sets it).
+    ``name`` is its key in ``[cases]`` (:class:`StudyConfig` sets it). The step and the sine start landed
+    at the origin; the figure-8 in hover at its first point (``sim_bridge.study.references.start_ned_m``).
     """
 
     name: str = option("")
-    reference: str = option("step", choices=("step", "sine"))
+    reference: str = option("step", choices=REFERENCE_KINDS)
     wind: bool = option(False)
     noise_powers: tuple[float, ...] = option((), **_POS)
 
@@ -278,6 +308,7 @@ class StudyConfig:
         "sine": CaseSpec("sine", "sine", False, ()),
         "disturbance": CaseSpec("disturbance", "step", True, ()),
         "noise": CaseSpec("noise", "step", True, (1e-6, 1e-5, 1e-4)),
+        "tracking": CaseSpec("tracking", "figure8", True, ()),
     })
     seeds: Seeds = option(default_factory=Seeds)
     loop: LoopSpec = option(default_factory=LoopSpec)
@@ -288,6 +319,10 @@ class StudyConfig:
         validate(self)
         object.__setattr__(self, "cases", {k: replace(c, name=k) for k, c in self.cases.items()})
         object.__setattr__(self, "perturbations", {k: replace(p, name=k) for k, p in self.perturbations.items()})
+        f8 = self.reference.figure8
+        if any(c.reference == "figure8" for c in self.cases.values()) and f8.duration_s > self.timing.duration_s:
+            raise ConfigError(f"reference.figure8.laps: {f8.laps} laps of {f8.period_s:g} s and the {f8.ramp_s:g} s "
+                              f"ramp ({f8.duration_s:g} s) outlast timing.duration_s = {self.timing.duration_s:g} s")
         if self.tune.case not in self.cases:
             raise ConfigError(f"tune.case: {self.tune.case!r} is not one of the cases {', '.join(self.cases)}")
         for i, p in enumerate(self.tune.plants):

@@ -1,8 +1,11 @@
 """The references the study flies: the app's own missions (``esaf2c_offboard.mission``) sampled at the control rate.
 
 Case 1's step is the app's hover mission (the points ``reference.step`` gives, held until the run
-ends), the sine its sine mission about ``reference.sine.alt_offset_m``: what the study tracks is
-exactly what the app flies. Frames: NED, m and m/s; altitude in the config is up (``z = -alt``).
+ends), the sine its sine mission about ``reference.sine.alt_offset_m``, the tracking case's figure-8
+its ``figure8`` mission (``reference.figure8``) from the hover at its first point: what the study
+tracks is exactly what the app flies. Each is sampled in one vectorised call of the app's
+``MissionTable`` (the swarm's batch reference), equal to ``Mission.reference`` per sample.
+Frames: NED, m and m/s; altitude in the config is up (``z = -alt``).
 """
 
 from __future__ import annotations
@@ -12,12 +15,15 @@ import functools
 import numpy as np
 
 from esaf2c_offboard.config import MissionConfig, Waypoint
-from esaf2c_offboard.mission import Mission
-from sim_bridge.study.config import References, StudyConfig, Timing
+from esaf2c_offboard.mission import Mission, MissionTable
+from sim_bridge.study.config import REFERENCE_KINDS, References, StudyConfig, Timing
 
 
 def mission_config(reference: References, kind: str, duration_s: float) -> MissionConfig:
-    """The app's mission for reference ``kind`` ("step" or "sine") over a run of ``duration_s``."""
+    """The app's mission for reference ``kind`` ("step", "sine" or "figure8") over a run of ``duration_s``.
+
+    The figure-8 holds its last point to the run's end (``hold_end_s``), as the app's mission does.
+    """
     if kind == "step":
         st = reference.step
         x, y, alt = st.target_m
@@ -27,7 +33,29 @@ def mission_config(reference: References, kind: str, duration_s: float) -> Missi
         si = reference.sine
         return MissionConfig(kind="sine", sine_center_m=(0.0, 0.0, si.alt_offset_m), sine_amplitude_m=si.amplitude_m,
                              sine_period_s=si.period_s, sine_duration_s=duration_s)
-    raise ValueError(f"unknown reference kind {kind!r} (step or sine)")
+    if kind == "figure8":
+        f8 = reference.figure8
+        return MissionConfig(kind="figure8", shape_size_m=f8.size_m, shape_period_s=f8.period_s, shape_laps=f8.laps,
+                             shape_ramp_s=f8.ramp_s, shape_alt_m=f8.alt_m,
+                             hold_end_s=max(duration_s - f8.duration_s, 0.0))
+    raise ValueError(f"unknown reference kind {kind!r} (step, sine or figure8)")
+
+
+def start_ned_m(reference: References, kind: str) -> tuple[float, float, float]:
+    """Where the vehicle of a ``kind`` run starts (NED, m): landed at the origin (z = 0), or the figure-8's first point.
+
+    Decision: the step and the sine take off from the ground as the paper's Case 1 does; the figure-8 starts in
+    hover at its first point, as the app's mission starts after its take-off, so its RMSE is the tracking alone.
+    """
+    if kind not in REFERENCE_KINDS:
+        raise ValueError(f"unknown reference kind {kind!r} ({', '.join(REFERENCE_KINDS)})")
+    return (0.0, 0.0, -reference.figure8.alt_m) if kind == "figure8" else (0.0, 0.0, 0.0)
+
+
+def mission_table(reference: References, kind: str, timing: Timing) -> MissionTable:
+    """The app's batch reference of the ``kind`` mission, one row per control step of a run (row k read at k Ts)."""
+    mission = Mission(mission_config(reference, kind, timing.duration_s), start_ned_m(reference, kind))
+    return MissionTable([mission] * timing.n_steps, [(0.0, 0.0, 0.0)] * timing.n_steps)
 
 
 def reference_ned(cfg: StudyConfig, kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -42,10 +70,7 @@ def reference_ned(cfg: StudyConfig, kind: str) -> tuple[np.ndarray, np.ndarray, 
 def _sampled(timing: Timing, reference: References, kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The mission sampled once per timing and reference (every run of a study and a tune shares it)."""
     t = np.arange(timing.n_steps) * timing.dt_s
-    mission = Mission(mission_config(reference, kind, timing.duration_s), (0.0, 0.0, 0.0))
-    samples = [mission.reference(tk) for tk in t.tolist()]
-    p = np.array([s[0] for s in samples])
-    v = np.array([s[1] for s in samples])
+    p, v = mission_table(reference, kind, timing).reference(np.repeat(t[:, None], 3, axis=1))
     for a in (t, p, v):
         a.flags.writeable = False
     return t, p, v

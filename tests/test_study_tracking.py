@@ -48,8 +48,9 @@ def test_tracking_case_is_the_apps_figure8_in_gusts():
 
 
 def test_a_figure8_longer_than_the_run_is_refused_naming_the_key():
-    with pytest.raises(ConfigError, match=r"reference\.figure8\.laps: 3 laps .*\(44 s\)"):
-        build(StudyConfig, {"reference": {"figure8": {"laps": 3}}})
+    cfg = build(StudyConfig, {"reference": {"figure8": {"laps": 3}}})
+    with pytest.raises(ConfigError, match=r"reference\.figure8\.laps: 3 laps .*\(44 s\) outlast the run's 30 s"):
+        reference_ned(cfg, "figure8")
 
 
 @pytest.mark.parametrize("kind", ["step", "sine", "figure8"])

@@ -319,10 +319,6 @@ class StudyConfig:
         validate(self)
         object.__setattr__(self, "cases", {k: replace(c, name=k) for k, c in self.cases.items()})
         object.__setattr__(self, "perturbations", {k: replace(p, name=k) for k, p in self.perturbations.items()})
-        f8 = self.reference.figure8
-        if any(c.reference == "figure8" for c in self.cases.values()) and f8.duration_s > self.timing.duration_s:
-            raise ConfigError(f"reference.figure8.laps: {f8.laps} laps of {f8.period_s:g} s and the {f8.ramp_s:g} s "
-                              f"ramp ({f8.duration_s:g} s) outlast timing.duration_s = {self.timing.duration_s:g} s")
         if self.tune.case not in self.cases:
             raise ConfigError(f"tune.case: {self.tune.case!r} is not one of the cases {', '.join(self.cases)}")
         for i, p in enumerate(self.tune.plants):

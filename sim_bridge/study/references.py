@@ -16,13 +16,15 @@ import numpy as np
 
 from esaf2c_offboard.config import MissionConfig, Waypoint
 from esaf2c_offboard.mission import Mission, MissionTable
+from esaf2c_offboard.tomlconfig import ConfigError
 from sim_bridge.study.config import REFERENCE_KINDS, References, StudyConfig, Timing
 
 
 def mission_config(reference: References, kind: str, duration_s: float) -> MissionConfig:
     """The app's mission for reference ``kind`` ("step", "sine" or "figure8") over a run of ``duration_s``.
 
-    The figure-8 holds its last point to the run's end (``hold_end_s``), as the app's mission does.
+    The figure-8 holds its last point to the run's end (``hold_end_s``), as the app's mission does; one longer
+    than the run is refused (ConfigError), so the tracking RMSE always covers the whole trajectory.
     """
     if kind == "step":
         st = reference.step
@@ -35,6 +37,9 @@ def mission_config(reference: References, kind: str, duration_s: float) -> Missi
                              sine_period_s=si.period_s, sine_duration_s=duration_s)
     if kind == "figure8":
         f8 = reference.figure8
+        if f8.duration_s > duration_s:
+            raise ConfigError(f"reference.figure8.laps: {f8.laps} laps of {f8.period_s:g} s and the {f8.ramp_s:g} s "
+                              f"ramp ({f8.duration_s:g} s) outlast the run's {duration_s:g} s (timing.duration_s)")
         return MissionConfig(kind="figure8", shape_size_m=f8.size_m, shape_period_s=f8.period_s, shape_laps=f8.laps,
                              shape_ramp_s=f8.ramp_s, shape_alt_m=f8.alt_m,
                              hold_end_s=max(duration_s - f8.duration_s, 0.0))

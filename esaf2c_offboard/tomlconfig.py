@@ -29,9 +29,18 @@ import typing
 from collections.abc import Callable, Mapping
 from dataclasses import field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 T = typing.TypeVar("T")
+
+
+class Limits(TypedDict, total=False):
+    """The range keywords of :func:`option`, for a set of them shared by many fields (``**_POS``)."""
+
+    lo: float
+    hi: float
+    lo_open: bool
+    hi_open: bool
 
 
 class ConfigError(ValueError):
@@ -115,24 +124,24 @@ def _value(path: str, value: Any, tp: Any, meta: Mapping[str, Any], default: Any
             raise
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{path}: {exc}") from None
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
         return build(tp, value, path, default if isinstance(default, tp) else None)
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        members = [a for a in typing.get_args(tp) if a is not type(None)]
         if value is None or value == "":
-            if len(args) < len(typing.get_args(tp)):
+            if len(members) < len(typing.get_args(tp)):
                 return None
-        if len(args) == 1:
-            return _value(path, value, args[0], meta)
-        for arg in args:
+        if len(members) == 1:
+            return _value(path, value, members[0], meta)
+        for arg in members:
             try:
                 return _value(path, value, arg, meta)
             except ConfigError:
                 continue
-        raise ConfigError(f"{path}: expected one of {', '.join(_type_name(a) for a in args)}, got {value!r}")
+        raise ConfigError(f"{path}: expected one of {', '.join(_type_name(a) for a in members)}, got {value!r}")
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, (list, tuple)):
@@ -171,7 +180,7 @@ def build(cls: type[T], data: Any, path: str = "", base: T | None = None) -> T:
     if not isinstance(data, Mapping):
         raise ConfigError(f"{path or 'config'}: expected a table, got {data!r}")
     hints = _hints(cls)
-    names = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]
+    names = {f.name: f for f in dataclasses.fields(cls) if f.init}  # type: ignore[arg-type]  # cls: a dataclass
     kwargs = {name: _value(key_path, value, hints[name], names[name].metadata, _default(names[name]))
               for name, key_path, value in _keys(names, data, path)}
     try:
@@ -182,12 +191,12 @@ def build(cls: type[T], data: Any, path: str = "", base: T | None = None) -> T:
         raise ConfigError(f"{path or cls.__name__}: {exc}") from None
 
 
-def _keys(names: Mapping[str, dataclasses.Field], data: Mapping[str, Any],
+def _keys(names: Mapping[str, dataclasses.Field[Any]], data: Mapping[str, Any],
           path: str) -> list[tuple[str, str, Any]]:
     """(field, key path, raw value) of each key of ``data``, looking inside the fields' ``table`` sub-tables."""
     def known(table: str | None) -> list[str]:
         return [n for n, f in names.items() if f.metadata.get("table") == table]
-    tables = sorted({f.metadata.get("table") for f in names.values()} - {None})
+    tables: list[str] = sorted({f.metadata["table"] for f in names.values() if f.metadata.get("table") is not None})
     top = known(None)
     unknown = sorted(set(data) - set(top) - set(tables))
     if unknown:
@@ -206,7 +215,7 @@ def _keys(names: Mapping[str, dataclasses.Field], data: Mapping[str, Any],
     return out
 
 
-def _default(f: dataclasses.Field) -> Any:
+def _default(f: dataclasses.Field[Any]) -> Any:
     """The field's default value (made by its factory), or None."""
     if f.default is not dataclasses.MISSING:
         return f.default
@@ -216,8 +225,13 @@ def _default(f: dataclasses.Field) -> Any:
 
 
 @functools.cache
-def _hints(cls: type) -> dict[str, Any]:
+def _cached_hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    """The resolved type hints of dataclass ``cls``, cached per class."""
+    return _cached_hints(cls)
 
 
 def validate(obj: Any) -> None:
@@ -270,7 +284,7 @@ def merge(data: dict[str, Any], path: list[str], value: Any) -> None:
 def to_toml_data(obj: Any) -> Any:
     """A dataclass (or nested values) as plain TOML-ready data: tuples become lists, None is dropped."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        out = {}
+        out: dict[str, Any] = {}
         for f in dataclasses.fields(obj):
             v = getattr(obj, f.name)
             if v is not None:

@@ -15,11 +15,11 @@ from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 from esaf2c_offboard.link.wire import DIALECT
-from esaf2c_offboard.tomlconfig import option, validate
+from esaf2c_offboard.tomlconfig import Limits, option, validate
 from sim_bridge.autopilot.modes import AUTOPILOTS, ModeSpec, modes_for
 from sim_bridge.world.params import VehicleParams
 
-_POS = {"lo": 0.0, "lo_open": True}
+_POS: Limits = {"lo": 0.0, "lo_open": True}
 
 #: ``param2`` of MAV_CMD_COMPONENT_ARM_DISARM that forces arming/disarming (both autopilots; pymavlink names no
 #: constant for it).

@@ -10,7 +10,7 @@ in bounded memory, for a flight of any length.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

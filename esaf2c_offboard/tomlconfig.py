@@ -34,12 +34,17 @@ from typing import Any, TypedDict
 T = typing.TypeVar("T")
 
 
-class Limits(TypedDict, total=False):
-    """The range keywords of :func:`option`, for a set of them shared by many fields (``**_POS``)."""
+class LowLimits(TypedDict, total=False):
+    """The lower-range keywords of :func:`option`, for a set shared by many fields (``**_POS``) that may add ``hi``."""
 
     lo: float
-    hi: float
     lo_open: bool
+
+
+class Limits(LowLimits, total=False):
+    """The range keywords of :func:`option`, for a set of them shared by many fields."""
+
+    hi: float
     hi_open: bool
 
 

@@ -73,9 +73,13 @@ class UpdateConstants:
             return values[0] if len(values) == 1 else np.repeat(np.asarray(values, dtype=float), n)
 
         parts = [v.rule_base.partition for v in variants]
+
+        def rows(name: str) -> np.ndarray:
+            return np.repeat(np.asarray([getattr(p, name) for p in parts], dtype=float), n)
+
         rule_base: RuleBase | RowRuleBase = variants[0].rule_base if len(configs) == 1 else RowRuleBase(
-            RowPartition(*(per_row([getattr(p, f) for p in parts])  # type: ignore[arg-type]
-                           for f in ("universe", "half_width", "plateau", "lower_plateau")), parts[0].type1),
+            RowPartition(rows("universe"), rows("half_width"), rows("plateau"), rows("lower_plateau"),
+                         parts[0].type1),
             variants[0].rule_base.t_norm)
         return cls(**{f: per_row([float(getattr(c, f)) for c in configs])
                       for f in ("delta", "universe", "beta", "u_max", "lam", "theta_max")},

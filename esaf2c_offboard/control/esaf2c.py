@@ -93,7 +93,7 @@ class ESAF2CConfig:
 
 @dataclass(frozen=True)
 class IT2FSMCConfig:
-    """IT2-FSMC tunables: the ESAF2C structure without dead zone, leakage or boundary layer (robust term beta sgn(S))."""
+    """IT2-FSMC tunables: the ESAF2C structure without dead zone, leakage or boundary layer (robust beta sgn(S))."""
 
     delta: float = 0.8
     lam: float = 5.0

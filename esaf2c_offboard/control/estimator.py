@@ -138,7 +138,9 @@ class ResponseEstimator:
 
     def model(self, i: int = 0) -> ResponseModel:
         """Vehicle ``i``'s current model."""
-        return ResponseModel(tuple(self.gain[i]), tuple(self.tau_s[i]), tuple(self.delay_s[i]))  # type: ignore[arg-type]
+        g, tau, delay = self.gain[i], self.tau_s[i], self.delay_s[i]
+        return ResponseModel((float(g[0]), float(g[1]), float(g[2])), (float(tau[0]), float(tau[1]), float(tau[2])),
+                             (float(delay[0]), float(delay[1]), float(delay[2])))
 
 
 #: a gap between samples over this (s) restarts the estimator's grid (:class:`UniformSampler`, the batch path)
@@ -170,7 +172,7 @@ class UniformSampler:
         if last is None or t_s - last[0] > self.max_gap_s or t_s <= last[0]:
             self._next_t = t_s
             return [(u, v)], last is not None
-        out = []
+        out: list[tuple[tuple[float, float, float], tuple[float, float, float]]] = []
         t0, u0, v0 = last
         while self._next_t + self.period_s <= t_s + 1e-9:
             self._next_t += self.period_s
@@ -178,5 +180,5 @@ class UniformSampler:
                 out.append((u, v))
                 continue
             w = (self._next_t - t0) / (t_s - t0)
-            out.append((u0, tuple(a + w * (b - a) for a, b in zip(v0, v))))  # type: ignore[misc]
+            out.append((u0, (v0[0] + w * (v[0] - v0[0]), v0[1] + w * (v[1] - v0[1]), v0[2] + w * (v[2] - v0[2]))))
         return out, False

@@ -18,13 +18,14 @@ from .esaf2c import (
 )
 from .pid import BatchPIDController, PIDConfig, PIDController
 
+#: the gains and limits of one axis controller, any of the four
+AxisControllerConfig = ESAF2CConfig | IT2FSMCConfig | T1FSMCConfig | PIDConfig
+
 #: controller name -> config class.
-CONFIGS: dict[str, type] = {"esaf2c": ESAF2CConfig, "it2fsmc": IT2FSMCConfig, "t1fsmc": T1FSMCConfig,
-                            "pid": PIDConfig}
+CONFIGS: dict[str, type[AxisControllerConfig]] = {"esaf2c": ESAF2CConfig, "it2fsmc": IT2FSMCConfig,
+                                                  "t1fsmc": T1FSMCConfig, "pid": PIDConfig}
 NAMES = tuple(CONFIGS)
 AXES = ("x", "y", "z")
-
-ControllerConfig = ESAF2CConfig | IT2FSMCConfig | T1FSMCConfig | PIDConfig
 
 
 @functools.lru_cache(maxsize=1)
@@ -34,7 +35,7 @@ def shipped_defaults() -> dict[str, dict[str, dict[str, Any]]]:
     return tomllib.loads(text)
 
 
-def controller_config(name: str, axis: str, **overrides: Any) -> ControllerConfig:
+def controller_config(name: str, axis: str, **overrides: Any) -> AxisControllerConfig:
     """The frozen config of controller ``name`` on ``axis`` (x, y, z; NED) with ``overrides`` applied.
 
     ValueError naming an unknown name, axis or parameter (listing the valid ones) or a bad value.
@@ -53,7 +54,7 @@ def controller_config(name: str, axis: str, **overrides: Any) -> ControllerConfi
     return cls(**values)
 
 
-def controller_from_config(config: ControllerConfig, axis: str = "x") -> AxisController:
+def controller_from_config(config: AxisControllerConfig, axis: str = "x") -> AxisController:
     """A fresh scalar controller for ``config`` (its type picks esaf2c / it2fsmc / t1fsmc / pid)."""
     if isinstance(config, PIDConfig):
         return PIDController(config, axis)
@@ -62,7 +63,7 @@ def controller_from_config(config: ControllerConfig, axis: str = "x") -> AxisCon
     raise ValueError(f"not a controller config: {type(config).__name__}")
 
 
-def batch_controller_from_config(config: ControllerConfig, n: int, axis: str = "x") -> BatchAxisController:
+def batch_controller_from_config(config: AxisControllerConfig, n: int, axis: str = "x") -> BatchAxisController:
     """A fresh batch of ``n`` controllers for ``config``."""
     if isinstance(config, PIDConfig):
         return BatchPIDController(config, n, axis)

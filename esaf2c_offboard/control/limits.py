@@ -72,4 +72,5 @@ def slew_batch(u: np.ndarray, last: np.ndarray, dv_mps: float | np.ndarray) -> n
     over = step > dv
     d[over, :2] *= ((dv if dv.ndim == 0 else dv[over]) / step[over])[:, None]
     np.clip(d[:, 2], -dv, dv, out=d[:, 2])
-    return last + d
+    out: np.ndarray = last + d
+    return out

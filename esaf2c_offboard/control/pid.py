@@ -118,9 +118,9 @@ class BatchPIDController:
         integral = np.where(wind, self.integral, integral)
         u = c.kp * e + c.ki * integral + c.kd * self._d
         self.integral = integral
-        u = np.clip(u, -c.u_max, c.u_max)
-        self._u = np.where(dt > 0.0, u, self._u) if isinstance(dt, np.ndarray) else u
-        return u
+        u_mps: np.ndarray = np.clip(u, -c.u_max, c.u_max)
+        self._u = np.where(dt > 0.0, u_mps, self._u) if isinstance(dt, np.ndarray) else u_mps
+        return u_mps
 
     def states(self) -> list[ControllerState]:
         """Every system after its last step: its output and integral."""

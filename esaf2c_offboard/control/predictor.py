@@ -109,7 +109,8 @@ class Predictor:
 
 def _step_position(s: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """Position (m) reached ``s`` seconds after a unit velocity setpoint step (from rest): s - tau (1 - e^(-s/tau))."""
-    return s - tau * -np.expm1(-s / tau)
+    p: np.ndarray = s - tau * -np.expm1(-s / tau)
+    return p
 
 
 class BatchPredictor:
@@ -177,7 +178,8 @@ class BatchPredictor:
     @property
     def newest(self) -> np.ndarray:
         """The setpoints (N, 3) recorded last (zeros before any)."""
-        return self._u[0]
+        newest: np.ndarray = self._u[0]
+        return newest
 
     def hold(self, periods: np.ndarray) -> None:
         """The last setpoints stayed in effect ``periods`` (N,) more periods than one (a position stream slower

@@ -4,10 +4,6 @@ centre-of-sets type reduction (eqs. 8-10) and a vectorised batch path. Pure comp
 from __future__ import annotations
 
 from .batch import (
-    batch_consequents,
-    batch_firing,
-    batch_it2_evaluate,
-    batch_memberships,
     batch_type_reduce,
     batch_y_left,
     batch_y_right,
@@ -34,10 +30,6 @@ __all__ = [
                     "IT2Trapezoid",
                     "Partition",
                     "RuleBase",
-                    "batch_consequents",
-                    "batch_firing",
-                    "batch_it2_evaluate",
-                    "batch_memberships",
                     "batch_type_reduce",
                     "batch_y_left",
                     "batch_y_right",

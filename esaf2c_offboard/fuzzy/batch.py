@@ -9,19 +9,47 @@ contiguous numpy operation over the N systems.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 
 from .reduce import REL_TINY
-from .rules import N_PARAMS, N_RULES, RuleBase
+from .rules import N_RULES
 
 
-def clamp(x: np.ndarray, lo: float, hi: float, out: np.ndarray | None = None) -> np.ndarray:
+class PartitionValues(Protocol):
+    """What the batch memberships read of a partition: a :class:`~.sets.Partition` (floats) or one per system."""
+
+    @property
+    def universe(self) -> float | np.ndarray: ...
+    @property
+    def half_width(self) -> float | np.ndarray: ...
+    @property
+    def plateau(self) -> float | np.ndarray: ...
+    @property
+    def lower_plateau(self) -> float | np.ndarray: ...
+    @property
+    def type1(self) -> bool: ...
+
+
+class RuleBaseValues(Protocol):
+    """What the batch firing reads of a rule base: a :class:`~.rules.RuleBase` or one with per-system values."""
+
+    @property
+    def partition(self) -> PartitionValues: ...
+    @property
+    def t_norm(self) -> str: ...
+
+
+def clamp(x: np.ndarray, lo: float | np.ndarray, hi: float | np.ndarray,
+          out: np.ndarray | None = None) -> np.ndarray:
     """``x`` clamped to ``[lo, hi]`` elementwise, as ``np.clip`` for finite input; two ufunc calls, a few us cheaper."""
-    out = np.maximum(x, lo, out=out)
-    return np.minimum(out, hi, out=out)
+    low: np.ndarray = np.maximum(x, lo, out=out)
+    clamped: np.ndarray = np.minimum(low, hi, out=low)
+    return clamped
 
 
-def memberships_rm(rule_base: RuleBase, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def memberships_rm(rule_base: RuleBaseValues, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper memberships of (N, Z, P), each of shape ``(3,) + x.shape``, at ``x`` clamped to the universe."""
     p = rule_base.partition
     u = p.universe
@@ -39,7 +67,7 @@ def memberships_rm(rule_base: RuleBase, x: np.ndarray) -> tuple[np.ndarray, np.n
     return clamp(lower, 0.0, 1.0, out=lower), clamp(np.divide(t, b - d, out=t), 0.0, 1.0, out=t)
 
 
-def firing_rm(rule_base: RuleBase, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def firing_rm(rule_base: RuleBaseValues, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Firing intervals ``(f_lower, f_upper)`` of shape (9, N), rules in Table 1 order, eq. (7).
 
     ``inputs`` is ``[e, edot]`` of shape (2, N); both go through the memberships at once.
@@ -86,7 +114,8 @@ def _min_switch(z: np.ndarray, num0: np.ndarray, den0: np.ndarray) -> np.ndarray
     with np.errstate(invalid="ignore", divide="ignore"):
         start = num0 / den0
         ratio = z.real / z.imag
-    return np.fmin(start, np.fmin.reduce(ratio, axis=0))
+    y: np.ndarray = np.fmin(start, np.fmin.reduce(ratio, axis=0))
+    return y
 
 
 def type_reduce_rm(y_left: np.ndarray, y_right: np.ndarray, f_lower: np.ndarray,
@@ -111,24 +140,6 @@ def type_reduce_rm(y_left: np.ndarray, y_right: np.ndarray, f_lower: np.ndarray,
     right = y[n:]
     np.negative(right, out=right)
     return y[:n], right
-
-
-def batch_memberships(rule_base: RuleBase, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper memberships of (N, Z, P), each of shape (N, 3), at ``x`` (N,) clamped to the universe."""
-    lower, upper = memberships_rm(rule_base, x)
-    return lower.T, upper.T
-
-
-def batch_firing(rule_base: RuleBase, e: np.ndarray, edot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Firing intervals ``(f_lower, f_upper)`` of shape (N, 9) in Table 1 order, eq. (7)."""
-    fl, fu = firing_rm(rule_base, np.stack((e, edot)))
-    return fl.T, fu.T
-
-
-def batch_consequents(params: np.ndarray, e: np.ndarray, edot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Ordered consequent intervals ``(y_left, y_right)`` of shape (N, 9) from ``params`` of shape (N, 54)."""
-    yl, yr = consequents_rm(np.ascontiguousarray(params.T), regressor_rm(e, edot))
-    return yl.T, yr.T
 
 
 def batch_y_left(y: np.ndarray, f_lower: np.ndarray, f_upper: np.ndarray) -> np.ndarray:
@@ -174,15 +185,3 @@ def batch_type_reduce(f_lower: np.ndarray, f_upper: np.ndarray, y_left: np.ndarr
         raise ValueError("batch_type_reduce: all firings are zero for some system, the output is undefined")
     return batch_y_left(yl, fl, fu), batch_y_right(yr, fl, fu)
 
-
-def batch_it2_evaluate(rule_base: RuleBase, params: np.ndarray, e: np.ndarray, edot: np.ndarray) -> np.ndarray:
-    """Whole IT2 evaluation (eqs. 3-4, 7, 9-11) for N systems: params (N, 54), e and edot (N,) -> y (N,)."""
-    if params.ndim != 2 or params.shape[1] != N_PARAMS:
-        raise ValueError(f"batch_it2_evaluate: params must have shape (N, {N_PARAMS}), got {params.shape}")
-    u = rule_base.partition.universe
-    e = clamp(e, -u, u)
-    edot = clamp(edot, -u, u)
-    fl, fu = firing_rm(rule_base, np.stack((e, edot)))
-    yl, yr = consequents_rm(np.ascontiguousarray(params.T), regressor_rm(e, edot))
-    y_l, y_r = type_reduce_rm(yl, yr, fl, fu)
-    return 0.5 * (y_l + y_r)

@@ -72,12 +72,12 @@ def eiasc_left_rows(rows: Sequence[tuple[float, float]], a: float, b: float) -> 
 
 
 def eiasc_right_rows(rows: Sequence[tuple[float, float]], a: float, b: float) -> float:
-    """``y_r`` by EIASC, eq. (10), of rows ``(y, f_upper - f_lower)`` sorted by y; ``a``, ``b`` as in ``_eiasc_left``."""
+    """``y_r`` by EIASC, eq. (10), of rows ``(y, f_upper - f_lower)`` sorted by y; ``a``, ``b`` as in the left."""
     return _eiasc_right(range(len(rows)), [r[0] for r in rows], [r[1] for r in rows], a, b)
 
 
-def eiasc(f_lower: list[float], f_upper: list[float], y_left: list[float],
-          y_right: list[float]) -> tuple[float, float]:
+def eiasc(f_lower: Sequence[float], f_upper: Sequence[float], y_left: Sequence[float],
+          y_right: Sequence[float]) -> tuple[float, float]:
     """Unchecked EIASC ``(y_l, y_r)`` of validated lists or tuples in any order, eqs. (9)-(10); the scalar fast path."""
     dw = list(map(operator.sub, f_upper, f_lower))
     b = sum(f_lower)
@@ -286,7 +286,7 @@ def _as_floats_checked(arrays: tuple[Floats, Floats, Floats, Floats]) -> tuple[S
     return tuple(out)
 
 
-def _first_bad(test: Callable[[float, float], bool], xs: list[float], ys: list[float]) -> int:
+def _first_bad(test: Callable[[float, float], bool], xs: Sequence[float], ys: Sequence[float]) -> int:
     """Index of the first pair for which ``test`` holds."""
     return next(i for i, (x, y) in enumerate(zip(xs, ys)) if test(x, y))
 

@@ -133,7 +133,8 @@ class Partition:
             raise ValueError(f"Partition parameter lower_plateau must be in [0, plateau = {self.plateau}], "
                              f"got {self.lower_plateau}")
         if self.half_width <= self.plateau:
-            raise ValueError(f"Partition parameter half_width must be > plateau = {self.plateau}, got {self.half_width}")
+            raise ValueError(f"Partition parameter half_width must be > plateau = {self.plateau}, "
+                             f"got {self.half_width}")
         if self.half_width <= 0.5 * self.universe:
             raise ValueError(f"Partition parameter half_width must be > universe / 2 = {0.5 * self.universe} "
                              f"so that some rule fires everywhere, got {self.half_width}")

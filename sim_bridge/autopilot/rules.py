@@ -13,13 +13,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
+from typing import Any
 
 from esaf2c_offboard.link.wire import DIALECT
-from esaf2c_offboard.tomlconfig import Limits, option, validate
+from esaf2c_offboard.tomlconfig import LowLimits, option, validate
 from sim_bridge.autopilot.modes import AUTOPILOTS, ModeSpec, modes_for
 from sim_bridge.world.params import VehicleParams
 
-_POS: Limits = {"lo": 0.0, "lo_open": True}
+_POS: LowLimits = {"lo": 0.0, "lo_open": True}
 
 #: ``param2`` of MAV_CMD_COMPONENT_ARM_DISARM that forces arming/disarming (both autopilots; pymavlink names no
 #: constant for it).
@@ -107,7 +108,7 @@ class VehicleRules:
             raise ValueError(f"boot_mode {self.boot_mode!r} is not a flyable {self.autopilot} mode")
 
     @classmethod
-    def for_autopilot(cls, autopilot: str, **overrides: object) -> VehicleRules:
+    def for_autopilot(cls, autopilot: str, **overrides: Any) -> VehicleRules:
         """Defaults of one flavour: PX4 parameters, or ArduCopter's (GUID_TIMEOUT 3 s, DISARM_DELAY 10 s).
 
         ArduCopter's LAND disarms at land-complete, so its ``disarm_land_s`` is 0 after a 1 s land detector.
@@ -599,8 +600,10 @@ class Vehicle:
             z = -max(r.rtl_alt_m, alt)
             self._hold = _Target(pos_m=[s.pos_ned_m[0], s.pos_ned_m[1], z], yaw_rad=self._hold.yaw_rad)
             self._rtl_phase = "climbing"
-        if self._rtl_phase == "climbing" and abs(s.pos_ned_m[2] - self._hold.pos_m[2]) < r.target_reached_m * 2:
-            self._hold = _Target(pos_m=[0.0, 0.0, self._hold.pos_m[2]], yaw_rad=self._hold.yaw_rad)
+        hold_z = self._hold.pos_m[2]
+        near = hold_z is not None and abs(s.pos_ned_m[2] - hold_z) < r.target_reached_m * 2
+        if self._rtl_phase == "climbing" and near:
+            self._hold = _Target(pos_m=[0.0, 0.0, hold_z], yaw_rad=self._hold.yaw_rad)
             self._rtl_phase = "return"
         if self._rtl_phase == "return" and math.hypot(s.pos_ned_m[0], s.pos_ned_m[1]) < r.target_reached_m * 3:
             self._rtl_phase = "land"

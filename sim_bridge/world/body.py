@@ -182,7 +182,8 @@ class QuadrotorBody:
         """Actual rotor thrusts T1..T4 (N), after motor lag, rotor scale, battery sag and ground effect."""
         ge = self._ge_ratio(self._z) * self._sag()
         sc = self.params.rotor_thrust_scale
-        return tuple(sc[i] * ge * self._mot[i] for i in range(4))
+        m = self._mot
+        return (sc[0] * ge * m[0], sc[1] * ge * m[1], sc[2] * ge * m[2], sc[3] * ge * m[3])
 
     @property
     def wind_ned_mps(self) -> tuple[float, float, float]:

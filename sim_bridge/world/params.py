@@ -10,10 +10,10 @@ from typing import Any
 
 import numpy as np
 
-from esaf2c_offboard.tomlconfig import ConfigError, Limits, build, option, validate
+from esaf2c_offboard.tomlconfig import ConfigError, LowLimits, build, option, validate
 from sim_bridge.world.environment import read_tables
 
-_POS: Limits = {"lo": 0.0, "lo_open": True}
+_POS: LowLimits = {"lo": 0.0, "lo_open": True}
 
 
 @dataclass(frozen=True)

@@ -36,12 +36,12 @@ class VelocityLimits:
 
     def clamp_batch(self, v_ned_mps: np.ndarray) -> np.ndarray:
         """:meth:`clamp` of each row of an (N, 3) array (a new array)."""
-        out = np.array(v_ned_mps, dtype=float)
-        speed = np.hypot(out[:, 0], out[:, 1])
-        over = speed > self.xy_mps
-        out[over, :2] *= (self.xy_mps / speed[over])[:, None]
-        np.clip(out[:, 2], -self.up_mps, self.down_mps, out=out[:, 2])
-        return out
+        return clamp_rows(v_ned_mps, self.xy_mps, self.up_mps, self.down_mps)
+
+    def within(self, other: VelocityLimits) -> VelocityLimits:
+        """The tighter of these limits and ``other``'s, each on its own (an autopilot's capped by a plant's)."""
+        return VelocityLimits(min(self.xy_mps, other.xy_mps), min(self.up_mps, other.up_mps),
+                              min(self.down_mps, other.down_mps))
 
     def guard(self, v_ned_mps: Vec3) -> tuple[Vec3, bool]:
         """The last guard before the wire: a non-finite component becomes 0, then :meth:`clamp`.
@@ -51,6 +51,21 @@ class VelocityLimits:
         vx, vy, vz = (float(v) if math.isfinite(v) else 0.0 for v in v_ned_mps)
         out = self.clamp((vx, vy, vz))
         return out, out != tuple(v_ned_mps)
+
+
+def clamp_rows(v_ned_mps: np.ndarray, xy_mps: float | np.ndarray, up_mps: float | np.ndarray,
+               down_mps: float | np.ndarray) -> np.ndarray:
+    """:meth:`VelocityLimits.clamp` of each row of an (N, 3) array (a new array), with limits per row or shared.
+
+    NED, m/s; the limits are positive, one for all rows or one per row (N,): a batch of different vehicles.
+    """
+    out = np.array(v_ned_mps, dtype=float)
+    speed = np.hypot(out[:, 0], out[:, 1])
+    xy = np.broadcast_to(np.asarray(xy_mps, dtype=float), speed.shape)
+    over = speed > xy
+    out[over, :2] *= (xy[over] / speed[over])[:, None]
+    np.clip(out[:, 2], -np.asarray(up_mps, dtype=float), down_mps, out=out[:, 2])
+    return out
 
 
 def slew(u: Vec3, last: Vec3, dv_mps: float) -> Vec3:

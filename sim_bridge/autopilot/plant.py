@@ -9,12 +9,12 @@ a body (subclass) so that the state, the disturbances and the outputs read as th
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
 
+from esaf2c_offboard.control.limits import clamp_rows
 from sim_bridge.autopilot.loops import OnboardLoops, OnboardLoopsBatch
 from sim_bridge.world.body import QuadrotorBody, check_number, check_vec, substeps
 from sim_bridge.world.body_batch import QuadrotorBodyBatch, sincos
@@ -35,6 +35,7 @@ class Quadrotor(QuadrotorBody):
                  seed: int = 0, pos_ned_m: Sequence[float] = (0.0, 0.0, 0.0), yaw_rad: float = 0.0) -> None:
         super().__init__(params, env, seed, pos_ned_m, yaw_rad)
         self.loops = OnboardLoops(params, yaw_rad)
+        self._limits = params.velocity_limits()
         n_lat = int(round(params.cmd_latency_s / params.substep_s))
         self._fifo: deque | None = deque([(0.0, 0.0, 0.0)] * n_lat) if n_lat else None
         if not self.on_ground:
@@ -52,14 +53,7 @@ class Quadrotor(QuadrotorBody):
         if yaw_sp_rad is not None:
             check_number("yaw_sp_rad", yaw_sp_rad)
             self.loops.yaw_sp_rad = float(yaw_sp_rad)
-        pr = self.params
-        vxy_max = pr.vel_xy_max_mps
-        sp_h = math.hypot(cmd[0], cmd[1])
-        cx, cy = cmd[0], cmd[1]
-        if sp_h > vxy_max:
-            cx, cy = cx * vxy_max / sp_h, cy * vxy_max / sp_h
-        cz = min(max(cmd[2], -pr.climb_max_mps), pr.descent_max_mps)
-        cmd = (cx, cy, cz)
+        cx, cy, cz = cmd = self._limits.clamp((cmd[0], cmd[1], cmd[2]))
         on = bool(motors_on)
         loops = self.loops
         fifo = self._fifo
@@ -110,12 +104,7 @@ class QuadrotorBatch(QuadrotorBodyBatch):
             self.loops.yaw_sp_rad = ysp.copy()
         on = np.broadcast_to(np.asarray(motors_on, dtype=bool), (n,)).copy()
         a = self._a
-        cmd = cmd.T.copy()
-        sp_h = np.hypot(cmd[0], cmd[1])
-        lim = np.where(sp_h > a["vel_xy_max_mps"], a["vel_xy_max_mps"] / np.where(sp_h > 0.0, sp_h, 1.0), 1.0)
-        cmd[0] *= lim
-        cmd[1] *= lim
-        cmd[2] = np.minimum(np.maximum(cmd[2], -a["climb_max_mps"]), a["descent_max_mps"])
+        cmd = clamp_rows(cmd, a["vel_xy_max_mps"], a["climb_max_mps"], a["descent_max_mps"]).T.copy()
         for _ in range(n_sub):
             c = cmd
             if self._lat_buf is not None:

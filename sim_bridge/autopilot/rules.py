@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 from enum import IntEnum
 from typing import Any
 
+from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.tomlconfig import LowLimits, option, validate
 from sim_bridge.autopilot.modes import AUTOPILOTS, ModeSpec, modes_for
@@ -107,6 +108,10 @@ class VehicleRules:
         if self.boot_mode not in {m.name for m in modes_for(self.autopilot) if m.behaviour is not None}:
             raise ValueError(f"boot_mode {self.boot_mode!r} is not a flyable {self.autopilot} mode")
 
+    def velocity_limits(self) -> VelocityLimits:
+        """The velocity setpoint limits (m/s): MPC_XY_VEL_MAX on the norm, MPC_Z_VEL_MAX_UP / _DN."""
+        return VelocityLimits(self.vel_max_xy_mps, self.vel_max_up_mps, self.vel_max_down_mps)
+
     @classmethod
     def for_autopilot(cls, autopilot: str, **overrides: Any) -> VehicleRules:
         """Defaults of one flavour: PX4 parameters, or ArduCopter's (GUID_TIMEOUT 3 s, DISARM_DELAY 10 s).
@@ -125,14 +130,16 @@ class VehicleRules:
 
 def rules_within_plant(rules: VehicleRules, params: VehicleParams) -> VehicleRules:
     """The autopilot's speed limits capped by the plant's onboard loop limits (m/s), so clamping is honest."""
+    plant = params.velocity_limits()
+    lim = rules.velocity_limits().within(plant)
     return replace(
         rules,
-        vel_max_xy_mps=min(rules.vel_max_xy_mps, params.vel_xy_max_mps),
-        vel_max_up_mps=min(rules.vel_max_up_mps, params.climb_max_mps),
-        vel_max_down_mps=min(rules.vel_max_down_mps, params.descent_max_mps),
-        cruise_speed_mps=min(rules.cruise_speed_mps, params.vel_xy_max_mps),
-        takeoff_speed_mps=min(rules.takeoff_speed_mps, params.climb_max_mps),
-        land_speed_mps=min(rules.land_speed_mps, params.descent_max_mps),
+        vel_max_xy_mps=lim.xy_mps,
+        vel_max_up_mps=lim.up_mps,
+        vel_max_down_mps=lim.down_mps,
+        cruise_speed_mps=min(rules.cruise_speed_mps, plant.xy_mps),
+        takeoff_speed_mps=min(rules.takeoff_speed_mps, plant.up_mps),
+        land_speed_mps=min(rules.land_speed_mps, plant.down_mps),
     )
 
 
@@ -532,14 +539,7 @@ class Vehicle:
             self._disarm("Disarmed: no takeoff after arming")
 
     def _limit_velocity(self, v: list[float]) -> list[float]:
-        r = self.rules
-        out = list(v)
-        h = math.hypot(out[0], out[1])
-        if h > r.vel_max_xy_mps:
-            out[0] *= r.vel_max_xy_mps / h
-            out[1] *= r.vel_max_xy_mps / h
-        out[2] = min(max(out[2], -r.vel_max_up_mps), r.vel_max_down_mps)
-        return out
+        return list(self.rules.velocity_limits().clamp((v[0], v[1], v[2])))
 
     def _track(self, target: _Target, s: PlantSample, dt: float, max_xy: float | None = None,
                max_up: float | None = None) -> list[float]:

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.tomlconfig import ConfigError, LowLimits, build, option, validate
 from sim_bridge.world.environment import read_tables
 
@@ -86,6 +87,11 @@ class VehicleParams:
         if abs(n_lat - round(n_lat)) > 1e-6:
             raise ValueError(f"cmd_latency_s = {self.cmd_latency_s} s must be a multiple of "
                              f"substep_s = {self.substep_s} s")
+
+    def velocity_limits(self) -> VelocityLimits:
+        """The onboard velocity loop's setpoint limits (m/s): ``vel_xy_max_mps``, ``climb_max_mps``,
+        ``descent_max_mps``."""
+        return VelocityLimits(self.vel_xy_max_mps, self.climb_max_mps, self.descent_max_mps)
 
     @property
     def hover_thrust_frac(self) -> float:

@@ -9,13 +9,12 @@ import numpy as np
 import pytest
 
 from esaf2c_offboard.control import AXES
-from sim_bridge.study.closed_loop import ControllerGroup, Segment, simulate, simulate_scalar
+from sim_bridge.study.closed_loop import ControllerGroup, VehicleBlock, simulate, simulate_scalar
 from sim_bridge.study.config import CONTROLLERS, Perturbation, load_controller_params, load_study_config
 from sim_bridge.study.run import run_case, run_study
 from sim_bridge.study.statistics import axis_metrics
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import load_vehicle_params
-
 
 #: the study's tuned values of before the one loop (tuned with no loop latency, no slew limit, no prediction)
 ZERO_LATENCY_TUNED = Path(__file__).with_name("data") / "tuned-zero-latency-loop.toml"
@@ -56,7 +55,8 @@ def test_the_same_seed_gives_the_same_run_twice(world):
     params, env = world
     cfg = short(1.0, 0.5)
     case = cfg.case("noise")
-    segs = [Segment(case, ControllerGroup(c, 2), (3, 4), params, "nominal", (1e-5, 1e-5)) for c in ("esaf2c", "pid")]
+    segs = [VehicleBlock(case, ControllerGroup(c, 2), (3, 4), params, "nominal", (1e-5, 1e-5))
+            for c in ("esaf2c", "pid")]
     a = simulate(cfg, segs, env)
     b = simulate(cfg, segs, env)
     for ta, tb in zip(a, b):
@@ -71,9 +71,9 @@ def test_batched_closed_loop_matches_scalar_closed_loop(world, name):
     cfg = short(1.5, 0.5)
     seeds, powers = (0, 7), (1e-5, 1e-4)
     # a lockstep run of two cases sharing one plant batch (the disturbance vehicles at zero noise power)
-    segs = [Segment(cfg.case("noise"), ControllerGroup(name, 2), seeds, params, "nominal", powers),
-            Segment(cfg.case("disturbance"), ControllerGroup(name, 2), seeds, params),
-            Segment(cfg.case("sine"), ControllerGroup(name, 2), seeds, params)]
+    segs = [VehicleBlock(cfg.case("noise"), ControllerGroup(name, 2), seeds, params, "nominal", powers),
+            VehicleBlock(cfg.case("disturbance"), ControllerGroup(name, 2), seeds, params),
+            VehicleBlock(cfg.case("sine"), ControllerGroup(name, 2), seeds, params)]
     traces = simulate(cfg, segs, env)
     for seg, batch in zip(segs, traces):
         for j, seed in enumerate(seeds):
@@ -102,7 +102,8 @@ def test_gusts_move_the_hovering_vehicle_off_its_set_point(world):
     cfg = short(4.0, 2.0)
     steady = []
     for case in ("nominal", "disturbance"):
-        gentle = ControllerGroup("pid", 1, {a: {"kp": 1.2, "ki": 0.1, "kd": 0.1, "i_max": 0.5, "tau_d": 0.0} for a in AXES})
+        gains = {"kp": 1.2, "ki": 0.1, "kd": 0.1, "i_max": 0.5, "tau_d": 0.0}
+        gentle = ControllerGroup("pid", 1, {a: gains for a in AXES})
         tr, _ = simulate_scalar(cfg, cfg.case(case), gentle, 0, params, env)
         steady.append(max(axis_metrics(cfg, "step", i, tr.t_s, tr.ref_ned_m[:, i], tr.pos_ned_m[:, 0, i],
                                        tr.u_ned_mps[:, 0, i], tr.u_raw_ned_mps[:, 0, i], 1.0)["max_err_steady"]
@@ -141,8 +142,9 @@ def test_delay_compensation_ends_the_latency_limit_cycle_and_without_it_the_cycl
     at_limit = {}
     for predict in ("0", "auto"):
         cfg = dataclasses.replace(base, loop=dataclasses.replace(base.loop, app_set=(f"loop.predict_s={predict}",)))
-        segs = [Segment(cfg.case("disturbance"), ControllerGroup(c, 2, tuned[c]), (0, 1),
-                        cfg.perturbations[p].apply(params), p) for c in ("esaf2c", "pid") for p in ("latency", "latency100")]
+        segs = [VehicleBlock(cfg.case("disturbance"), ControllerGroup(c, 2, tuned[c]), (0, 1),
+                             cfg.perturbations[p].apply(params), p)
+                for c in ("esaf2c", "pid") for p in ("latency", "latency100")]
         for s, tr in zip(segs, simulate(cfg, segs, env)):
             u_max = tuned[s.group.name]["x"].get("u_max", 1.0)
             at_limit[predict, s.group.name, s.plant] = float(
@@ -159,7 +161,7 @@ def test_batch_and_scalar_study_loops_agree_with_the_online_delay_estimate(world
     params, env = world
     base = short(3.0, 1.0)
     cfg = dataclasses.replace(base, loop=dataclasses.replace(base.loop, app_set=("loop.predict_s=auto",)))
-    seg = Segment(cfg.case("disturbance"), ControllerGroup("esaf2c", 2), (3, 4), params, "lossy", (), 0.2)
+    seg = VehicleBlock(cfg.case("disturbance"), ControllerGroup("esaf2c", 2), (3, 4), params, "lossy", (), 0.2)
     batch = simulate(cfg, [seg], env)[0]
     for j, seed in enumerate(seg.seeds):
         scalar, _ = simulate_scalar(cfg, seg.case, ControllerGroup("esaf2c", 1), seed, params, env, None, 0.2)

@@ -29,6 +29,7 @@ from sim_bridge.autopilot.rules import (
     VehicleRules,
     rules_within_plant,
 )
+from sim_bridge.world.body import wrap_pi
 from sim_bridge.world.params import load_vehicle_params
 
 DT = 0.01
@@ -309,3 +310,12 @@ def test_rtl_climbs_returns_home_and_lands() -> None:
     x, y, z = rig.plant.pos_ned_m
     assert rig.vehicle.landed and not rig.vehicle.armed
     assert math.hypot(x, y) < 0.5 and z == 0.0
+
+
+def test_wrap_pi_equals_the_modulo_formula_the_rules_used_on_setpoint_yaws():
+    """The rules once wrapped yaw setpoints by (a + pi) % 2 pi - pi; the one wrap_pi agrees on |a| <= 100 rad."""
+    angles = [i * 0.01 - 100.0 for i in range(20001)] + [-math.pi, math.pi, 0.0, 3 * math.pi, -3 * math.pi]
+    for a in angles:
+        w = wrap_pi(a)
+        assert -math.pi <= w < math.pi
+        assert w == pytest.approx((a + math.pi) % (2.0 * math.pi) - math.pi, abs=1e-12)

@@ -220,11 +220,10 @@ class BatchStep:
     u: np.ndarray
 
 
-#: which vehicles each batch controller of one axis flies: (index into the N vehicles, controller)
+#: which vehicles each batch controller flies: (index into the N vehicles, controller); in a ``joint`` plan a
+#: controller flies the three axes of its vehicles at once (``BatchFuzzySlidingModeController.stacked``), its
+#: systems the vehicles' x, then their y, then their z
 AxisPlan = Sequence[tuple[slice | np.ndarray, BatchAxisController]]
-#: batch controllers each flying the three axes of some vehicles at once (``BatchFuzzySlidingModeController.stacked``):
-#: (which vehicles, the controller), its systems the vehicles' x, then their y, then their z
-JointPlan = Sequence[tuple[slice | np.ndarray, BatchAxisController]]
 #: the batch reference: (mission time s, scalar or (N,), look-ahead (N, 3) s) -> reference position and velocity (N, 3)
 BatchReference = Callable[[float | np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -247,7 +246,7 @@ class BatchControlPath:
     """
 
     def __init__(self, settings: PathSettings, plans: Sequence[AxisPlan], n: int,
-                 fit_phase: np.ndarray | None = None, joint: JointPlan = ()) -> None:
+                 fit_phase: np.ndarray | None = None, joint: AxisPlan = ()) -> None:
         """``fit_phase``: see :class:`~.estimator.ResponseEstimator` (``phase``). ``joint``: vehicles whose three
         axes one controller flies (one update instead of three), in addition to ``plans``."""
         if len(plans) != 3:

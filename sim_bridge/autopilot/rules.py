@@ -19,6 +19,7 @@ from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.tomlconfig import LowLimits, option, validate
 from sim_bridge.autopilot.modes import AUTOPILOTS, ModeSpec, modes_for
+from sim_bridge.world.body import wrap_pi
 from sim_bridge.world.params import VehicleParams
 
 _POS: LowLimits = {"lo": 0.0, "lo_open": True}
@@ -202,10 +203,6 @@ class _Target:
     vel_mps: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     yaw_rad: float | None = None
     yaw_rate_radps: float | None = None
-
-
-def _wrap_pi(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class Vehicle:
@@ -422,7 +419,7 @@ class Vehicle:
         target = _Target(
             pos_m=[p if u else None for p, u in zip(pos, use_pos)],
             vel_mps=vel_limited,
-            yaw_rad=None if mask & MASK_YAW else _wrap_pi(float(sp.yaw_rad)),
+            yaw_rad=None if mask & MASK_YAW else wrap_pi(float(sp.yaw_rad)),
             yaw_rate_radps=None if (mask & MASK_YAW_RATE) or not (mask & MASK_YAW) else rate,
         )
         self._sp = target
@@ -560,7 +557,7 @@ class Vehicle:
         if target.yaw_rad is not None:
             self._yaw_sp = target.yaw_rad
         elif target.yaw_rate_radps is not None:
-            self._yaw_sp = _wrap_pi(self._yaw_sp + target.yaw_rate_radps * dt)
+            self._yaw_sp = wrap_pi(self._yaw_sp + target.yaw_rate_radps * dt)
         return self._limit_velocity(vel)
 
     def _velocity_command(self, dt: float, s: PlantSample) -> tuple[list[float], bool]:

@@ -11,7 +11,7 @@ from typing import Any
 
 from sim_bridge.sitl.config import SitlConfig
 from sim_bridge.sitl.faults import LinkFaults
-from sim_bridge.sitl.server import Sitl, VehicleState
+from sim_bridge.sitl.server import Sitl, SitlSnapshot
 from sim_bridge.world.environment import EnvironmentConfig
 
 
@@ -140,7 +140,7 @@ class SitlHandle:
         """The disturbances the plant flies in (wind, ground effect, noise)."""
         return self.call(lambda s: s.environment)
 
-    def state(self) -> VehicleState:
+    def state(self) -> SitlSnapshot:
         """Snapshot: mode name, armed, landed, pos_ned_m, vel_ned_mps, wind_ned_mps, t_s (sim), ..."""
         return self.call(lambda s: s.state())
 
@@ -175,7 +175,7 @@ class SitlHandle:
         """Change the real-time factor K."""
         self.call(lambda s: s.set_speed(speed))
 
-    def step(self, n: int = 1) -> VehicleState:
+    def step(self, n: int = 1) -> SitlSnapshot:
         """Lockstep only: advance ``n`` control steps and return the state after them."""
         if not self.config.lockstep:
             raise ValueError("step() needs a lockstep SITL (lockstep=True)")
@@ -185,17 +185,17 @@ class SitlHandle:
             raise RuntimeError("SITL is not running")
         sitl = self._sitl
 
-        async def run() -> VehicleState:
+        async def run() -> SitlSnapshot:
             await sitl.advance(n)
             return sitl.state()
         return asyncio.run_coroutine_threadsafe(run(), self._loop).result(max(10.0, n * 0.01))
 
-    def advance(self, sim_s: float) -> VehicleState:
+    def advance(self, sim_s: float) -> SitlSnapshot:
         """Lockstep only: advance ``sim_s`` seconds of sim time."""
         return self.step(max(0, int(round(sim_s / self.config.control_dt_s))))
 
-    def wait_until(self, pred: Callable[[VehicleState], bool], timeout_s: float,
-                   poll_s: float = 0.02) -> VehicleState:
+    def wait_until(self, pred: Callable[[SitlSnapshot], bool], timeout_s: float,
+                   poll_s: float = 0.02) -> SitlSnapshot:
         """Wait (bounded) until ``pred(state)`` holds; ``timeout_s`` is sim seconds. TimeoutError otherwise.
 
         In lockstep the wait steps the sim itself; otherwise it polls, with a wall-clock bound of

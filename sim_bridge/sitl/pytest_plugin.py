@@ -82,7 +82,7 @@ class SwarmHandle:
         self.urls = urls
 
     def state(self, i: int) -> Any:
-        """Vehicle ``i``'s :class:`~sim_bridge.sitl.server.VehicleState` (its local NED frame)."""
+        """Vehicle ``i``'s :class:`~sim_bridge.sitl.server.SitlSnapshot` (its local NED frame)."""
         return self.handle.call(lambda s: s.state(i))
 
     def call(self, fn: Callable[[Any], Any]) -> Any:

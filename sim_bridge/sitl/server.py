@@ -50,7 +50,7 @@ def steps_due(t_s: float, target_s: float, dt_s: float) -> int:
 
 
 @dataclass(frozen=True)
-class VehicleState:
+class SitlSnapshot:
     """A snapshot of the SITL vehicle (sim time s, NED m, m/s, rad)."""
 
     t_s: float
@@ -262,11 +262,11 @@ class Sitl:
                     nxt = ep.next_t[mid] + interval
                     ep.next_t[mid] = nxt if nxt > self.t_s + 1e-9 else self.t_s + interval
 
-    def state(self) -> VehicleState:
+    def state(self) -> SitlSnapshot:
         """A snapshot of the vehicle now."""
         q = self.plant
         v = self.vehicle
-        return VehicleState(
+        return SitlSnapshot(
             t_s=self.t_s, boot_s=v.boot_time_s(self.t_s), mode=v.mode.name, armed=v.armed, landed=v.landed,
             landed_state=v.landed_state.name,
             pos_ned_m=tuple(float(x) for x in q.pos_ned_m),  # type: ignore[arg-type]

@@ -21,7 +21,7 @@ import numpy as np
 
 from sim_bridge.autopilot.plant import Quadrotor, QuadrotorBatch
 from sim_bridge.sitl.config import HomeConfig, SitlConfig
-from sim_bridge.sitl.server import Sitl, VehicleState
+from sim_bridge.sitl.server import Sitl, SitlSnapshot
 from sim_bridge.world.environment import EnvironmentConfig, load_environment
 from sim_bridge.world.params import VehicleParams, load_vehicle_params
 from sim_bridge.world.wind import GustTrain, gust_shape
@@ -237,7 +237,7 @@ class SwarmSitl(Sitl):
                 total[k] = total.get(k, 0) + c
         return total
 
-    def state(self, i: int = 0) -> VehicleState:  # type: ignore[override]
+    def state(self, i: int = 0) -> SitlSnapshot:  # type: ignore[override]
         """Vehicle ``i`` now (its local NED frame)."""
         return self.vehicles[i].state()
 

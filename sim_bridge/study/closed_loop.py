@@ -62,7 +62,7 @@ class ControllerGroup:
 
 
 @dataclass(frozen=True)
-class Segment:
+class VehicleBlock:
     """A block of vehicles of one lockstep run: case, controller group, seeds, plant (and noise powers).
 
     ``noise_power`` (m^2 s) is per vehicle; empty means no position noise. ``setpoint_loss``: the share
@@ -104,7 +104,7 @@ def _index(idx: np.ndarray) -> slice | np.ndarray:
     return idx
 
 
-def simulate(cfg: StudyConfig, segments: Sequence[Segment], env: EnvironmentConfig,
+def simulate(cfg: StudyConfig, segments: Sequence[VehicleBlock], env: EnvironmentConfig,
              record_first: bool = False) -> list[Trace]:
     """Fly every segment in lockstep; one :class:`Trace` per segment (views into shared arrays).
 

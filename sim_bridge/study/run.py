@@ -15,7 +15,7 @@ import numpy as np
 
 from esaf2c_offboard import metrics
 from esaf2c_offboard.control import AXES
-from sim_bridge.study.closed_loop import ControllerGroup, Segment, Trace, replay_compute_us, simulate
+from sim_bridge.study.closed_loop import ControllerGroup, VehicleBlock, Trace, replay_compute_us, simulate
 from sim_bridge.study.config import CONTROLLERS, CaseSpec, StudyConfig
 from sim_bridge.study.distribute import map_tasks
 from sim_bridge.study.references import rate_limited_floor
@@ -59,7 +59,7 @@ def run_study(cfg: StudyConfig, case_names: Sequence[str], controllers: Sequence
         powers = case.seed_noise_powers(n_seeds)
         for pname, params in plants.items():
             for c in controllers:
-                segments.append(Segment(case, ControllerGroup(c, n_seeds, overrides.get(c, {})), seeds, params,
+                segments.append(VehicleBlock(case, ControllerGroup(c, n_seeds, overrides.get(c, {})), seeds, params,
                                         pname, powers, _setpoint_loss(cfg, pname)))
     nc = len(controllers)
     blocks = [(cfg, segments[j:j + nc], env, timing or adaptation) for j in range(0, len(segments), nc)]
@@ -109,7 +109,7 @@ def run_case(cfg: StudyConfig, case_name: str, controllers: Sequence[str], n_see
                      progress=progress, timing=timing, adaptation=adaptation)[0]
 
 
-def _case_report(cfg: StudyConfig, case: CaseSpec, plant_name: str, segs: Sequence[Segment], trs: Sequence[Trace],
+def _case_report(cfg: StudyConfig, case: CaseSpec, plant_name: str, segs: Sequence[VehicleBlock], trs: Sequence[Trace],
                  overrides: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> dict[str, Any]:
     n_seeds = len(segs[0].seeds)
     params = segs[0].params

@@ -18,7 +18,8 @@ plant and won). And the share at the limit is the whole run's, not the steady wi
 and the step's approach at the limit count too, so a near bang-bang approach (ESAF2C's z at budget 32,
 2.7 s at the limit for 3 mm of RMSE) pays for the margin it gives away (0.15 m per run: 5 mm a second).
 To that it adds ``steady_weight`` (0 in the study) x the RMSE of the steady window on the first
-plant (the nominal), averaged over the seeds: a demand on the vehicle as identified, not on the worst plant. It serves ``tune --vehicle-id``, whose worst plant is the slow
+plant (the nominal), averaged over the seeds: a demand on the vehicle as identified, not on the worst plant.
+It serves ``tune --vehicle-id``, whose worst plant is the slow
 and late corner of the identification's uncertainty, where no set holds within a few centimetres in
 gusts (the slow SITL vehicle: 0.055-0.067 m for a tuned set with its own dead zone, 0.14 / 0.30 m/s
 in x / y, or at 0.05 or 0.01 m/s, against 0.021-0.041 m on the nominal plant), so a steady term
@@ -51,7 +52,7 @@ import numpy as np
 import tomli_w
 
 from esaf2c_offboard.control import AXES, CONFIGS, controller_config
-from sim_bridge.study.closed_loop import ControllerGroup, Segment, simulate
+from sim_bridge.study.closed_loop import ControllerGroup, VehicleBlock, simulate
 from sim_bridge.study.config import CONTROLLERS, StudyConfig, TuneRange
 from sim_bridge.study.distribute import chunks, map_tasks
 
@@ -110,7 +111,7 @@ def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[M
     first, first_params = next(iter(plants.items()))
     calm = [cfg.case(t.calm_case)] if t.calm_weight > 0.0 else []
     flights = [(case, p, v) for p, v in plants.items()] + [(c, first, first_params) for c in calm]
-    segments = [Segment(c, ControllerGroup(name, s, cand), seeds, v, p, c.seed_noise_powers(s), _loss(cfg, p))
+    segments = [VehicleBlock(c, ControllerGroup(name, s, cand), seeds, v, p, c.seed_noise_powers(s), _loss(cfg, p))
                 for cand in candidates for c, p, v in flights]
     traces = simulate(cfg, segments, env)
     split = round(cfg.timing.split_s / cfg.timing.dt_s)
@@ -184,7 +185,8 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
     (default :func:`tuning_plants` around ``params``).
 
     Result keys: ``best`` (axis -> parameters), ``cost`` and ``rmse`` (axis -> training cost and RMSE, m), ``on_bound``
-    (axis -> parameters within ``bound_margin`` of a range end), ``params`` (axis -> every parameter flown), ``spread`` (axis -> percentiles of
+    (axis -> parameters within ``bound_margin`` of a range end), ``params`` (axis -> every parameter flown),
+    ``spread`` (axis -> percentiles of
     the RMSE over the random sets), ``curve`` (axis -> the best cost after each set, in search order),
     ``ranges``, ``seeds``, ``plants``, ``budget``, ``case``.
     """
@@ -260,15 +262,16 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
             "search_seed": cfg.tune.search_seed,
             "ranges": {p: {"low": r.low, "high": r.high, "log": r.log} for p, r in ranges.items()},
             "plants": list(plants), "tv_weight_s": cfg.tune.tv_weight_s, "limit_weight_m": cfg.tune.limit_weight_m,
-            "steady_weight": cfg.tune.steady_weight, "calm_weight": cfg.tune.calm_weight, "calm_case": cfg.tune.calm_case,
+            "steady_weight": cfg.tune.steady_weight, "calm_weight": cfg.tune.calm_weight,
+            "calm_case": cfg.tune.calm_case,
             "best": {a: {p: best[a][p] for p in ranges} for a in AXES}, "params": {a: dict(best[a]) for a in AXES},
             "cost": cost, "rmse": rmse,
             "on_bound": on_bound, "spread": spread,
             "curve": {a: np.minimum.accumulate(np.asarray(curve[a])).tolist() for a in AXES}}
 
 
-def _candidate(name: str, base: Mapping[str, Mapping[str, Any]], axes: Sequence[str], values: Mapping[str, Mapping[str, float]]
-               ) -> dict[str, dict[str, Any]]:
+def _candidate(name: str, base: Mapping[str, Mapping[str, Any]], axes: Sequence[str],
+               values: Mapping[str, Mapping[str, float]]) -> dict[str, dict[str, Any]]:
     """The per-axis overrides of one set: ``values`` on ``axes``, ``base`` elsewhere.
 
     The lower plateau of the IT2 sets is searched over the same range as the upper one and held
@@ -308,11 +311,13 @@ def tuned_toml(results: Sequence[Mapping[str, Any]], command: str) -> str:
     seeds = r0["seeds"]
     head.append(f"# case {r0['case']} on the plants {', '.join(r0['plants'])}, budget {r0['budget']} parameter sets "
                 f"per axis, training seeds {seeds[0]}..{seeds[-1]}, search seed {r0['search_seed']};")
-    head.append("# every parameter of each controller as it was flown (4 significant digits), so the file flies as it is.")
-    head.append(f"# cost = each term's worst plant, of the mean over the seeds: RMSE + {r0['tv_weight_s']:g} s x steady "
-                f"command variation per second + {r0['limit_weight_m']:g} m x share of the run at the command limit,")
-    head.append(f"# + {r0['calm_weight']:g} x those terms in calm air ({r0['calm_case']}, the steady RMSE) on the first plant "
-                "(docs/study.md).")
+    head.append("# every parameter of each controller as it was flown (4 significant digits), "
+                "so the file flies as it is.")
+    head.append(f"# cost = each term's worst plant, of the mean over the seeds: RMSE + {r0['tv_weight_s']:g} s x "
+                f"steady command variation per second + {r0['limit_weight_m']:g} m x share of the run at the command "
+                "limit,")
+    head.append(f"# + {r0['calm_weight']:g} x those terms in calm air ({r0['calm_case']}, the steady RMSE) on the "
+                "first plant (docs/study.md).")
     body = {}
     for r in results:
         head.append(f"# {r['controller']}: training RMSE (m) " + ", ".join(f"{a} {r['rmse'][a]:.4f}" for a in AXES))

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import csv
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -56,7 +58,8 @@ def total_variation(u: np.ndarray) -> float:
 
 
 @pytest.mark.parametrize("name", ["esaf2c", "it2fsmc", "t1fsmc"])
-@pytest.mark.parametrize("plant, tol, t_settle", [(velocity_loop_step, 0.01, 6.0), (double_integrator_step, 0.02, 10.0)])
+@pytest.mark.parametrize("plant, tol, t_settle",
+                         [(velocity_loop_step, 0.01, 6.0), (double_integrator_step, 0.02, 10.0)])
 def test_step_converges_from_zero_parameters(name, plant, tol, t_settle):
     c = make_controller(name, "x", **PARAMS[name])
     assert c.state.params == (0.0,) * 54
@@ -208,7 +211,7 @@ def test_batch_equals_scalar_in_closed_loop(name):
     vb = np.zeros(n)
     xs = [0.0] * n
     vs = [0.0] * n
-    for k in range(300):
+    for _ in range(300):
         ub = batch.update(refs - xb, -vb, DT_S)
         for i in range(n):
             us = scalars[i].update(refs[i] - xs[i], -vs[i], DT_S)
@@ -262,3 +265,24 @@ def test_batch_controller_with_a_lower_plateau_equals_the_scalar_one() -> None:
         e, edot = rng.uniform(-3.0, 3.0, (2, n))
         u = batch.update(e, edot, 0.01)
         np.testing.assert_allclose(u, [c.update(a, b, 0.01) for c, a, b in zip(scalars, e, edot)], atol=1e-9)
+
+
+RECORDED = Path(__file__).parent / "data" / "fuzzy-controller-recorded.csv"
+
+
+@pytest.mark.parametrize("config, column", [
+    (ESAF2CConfig(), "u_esaf2c_mps"), (IT2FSMCConfig(), "u_it2fsmc_mps"), (T1FSMCConfig(), "u_t1fsmc_mps"),
+    (ESAF2CConfig(t_norm="min"), "u_esaf2c_min_mps"),
+])
+def test_fuzzy_controller_flies_the_recorded_sequence_as_recorded(config, column):
+    """300 steps (e, edot, dt) with a step in e and short steps, the output as the controller gave it once (1e-12).
+
+    The configs are the classes' defaults, so a re-tune of the shipped defaults does not move the record.
+    """
+    with RECORDED.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    c = FuzzySlidingModeController(config)
+    got = [c.update(float(r["e_m"]), float(r["edot_mps"]), float(r["dt_s"])) for r in rows]
+    want = [float(r[column]) for r in rows]
+    assert len(set(want)) > 200          # mostly unsaturated: the rules and the adaptation shape the output
+    assert max(abs(g - w) for g, w in zip(got, want)) <= 1e-12

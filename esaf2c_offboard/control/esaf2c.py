@@ -38,7 +38,7 @@ import math
 from dataclasses import dataclass, fields
 
 from ..fuzzy.reduce import eiasc
-from ..fuzzy.rules import N_PARAMS, T_NORMS, RuleBase
+from ..fuzzy.rules import N_PARAMS, T_NORMS, RuleBase, consequents
 from ..fuzzy.sets import Partition
 from .base import ControllerState, check_step, validate_config
 
@@ -144,7 +144,7 @@ def rule_base_for(config: FuzzyConfig) -> RuleBase:
 class FuzzyVariant:
     """What makes a fuzzy sliding-mode controller ESAF2C, IT2-FSMC or T1-FSMC, read once from its config.
 
-    ``rule_base``: type-1 sets for T1-FSMC; ``product``: its t-norm is the product (eq. 7), else the minimum.
+    ``rule_base``: type-1 sets for T1-FSMC, and the t-norm (the product of eq. 7, or the minimum).
     ``smooth``: the robust term is beta sat(S / iota) (eq. 25), else beta sgn(S) (eqs. 23-24, IT2-FSMC).
     ``iota`` (m/s), ``deadzone`` (m/s, on S) and the leakage ``kappa`` (s/m) come from the config; IT2-FSMC has
     none of them: no boundary layer (iota 1, unused), no dead zone and no leakage (both 0).
@@ -156,15 +156,13 @@ class FuzzyVariant:
     iota: float
     deadzone: float
     kappa: float
-    product: bool
 
     @classmethod
     def of(cls, config: FuzzyConfig) -> FuzzyVariant:
         """The variant ``config``'s type names, with its rule base and robust-term, dead-zone and leakage values."""
         return cls(name=FUZZY_NAMES[type(config)], rule_base=rule_base_for(config),
                    smooth=not isinstance(config, IT2FSMCConfig), iota=float(getattr(config, "iota", 1.0)),
-                   deadzone=float(getattr(config, "deadzone", 0.0)), kappa=float(getattr(config, "kappa", 0.0)),
-                   product=config.t_norm == "product")
+                   deadzone=float(getattr(config, "deadzone", 0.0)), kappa=float(getattr(config, "kappa", 0.0)))
 
 
 class FuzzySlidingModeController:
@@ -205,27 +203,9 @@ class FuzzySlidingModeController:
         ec = -lim if e < -lim else (lim if e > lim else e)
         dc = -lim if edot < -lim else (lim if edot > lim else edot)
         v = self.variant
-        rb = v.rule_base
-        le0, le1, le2, ue0, ue1, ue2 = rb.memberships(ec)
-        ld0, ld1, ld2, ud0, ud1, ud2 = rb.memberships(dc)
-        if v.product:
-            fl = [le0 * ld0, le0 * ld1, le0 * ld2, le1 * ld0, le1 * ld1, le1 * ld2, le2 * ld0, le2 * ld1, le2 * ld2]
-            fu = [ue0 * ud0, ue0 * ud1, ue0 * ud2, ue1 * ud0, ue1 * ud1, ue1 * ud2, ue2 * ud0, ue2 * ud1, ue2 * ud2]
-        else:
-            fl = [min(a, b) for a in (le0, le1, le2) for b in (ld0, ld1, ld2)]
-            fu = [min(a, b) for a in (ue0, ue1, ue2) for b in (ud0, ud1, ud2)]
+        fl, fu = v.rule_base.firing(ec, dc)
         p = self._params
-        yl = []
-        yr = []
-        for k in range(0, N_PARAMS, 6):
-            a = p[k] + p[k + 1] * ec + p[k + 2] * dc
-            b = p[k + 3] + p[k + 4] * ec + p[k + 5] * dc
-            if a <= b:
-                yl.append(a)
-                yr.append(b)
-            else:
-                yl.append(b)
-                yr.append(a)
+        yl, yr = consequents(p, ec, dc)
         y_l, y_r = eiasc(fl, fu, yl, yr)
         y = 0.5 * (y_l + y_r)
         if v.smooth:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 import socket
 import time
 from collections.abc import Awaitable, Callable, Sequence
@@ -36,8 +35,8 @@ NAN, INF = math.nan, math.inf
 
 
 def slow_enabled(config: Any) -> bool:
-    """True for the long runs: ``--runslow`` (when a conftest defines it) or ``ESAF2C_RUNSLOW=1``."""
-    return bool(config.getoption("--runslow", default=False)) or os.environ.get("ESAF2C_RUNSLOW") == "1"
+    """True for the long runs: ``--runslow`` or ``ESAF2C_RUNSLOW=1`` (tests/conftest.py)."""
+    return bool(config.getoption("--runslow"))
 
 
 class Encoder:

@@ -6,8 +6,8 @@ The SITL runs in real time here (speed 1), so 0.2 s of wall time is 0.2 s of fli
 from __future__ import annotations
 
 import csv
-import logging
 import itertools
+import logging
 import math
 import os
 import signal
@@ -17,8 +17,6 @@ import time
 from pathlib import Path
 
 import pytest
-
-from rel_helpers import slow_enabled
 
 log = logging.getLogger(__name__)
 
@@ -77,9 +75,8 @@ def test_flight_log_survives_sigkill_with_at_most_0_2_s_missing(sitl_vehicle, tm
     assert alt > 0.1 and len([r for r in records if r["phase"] == "control"]) > 40   # it was flying
 
 
-def test_flight_log_survives_sigkill_at_many_moments(sitl_vehicle, tmp_path: Path, request):
-    if not slow_enabled(request.config):
-        pytest.skip("long run: ESAF2C_RUNSLOW=1 or --runslow")
+@pytest.mark.slow
+def test_flight_log_survives_sigkill_at_many_moments(sitl_vehicle, tmp_path: Path):
     for i, after in enumerate((0.05, 0.33, 0.61, 0.97, 1.26, 1.79)):
         sitl = sitl_vehicle(autopilot="px4", speed=1.0, rules={"prearm_delay_s": 0.0})
         d = tmp_path / str(i)

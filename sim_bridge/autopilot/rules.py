@@ -571,7 +571,7 @@ class Vehicle:
                 if b == "takeoff":
                     self._enter(self._modes["HOLD"])
                     self._say(Severity.INFO, "Takeoff complete, holding")
-            elif b == "guided" and self._sp is not None and self._sp_t is not None and not self.landed:
+            elif b == "guided" and self._sp is not None and not self.landed:
                 self._takeoff_z = None
             return vel, True
         if b == "land":

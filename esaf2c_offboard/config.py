@@ -102,7 +102,8 @@ class VehicleConfig:
                                  doc="horizontal speed limit, m/s: on the norm of (vx, vy), as MPC_XY_VEL_MAX")
     max_vel_up_mps: float = _opt(1.0, 0.0, 10.0, lo_open=True, doc="climb limit, m/s")
     max_vel_down_mps: float = _opt(0.7, 0.0, 10.0, lo_open=True, doc="descent limit, m/s")
-    max_accel_mps2: float = _opt(4.0, 0.0, 100.0, lo_open=True, doc="slew limit of the setpoint, m/s^2: horizontal in norm (MPC_ACC_HOR), vertical")
+    max_accel_mps2: float = _opt(4.0, 0.0, 100.0, lo_open=True,
+                                 doc="slew limit of the setpoint, m/s^2: horizontal in norm (MPC_ACC_HOR), vertical")
     prestream_s: float = _opt(1.0, 0.0, 10.0, doc="setpoints streamed before OFFBOARD, s")
     ready_timeout_s: float = _opt(90.0, 0.0, 3600.0, lo_open=True, doc="bounded wait for mode + arm, s")
     arm_retry_s: float = _opt(2.0, 0.0, 60.0, lo_open=True, doc="time between arming tries, s")

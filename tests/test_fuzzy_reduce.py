@@ -72,7 +72,8 @@ def test_degenerate_inputs_reduce_correctly(method):
     assert type_reduce([0.3], [0.9], [-1.0], [2.0], method) == pytest.approx((-1.0, 2.0))
     assert type_reduce([0.0], [0.4], [1.0], [1.5], method) == pytest.approx((1.0, 1.5))
     # all lower firings zero: the extremes are the extreme consequents of the rules that may fire
-    assert type_reduce([0, 0, 0], [0.2, 0.5, 0.0], [1.0, 3.0, -7.0], [2.0, 4.0, 9.0], method) == pytest.approx((1.0, 4.0))
+    got = type_reduce([0, 0, 0], [0.2, 0.5, 0.0], [1.0, 3.0, -7.0], [2.0, 4.0, 9.0], method)
+    assert got == pytest.approx((1.0, 4.0))
     # equal consequents
     assert type_reduce([0.1, 0.2], [0.5, 0.6], [0.3, 0.3], [0.3, 0.3], method) == pytest.approx((0.3, 0.3))
     # a 3-rule case by hand: y_l switches after the smallest consequent, y_r before the largest

@@ -13,12 +13,17 @@ from typing import Any
 from esaf2c_offboard.control import AXES
 from sim_bridge.study import identify as ident
 from sim_bridge.study.config import CONTROLLERS, StudyConfig, load_controller_params, load_study_config
+from sim_bridge.study.distribute import cluster
 from sim_bridge.study.report import format_robustness, format_table, robustness_summary, to_json, write_csv
 from sim_bridge.study.run import run_study
-from sim_bridge.study.distribute import cluster
 from sim_bridge.study.tune import tune, tuned_toml, tuning_plants
-from sim_bridge.study.vehicle_id import (STEADY_WEIGHT, identified_app_toml, identified_plants, load_vehicle_id,
-                                        response_settings)
+from sim_bridge.study.vehicle_id import (
+    STEADY_WEIGHT,
+    identified_app_toml,
+    identified_plants,
+    load_vehicle_id,
+    response_settings,
+)
 from sim_bridge.world.environment import load_environment
 from sim_bridge.world.params import load_vehicle_params
 
@@ -147,8 +152,8 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vehicle", default=None, help="vehicle parameters TOML (default: the plant's)")
     parser.add_argument("--environment", default=None, help="environment TOML (default: the plant's)")
     parser.add_argument("--vehicle-id", default=None, metavar="TOML",
-                        help="tune on the vehicle identified by esaf2c-study identify (its plant and the robust corners "
-                             "around it); --out is then an app config: esaf2c-offboard -c OUT flies it")
+                        help="tune on the vehicle identified by esaf2c-study identify (its plant and the robust "
+                             "corners around it); --out is then an app config: esaf2c-offboard -c OUT flies it")
     parser.add_argument("--out", default=None, help="tuned TOML to write (default tuned-NAME.toml)")
     parser.add_argument("--json", default=None, help="write the search result (best, spread, bounds) as JSON")
     parser.add_argument("--fix", default="", help="comma-separated parameters kept at their starting values, "

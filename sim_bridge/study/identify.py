@@ -136,7 +136,7 @@ def read_ulog(path: Path) -> Stream:
     a vertical setpoint (on PX4 SIH: 2.2 m/s down commanded on the ground, a -1 m/s climb flown at -0.45 m/s),
     and those seconds alone spoiled the z fit (-41 %).
     """
-    from pyulog import ULog   # here: only this reader needs it
+    from pyulog import ULog  # here: only this reader needs it
 
     names = ["trajectory_setpoint", "vehicle_local_position_setpoint", "vehicle_local_position", "vehicle_status",
              "takeoff_status"]
@@ -333,7 +333,8 @@ def identify_axis(axis: str, pieces: Sequence[tuple[np.ndarray, np.ndarray]], pe
     return out
 
 
-def identify(paths: Sequence[str | Path], axes: Sequence[str] = AXES, settings: Settings = Settings()) -> dict[str, Any]:
+def identify(paths: Sequence[str | Path], axes: Sequence[str] = AXES,
+             settings: Settings = Settings()) -> dict[str, Any]:
     """Identify the vehicle from the logs at ``paths``: ``{"axes": {axis: {...}}, "period_s", "logs"}``.
 
     Several logs are pooled (each on the coarsest grid among them). IdentifyError lists every axis that

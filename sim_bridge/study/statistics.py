@@ -40,7 +40,8 @@ def axis_metrics(cfg: StudyConfig, kind: str, axis: int, t: np.ndarray, ref: np.
     the take-off 0 -> 1.0 m before the altitude step, settling (2 % band) on the final 1.2 m measured
     from t = 0 with the band taken on the whole 1.2 m travel (the paper does not say; this keeps one
     band for the whole manoeuvre). x and y: the step from 0 at t = 0. ``u`` is the setpoint sent (effort,
-    variation), ``u_raw`` the controller's output: ``t_at_limit`` is the time it sat at ``u_max`` (m/s). ``t_s_censored`` counts a run that never settles as the whole horizon.
+    variation), ``u_raw`` the controller's output: ``t_at_limit`` is the time it sat at ``u_max`` (m/s).
+    ``t_s_censored`` counts a run that never settles as the whole horizon.
     """
     split = round(cfg.timing.split_s / cfg.timing.dt_s)
     out: dict[str, float | None] = {

@@ -8,7 +8,8 @@ dead time, one for one). We fit the plant itself the way the vehicle was fitted 
 of the identification mission from hover, no wind, :func:`fit_fopdt`) over a log-spaced grid of
 scales (x only: the plant's x and y loops are alike), pick the scale whose time constant is the
 identified horizontal one (mean of x and y; interpolated in log-log), then the command latency that
-makes up the rest of the identified horizontal dead time. z follows the same scale: the plant has one scale for both loops. The gain
+makes up the rest of the identified horizontal dead time. z follows the same scale: the plant has one scale
+for both loops. The gain
 is not mapped: the plant's velocity loop integrates its error (gain 1), and so do PX4's and
 ArduPilot's. The robust plants are the four corners of (time constant, dead time) at two standard
 errors of the horizontal mean (at least 10 % and 10 ms) around the identified values.
@@ -125,8 +126,8 @@ class PlantMap:
         own = float(np.interp(log_s, np.log(self.scales), self._delay))
         h = self.base.substep_s
         latency = round(max(0.0, delay_s - own) / h) * h
-        return dataclasses.replace(self.base, vel_loop_speed_scale=self.base.vel_loop_speed_scale * float(np.exp(log_s)),
-                                   cmd_latency_s=latency)
+        scale = self.base.vel_loop_speed_scale * float(np.exp(log_s))
+        return dataclasses.replace(self.base, vel_loop_speed_scale=scale, cmd_latency_s=latency)
 
 
 def _se_of_mean(ses: list[float]) -> float:

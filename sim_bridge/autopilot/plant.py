@@ -41,7 +41,7 @@ class Quadrotor(QuadrotorBody):
         if not self.on_ground:
             self.set_rotor_thrusts([self.loops.trim(self.ground_effect_ratio())] * 4)
 
-    def step(self, vel_sp_ned_mps: Sequence[float], dt_s: float, yaw_sp_rad: float | None = None,
+    def step(self, vel_sp_ned_mps: Sequence[float] | np.ndarray, dt_s: float, yaw_sp_rad: float | None = None,
              motors_on: bool = True) -> None:
         """Advance ``dt_s`` (a multiple of ``substep_s``) with velocity setpoint NED (m/s).
 

@@ -247,8 +247,12 @@ class _BatchReference:
         self.last = ref.shape[1] - 1
         self._rows: tuple[list, list] | None = None   # the first vehicle's reference as lists, for :meth:`scalar`
 
-    def __call__(self, t_s: float, lead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        f = np.clip(round(t_s / self.dt, 9) + np.broadcast_to(lead_s, (self.kind.shape[0], 3)) / self.dt,
+    def __call__(self, t_s: float | np.ndarray, lead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and velocities (N, 3) at mission time ``t_s`` plus ``lead_s`` (N, 3).
+
+        The study steps its vehicles together: ``t_s`` is one time for all (an array must hold one value).
+        """
+        f = np.clip(round(float(t_s) / self.dt, 9) + np.broadcast_to(lead_s, (self.kind.shape[0], 3)) / self.dt,
                     0.0, self.last)
         k0 = np.floor(f).astype(int)
         k1 = np.minimum(k0 + 1, self.last)

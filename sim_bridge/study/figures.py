@@ -20,6 +20,8 @@ from esaf2c_offboard.control import AXES
 from sim_bridge.study.config import PAPER_NAMES
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
     from sim_bridge.study.run import CaseResult
 
 _COLOURS = {"pid": "tab:gray", "t1fsmc": "tab:green", "it2fsmc": "tab:blue", "esaf2c": "tab:red"}
@@ -32,7 +34,7 @@ def _up(a: np.ndarray, axis: int) -> np.ndarray:
     return -a if axis == 2 else a
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -15,7 +15,7 @@ import numpy as np
 
 from esaf2c_offboard import metrics
 from esaf2c_offboard.control import AXES
-from sim_bridge.study.closed_loop import ControllerGroup, VehicleBlock, Trace, replay_compute_us, simulate
+from sim_bridge.study.closed_loop import ControllerGroup, Trace, VehicleBlock, replay_compute_us, simulate
 from sim_bridge.study.config import CONTROLLERS, CaseSpec, StudyConfig
 from sim_bridge.study.distribute import map_tasks
 from sim_bridge.study.references import rate_limited_floor

@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from esaf2c_offboard.control import AXES, CONFIGS, controller_config
+from esaf2c_offboard.control import AXES, CONFIGS, PIDConfig, controller_config
 from sim_bridge.study.closed_loop import ControllerGroup, VehicleBlock, simulate
 from sim_bridge.study.config import CONTROLLERS, StudyConfig, TuneRange
 from sim_bridge.study.distribute import chunks, map_tasks
@@ -280,8 +280,9 @@ def _candidate(name: str, base: Mapping[str, Mapping[str, Any]], axes: Sequence[
     out = {a: ({**base[a], **values[a]} if a in axes else dict(base[a])) for a in AXES}
     for a in axes:
         o = out[a]
-        if "set_lower_plateau" in o:
-            d = o.get("set_plateau", controller_config(name, a).set_plateau)
+        config = controller_config(name, a)
+        if "set_lower_plateau" in o and not isinstance(config, PIDConfig):
+            d = o.get("set_plateau", config.set_plateau)
             o["set_lower_plateau"] = min(o["set_lower_plateau"], d)
     return out
 

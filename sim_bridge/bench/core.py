@@ -42,7 +42,7 @@ Suite = Callable[[bool], dict[str, float]]
 
 #: modules of other engineers, each with ``suite(quick: bool) -> dict[str, float]``.
 SUITES = ["sim_bridge.bench.study", "sim_bridge.bench.app", "sim_bridge.bench.memory", "sim_bridge.bench.swarm",
-          "sim_bridge.bench.tune"]
+          "sim_bridge.bench.tune", "sim_bridge.bench.twins"]
 
 #: figure -> (comparison, bound) it should meet; printed next to the value.
 TARGETS: dict[str, tuple[str, float]] = {

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from esaf2c_offboard.link.wire import DIALECT
-from esaf2c_offboard.tomlconfig import ConfigError, build, option, read_toml, validate
+from esaf2c_offboard.tomlconfig import ConfigError, Limits, build, option, read_toml, validate
 from sim_bridge.autopilot.modes import AUTOPILOTS
 from sim_bridge.autopilot.rules import VehicleRules
 from sim_bridge.sitl.faults import LinkFaults
@@ -23,7 +23,7 @@ from sim_bridge.world.params import VehicleParams
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sitl.toml"
 
 MAX_STREAM_HZ = 250.0
-_HZ = {"lo": 0.0, "hi": MAX_STREAM_HZ}
+_HZ: Limits = {"lo": 0.0, "hi": MAX_STREAM_HZ}
 
 
 @dataclass(frozen=True)

@@ -7,10 +7,10 @@ import random
 from collections import Counter
 from dataclasses import dataclass
 
-from esaf2c_offboard.tomlconfig import option, validate
+from esaf2c_offboard.tomlconfig import Limits, option, validate
 
-_P = {"lo": 0.0, "hi": 1.0}
-_DELAY = {"lo": 0.0, "hi": 60.0}
+_P: Limits = {"lo": 0.0, "hi": 1.0}
+_DELAY: Limits = {"lo": 0.0, "hi": 60.0}
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from typing import Any
 from esaf2c_offboard.config import CASE1_POINTS, AppConfig, MissionConfig, load_config
 from esaf2c_offboard.control.path import PathSettings
 from esaf2c_offboard.control import AXES, NAMES, controller_config
-from esaf2c_offboard.tomlconfig import ConfigError, build, option, read_toml, validate
+from esaf2c_offboard.tomlconfig import ConfigError, LowLimits, build, option, read_toml, validate
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "study.toml"
 
@@ -25,7 +25,7 @@ PAPER_NAMES = {"pid": "PID", "t1fsmc": "T1-FSMC", "it2fsmc": "IT2-FSMC", "esaf2c
 CONTROLLERS = tuple(sorted(NAMES, key=list(PAPER_NAMES).index))
 
 
-_POS = {"lo": 0.0, "lo_open": True}
+_POS: LowLimits = {"lo": 0.0, "lo_open": True}
 _TAKEOFF, _ALT_STEP = CASE1_POINTS
 _SINE = MissionConfig()
 

@@ -13,13 +13,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
+from typing import Any
 
+from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.link.wire import DIALECT
-from esaf2c_offboard.tomlconfig import option, validate
+from esaf2c_offboard.tomlconfig import LowLimits, option, validate
 from sim_bridge.autopilot.modes import AUTOPILOTS, ModeSpec, modes_for
+from sim_bridge.world.body import wrap_pi
 from sim_bridge.world.params import VehicleParams
 
-_POS = {"lo": 0.0, "lo_open": True}
+_POS: LowLimits = {"lo": 0.0, "lo_open": True}
 
 #: ``param2`` of MAV_CMD_COMPONENT_ARM_DISARM that forces arming/disarming (both autopilots; pymavlink names no
 #: constant for it).
@@ -106,8 +109,12 @@ class VehicleRules:
         if self.boot_mode not in {m.name for m in modes_for(self.autopilot) if m.behaviour is not None}:
             raise ValueError(f"boot_mode {self.boot_mode!r} is not a flyable {self.autopilot} mode")
 
+    def velocity_limits(self) -> VelocityLimits:
+        """The velocity setpoint limits (m/s): MPC_XY_VEL_MAX on the norm, MPC_Z_VEL_MAX_UP / _DN."""
+        return VelocityLimits(self.vel_max_xy_mps, self.vel_max_up_mps, self.vel_max_down_mps)
+
     @classmethod
-    def for_autopilot(cls, autopilot: str, **overrides: object) -> VehicleRules:
+    def for_autopilot(cls, autopilot: str, **overrides: Any) -> VehicleRules:
         """Defaults of one flavour: PX4 parameters, or ArduCopter's (GUID_TIMEOUT 3 s, DISARM_DELAY 10 s).
 
         ArduCopter's LAND disarms at land-complete, so its ``disarm_land_s`` is 0 after a 1 s land detector.
@@ -124,14 +131,16 @@ class VehicleRules:
 
 def rules_within_plant(rules: VehicleRules, params: VehicleParams) -> VehicleRules:
     """The autopilot's speed limits capped by the plant's onboard loop limits (m/s), so clamping is honest."""
+    plant = params.velocity_limits()
+    lim = rules.velocity_limits().within(plant)
     return replace(
         rules,
-        vel_max_xy_mps=min(rules.vel_max_xy_mps, params.vel_xy_max_mps),
-        vel_max_up_mps=min(rules.vel_max_up_mps, params.climb_max_mps),
-        vel_max_down_mps=min(rules.vel_max_down_mps, params.descent_max_mps),
-        cruise_speed_mps=min(rules.cruise_speed_mps, params.vel_xy_max_mps),
-        takeoff_speed_mps=min(rules.takeoff_speed_mps, params.climb_max_mps),
-        land_speed_mps=min(rules.land_speed_mps, params.descent_max_mps),
+        vel_max_xy_mps=lim.xy_mps,
+        vel_max_up_mps=lim.up_mps,
+        vel_max_down_mps=lim.down_mps,
+        cruise_speed_mps=min(rules.cruise_speed_mps, plant.xy_mps),
+        takeoff_speed_mps=min(rules.takeoff_speed_mps, plant.up_mps),
+        land_speed_mps=min(rules.land_speed_mps, plant.down_mps),
     )
 
 
@@ -194,10 +203,6 @@ class _Target:
     vel_mps: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     yaw_rad: float | None = None
     yaw_rate_radps: float | None = None
-
-
-def _wrap_pi(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class Vehicle:
@@ -414,7 +419,7 @@ class Vehicle:
         target = _Target(
             pos_m=[p if u else None for p, u in zip(pos, use_pos)],
             vel_mps=vel_limited,
-            yaw_rad=None if mask & MASK_YAW else _wrap_pi(float(sp.yaw_rad)),
+            yaw_rad=None if mask & MASK_YAW else wrap_pi(float(sp.yaw_rad)),
             yaw_rate_radps=None if (mask & MASK_YAW_RATE) or not (mask & MASK_YAW) else rate,
         )
         self._sp = target
@@ -531,14 +536,7 @@ class Vehicle:
             self._disarm("Disarmed: no takeoff after arming")
 
     def _limit_velocity(self, v: list[float]) -> list[float]:
-        r = self.rules
-        out = list(v)
-        h = math.hypot(out[0], out[1])
-        if h > r.vel_max_xy_mps:
-            out[0] *= r.vel_max_xy_mps / h
-            out[1] *= r.vel_max_xy_mps / h
-        out[2] = min(max(out[2], -r.vel_max_up_mps), r.vel_max_down_mps)
-        return out
+        return list(self.rules.velocity_limits().clamp((v[0], v[1], v[2])))
 
     def _track(self, target: _Target, s: PlantSample, dt: float, max_xy: float | None = None,
                max_up: float | None = None) -> list[float]:
@@ -559,7 +557,7 @@ class Vehicle:
         if target.yaw_rad is not None:
             self._yaw_sp = target.yaw_rad
         elif target.yaw_rate_radps is not None:
-            self._yaw_sp = _wrap_pi(self._yaw_sp + target.yaw_rate_radps * dt)
+            self._yaw_sp = wrap_pi(self._yaw_sp + target.yaw_rate_radps * dt)
         return self._limit_velocity(vel)
 
     def _velocity_command(self, dt: float, s: PlantSample) -> tuple[list[float], bool]:
@@ -573,7 +571,7 @@ class Vehicle:
                 if b == "takeoff":
                     self._enter(self._modes["HOLD"])
                     self._say(Severity.INFO, "Takeoff complete, holding")
-            elif b == "guided" and self._sp is not None and self._sp_t is not None and not self.landed:
+            elif b == "guided" and self._sp is not None and not self.landed:
                 self._takeoff_z = None
             return vel, True
         if b == "land":
@@ -599,8 +597,10 @@ class Vehicle:
             z = -max(r.rtl_alt_m, alt)
             self._hold = _Target(pos_m=[s.pos_ned_m[0], s.pos_ned_m[1], z], yaw_rad=self._hold.yaw_rad)
             self._rtl_phase = "climbing"
-        if self._rtl_phase == "climbing" and abs(s.pos_ned_m[2] - self._hold.pos_m[2]) < r.target_reached_m * 2:
-            self._hold = _Target(pos_m=[0.0, 0.0, self._hold.pos_m[2]], yaw_rad=self._hold.yaw_rad)
+        hold_z = self._hold.pos_m[2]
+        near = hold_z is not None and abs(s.pos_ned_m[2] - hold_z) < r.target_reached_m * 2
+        if self._rtl_phase == "climbing" and near:
+            self._hold = _Target(pos_m=[0.0, 0.0, hold_z], yaw_rad=self._hold.yaw_rad)
             self._rtl_phase = "return"
         if self._rtl_phase == "return" and math.hypot(s.pos_ned_m[0], s.pos_ned_m[1]) < r.target_reached_m * 3:
             self._rtl_phase = "land"

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.sitl.pytest_plugin import MavlinkClient
 from sim_bridge.sitl.config import SitlConfig, config_from_mapping, load_sitl_config
+from sim_bridge.sitl.pytest_plugin import MavlinkClient
 from sim_bridge.sitl.server import steps_due
 from sim_bridge.world.environment import load_environment
 
@@ -31,6 +31,7 @@ def test_lockstep_advances_only_when_stepped(sitl_vehicle) -> None:
     assert sitl.step(7).t_s == pytest.approx(t0 + 0.07)
 
 
+@pytest.mark.timing
 def test_speed_scales_sim_time_against_wall_time(sitl_vehicle) -> None:
     sitl = sitl_vehicle(speed=20.0)
     s0, w0 = sitl.state().t_s, time.monotonic()

@@ -255,6 +255,37 @@ async def until(pred: Callable[[], bool], timeout_s: float = 20.0, what: str = "
     raise TimeoutError(f"{what} not reached within {timeout_s} s")
 
 
+class LoopLag:
+    """The longest wall-clock gap (s) between the wake-ups of a task that sleeps ``poll_s`` in the running loop.
+
+    A stall of the loop (the process descheduled on a loaded machine, the GIL held by the SITL's thread)
+    delays every task of the loop alike, so ``max_s`` bounds how late any of them woke since :meth:`start`.
+    """
+
+    def __init__(self, poll_s: float = 0.005) -> None:
+        self.poll_s = poll_s
+        self.max_s = 0.0
+        self._task: asyncio.Task[None] | None = None
+
+    def start(self) -> None:
+        """Start measuring (from inside the loop)."""
+        self._task = asyncio.get_running_loop().create_task(self._watch())
+
+    def stop(self) -> float:
+        """Stop measuring; the longest gap seen, s."""
+        if self._task is not None:
+            self._task.cancel()
+        return self.max_s
+
+    async def _watch(self) -> None:
+        last = time.monotonic()
+        while True:
+            await asyncio.sleep(self.poll_s)
+            now = time.monotonic()
+            self.max_s = max(self.max_s, now - last)
+            last = now
+
+
 async def until_mission_time(flight: Flight, t_s: float, timeout_s: float = 20.0) -> None:
     """Wait until the flight's mission clock reaches ``t_s`` (vehicle seconds)."""
     def reached() -> bool:

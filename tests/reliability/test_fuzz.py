@@ -1,8 +1,10 @@
 """Fuzz: random and mutated datagrams at the SITL and at the app while they fly, and at their parsers.
 
-The UDP runs send 100 000 datagrams each (1 000 000 with ``ESAF2C_RUNSLOW=1`` / ``--runslow``),
+The UDP runs send 20 000 datagrams each (1 000 000 with ``ESAF2C_RUNSLOW=1`` / ``--runslow``),
 generated from a seeded numpy corpus mutator, in bursts small enough for the receive buffer so
-that every datagram reaches the parser. The hypothesis tests drive the parsing entry points
+that every datagram reaches the parser. 20 000 are some 2 800 of each of the seven kinds, each
+hostile frame 60 times or more: what 100 000 showed (every datagram read and counted, the flight
+kept) they show too, in a fifth of the time. The hypothesis tests drive the parsing entry points
 directly (``Sitl.on_datagram``, the link's per-datagram parser) for the shrinking power.
 """
 
@@ -22,25 +24,38 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from rel_helpers import (
+    ARM,
+    SET_MODE,
+    VEL_ONLY,
+    Blaster,
+    Encoder,
+    FuzzGenerator,
+    command_corpus,
+    hostile_telemetry_frames,
+    hostile_value_frames,
+    slow_enabled,
+    udp_socket_queue,
+    vehicle_corpus,
+)
 
 from esaf2c_offboard.link.mavlink import MavlinkLink
-from rel_helpers import (
-    ARM, SET_MODE, VEL_ONLY, Blaster, Encoder, FuzzGenerator, command_corpus, hostile_telemetry_frames,
-    hostile_value_frames, slow_enabled, udp_socket_queue, vehicle_corpus,
-)
-from sim_bridge.sitl.pytest_plugin import MavlinkClient, make_sitl_config
 from sim_bridge.sitl.endpoint import Endpoint
+from sim_bridge.sitl.pytest_plugin import MavlinkClient, make_sitl_config
 from sim_bridge.sitl.server import Sitl
 
 SITL_DROPS = ("rx_bad_crc", "rx_bad_frame", "rx_truncated", "rx_unknown_id")
 BURST = 150
+#: wall s a wait on an event (datagrams read, a reply) may take on a loaded machine before the test fails
+SAFETY_S = 30.0
+APP_BURST = 50
 
 log = logging.getLogger(__name__)
 
 
 @pytest.fixture
 def n_datagrams(request: pytest.FixtureRequest) -> int:
-    return 1_000_000 if slow_enabled(request.config) else 100_000
+    return 1_000_000 if slow_enabled(request.config) else 20_000
 
 
 def _sitl_accounted(c: dict[str, int]) -> int:
@@ -48,7 +63,7 @@ def _sitl_accounted(c: dict[str, int]) -> int:
 
 
 # ------------------------------------------------------------------ the SITL over UDP
-def test_sitl_keeps_flying_through_100k_hostile_datagrams_and_counts_them(sitl_vehicle, n_datagrams: int) -> None:
+def test_sitl_keeps_flying_through_hostile_datagrams_and_counts_them(sitl_vehicle, n_datagrams: int) -> None:
     sitl = sitl_vehicle(lockstep=True, seed=5, rules={"prearm_delay_s": 0.0})
     c = MavlinkClient(sitl)
     blaster = Blaster(sitl.vehicle_address)
@@ -75,10 +90,12 @@ def test_sitl_keeps_flying_through_100k_hostile_datagrams_and_counts_them(sitl_v
         t0 = time.monotonic()
         while blaster.sent < n_datagrams:
             blaster.send(gen.batch(min(BURST, n_datagrams - blaster.sent)))
+            # the burst is read before the next is sent (the receive buffer never overflows); the bound is a
+            # safety net for a stalled thread, not the decision
             expected = before["rx_datagrams"] + blaster.sent + sent_good
-            for _ in range(2000):
-                if sitl.counters["rx_datagrams"] >= expected:
-                    break
+            read_by = time.monotonic() + SAFETY_S
+            while sitl.counters["rx_datagrams"] < expected:
+                assert time.monotonic() < read_by, f"the SITL read {sitl.counters['rx_datagrams']} of {expected}"
                 time.sleep(0.0005)
             # the next valid datagram after a burst is understood: it answers with our unique ts1
             marker = 10_000 + blaster.sent
@@ -86,7 +103,7 @@ def test_sitl_keeps_flying_through_100k_hostile_datagrams_and_counts_them(sitl_v
             good_setpoint()
             sent_good += 2
             sitl.step(2)
-            reply = c.wait("TIMESYNC", timeout_s=2.0, cond=lambda m, marker=marker: m.ts1 == marker)
+            reply = c.wait("TIMESYNC", timeout_s=SAFETY_S, cond=lambda m, marker=marker: m.ts1 == marker)
             assert reply.tc1 > 0
             st_ = sitl.state()
             assert all(math.isfinite(v) for v in (*st_.pos_ned_m, *st_.vel_ned_mps))
@@ -114,10 +131,16 @@ def test_sitl_keeps_flying_through_100k_hostile_datagrams_and_counts_them(sitl_v
 
 
 # ------------------------------------------------------------------ the app over UDP
-def test_app_keeps_flying_through_100k_hostile_datagrams_and_counts_them(sitl_vehicle, tmp_path: Path,
-                                                                         n_datagrams: int) -> None:
-    """The app hovers (in its own process) while the datagrams arrive, then lands on SIGTERM."""
-    sitl = sitl_vehicle(autopilot="px4", speed=4.0, seed=3, rules={"prearm_delay_s": 0.0})
+@pytest.mark.timing
+def test_app_keeps_flying_through_hostile_datagrams_and_counts_them(sitl_vehicle, tmp_path: Path,
+                                                                    n_datagrams: int) -> None:
+    """The app hovers (in its own process) while the datagrams arrive, then lands on SIGTERM.
+
+    Real time, bursts of ``APP_BURST``: the SITL's own stream (some 130 datagrams a second, 1 kB each in the
+    kernel's accounting) then fills what the receive buffer holds beyond a burst only when the app stalls for
+    a second; at 4x a loaded machine's 0.3 s stalls overflowed it.
+    """
+    sitl = sitl_vehicle(autopilot="px4", speed=1.0, seed=3, rules={"prearm_delay_s": 0.0})
     summary = tmp_path / "summary.json"
     cmd = [sys.executable, "-m", "esaf2c_offboard", "--url", sitl.url, "--summary-json", str(summary),
            "--set", f'log.dir="{tmp_path}"', "--set", "link.connect_timeout_s=10.0",
@@ -135,9 +158,9 @@ def test_app_keeps_flying_through_100k_hostile_datagrams_and_counts_them(sitl_ve
         wall0 = time.monotonic()
         _, drops0 = udp_socket_queue(app_port)
         while blaster.sent < n_datagrams and proc.poll() is None:
-            blaster.send(gen.batch(min(100, n_datagrams - blaster.sent)))
+            blaster.send(gen.batch(min(APP_BURST, n_datagrams - blaster.sent)))
             while udp_socket_queue(app_port)[0] > 32_000 and proc.poll() is None:   # let the app read
-                time.sleep(0.0005)
+                time.sleep(0.002)
         kernel_drops = udp_socket_queue(app_port)[1] - drops0
         t_fuzz = sitl.state().t_s - t_start
         wall = time.monotonic() - wall0

@@ -9,21 +9,28 @@ import asyncio
 import logging
 import math
 
+import pytest
+from rel_helpers import LoopLag, arm_command, fly, mode_command, send_to_vehicle, until, until_mission_time
+
 from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link.telemetry import LinkCounters, SequenceTracker
 from esaf2c_offboard.log import format_summary
-from rel_helpers import arm_command, fly, mode_command, send_to_vehicle, until, until_mission_time
 from sim_bridge.sitl.faults import LinkFaults
 from sim_bridge.world.environment import load_environment
 
 NO_PREARM = {"prearm_delay_s": 0.0}
+#: the real-time factor of the flights: a stall under PX4's COM_OF_LOSS_T (1 s sim) is one of 0.5 s wall, so a
+#: loaded machine does not trip the vehicle's offboard-loss failsafe in the middle of a test, and a stalled loop
+#: (``STALL_S``) costs ``STALL_S * SPEED`` = 1 s of sim time, as 0.25 s did at 4x
+SPEED = 2.0
 
 log = logging.getLogger(__name__)
 
+@pytest.mark.timing
 def test_hover_holds_within_0_3_m_rms_under_loss_delay_jitter_duplicates_reordering_and_gusts(sitl_vehicle):
     env = load_environment(None, wind={"gusts_enabled": True, "gust_mean_interval_s": 4.0})
     faults = LinkFaults(loss=0.2, delay_s=0.05, jitter_s=0.02, duplicate=0.05, reorder=0.05)
-    sitl = sitl_vehicle(autopilot="px4", speed=4.0, seed=2, env=env, faults=faults, rules=NO_PREARM)
+    sitl = sitl_vehicle(autopilot="px4", speed=SPEED, seed=2, env=env, faults=faults, rules=NO_PREARM)
     result, _, _ = fly(sitl, ["mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=10.0}]",
                               "link.command_retries=6"])
     s, c, vc = result.summary, result.summary["counters"], sitl.counters
@@ -47,6 +54,8 @@ def _cut_scenario(sitl, cut_s: float, record: dict, hand_back: bool):
     """Cut both directions at mission time 1.5 s; record sim times of the cut, the vehicle's failsafes, the app's phases."""
     async def scenario(flight: Flight) -> None:
         await until_mission_time(flight, 1.5)
+        lag = LoopLag()
+        lag.start()
 
         def cut(s) -> tuple[float, float, float]:
             for inj in (s.rx_faults, s.tx_faults):
@@ -58,6 +67,7 @@ def _cut_scenario(sitl, cut_s: float, record: dict, hand_back: bool):
         record["last_position_t"], record["app_stale_t"] = flight.vehicle.position.t_s, flight.stale_since_s
         await until(lambda: flight.failsafe is not None, what="the app's failsafe")
         record["app_trip_t"] = flight.failsafe.vehicle_t_s
+        record["stall_s"], record["clock_speed"] = lag.stop(), flight.vehicle.clock.speed
         end = await asyncio.to_thread(sitl.wait_until, lambda st: st.t_s > record["cut_t"] + cut_s + 1.0, 10.0)
         record["after_return"] = (end.mode, flight.phase)
         later = await asyncio.to_thread(sitl.wait_until, lambda st: st.t_s > end.t_s + 1.0, 10.0)
@@ -82,18 +92,24 @@ def _assert_vehicle_held_once_during_the_cut(sitl, rec: dict, cut_s: float) -> N
 
 
 #: wall s the app's event loop can stall when the in-process SITL thread and other load share the cores
-#: (seen: 0.125 s with one of the two cores taken by another process)
-STALL_S = 0.25
+#: (seen: 0.125 s with one of the two cores taken by another process, 0.3 s beside five other test runs)
+STALL_S = 0.5
 
 
-def _assert_app_failsafes(rec: dict, age_s: float, zero_s: float, cut_s: float, speed: float) -> None:
+def _late_s(rec: dict, period_s: float) -> float:
+    """How late (app-clock s) a check at every tick can come: a tick, two periods of wall time without positions
+    (vehicle-clock loop), after the longest stall of the loop measured over the cut, at the clock's speed."""
+    return (rec["stall_s"] + 2.0 * period_s / rec["clock_speed"]) * rec["clock_speed"] + 1e-3
+
+
+def _assert_app_failsafes(rec: dict, age_s: float, zero_s: float, cut_s: float, period_s: float) -> None:
     """The app: zero velocity once its last position is older than ``age_s``, its failsafe ``zero_s`` later.
 
     Instants on the app's clock (the vehicle's, extrapolated through the cut). The app checks at every tick,
-    every two periods of wall time without positions, so each instant comes at most a stalled loop
-    (``STALL_S`` wall, ``STALL_S * speed`` sim) late, and never early.
+    so each instant comes at most a tick after the loop's longest stall late (:func:`_late_s`; the stall is
+    measured, not assumed, so the bound holds on a loaded machine), and never early.
     """
-    late_s = STALL_S * speed
+    late_s = _late_s(rec, period_s)
     assert rec["last_position_t"] <= rec["cut_boot"] + 1e-3, rec    # time_boot_ms rounds down to the ms
     waited = rec["app_stale_t"] - rec["last_position_t"]
     assert age_s < waited <= age_s + late_s, waited
@@ -101,13 +117,15 @@ def _assert_app_failsafes(rec: dict, age_s: float, zero_s: float, cut_s: float, 
     assert rec["app_trip_t"] < rec["cut_boot"] + cut_s, rec         # both while the link was still cut
 
 
+@pytest.mark.timing
 def test_link_cut_2s_engages_both_failsafes_and_control_resumes_only_when_the_mode_is_handed_back(sitl_vehicle):
-    sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules=NO_PREARM)
+    sitl = sitl_vehicle(autopilot="px4", speed=SPEED, rules=NO_PREARM)
     rec: dict = {}
     result, flight, _ = fly(sitl, ["mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=7.0}]",
                                    "failsafe.resume_on_mode_return=true", "failsafe.mode_return_wait_s=30"],
                             _cut_scenario(sitl, 2.0, rec, hand_back=True))
-    _assert_app_failsafes(rec, flight.cfg.failsafe.position_max_age_s, flight.cfg.failsafe.stale_zero_s, 2.0, 4.0)
+    _assert_app_failsafes(rec, flight.cfg.failsafe.position_max_age_s, flight.cfg.failsafe.stale_zero_s, 2.0,
+                          flight.period_s)
     assert "stale_position" in result.summary["failsafes"]
     _assert_vehicle_held_once_during_the_cut(sitl, rec, 2.0)
     # link back: the app waits in HOLD, streaming nothing that moves the vehicle, until OFFBOARD is handed back
@@ -118,13 +136,15 @@ def test_link_cut_2s_engages_both_failsafes_and_control_resumes_only_when_the_mo
     assert rec["resumed_t"] > rec["cut_t"] + 3.0
 
 
+@pytest.mark.timing
 def test_link_cut_2s_without_resume_leaves_the_vehicle_holding_and_exits(sitl_vehicle):
-    sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules=NO_PREARM)
+    sitl = sitl_vehicle(autopilot="px4", speed=SPEED, rules=NO_PREARM)
     rec: dict = {}
     result, flight, _ = fly(sitl, ["mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=6.0}]"],
                             _cut_scenario(sitl, 2.0, rec, hand_back=False))
     assert result.exit_code == 1 and result.failsafe == "stale_position"
-    _assert_app_failsafes(rec, flight.cfg.failsafe.position_max_age_s, flight.cfg.failsafe.stale_zero_s, 2.0, 4.0)
+    _assert_app_failsafes(rec, flight.cfg.failsafe.position_max_age_s, flight.cfg.failsafe.stale_zero_s, 2.0,
+                          flight.period_s)
     _assert_vehicle_held_once_during_the_cut(sitl, rec, 2.0)
     st = sitl.state()
     assert st.mode == "HOLD" and st.armed and st.alt_m > 0.3       # left hovering in HOLD, not commanded
@@ -133,12 +153,16 @@ def test_link_cut_2s_without_resume_leaves_the_vehicle_holding_and_exits(sitl_ve
     assert st.t_s > rec["cut_t"] + 2.0
 
 
+@pytest.mark.timing
 def test_app_sends_zero_velocity_within_its_configured_position_age_of_a_cut(sitl_vehicle):
     sitl = sitl_vehicle(autopilot="px4", speed=1.0, rules=NO_PREARM)
     rec: dict = {}
 
     async def scenario(flight: Flight) -> None:
         await until_mission_time(flight, 1.0)
+        lag = LoopLag()
+        lag.start()
+
         def cut(s) -> float:
             s.rx_faults.cut(s.t_s, 1.0)
             s.tx_faults.cut(s.t_s, 1.0)
@@ -147,13 +171,14 @@ def test_app_sends_zero_velocity_within_its_configured_position_age_of_a_cut(sit
         await until(lambda: flight.log.samples[-1].phase == "stale", what="zero-velocity setpoints")
         assert flight.vehicle.position is not None and flight.stale_since_s is not None
         rec["last_position_t"], rec["stale_since"] = flight.vehicle.position.t_s, flight.stale_since_s
+        rec["stall_s"], rec["clock_speed"] = lag.stop(), flight.vehicle.clock.speed
 
     _, flight, _ = fly(sitl, ["mission.points=[{x_m=0.0, y_m=0.0, alt_m=0.8, hold_s=2.5}]",
                               "failsafe.stale_zero_s=2.0"], scenario)
     age = flight.cfg.failsafe.position_max_age_s
     assert rec["last_position_t"] <= rec["cut_boot"] + 1e-3, rec    # time_boot_ms rounds down to the ms
     waited = rec["stale_since"] - rec["last_position_t"]
-    assert age < waited <= age + STALL_S, waited                    # see _assert_app_failsafes
+    assert age < waited <= age + _late_s(rec, flight.period_s), (waited, rec)      # see _assert_app_failsafes
 
 
 def _reboot(s) -> tuple[float, dict]:
@@ -171,36 +196,40 @@ def _restart_scenario(sitl, rec: dict):
 RESTART_FLIGHT = ["mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=4.0}]", "failsafe.restart_wait_s=3.0"]
 
 
+@pytest.mark.timing
 def test_vehicle_restart_mid_flight_with_exit_stops_commanding_at_once(sitl_vehicle):
-    sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules=NO_PREARM)
+    sitl = sitl_vehicle(autopilot="px4", speed=SPEED, rules=NO_PREARM)
     rec: dict = {}
-    result, _, _ = fly(sitl, RESTART_FLIGHT + ['failsafe.on_vehicle_restart="exit"'], _restart_scenario(sitl, rec))
+    result, flight, _ = fly(sitl, RESTART_FLIGHT + ['failsafe.on_vehicle_restart="exit"'],
+                            _restart_scenario(sitl, rec))
     after = sitl.counters
     assert result.failsafe == "vehicle_restart" and result.exit_code == 1, result.summary.get("failsafes")
     assert result.summary["counters"]["vehicle_restarts"] == 1
     accepted_after = after.get("setpoints_accepted", 0) - rec["at_restart"].get("setpoints_accepted", 0)
-    # at most what was already on the wire or queued in the SITL's socket when it rebooted: under load the
-    # SITL catches up several steps at once, so allow 0.1 s of the app's 100 Hz stream
-    assert accepted_after <= 10
+    # at most what was already on the wire or queued in the SITL's socket when it rebooted (0.1 s of the app's
+    # stream), and what a stalled loop stepped on positions sent before the reboot (STALL_S * SPEED sim s of it)
+    assert accepted_after <= (0.1 + STALL_S * SPEED) * flight.cfg.loop.rate_hz, accepted_after
     assert not sitl.state().armed                                # nobody re-armed the rebooted vehicle
 
 
+@pytest.mark.timing
 def test_vehicle_restart_with_wait_leaves_it_alone_and_exits_when_nobody_hands_it_back(sitl_vehicle):
-    sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules=NO_PREARM)
+    sitl = sitl_vehicle(autopilot="px4", speed=SPEED, rules=NO_PREARM)
     rec: dict = {}
     result, _, _ = fly(sitl, RESTART_FLIGHT + ['failsafe.on_vehicle_restart="wait"'], _restart_scenario(sitl, rec))
     st = sitl.state()
     assert result.failsafe == "vehicle_restart" and result.exit_code == 1, result.summary.get("failsafes")
     # it waited restart_wait_s on its clock, which extrapolates through stalls the SITL then drops: at most
     # a stalled loop ahead of the sim's
-    assert st.t_s - rec["restart_t"] >= 3.0 - STALL_S * 4.0
+    assert st.t_s - rec["restart_t"] >= 3.0 - STALL_S * SPEED
     # only zero-velocity setpoints went out, which PX4 ignores outside OFFBOARD: the vehicle lies where it fell
     assert not st.armed and st.mode == "HOLD" and st.landed
     assert all(smp.u == (0.0, 0.0, 0.0) for smp in result.samples if smp.phase not in ("takeoff", "control"))
 
 
+@pytest.mark.timing
 def test_vehicle_restart_with_wait_resumes_the_mission_once_the_pilot_arms_and_hands_offboard_back(sitl_vehicle):
-    sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules={**NO_PREARM, "takeoff_alt_m": 1.0})
+    sitl = sitl_vehicle(autopilot="px4", speed=SPEED, rules={**NO_PREARM, "takeoff_alt_m": 1.0})
     rec: dict = {}
 
     async def scenario(flight: Flight) -> None:

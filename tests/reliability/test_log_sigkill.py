@@ -6,8 +6,8 @@ The SITL runs in real time here (speed 1), so 0.2 s of wall time is 0.2 s of fli
 from __future__ import annotations
 
 import csv
-import logging
 import itertools
+import logging
 import math
 import os
 import signal
@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from rel_helpers import slow_enabled
 
 log = logging.getLogger(__name__)
@@ -70,6 +69,7 @@ def _check_log(path: Path, t_kill: float) -> list[dict[str, str]]:
     return records
 
 
+@pytest.mark.timing
 def test_flight_log_survives_sigkill_with_at_most_0_2_s_missing(sitl_vehicle, tmp_path: Path):
     sitl = sitl_vehicle(autopilot="px4", speed=1.0, rules={"prearm_delay_s": 0.0})
     path, t_kill, alt = _fly_and_kill(sitl, tmp_path, kill_after_s=1.03)

@@ -9,27 +9,36 @@ import socket
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from rel_helpers import Encoder, fly, udp_socket_queue, until, until_mission_time
 
 from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link.autopilot import PX4
 from esaf2c_offboard.link.telemetry import LinkCounters, Position, PositionValidator
-from rel_helpers import Encoder, fly, until, until_mission_time
 
 MISSION = "mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=4.0}]"
 
 
+@pytest.mark.timing
 def test_a_forger_on_another_port_with_the_vehicles_ids_changes_nothing_and_is_counted(sitl_vehicle, caplog):
     """The issue's forgery: from another UDP port, the vehicle's own system and component ids, before and during the
     flight: HEARTBEATs in other modes, LOCAL_POSITION_NED with NaN, 50 m away, and with a boot time back at 0.
     An autopilot heard before ours (system 7, ``link.target_system = 1``) and a second vehicle (system 2) too.
     The forger starts once the app has locked onto the vehicle: a forger heard first would win the lock (the
     limit docs/reliability.md states; signing is the answer to that)."""
-    sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules={"prearm_delay_s": 0.0})
+    sitl = sitl_vehicle(autopilot="px4", speed=2.0, rules={"prearm_delay_s": 0.0})
     forger = Encoder(1, 1)                     # claims to be our vehicle
     stranger = Encoder(7, 1)                   # an autopilot heard before ours
     other = Encoder(2, 1)                      # a second vehicle on the same network
     app_addr = ("127.0.0.1", sitl.config.remote_port)
     sent = {"before": 0, "during": 0}
+    kernel_drops = []
+
+    async def paced(s: socket.socket, frames: list[bytes]) -> None:
+        """Send, then let the app read what is queued, so the receive buffer does not overflow on a stall."""
+        for frame in frames:
+            s.sendto(frame, app_addr)
+        while udp_socket_queue(app_addr[1])[0] > 32_000:
+            await asyncio.sleep(0.002)
 
     def forgeries(t_ms: int, x: float, y: float, z: float) -> list[bytes]:
         f = forger.mav
@@ -43,34 +52,38 @@ def test_a_forger_on_another_port_with_the_vehicles_ids_changes_nothing_and_is_c
 
     async def scenario(flight: Flight) -> None:
         await until(lambda: flight.link.local_port != 0, what="the app's socket")
+        kernel_drops.append(udp_socket_queue(app_addr[1])[1])
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             i = 0
             while flight.phase != "control":    # while it locks (the stranger only), waits for a position, arms
                 locked = flight.vehicle.autopilot is not None
-                for frame in forgeries(10 * i, 50.0, -50.0, -80.0)[0 if locked else 5:]:
-                    s.sendto(frame, app_addr)
-                    sent["before"] += locked
+                frames = forgeries(10 * i, 50.0, -50.0, -80.0)[0 if locked else 5:]
+                await paced(s, frames)
+                sent["before"] += len(frames) if locked else 0
                 i += 1
                 await asyncio.sleep(0.005)
             await until_mission_time(flight, 0.5)
             for _ in range(60):
                 p = flight.vehicle.position
-                for frame in forgeries(int(p.t_s * 1000), *p.pos_ned_m):
-                    s.sendto(frame, app_addr)
-                    sent["during"] += 1
+                frames = forgeries(int(p.t_s * 1000), *p.pos_ned_m)
+                await paced(s, frames)
+                sent["during"] += len(frames)
                 await asyncio.sleep(0.01)
+        kernel_drops.append(udp_socket_queue(app_addr[1])[1])
 
     with caplog.at_level("INFO", logger="esaf2c_offboard"):
         result, flight, _ = fly(sitl, ["link.target_system=1", MISSION], scenario)
     c = result.summary["counters"]
     assert result.exit_code == 0 and result.failsafe is None and result.landed, result.exit_reason
     assert flight.link.target_system == 1 and sent["during"] == 60 * 7 and sent["before"] > 0
-    assert c["foreign_address"] >= sent["during"] + sent["before"] - 7     # a batch may straddle the lock
+    # a batch may straddle the lock; what the kernel dropped on a stall of the app never reached it to be counted
+    assert c["foreign_address"] >= sent["during"] + sent["before"] - 7 - (kernel_drops[1] - kernel_drops[0])
     assert (c["rejected_nonfinite"], c["rejected_jump"], c["vehicle_restarts"], c["position_resets"]) == (0, 0, 0, 0)
     modes = [r.getMessage() for r in caplog.records if r.getMessage().startswith("vehicle mode")]
     assert not any("LAND" in m.split("->")[1] or "POSCTL" in m for m in modes[:-1]), modes  # only its own landing
     ctl = [s for s in result.samples if s.phase == "control"]
-    assert ctl and all(abs(s.pos[0]) < 1.0 and abs(s.pos[1]) < 1.0 for s in ctl)  # never flew on a forged sample
+    worst = max(ctl, key=lambda s: max(abs(s.pos[0]), abs(s.pos[1])))
+    assert max(abs(worst.pos[0]), abs(worst.pos[1])) < 1.0, worst           # never flew on a forged sample
     assert abs(ctl[0].ref[0] - 0.3) < 1e-9 and -ctl[0].pos[2] < 5.0
 
 

@@ -181,15 +181,22 @@ def test_app_sends_zero_velocity_within_its_configured_position_age_of_a_cut(sit
     assert age < waited <= age + _late_s(rec, flight.period_s), (waited, rec)      # see _assert_app_failsafes
 
 
-def _reboot(s) -> tuple[float, dict]:
-    s.reboot()
-    return s.t_s, dict(s.counters)
+def _reboot(sitl, flight: Flight, rec: dict) -> None:
+    """Reboot the vehicle; ``rec`` gets, in the SITL's thread before the reboot is heard, its sim time, its counters
+    and the mission time then (the app's mission clock started at ``flight._t0`` on the old boot's clock)."""
+    t0 = flight._t0
+
+    def reboot(s) -> None:
+        rec["restart_mission_t"] = s.vehicle.boot_time_s(s.t_s) - t0
+        s.reboot()
+        rec["restart_t"], rec["at_restart"] = s.t_s, dict(s.counters)
+    return asyncio.to_thread(sitl.call, reboot)
 
 
 def _restart_scenario(sitl, rec: dict):
     async def scenario(flight: Flight) -> None:
         await until_mission_time(flight, 1.5)
-        rec["restart_t"], rec["at_restart"] = await asyncio.to_thread(sitl.call, _reboot)
+        await _reboot(sitl, flight, rec)
     return scenario
 
 
@@ -234,7 +241,7 @@ def test_vehicle_restart_with_wait_resumes_the_mission_once_the_pilot_arms_and_h
 
     async def scenario(flight: Flight) -> None:
         await until_mission_time(flight, 1.5)
-        rec["restart_t"], _ = await asyncio.to_thread(sitl.call, _reboot)
+        await _reboot(sitl, flight, rec)
         # the rebooted autopilot (disarmed, HOLD) lets the vehicle fall; the app must not touch it
         down = await asyncio.to_thread(sitl.wait_until, lambda st: st.landed, 10.0)
         idle = await asyncio.to_thread(sitl.wait_until, lambda st: st.t_s > down.t_s + 0.5, 10.0)
@@ -253,8 +260,10 @@ def test_vehicle_restart_with_wait_resumes_the_mission_once_the_pilot_arms_and_h
     control = [smp for smp in result.samples if smp.phase == "control"]
     gap = max(range(1, len(control)), key=lambda i: control[i].wall_s - control[i - 1].wall_s)   # the outage
     stopped, resumed, final = control[gap - 1].t_s, control[gap].t_s, control[-1]
-    # mission time resumed where the reboot stopped it (1.5 s) and the remaining 2.5 s of the hold were flown
-    assert 1.45 <= stopped <= 1.6 and stopped <= resumed <= stopped + 0.05 and final.t_s >= 3.9, (stopped, resumed)
+    # mission time resumed where the reboot stopped it (1.5 s, or later by the thread hop to the SITL on a loaded
+    # machine: the last step is on a position sent before the reboot) and the rest of the hold was flown
+    assert 1.45 <= stopped <= rec["restart_mission_t"] + 0.01, (stopped, rec)
+    assert stopped <= resumed <= stopped + 0.05 and final.t_s >= 3.9, (stopped, resumed)
     assert math.dist(final.pos, final.ref) < 0.3, (final.pos, final.ref)
 
 

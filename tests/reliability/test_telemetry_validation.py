@@ -33,13 +33,6 @@ def test_a_forger_on_another_port_with_the_vehicles_ids_changes_nothing_and_is_c
     sent = {"before": 0, "during": 0}
     kernel_drops = []
 
-    async def paced(s: socket.socket, frames: list[bytes]) -> None:
-        """Send, then let the app read what is queued, so the receive buffer does not overflow on a stall."""
-        for frame in frames:
-            s.sendto(frame, app_addr)
-        while udp_socket_queue(app_addr[1])[0] > 32_000:
-            await asyncio.sleep(0.002)
-
     def forgeries(t_ms: int, x: float, y: float, z: float) -> list[bytes]:
         f = forger.mav
         return [forger.frame(f.heartbeat_encode(2, 12, 129, PX4.custom_mode("LAND"), 4)),
@@ -57,17 +50,17 @@ def test_a_forger_on_another_port_with_the_vehicles_ids_changes_nothing_and_is_c
             i = 0
             while flight.phase != "control":    # while it locks (the stranger only), waits for a position, arms
                 locked = flight.vehicle.autopilot is not None
-                frames = forgeries(10 * i, 50.0, -50.0, -80.0)[0 if locked else 5:]
-                await paced(s, frames)
-                sent["before"] += len(frames) if locked else 0
+                for frame in forgeries(10 * i, 50.0, -50.0, -80.0)[0 if locked else 5:]:
+                    s.sendto(frame, app_addr)
+                    sent["before"] += locked
                 i += 1
                 await asyncio.sleep(0.005)
             await until_mission_time(flight, 0.5)
             for _ in range(60):
                 p = flight.vehicle.position
-                frames = forgeries(int(p.t_s * 1000), *p.pos_ned_m)
-                await paced(s, frames)
-                sent["during"] += len(frames)
+                for frame in forgeries(int(p.t_s * 1000), *p.pos_ned_m):
+                    s.sendto(frame, app_addr)
+                    sent["during"] += 1
                 await asyncio.sleep(0.01)
         kernel_drops.append(udp_socket_queue(app_addr[1])[1])
 
@@ -76,7 +69,8 @@ def test_a_forger_on_another_port_with_the_vehicles_ids_changes_nothing_and_is_c
     c = result.summary["counters"]
     assert result.exit_code == 0 and result.failsafe is None and result.landed, result.exit_reason
     assert flight.link.target_system == 1 and sent["during"] == 60 * 7 and sent["before"] > 0
-    # a batch may straddle the lock; what the kernel dropped on a stall of the app never reached it to be counted
+    # a batch may straddle the lock; what the kernel dropped while the app stalled (its receive buffer full: on a
+    # loaded machine) never reached it to be counted
     assert c["foreign_address"] >= sent["during"] + sent["before"] - 7 - (kernel_drops[1] - kernel_drops[0])
     assert (c["rejected_nonfinite"], c["rejected_jump"], c["vehicle_restarts"], c["position_resets"]) == (0, 0, 0, 0)
     modes = [r.getMessage() for r in caplog.records if r.getMessage().startswith("vehicle mode")]

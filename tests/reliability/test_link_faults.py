@@ -213,8 +213,8 @@ def test_vehicle_restart_mid_flight_with_exit_stops_commanding_at_once(sitl_vehi
     assert result.failsafe == "vehicle_restart" and result.exit_code == 1, result.summary.get("failsafes")
     assert result.summary["counters"]["vehicle_restarts"] == 1
     accepted_after = after.get("setpoints_accepted", 0) - rec["at_restart"].get("setpoints_accepted", 0)
-    # at most what was already on the wire or queued in the SITL's socket when it rebooted (0.1 s of the app's
-    # stream), and what a stalled loop stepped on positions sent before the reboot (STALL_S * SPEED sim s of it)
+    # at most what was already on the wire or queued in the SITL's socket when it rebooted: 0.1 s of the app's
+    # stream, plus what queued there while the SITL's thread stalled (STALL_S wall: STALL_S * SPEED sim s of it)
     assert accepted_after <= (0.1 + STALL_S * SPEED) * flight.cfg.loop.rate_hz, accepted_after
     assert not sitl.state().armed                                # nobody re-armed the rebooted vehicle
 

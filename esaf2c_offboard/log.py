@@ -18,7 +18,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -27,7 +27,9 @@ import numpy as np
 
 from esaf2c_offboard import metrics
 from esaf2c_offboard.control import AXES
+from esaf2c_offboard.control.base import ControllerState
 from esaf2c_offboard.phases import Phase
+from esaf2c_offboard.step.record import StepRecord, Vec3
 
 log = logging.getLogger(__name__)
 #: link counters in each CSV row (see :func:`link_columns`).
@@ -118,6 +120,32 @@ class FlightLog:
             self._fh.flush()
             self._fh.close()
             self._fh = None
+
+
+class Recorder:
+    """The step pipeline's recorder: a step as a :class:`Sample` into the CSV log and the summary.
+
+    ``states`` gives the axis controllers' states after the step (x, y, z), ``counters`` the link's counters.
+    """
+
+    def __init__(self, flight_log: FlightLog, summary: FlightSummary, states: Callable[[], list[ControllerState]],
+                 counters: Callable[[], dict[str, int]]) -> None:
+        self.log = flight_log
+        self.summary = summary
+        self.states = states
+        self.counters = counters
+
+    def __call__(self, st: StepRecord, sent: Vec3, latency_us: float | None, phase: Phase) -> None:
+        """Record ``st`` logged as ``phase`` (CONTROL, TAKEOFF, STALE or SEPARATION; a stale one says so in its
+        failsafe column) with the setpoint ``sent`` (NED m/s) and its latency (us)."""
+        s = self.states()
+        sample = Sample(
+            t_s=st.t_m, wall_s=st.wall_s, phase=phase, pos=st.pos.pos_ned_m, vel=st.pos.vel_ned_mps,
+            ref=st.ref, e=st.e, edot=st.edot, s=(s[0].s, s[1].s, s[2].s), u_raw=st.u_raw, u=sent,
+            params=(s[0].params, s[1].params, s[2].params), failsafe="stale" if phase == Phase.STALE else "",
+            latency_us=latency_us, link=link_columns(self.counters()))
+        self.log.add(sample)
+        self.summary.add(sample)
 
 
 def _finite_or_none(x: float | None) -> float | None:

@@ -17,7 +17,8 @@ from test_app_flight import HOVER_6S, fly, pilot_sets_mode, until_mission_time
 
 from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.control.path import PathSettings, shape_setpoint
-from esaf2c_offboard.flight import Flight, outside_fence, runaway
+from esaf2c_offboard.flight import Flight
+from esaf2c_offboard.step import outside_fence, runaway
 
 
 def test_stale_position_sends_zero_velocity_then_switches_to_hold(sitl_vehicle):

@@ -17,12 +17,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from esaf2c_offboard.cli import make_link
 from esaf2c_offboard.config import load_config
-from esaf2c_offboard.flight import Flight, FlightResult, missed_deadlines
+from esaf2c_offboard.flight import Flight, FlightResult
 from esaf2c_offboard.link.autopilot import FLAVOURS, PX4
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.link.wire import DIALECT
-from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.phases import Phase
+from esaf2c_offboard.step import missed_deadlines
 
 SHORT_CASE1 = "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=5.0}, {x_m=0.7, y_m=0.8, alt_m=1.2, hold_s=7.0}]"
 HOVER_6S = "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=6.0}]"
@@ -58,8 +58,9 @@ async def until_mission_time(flight: Flight, t_s: float, timeout_s: float = 20.0
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         p = flight.vehicle.position
-        mission = flight.track is flight.mission and flight._t0 is not None   # past the take-off
-        if mission and p is not None and p.t_s - flight._t0 >= t_s:
+        pl = flight.pipeline
+        t0 = pl.t0_s if pl is not None and pl.track is flight.mission else None   # past the take-off
+        if t0 is not None and p is not None and p.t_s - t0 >= t_s:
             return
         await asyncio.sleep(0.005)
     raise TimeoutError(f"mission time {t_s} s not reached")
@@ -200,7 +201,7 @@ def flying_unlinked(hold_s: float) -> Flight:
     link.state.autopilot = PX4
     link.state.on_heartbeat(PX4.custom_mode("OFFBOARD"), DIALECT.MAV_MODE_FLAG_SAFETY_ARMED)
     flight = Flight(cfg, link)
-    flight.mission = flight.track = Mission(cfg.mission, (0.0, 0.0, -1.0))
+    flight.prepare((0.0, 0.0, -1.0))
     flight.phase = Phase.CONTROL
     return flight
 
@@ -209,8 +210,8 @@ def test_the_flight_counts_missed_deadlines_on_its_clock_up_to_the_mission_end()
     flight = flying_unlinked(1.0)
     for k in [*range(10), *range(13, 96), 130]:   # mission 10.00 .. 11.00 s: 10.10-10.12 missed, a stall from
         t_s = 10.0 + 0.01 * k                     # 10.95 past the end: 10.96-10.99 missed, none after it
-        flight._on_tick(Position(t_s, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)), True, t_s)
-    assert flight._mission_done and flight.missed_deadlines == 3 + 4
+        flight.tick(Position(t_s, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)), True, t_s)
+    assert flight.pipeline.mission_done and flight.pipeline.missed_deadlines == 3 + 4
 
 
 def test_positions_that_arrive_together_each_get_a_control_step():
@@ -220,16 +221,15 @@ def test_positions_that_arrive_together_each_get_a_control_step():
     state = flight.vehicle
 
     async def bursts_of_three() -> None:
-        ticker = asyncio.create_task(flight._tick_loop())
+        ticker = asyncio.create_task(flight.stepper.run_ticks(flight))
         for k in range(0, 90, 3):
             for t_s in (10.0 + 0.01 * (k + i) for i in range(3)):
                 state.accept_position(Position(t_s, (0.0, 0.0, -1.0), (0.0, 0.0, 0.0)))
             await asyncio.sleep(0.006)
-        flight._running = False
         ticker.cancel()
         await asyncio.wait([ticker], timeout=1.0)
 
     asyncio.run(bursts_of_three())
     t = np.array([s.t_s for s in flight.log.samples if s.phase == Phase.CONTROL])
     assert len(t) >= 80 and np.allclose(np.diff(t), 0.01)
-    assert flight.missed_deadlines == 0
+    assert flight.pipeline.missed_deadlines == 0

@@ -135,3 +135,69 @@ def test_the_checks_catch_a_planted_wrong_arrow_and_circle(tmp_path: Path):
     assert circle(g) is not None
     del g["sim_bridge.world.body"]                # what is left: run and figures import each other
     assert set(circle(g) or ()) == {"sim_bridge.study.run", "sim_bridge.study.figures"}
+
+
+#: private names of the standard library's own public API (namedtuple's), not another module's internals
+STDLIB_PRIVATE = {"_replace", "_asdict", "_fields", "_make", "_exit"}
+
+
+def private_reaches(path: Path) -> list[str]:
+    """``_name``s that ``path`` takes from another module: ``from m import _name``, or ``obj._name`` where no
+    ``_name`` is defined in ``path`` itself (a function, class, attribute or variable of its own)."""
+    tree = ast.parse(path.read_text(), str(path))
+    own: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            own.add(node.name)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+            own.add(node.attr)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            own.add(node.id)
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            own.add(node.target.id)
+
+    def private(name: str) -> bool:
+        return name.startswith("_") and not name.startswith("__") and name not in STDLIB_PRIVATE
+
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").split(".")[0] in (
+                "esaf2c_offboard", "sim_bridge"):
+            out += [f"{path.name}:{node.lineno} imports {a.name}" for a in node.names if private(a.name)]
+        elif isinstance(node, ast.Attribute) and private(node.attr) and node.attr not in own:
+            out.append(f"{path.name}:{node.lineno} .{node.attr}")
+    return out
+
+
+#: the simulator's reaches known today (module: names), to be removed by their owners; the list may only shrink
+SIM_KNOWN_REACHES = {
+    "sim_bridge/autopilot/plant.py": {"_a", "_h", "_vx", "_vy", "_vz", "_phi", "_th", "_psi", "_p", "_q", "_r",
+                                      "_weight", "_s", "_sub"},
+    "sim_bridge/bench/memory.py": {"_fly"},
+    "sim_bridge/cli.py": {"_main"},
+    "sim_bridge/sitl/swarm.py": {"_cfg", "_release_due", "_update_wind", "_read_plant", "_send_due_streams"},
+    "sim_bridge/world/body.py": {"_check_seed"},
+    "sim_bridge/world/body_batch.py": {"_check_seed"},
+    "sim_bridge/world/wind.py": {"_check_nonneg"},
+}
+
+
+def test_no_app_module_but_flight_touches_another_modules_private_names():
+    files = [p for p in sorted((ROOT / "esaf2c_offboard").rglob("*.py")) if p != ROOT / "esaf2c_offboard" / "flight.py"]
+    assert [r for p in files for r in private_reaches(p)] == []
+
+
+def test_the_simulator_reaches_no_private_name_beyond_those_known():
+    new = {}
+    for p in sorted((ROOT / "sim_bridge").rglob("*.py")):
+        names = {r.rpartition(" ")[2].lstrip(".") for r in private_reaches(p)}
+        if extra := names - SIM_KNOWN_REACHES.get(p.relative_to(ROOT).as_posix(), set()):
+            new[p.relative_to(ROOT).as_posix()] = extra
+    assert new == {}
+
+
+def test_the_private_name_check_catches_a_planted_reach(tmp_path: Path):
+    path = tmp_path / "fleet.py"
+    path.write_text("from esaf2c_offboard.flight import _Step\n\nclass A:\n    def __init__(self):\n"
+                    "        self._own = 1\n\n    def f(self, flight):\n        return self._own + flight._tick\n")
+    assert private_reaches(path) == ["fleet.py:1 imports _Step", "fleet.py:8 ._tick"]

@@ -162,7 +162,8 @@ async def until_all_flying(sw, alt_m: float = 0.5, timeout_s: float = 30.0) -> N
     """Wait (wall-bounded) until every vehicle is in control above ``alt_m``."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
-        if all(f.phase == Phase.CONTROL and f.vehicle.position is not None and -f.vehicle.position.pos_ned_m[2] > alt_m
+        if all(f.flight.phase == Phase.CONTROL and f.flight.vehicle.position is not None
+               and -f.flight.vehicle.position.pos_ned_m[2] > alt_m
                for f in sw.flights):
             return
         await asyncio.sleep(0.02)

@@ -1,13 +1,15 @@
-"""The swarm's flights: one :class:`~esaf2c_offboard.flight.Flight` per vehicle, one batched control path for all.
+"""The swarm's flights: a :class:`~esaf2c_offboard.flight.Flight` per vehicle on a :class:`SwarmVehicle` stepper,
+one batched control path for all.
 
-Each vehicle keeps the single-vehicle state machine and failsafes (its own link, its own clock),
+Each vehicle keeps the single-vehicle sequencer and its step pipeline's failsafes (its own link, its own clock),
 flying the mission about its formation slot in the common frame (``formation``). Its control steps
 are batched: the swarm steps once every vehicle has a new position, or ``swarm.gather_s`` after the
-first new one (:meth:`Swarm.position_arrived`). A step runs each vehicle's checks before the control
-path (``Flight.PRE``), then one :class:`BatchControlPath` step over the vehicles that passed (a fuzzy
+first new one (:meth:`Swarm.position_arrived`). A step runs each vehicle's pipeline checks before the control
+path (``StepPipeline.before``), then one :class:`BatchControlPath` step over the vehicles that passed (a fuzzy
 controller's three axes as one stacked batch, PID one batch per axis; each vehicle with its own dt and
-mission time, the others untouched), then each vehicle's checks after it, the separation guard and the
-send (``POST``); the online estimate and the logs follow once every setpoint is out. Between positions a swarm clock ticks the vehicles whose
+mission time, the others untouched), then the avoidance hook (:meth:`Swarm.avoid`), then each vehicle's checks
+after it, the separation guard and the send (``StepPipeline.after``); the online estimate and the logs follow once
+every setpoint is out. Between positions a swarm clock ticks the vehicles whose
 positions stopped, so their stale failsafe runs as in a single flight.
 What the swarm adds: every vehicle waits for all homes before it flies (the frame is fixed
 once); the separation guard; a vehicle's failsafe lands the others when
@@ -32,12 +34,13 @@ from esaf2c_offboard.control.batch import BatchFuzzySlidingModeController
 from esaf2c_offboard.control.esaf2c import FuzzyConfig
 from esaf2c_offboard.control.factory import batch_controller_from_config
 from esaf2c_offboard.control.path import BatchControlPath, VehiclePath
-from esaf2c_offboard.flight import ZERO, Flight, FlightError, _Step, wall_deadlines
+from esaf2c_offboard.flight import Flight, FlightError, FlightResult, wall_deadlines
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.log import FlightLog
-from esaf2c_offboard.mission import Mission, MissionTable
+from esaf2c_offboard.mission import MissionTable
 from esaf2c_offboard.phases import Action, Phase
+from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepRecord
 from esaf2c_offboard.swarm.formation import (
     Vec3,
     formation_slots,
@@ -49,7 +52,7 @@ log = logging.getLogger(__name__)
 #: a braking vehicle resumes only once the predicted distance clears ``min_separation_m`` by this factor
 RELEASE_MARGIN = 1.25
 #: one tick of a vehicle: its flight, its position (None before one), fresh, the tick's time (s, the loop's clock)
-Tick = tuple["SwarmFlight", Position | None, bool, float]
+Tick = tuple["SwarmVehicle", Position | None, bool, float]
 
 
 #: vehicles whose online response estimates are refitted in the same step (a fit of 8 vehicles' 3 axes over
@@ -62,7 +65,7 @@ def fit_phases(n: int, refit_s: float, period_s: float) -> np.ndarray:
     period. Decision: a vehicle's first estimate and each later one come up to a refit period later than alone;
     its numbers depend on its index in the swarm, never on what the others fly."""
     groups = -(-n // FIT_GROUP)
-    every = max(int(round(refit_s / period_s)), 1)
+    every = max(round(refit_s / period_s), 1)
     return (np.arange(n) // FIT_GROUP) * every // groups
 
 
@@ -82,7 +85,7 @@ class Swarm:
         self.flying = np.zeros(n, dtype=bool)
         self.min_separation_m = math.inf
         self.separation_holds = 0
-        self.flights: list[SwarmFlight] = []
+        self.flights: list[SwarmVehicle] = []
         self.landing_all: str | None = None
         #: the batch controllers across the vehicles (one for the three axes of a fuzzy controller, else one per
         #: axis), and the batch form of the control path
@@ -100,8 +103,8 @@ class Swarm:
                                          fit_phase=phases)
         self.batch_steps = 0    # batch steps of the control path, and the vehicle steps they held
         self.vehicle_steps = 0
-        self._pending: list[tuple[SwarmFlight, _Step]] = []
-        self._unlogged: list[tuple[SwarmFlight, _Step, Vec3, float | None, Phase]] = []
+        self._pending: list[tuple[SwarmVehicle, StepRecord]] = []
+        self._unlogged: list[tuple[SwarmVehicle, StepRecord, Vec3, float | None, Phase]] = []
         self._states: list[list[ControllerState]] | None = None
         self._conflict = np.zeros(n, dtype=bool)
         self._braking = np.zeros(n, dtype=bool)   # braking for the separation guard, until it clears
@@ -141,20 +144,22 @@ class Swarm:
                         fence_alt_max_m=f.fence_alt_max_m + od)
         return replace(self.cfg, mission=mission, failsafe=fence)
 
-    def vehicle_failsafe(self, i: int, reason: str) -> None:
-        """Vehicle ``i`` failed (``reason``): with ``on_vehicle_failsafe = "land_all"`` every other vehicle lands."""
-        if self.scfg.on_vehicle_failsafe != "land_all" or self.landing_all or reason.startswith(("signal:", "swarm:")):
+    def vehicle_failsafe(self, i: int, fs: Failsafe) -> None:
+        """Vehicle ``i`` failed (``fs``): with ``on_vehicle_failsafe = "land_all"`` every other vehicle lands (not for
+        a signal, which lands them all already, nor for a landing the swarm asked for)."""
+        if (self.scfg.on_vehicle_failsafe != "land_all" or self.landing_all
+                or fs.reason in (FailsafeReason.SIGNAL, FailsafeReason.SWARM)):
             return
-        self.landing_all = f"vehicle {i}: {reason}"
-        log.warning("vehicle %d failsafe %s: landing all (swarm.on_vehicle_failsafe = land_all)", i, reason)
+        self.landing_all = f"vehicle {i}: {fs.label}"
+        log.warning("vehicle %d failsafe %s: landing all (swarm.on_vehicle_failsafe = land_all)", i, fs.label)
         for f in self.flights:
             if f.index != i:
-                f.land_for_swarm(f"swarm:{reason}@{i}")
+                f.land_for_swarm(f"{fs.label}@{i}")
 
     def request_stop(self, name: str) -> None:
         """Ctrl-C / SIGTERM: every vehicle lands (or holds, as ``failsafe.signal_action`` says)."""
         for f in self.flights:
-            f.request_stop(name)
+            f.flight.request_stop(name)
 
     def controller_states(self) -> list[list[ControllerState]]:
         """Per axis, every vehicle's controller state after its last step (read once per batch step, for the logs)."""
@@ -178,19 +183,19 @@ class Swarm:
                 ticks: list[Tick] = []
                 for f in self.flights:
                     if f.ticking:
-                        pos = f.vehicle.position
+                        pos = f.flight.vehicle.position
                         ticks.append((f, pos, pos is not None and pos is not last.get(f.index), deadline))
                         last[f.index] = pos
                 self.tick(ticks)
             return
         while True:
-            speed = max((f.vehicle.clock.speed for f in self.flights), default=1.0)
+            speed = max((f.flight.vehicle.clock.speed for f in self.flights), default=1.0)
             await asyncio.sleep(period / speed)
             now = time.monotonic()
             quiet: list[Tick] = []
             for f in self.flights:
-                if f.ticking and now - f.tick_wall_s > 2.0 * period / f.vehicle.clock.speed:
-                    pos = f.vehicle.position
+                if f.ticking and now - f.tick_wall_s > 2.0 * period / f.flight.vehicle.clock.speed:
+                    pos = f.flight.vehicle.position
                     quiet.append((f, pos, False, pos.t_s if pos is not None else 0.0))
             if quiet:
                 self.tick(quiet)
@@ -217,8 +222,8 @@ class Swarm:
                 self._scheduled = True
                 loop.call_soon(self._step_arrived)
         elif self._timer is None and not self._scheduled:
-            self._timer = loop.call_later(self._gather_wait(now, self.flights[i].vehicle.clock.speed),
-                                          self._gathered, self.flights[i].vehicle.clock.speed)
+            speed = self.flights[i].flight.vehicle.clock.speed
+            self._timer = loop.call_later(self._gather_wait(now, speed), self._gathered, speed)
 
     def _gather_wait(self, now: float, speed: float) -> float:
         """Wall s until the gather ends if no other position arrives (see :meth:`position_arrived`)."""
@@ -242,7 +247,7 @@ class Swarm:
         while True:
             ticks: list[Tick] = []
             for f in self.flights:
-                pos = f.vehicle.pop_position() if f.ticking else None
+                pos = f.flight.vehicle.pop_position() if f.ticking else None
                 if pos is not None:
                     ticks.append((f, pos, True, pos.t_s))
             if not ticks:
@@ -255,32 +260,41 @@ class Swarm:
         now = time.monotonic()
         for f, pos, fresh, tick_s in ticks:
             f.tick_wall_s = now
-            f._on_tick(pos, fresh, tick_s)   # a control step ends in :meth:`SwarmFlight._control_step`
+            f.flight.tick(pos, fresh, tick_s)   # a control step that passed its checks waits in :attr:`_pending`
         if self._pending:
             self._step_batch(self._pending)
             if self.path.estimate():   # after the sends: a refit is not in their latency
                 for f, _ in self._pending:
-                    f._log_model()
+                    f.flight.log_model()
             self._pending = []
-        for f, step, sent, latency, phase in self._unlogged:
-            f._record(step.t_m, step.pos, step.u_raw, sent, latency, phase, step.ref, step.e, step.edot)
+        for f, st, sent, latency, phase in self._unlogged:
+            recorder = f.flight.recorder
+            assert recorder is not None
+            recorder(st, sent, latency, phase)
         self._unlogged = []
-        for f, *_ in ticks:
-            f._tick.set()
 
     def _mission_table(self) -> MissionTable:
         """Every vehicle's reference as one table (what each flight's ``_reference`` gives), made again when a
         vehicle's track (take-off, mission) or its local frame's shift changed."""
-        tracks = [f.track for f in self.flights]
-        shifts = [f._reference_shift() for f in self.flights]
+        pipelines = [f.flight.pipeline for f in self.flights]
+        tracks = [p.track if p is not None else None for p in pipelines]
+        shifts = [p.reference_shift() if p is not None else ZERO for p in pipelines]
         table = self._table
         if table is None or shifts != table.shifts or any(a is not b for a, b in zip(tracks, table.missions)):
             table = self._table = MissionTable(tracks, shifts)
         return table
 
-    def _step_batch(self, steps: list[tuple[SwarmFlight, _Step]]) -> None:
-        """One batch step of the control path for the vehicles of ``steps`` (their checks before it passed), then
-        each vehicle's checks after it, the separation guard and the send."""
+    def avoid(self, pos: np.ndarray, vel: np.ndarray, u: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """The collision-avoidance stage of a batch step, between the batched control path and the separation guard:
+        the vehicles' positions ``pos[N,3]`` in the common frame (NED m), velocities ``vel[N,3]`` (m/s), shaped
+        setpoints ``u[N,3]`` (m/s) and which of them step now ``active[N]``; returns the setpoints to send,
+        ``u_safe[N,3]``, within the same velocity limits. The hook where ``swarm.avoidance`` plugs in; today the
+        setpoints pass unchanged."""
+        return u
+
+    def _step_batch(self, steps: list[tuple[SwarmVehicle, StepRecord]]) -> None:
+        """One batch step of the control path for the vehicles of ``steps`` (their checks before it passed), the
+        avoidance hook (:meth:`avoid`), then each vehicle's checks after it, the separation guard and the send."""
         n = self.n
         idx = [f.index for f, _ in steps]
         which = np.zeros(n, dtype=bool)
@@ -304,6 +318,7 @@ class Swarm:
         self.pos[which] = pos[which] + np.asarray(self.offsets)[which]
         self.vel[which] = vel[which]
         self.flying[which] = True
+        u_safe = self.avoid(self.pos, self.vel, out.u, which)
         limit = np.where(self._braking, RELEASE_MARGIN, 1.0) * self.scfg.min_separation_m
         self._conflict, self._least = separations(self.pos, self.vel, self.flying, limit, self.scfg.horizon_s)
         self.min_separation_m = min(self.min_separation_m, float(self._least[idx].min()))
@@ -311,45 +326,42 @@ class Swarm:
         with np.errstate(invalid="ignore"):
             self._suspect = ~((np.abs(out.u_raw) <= fs_cfg.runaway_u_mps).all(axis=1)
                               & (np.abs(out.e) <= fs_cfg.max_error_m).all(axis=1))
-        # the common step (not suspect, no conflict, not braking) passes the checks: POST's last stage only
-        checked = (self._suspect | self._conflict | self._braking)[idx].tolist()
-        rows = [map(tuple, a[idx].tolist()) for a in (out.ref, out.e, out.edot, out.u_raw, out.u)]
-        for (f, st), check, ref, e, edot, u_raw, u in zip(steps, checked, *rows):
+        # the common step (not suspect, no conflict, not braking) passes the checks: the send only
+        suspect, guarded = self._suspect[idx].tolist(), (self._conflict | self._braking)[idx].tolist()
+        rows = [map(tuple, a[idx].tolist()) for a in (out.ref, out.e, out.edot, out.u_raw, u_safe)]
+        for (f, st), sus, grd, ref, e, edot, u_raw, u in zip(steps, suspect, guarded, *rows):
             st.ref, st.e, st.edot, st.u_raw, st.u = ref, e, edot, u_raw, u
-            if not check:
-                f.POST[-1](f, st)
-                continue
-            for stage in f.POST:
-                if stage(f, st):
-                    break
+            pipeline = f.flight.pipeline
+            assert pipeline is not None
+            pipeline.after(st, f.check_separation if grd else None, check_runaway=sus)
 
 
-class SwarmFlight(Flight):
-    """Vehicle ``index`` of a :class:`Swarm`: the single-vehicle flight with the swarm's frame, guard and policy;
-    its control steps are rows of the swarm's batch step."""
+class SwarmVehicle:
+    """Vehicle ``index`` of a :class:`Swarm`: the :class:`~esaf2c_offboard.flight.Stepper` its :attr:`flight` runs on
+    (the swarm's frame, clock, batch step, guard and policy); its control steps are rows of the swarm's batch step."""
 
     def __init__(self, cfg: AppConfig, link: VehicleLink, flight_log: FlightLog, swarm: Swarm, index: int) -> None:
         self.swarm = swarm
         self.index = index
-        super().__init__(cfg, link, flight_log)
+        self.arm_delay_s = self.land_delay_s = index * swarm.scfg.stagger_s
+        self.stop_streams = swarm.scfg.stop_streams
         self.separation_holds = 0
         #: True while the swarm's clock ticks this vehicle (its flight's ticker runs)
         self.ticking = False
         self.tick_wall_s = 0.0
+        self.flight = Flight(cfg, link, flight_log, stepper=self)
         link.state.on_position = functools.partial(swarm.position_arrived, index)
         swarm.flights.append(self)
 
-    def _control_path(self) -> VehiclePath:  # type: ignore[override]
+    # -- the Stepper -------------------------------------------------------------------------
+    def control_path(self) -> VehiclePath:
         return self.swarm.path.vehicle(self.index)
 
-    def _controller_states(self) -> list[ControllerState]:
+    def controller_states(self) -> list[ControllerState]:
         i = self.index
         return [axis[i] for axis in self.swarm.controller_states()]
 
-    async def _request_rates(self) -> None:
-        await self.link.commands.request_rates(self.cfg.loop.rate_hz, self.swarm.scfg.stop_streams)
-
-    async def _tick_loop(self) -> None:
+    async def run_ticks(self, flight: Flight) -> None:
         """The swarm's clock ticks this vehicle (:meth:`Swarm.tick`) until the flight ends."""
         self.ticking = True
         self.swarm.ticking += 1
@@ -360,83 +372,58 @@ class SwarmFlight(Flight):
             self.ticking = False
             self.swarm.ticking -= 1
 
-    def _control_step(self, pos: Position, fresh: bool, tick_s: float) -> None:
-        """The checks before the control path; a step that passes them waits for the swarm's batch step."""
-        step = self._begin_step(pos, fresh, tick_s)
-        if step is not None:
-            self.swarm._pending.append((self, step))
+    def step(self, flight: Flight, st: StepRecord) -> None:
+        """A step that passed its checks waits for the swarm's batch step."""
+        self.swarm._pending.append((self, st))
 
-    def _log_step(self, step: _Step, sent: Vec3, latency_us: float | None) -> None:
+    def record(self, flight: Flight, st: StepRecord, sent: Vec3, latency_us: float | None, phase: Phase) -> None:
         """Logged once every vehicle of the batch step has its setpoint sent (the log is not in the latency)."""
-        self.swarm._unlogged.append((self, step, sent, latency_us, self.phase))
+        self.swarm._unlogged.append((self, st, sent, latency_us, phase))
 
-    async def run(self):  # type: ignore[no-untyped-def]
+    async def join(self, flight: Flight) -> None:
+        """Wait for this vehicle's home and every other's, then fly in the common frame (``Swarm.local_config``)."""
+        sw = self.swarm
+        timeout = sw.scfg.home_timeout_s
+        if not await flight.wait_until(lambda: flight.vehicle.home is not None, timeout):
+            raise FlightError(f"no HOME_POSITION within swarm.home_timeout_s = {timeout:g} s")
+        sw.homes[self.index] = flight.vehicle.home
+        if not await flight.wait_until(sw.frame_ready, timeout):
+            raise FlightError(f"not every vehicle reported its home within swarm.home_timeout_s = {timeout:g} s")
+        flight.cfg = sw.local_config(self.index)
+
+    def tripped(self, flight: Flight, fs: Failsafe) -> None:
+        self.swarm.vehicle_failsafe(self.index, fs)
+
+    # -- the swarm's own -------------------------------------------------------------------
+    async def run(self) -> FlightResult:
         """The flight; a flight that ends before the frame is fixed no longer holds the others back."""
         try:
-            result = await super().run()
+            result = await self.flight.run()
         finally:
             self.swarm.gone[self.index] = True
             self.swarm.flying[self.index] = False
-        if result.exit_code != 0:
-            self.swarm.vehicle_failsafe(self.index, result.exit_reason)
-        result.summary.update(vehicle=self.index, system_id=self.link.target_system,
+        if result.exit_code != 0 and result.stop is not None:
+            self.swarm.vehicle_failsafe(self.index, result.stop)
+        result.summary.update(vehicle=self.index, system_id=self.flight.link.target_system,
                               separation_holds=self.separation_holds)
         return result
 
-    async def _wait_for_position(self) -> None:
-        await super()._wait_for_position()
-        sw = self.swarm
-        timeout = sw.scfg.home_timeout_s
-        if not await self._wait_until(lambda: self.vehicle.home is not None, timeout):
-            raise FlightError(f"no HOME_POSITION within swarm.home_timeout_s = {timeout:g} s")
-        sw.homes[self.index] = self.vehicle.home
-        if not await self._wait_until(sw.frame_ready, timeout):
-            raise FlightError(f"not every vehicle reported its home within swarm.home_timeout_s = {timeout:g} s")
-        self.cfg = sw.local_config(self.index)
-        p = self.vehicle.position
-        assert p is not None
-        self.mission = Mission(self.cfg.mission, p.pos_ned_m)
+    def land_for_swarm(self, detail: str) -> None:
+        """Another vehicle's failsafe (``detail``: its label@index) lands this one: a LAND failsafe in flight, as
+        Ctrl-C before it; nothing when it is landing already or its own failsafe has it."""
+        flight = self.flight
+        if flight.phase == Phase.CONTROL:
+            flight.trip(Failsafe(FailsafeReason.SWARM, Action.LAND, flight.vehicle.now_s(), detail))
+        elif flight.phase in (Phase.CONNECT, Phase.WAIT_POSITION, Phase.PRESTREAM, Phase.ARMING, Phase.ARMING_QUIET,
+                              Phase.TAKEOFF):
+            flight.request_stop("swarm_land")
 
-    async def _enter_offboard_and_arm(self) -> None:
-        await self._sleep_vehicle(self.index * self.swarm.scfg.stagger_s)
-        await super()._enter_offboard_and_arm()
-
-    async def _land(self) -> bool:
-        wait = self.index * self.swarm.scfg.stagger_s
-        autopilot = self.vehicle.autopilot
-        if wait > 0.0 and self.signal is None and autopilot is not None and not self.vehicle.on_ground:
-            self.phase = Phase.HOLD
-            await self.link.commands.set_mode(autopilot.hold_mode)
-            await self._wait_until(lambda: False, wait, interruptible=False)
-        return await super()._land()
-
-    def land_for_swarm(self, reason: str) -> None:
-        """Another vehicle's failsafe lands this one: a LAND failsafe in flight, as Ctrl-C before it; nothing when it
-        is landing already or its own failsafe has it."""
-        if self.phase == Phase.CONTROL:
-            self._trip(reason, Action.LAND)
-        elif self.phase in (Phase.CONNECT, Phase.WAIT_POSITION, Phase.PRESTREAM, Phase.ARMING, Phase.ARMING_QUIET,
-                            Phase.TAKEOFF):
-            self.request_stop("swarm_land")
-
-    def _trip(self, reason: str, action: str) -> None:
-        first = self.failsafe is None
-        super()._trip(reason, action)
-        if first:
-            self.swarm.vehicle_failsafe(self.index, reason)
-
-    def _check_runaway(self, step: _Step) -> bool:
-        """:meth:`Flight._check_runaway`, run only when the batch step flagged this vehicle (a non-finite or
-        too large output or error: the same limits, so the same outcome)."""
-        return bool(self.swarm._suspect[self.index]) and super()._check_runaway(step)
-
-    def _check_separation(self, step: _Step) -> bool:
+    def check_separation(self, st: StepRecord) -> bool:
         """Separation guard: a predicted distance to another vehicle under ``swarm.min_separation_m`` within
         ``swarm.horizon_s`` (every pair checked once per batch step, :func:`separations`): zero velocity (brake,
         then hold) until it clears by ``RELEASE_MARGIN``; each hold is logged and counted. Both vehicles of a
         conflict see it, so both brake."""
-        sw = self.swarm
-        i = self.index
+        sw, i, flight = self.swarm, self.index, self.flight
         if not sw._conflict[i]:
             if sw._braking[i]:
                 log.info("vehicle %d: separation clear, resuming", i)
@@ -448,9 +435,7 @@ class SwarmFlight(Flight):
             sw.separation_holds += 1
             log.warning("vehicle %d: predicted separation under %.2f m (now %.2f m): braking and holding",
                         i, sw.scfg.min_separation_m, sw._least[i])
-        self.path.hold(ZERO)
-        sent, _ = self.link.send_velocity_ned(ZERO)
-        sw._unlogged.append((self, step, sent, None, Phase.SEPARATION))
+        flight.path.hold(ZERO)
+        sent, _ = flight.link.send_velocity_ned(ZERO)
+        sw._unlogged.append((self, st, sent, None, Phase.SEPARATION))
         return True
-
-    POST = (_check_runaway, _check_separation, Flight._send)

@@ -25,7 +25,7 @@ from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.url import parse_url
 from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.phases import Phase
-from esaf2c_offboard.swarm.fleet import Swarm, SwarmFlight
+from esaf2c_offboard.swarm.fleet import Swarm, SwarmVehicle
 
 
 @dataclass
@@ -83,7 +83,7 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
     links = [make_link(replace(cfg, link=replace(cfg.link, url=u))) for u in urls]
     for i, link in enumerate(links):
         path = Path(log_dir) / f"flight-{stamp}-{cfg.controller.name}-v{i}.csv" if log_dir else None
-        SwarmFlight(cfg, link, FlightLog(path, cfg.log.flush_s, keep_samples=keep_samples), swarm, i)
+        SwarmVehicle(cfg, link, FlightLog(path, cfg.log.flush_s, keep_samples=keep_samples), swarm, i)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, swarm.request_stop, sig.name)

@@ -59,10 +59,10 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
         """CPU time and steps from when every vehicle flies the mission to when the first stops."""
         from esaf2c_offboard.phases import Phase
 
-        while not all(f.phase == Phase.CONTROL for f in sw.flights):
+        while not all(f.flight.phase == Phase.CONTROL for f in sw.flights):
             await asyncio.sleep(0.01)
         t0, v0, b0 = time.process_time(), sw.vehicle_steps, sw.batch_steps
-        while all(f.phase == Phase.CONTROL for f in sw.flights):
+        while all(f.flight.phase == Phase.CONTROL for f in sw.flights):
             await asyncio.sleep(0.01)
         steps = sw.vehicle_steps - v0
         steady.update(cpu_us=1e6 * (time.process_time() - t0) / max(steps, 1),

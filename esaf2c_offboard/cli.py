@@ -153,7 +153,7 @@ async def fly(cfg: AppConfig, args: argparse.Namespace) -> FlightResult:
         await link.close()
         if child is not None:
             await _stop_child(child)
-    result.summary["log"] = str(path) if path is not None else None
+    result.report = replace(result.report, log=str(path) if path is not None else None)
     if path is not None:
         log.info("flight log: %s", path)
     return result

@@ -19,7 +19,7 @@ import logging
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 from esaf2c_offboard.config import AppConfig, controller_params
 from esaf2c_offboard.control import AXES, AxisController, controller_from_config
@@ -31,6 +31,7 @@ from esaf2c_offboard.log import FlightLog, FlightSummary, Recorder, Sample
 from esaf2c_offboard.metrics import LogHistogram
 from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.phases import Action, Phase
+from esaf2c_offboard.report import FlightReport
 from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepPipeline, StepRecord, Vec3
 from esaf2c_offboard.takeoff import Takeoff, TakeoffState
 
@@ -50,16 +51,21 @@ class Interrupted(Exception):
 @dataclass
 class FlightResult:
     """How the flight ended: exit code (0 ok, 1 failsafe or error), reason (the summary's ``exit``), what stopped it
-    (typed; None: it flew), landed, summary; the steps if its log kept any; its steps' latency histogram (us)."""
+    (typed; None: it flew), landed, the report; the steps if its log kept any; its steps' latency histogram (us)."""
 
     exit_code: int
     exit_reason: str
     failsafe: str | None
     landed: bool
-    summary: dict
+    report: FlightReport
     samples: list[Sample]
     latency_us: LogHistogram = field(default_factory=LogHistogram)
     stop: Failsafe | None = None
+
+    @property
+    def summary(self) -> dict[str, Any]:
+        """The summary JSON's dict (:meth:`FlightReport.as_dict`), made anew on each read."""
+        return self.report.as_dict()
 
 
 class Stepper(Protocol):
@@ -544,9 +550,8 @@ class Flight:
             exit_reason=reason, missed_deadlines=self.pipeline.missed_deadlines if self.pipeline else 0,
             controller=self.cfg.controller.name,
             autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot else "none", takeoff=self.takeoff.report())
-        summary["failsafes"] = list(self.failsafe_history)
         m = self.path.model
-        summary["response"] = {"gain": list(m.gain), "tau_s": list(m.tau_s), "delay_s": list(m.delay_s),
-                               "estimates": self.path.estimates}
-        return FlightResult(0 if reason == "ok" else 1, reason, fs, landed, summary, self.log.samples,
+        report = FlightReport(**summary, failsafes=list(self.failsafe_history), response={
+            "gain": list(m.gain), "tau_s": list(m.tau_s), "delay_s": list(m.delay_s), "estimates": self.path.estimates})
+        return FlightResult(0 if reason == "ok" else 1, reason, fs, landed, report, self.log.samples,
                             recorder.summary.latency, stop)

@@ -54,8 +54,8 @@ def test_streaming_summary_equals_the_batch_computation_on_a_recorded_flight(sit
     sitl = sitl_vehicle(autopilot="px4", speed=4.0, rules={"prearm_delay_s": 0.0})
     cfg = load_config(None, [f'link.url="{sitl.url}"', 'log.dir=""', "link.connect_timeout_s=5.0",
                              "failsafe.position_max_age_s=1.0", "log.settle_s=1.0",
-                             "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=4.0}, "
-                             "{x_m=0.2, y_m=0.8, alt_m=1.2, hold_s=2.0}]"])
+                             ("mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=4.0}, "
+                              "{x_m=0.2, y_m=0.8, alt_m=1.2, hold_s=2.0}]")])
 
     async def main() -> tuple[Any, Flight]:
         link = make_link(cfg)

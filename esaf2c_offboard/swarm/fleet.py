@@ -40,6 +40,7 @@ from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.mission import MissionTable
 from esaf2c_offboard.phases import Action, Phase
+from esaf2c_offboard.report import SwarmPlace
 from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepRecord
 from esaf2c_offboard.swarm.formation import (
     Vec3,
@@ -404,8 +405,8 @@ class SwarmVehicle:
             self.swarm.flying[self.index] = False
         if result.exit_code != 0 and result.stop is not None:
             self.swarm.vehicle_failsafe(self.index, result.stop)
-        result.summary.update(vehicle=self.index, system_id=self.flight.link.target_system,
-                              separation_holds=self.separation_holds)
+        result.report = replace(result.report, swarm=SwarmPlace(self.index, self.flight.link.target_system,
+                                                                self.separation_holds))
         return result
 
     def land_for_swarm(self, detail: str) -> None:

@@ -25,6 +25,7 @@ from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.url import parse_url
 from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.phases import Phase
+from esaf2c_offboard.report import SwarmReport
 from esaf2c_offboard.swarm.fleet import Swarm, SwarmVehicle
 
 
@@ -33,9 +34,14 @@ class SwarmResult:
     """How the swarm's flight ended: exit code (0 = every vehicle flew and landed), summary, each vehicle's result."""
 
     exit_code: int
-    summary: dict[str, Any]
+    report: SwarmReport
     results: list[FlightResult]
     offsets_ned_m: list[tuple[float, float, float]]
+
+    @property
+    def summary(self) -> dict[str, Any]:
+        """The swarm summary JSON's dict (:meth:`SwarmReport.as_dict`)."""
+        return self.report.as_dict()
 
 
 def swarm_urls(cfg: AppConfig, n: int) -> list[str]:
@@ -112,30 +118,28 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
             await link.close()
     offsets = swarm.offsets or [(0.0, 0.0, 0.0)] * n
     for i, r in enumerate(results):
-        r.summary.update(url=urls[i], home_offset_ned_m=list(offsets[i]) if swarm.offsets else None)
-    return SwarmResult(0 if all(r.exit_code == 0 for r in results) else 1, swarm_summary(swarm, results),
+        assert r.report.swarm is not None
+        r.report = replace(r.report, swarm=replace(r.report.swarm, url=urls[i], home_offset_ned_m=list(
+            offsets[i]) if swarm.offsets else None))
+    return SwarmResult(0 if all(r.exit_code == 0 for r in results) else 1, swarm_report(swarm, results),
                        results, offsets)
 
 
-def swarm_summary(swarm: Swarm, results: Sequence[FlightResult]) -> dict[str, Any]:
-    """The swarm summary: each vehicle's summary, the least separation seen, the pooled loop rate and latency."""
+def swarm_report(swarm: Swarm, results: Sequence[FlightResult]) -> SwarmReport:
+    """The swarm's report: each vehicle's, the least separation seen, the pooled loop rate and latency."""
     lat = metrics.LogHistogram()   # pooled over the vehicles' steps
     for r in results:
         lat.merge(r.latency_us)
-    rates = [r.summary["loop_rate_hz"] for r in results if r.summary.get("loop_rate_hz")]
+    rates = [r.report.loop_rate_hz for r in results if r.report.loop_rate_hz]
     bad = [f"vehicle {i}: {r.exit_reason}" for i, r in enumerate(results) if r.exit_code != 0]
-    return {
-        "vehicles": [r.summary for r in results],
-        "min_separation_m": swarm.min_separation_m if math.isfinite(swarm.min_separation_m) else None,
-        "min_separation_limit_m": swarm.scfg.min_separation_m,
-        "separation_holds": swarm.separation_holds,
-        "landed": all(r.landed for r in results),
-        "exit": "; ".join(bad) if bad else "ok",
-        "landing_all": swarm.landing_all,
-        "loop_rate_hz": float(np.mean(rates)) if rates else None,
-        "missed_deadlines": sum(int(r.summary.get("missed_deadlines") or 0) for r in results),
-        "latency_us": {"p50": lat.percentile(50), "p99": lat.percentile(99)},
-    }
+    return SwarmReport(
+        vehicles=[r.report for r in results],
+        min_separation_m=swarm.min_separation_m if math.isfinite(swarm.min_separation_m) else None,
+        min_separation_limit_m=swarm.scfg.min_separation_m, separation_holds=swarm.separation_holds,
+        landed=all(r.landed for r in results), exit="; ".join(bad) if bad else "ok", landing_all=swarm.landing_all,
+        loop_rate_hz=float(np.mean(rates)) if rates else None,
+        missed_deadlines=sum(r.report.missed_deadlines for r in results),
+        latency_us={"p50": lat.percentile(50), "p99": lat.percentile(99)})
 
 
 def format_swarm_summary(summary: dict[str, Any]) -> str:

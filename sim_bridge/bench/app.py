@@ -193,18 +193,19 @@ def _fly(rate_hz: float, clock: str, duration_s: float, log_dir: str, *, lockste
             sampler = asyncio.create_task(sample_rss()) if rss_every_s > 0.0 else None
             cpu0 = time.process_time()
             result = await flight.run()
-            result.summary["cpu_s"] = time.process_time() - cpu0
+            summary = result.summary
+            summary["cpu_s"] = time.process_time() - cpu0
             if sampler is not None:
                 sampler.cancel()
                 rss.append(_rss_mb())
-            result.summary["rss_mb"] = rss
+            summary["rss_mb"] = rss
         finally:
             await link.close()
             peer.join(5.0)
             if peer.is_alive():
                 peer.terminate()
                 peer.join()
-        return result.summary
+        return summary
 
     return asyncio.run(main())
 

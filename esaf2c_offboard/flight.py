@@ -27,6 +27,7 @@ from esaf2c_offboard.control.base import ControllerState
 from esaf2c_offboard.control.path import ControlPath, VehiclePath
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.telemetry import Position
+from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.log import FlightLog, FlightSummary, Recorder, Sample
 from esaf2c_offboard.metrics import LogHistogram
 from esaf2c_offboard.mission import Mission
@@ -46,6 +47,10 @@ class FlightError(RuntimeError):
 
 class Interrupted(Exception):
     """A signal (Ctrl-C, SIGTERM) arrived before the controllers took over."""
+
+
+class Abandoned(Exception):
+    """A second signal: exit now, the autopilot's own failsafe (COM_OF_LOSS_T, GUID_TIMEOUT) in charge."""
 
 
 @dataclass
@@ -173,6 +178,11 @@ class Flight:
         self.failsafe: Failsafe | None = None
         self.failsafe_history: list[str] = []
         self.signal: str | None = None
+        #: why the landing was not confirmed (None: landed, or no landing was asked for)
+        self.land_failure: str | None = None
+        self._armed_by_us = False
+        self._abandon = False
+        self._stopped = asyncio.Event()
         self._event = asyncio.Event()
         self._tick = asyncio.Event()
         self._estimates_logged = 0
@@ -184,22 +194,27 @@ class Flight:
         landed = False
         ticker: asyncio.Task[None] | None = None
         try:
-            await self._connect()
-            await self._wait_for_position()
-            ticker = asyncio.create_task(self.stepper.run_ticks(self))
-            await self._prestream()
-            await self._enter_offboard_and_arm()
-            await self._take_off()
-            await self._fly_mission()
-            landed = await self._finish()
-        except Interrupted:
-            stop = Failsafe(FailsafeReason.SIGNAL, Action(self.cfg.failsafe.signal_action), self.vehicle.now_s(),
-                            self.signal or "")
-            landed = await self._abort_on_ground_or_land()
-        except FlightError as exc:
-            stop = Failsafe(FailsafeReason.ERROR, Action.EXIT, self.vehicle.now_s(), str(exc))
-            log.error("%s", exc)
-            landed = await self._abort_on_ground_or_land()
+            try:
+                await self._connect()
+                await self._wait_for_position()
+                ticker = asyncio.create_task(self.stepper.run_ticks(self))
+                await self._prestream()
+                await self._enter_offboard_and_arm()
+                await self._take_off()
+                await self._fly_mission()
+                landed = await self._finish()
+            except Interrupted:
+                stop = Failsafe(FailsafeReason.SIGNAL, Action(self.cfg.failsafe.signal_action), self.vehicle.now_s(),
+                                self.signal or "")
+                landed = await self._abort_on_ground_or_land()
+            except FlightError as exc:
+                stop = Failsafe(FailsafeReason.ERROR, Action.EXIT, self.vehicle.now_s(), str(exc))
+                log.error("%s", exc)
+                landed = await self._abort_on_ground_or_land()
+        except Abandoned:
+            stop = Failsafe(FailsafeReason.SIGNAL, Action.EXIT, self.vehicle.now_s(), self.signal or "")
+            landed = self.vehicle.on_ground
+            log.error("exiting at once, the autopilot's own failsafe in charge; last seen: %s", self.last_seen())
         finally:
             if ticker is not None:
                 ticker.cancel()
@@ -209,8 +224,16 @@ class Flight:
 
     async def _connect(self) -> None:
         self.phase = Phase.CONNECT
+        connect = asyncio.ensure_future(self.link.connect(self.cfg.link.connect_timeout_s))
+        stopped = asyncio.ensure_future(self._stopped.wait())
+        await asyncio.wait((connect, stopped), return_when=asyncio.FIRST_COMPLETED)
+        stopped.cancel()
+        if not connect.done():
+            connect.cancel()
+            await asyncio.wait((connect,))
+            raise Interrupted()
         try:
-            autopilot = await self.link.connect(self.cfg.link.connect_timeout_s)
+            autopilot = connect.result()
         except TimeoutError as exc:
             raise FlightError(str(exc)) from None
         log.info("connected to %s, mode %s", autopilot.name, self.vehicle.mode or "?")
@@ -266,6 +289,7 @@ class Flight:
                 await self.wait_until(lambda: self.vehicle.armed, 1.0)
             if self.vehicle.mode == want and self.vehicle.armed:
                 log.info("%s and armed", want)
+                self._armed_by_us = True
                 return
             if self.vehicle.now_s() > deadline or time.monotonic() > wall_deadline:
                 last = self.vehicle.statustexts[-1] if self.vehicle.statustexts else "none"
@@ -420,28 +444,43 @@ class Flight:
             await self.wait_until(lambda: False, delay, interruptible=False)
         self.phase = Phase.LAND
         timeout = self.cfg.vehicle.land_timeout_s
-        deadline = self.vehicle.now_s() + timeout
+        deadline, wall_deadline = self.vehicle.now_s() + timeout, time.monotonic() + self._wall_bound(timeout)
         while self.vehicle.mode != autopilot.land_mode and not self.vehicle.on_ground:
             await self.link.commands.set_mode(autopilot.land_mode)
             if await self.wait_until(lambda: self.vehicle.mode == autopilot.land_mode or self.vehicle.on_ground, 1.0,
                                      interruptible=False):
                 break
-            if self.vehicle.now_s() > deadline:
-                log.error("vehicle did not accept %s", autopilot.land_mode)
-                return False
+            if self.vehicle.now_s() > deadline or time.monotonic() > wall_deadline:
+                return self._not_landed(f"vehicle did not accept {autopilot.land_mode} within "
+                                        f"vehicle.land_timeout_s = {timeout:g} s")
         log.info("landing")
         remaining = max(deadline - self.vehicle.now_s(), 0.0)
         if not await self.wait_until(lambda: self.vehicle.on_ground, remaining, interruptible=False):
-            log.error("not landed within vehicle.land_timeout_s = %g s", timeout)
-            return False
+            return self._not_landed(f"not landed within vehicle.land_timeout_s = {timeout:g} s")
         if self.vehicle.armed and not await self.wait_until(lambda: not self.vehicle.armed, 3.0, interruptible=False):
             await self.link.commands.disarm()
             await self.wait_until(lambda: not self.vehicle.armed, 2.0, interruptible=False)
         log.info("landed%s", "" if not self.vehicle.armed else " (still armed)")
         return True
 
+    def _not_landed(self, why: str) -> bool:
+        """The landing was not confirmed: say what was last seen; the autopilot's own failsafe is in charge."""
+        self.land_failure = f"{why} (last seen: {self.last_seen()})"
+        log.error("%s; exiting, the autopilot's own failsafe in charge", self.land_failure)
+        return False
+
+    def last_seen(self) -> str:
+        """What was last seen of the vehicle: mode, armed, altitude (m, up), landed state, the position's age (s)."""
+        v, p = self.vehicle, self.vehicle.position
+        state = DIALECT.enums["MAV_LANDED_STATE"].get(v.landed_state)
+        where = f"altitude {-p.pos_ned_m[2]:.2f} m, position {v.now_s() - p.t_s:.1f} s old" if p else "no position"
+        return (f"mode {v.mode or '?'}, armed {v.armed}, {where}, landed state "
+                f"{state.name if state else v.landed_state}")
+
     async def _abort_on_ground_or_land(self) -> bool:
-        if not self.vehicle.armed or self.vehicle.autopilot is None:
+        """After an error or a signal: nothing to do before the app armed the vehicle (it exits at once); else land
+        (or hold, as ``failsafe.signal_action`` says)."""
+        if not self._armed_by_us or not self.vehicle.armed or self.vehicle.autopilot is None:
             self.phase = Phase.RELEASED
             return self.vehicle.on_ground
         if self.signal is not None and self.cfg.failsafe.signal_action == Action.HOLD:
@@ -452,12 +491,17 @@ class Flight:
 
     # -- entry points for the stepper, the CLI and the swarm -------------------------------
     def request_stop(self, name: str) -> None:
-        """Ctrl-C / SIGTERM: land and wait until landed (or hold); a second request is ignored."""
+        """Ctrl-C / SIGTERM: before arming exit at once; in flight land (or hold), bounded; a second one exits at once
+        (exit 1), leaving the autopilot's own failsafe in charge."""
         if self.signal is not None:
-            log.warning("%s again: still landing, please wait", name)
+            log.warning("%s again: exiting now", name)
+            self._abandon = True
+            self._event.set()
+            self._tick.set()
             return
         log.warning("%s: %s", name, "landing" if self.cfg.failsafe.signal_action == Action.LAND else "holding")
         self.signal = name
+        self._stopped.set()
         if self.phase == Phase.CONTROL:
             self.trip(Failsafe(FailsafeReason.SIGNAL, Action(self.cfg.failsafe.signal_action), self.vehicle.now_s(),
                                name))
@@ -518,6 +562,8 @@ class Flight:
         while True:
             if pred():
                 return True
+            if self._abandon:
+                raise Abandoned()
             if interruptible and self.signal is not None:
                 raise Interrupted()
             elapsed = self.vehicle.now_s() - start_v
@@ -539,7 +585,7 @@ class Flight:
     def _result(self, stop: Failsafe | None, landed: bool) -> FlightResult:
         fs = self.failsafe.label if self.failsafe else None
         reason = stop.label if stop is not None and stop.reason == FailsafeReason.SIGNAL else (
-            stop.detail if stop is not None else (fs or "ok"))
+            stop.detail if stop is not None else (fs or self.land_failure or "ok"))
         stop = stop or self.failsafe
         recorder = self.recorder or Recorder(self.log, FlightSummary(
             change_times_s=[0.0], first_target_ned_m=ZERO, first_segment_end_s=0.0, settle_s=self.cfg.log.settle_s,

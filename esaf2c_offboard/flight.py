@@ -148,6 +148,7 @@ class SoloStepper:
             flight.log_model()
 
     def record(self, flight: Flight, st: StepRecord, sent: Vec3, latency_us: float | None, phase: Phase) -> None:
+        assert flight.recorder is not None
         flight.recorder(st, sent, latency_us, phase)
 
     async def join(self, flight: Flight) -> None:

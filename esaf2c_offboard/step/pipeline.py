@@ -126,9 +126,11 @@ class StepPipeline:
                     or self._check_fence(st))
 
     def path_step(self, st: StepRecord) -> None:
-        """The control path on the step's position against :meth:`reference`: e, edot, ``u_raw`` and ``u``."""
-        pos = st.pos
-        out = self.path.step(pos.t_s, pos.pos_ned_m, pos.vel_ned_mps, st.t_m, self.reference, st.dt, estimate=False)
+        """The control path on the step's position against :meth:`reference`: e, edot, ``u_raw`` and ``u`` (a single
+        flight's :class:`ControlPath`; a swarm steps its batch path itself)."""
+        pos, path = st.pos, self.path
+        assert isinstance(path, ControlPath)
+        out = path.step(pos.t_s, pos.pos_ned_m, pos.vel_ned_mps, st.t_m, self.reference, st.dt, estimate=False)
         st.ref, st.e, st.edot, st.u_raw, st.u = out.ref, out.e, out.edot, out.u_raw, out.u
 
     def after(self, st: StepRecord, guard: Guard | None = None, *, check_runaway: bool = True) -> None:

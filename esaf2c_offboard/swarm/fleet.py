@@ -289,8 +289,8 @@ class Swarm:
         """The collision-avoidance stage of a batch step, between the batched control path and the separation guard:
         the vehicles' positions ``pos[N,3]`` in the common frame (NED m), velocities ``vel[N,3]`` (m/s), shaped
         setpoints ``u[N,3]`` (m/s) and which of them step now ``active[N]``; returns the setpoints to send,
-        ``u_safe[N,3]``, within the same velocity limits. The hook where ``swarm.avoidance`` plugs in; today the
-        setpoints pass unchanged."""
+        ``u_safe[N,3]`` (a new array when it changes any; rows of vehicles not active are ignored), within the same
+        velocity limits. The hook where ``swarm.avoidance`` plugs in; today the setpoints pass unchanged."""
         return u
 
     def _step_batch(self, steps: list[tuple[SwarmVehicle, StepRecord]]) -> None:
@@ -320,6 +320,8 @@ class Swarm:
         self.vel[which] = vel[which]
         self.flying[which] = True
         u_safe = self.avoid(self.pos, self.vel, out.u, which)
+        if u_safe is not out.u:   # what is sent is what the path's predictor holds as in flight
+            self.path.last[which] = u_safe[which]
         limit = np.where(self._braking, RELEASE_MARGIN, 1.0) * self.scfg.min_separation_m
         self._conflict, self._least = separations(self.pos, self.vel, self.flying, limit, self.scfg.horizon_s)
         self.min_separation_m = min(self.min_separation_m, float(self._least[idx].min()))

@@ -30,7 +30,8 @@ class FakeVehicle:
     """A PX4-like vehicle (system 1) in a thread: HEARTBEAT with the mode and arming it was told, every COMMAND_LONG
     acked, LOCAL_POSITION_NED at 1 m altitude that never lands (landed state in air). ``forge``: instead, only
     forged traffic: heartbeats claiming OFFBOARD and armed, NaN and absurd positions whose clock stops, mutated
-    frames. ``seen`` holds every message type it received and the modes it was asked for."""
+    frames. ``seen`` holds every message type it received and the modes it was asked for; ``freeze`` stops its
+    clock (its positions keep coming, their time_boot_ms no longer advances)."""
 
     def __init__(self, app_port: int, *, forge: bool = False, positions: bool = True) -> None:
         self.target = ("127.0.0.1", app_port)
@@ -40,6 +41,7 @@ class FakeVehicle:
         self.seen: list[str] = []
         self.modes: list[str] = []
         self.custom_mode, self.armed = PX4.custom_mode("POSCTL"), False
+        self.freeze = False
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
 
@@ -57,11 +59,12 @@ class FakeVehicle:
         rx = mavlink2.MAVLink(None)
         rx.robust_parsing = True
         names = {v: k for k, v in ((m, PX4.custom_mode(m)) for m in ("POSCTL", "OFFBOARD", "LAND", "HOLD"))}
-        t0, k = time.monotonic(), 0
+        t0, k, boot_ms = time.monotonic(), 0, 0
         end = t0 + RUN_BOUND_S
         while not self.stop.is_set() and time.monotonic() < end:
             k += 1
-            boot_ms = 1000 if self.forge else int((time.monotonic() - t0) * 1000)
+            if not self.freeze:
+                boot_ms = 1000 if self.forge else int((time.monotonic() - t0) * 1000)
             frames = []
             if self.forge:
                 offboard = PX4.custom_mode("OFFBOARD")
@@ -183,3 +186,16 @@ def test_a_second_signal_while_landing_exits_at_once(tmp_path):
         code, _ = finish(app, 10.0)
     s = summary(tmp_path)
     assert code == 1 and s["exit"] == "signal:SIGTERM" and s["failsafe"] == "signal:SIGTERM" and not s["landed"]
+
+
+def test_a_vehicle_clock_that_stops_in_flight_ends_the_mission_on_the_stale_failsafe(tmp_path):
+    port = free_udp_port()
+    with FakeVehicle(port) as vehicle:
+        app = start_app(port, tmp_path, "vehicle.prestream_s=0.2", "vehicle.land_timeout_s=2.0",
+                        "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=600.0}]")
+        until(lambda: vehicle.armed and vehicle.seen.count("SET_POSITION_TARGET_LOCAL_NED") > 50, "the app flying")
+        vehicle.freeze = True
+        code, _ = finish(app, 30.0)
+    s = summary(tmp_path)
+    assert code == 1 and s["failsafe"] == "stale_position" and s["failsafes"] == ["stale_position"]
+    assert vehicle.modes[-1] == "HOLD"                                     # failsafe.stale_action

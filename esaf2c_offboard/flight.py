@@ -3,8 +3,8 @@
 connect -> wait for a valid position -> pre-stream setpoints (PX4) -> OFFBOARD / GUIDED, checked in the HEARTBEAT
 -> arm (retried within a bounded wait) -> take off (:class:`~esaf2c_offboard.takeoff.Takeoff`) -> fly the mission on
 the step pipeline (:class:`~esaf2c_offboard.step.StepPipeline`: the checks, the control path, the send, the record)
--> land -> disarm. What runs the control steps is a :class:`Stepper`: the flight's own (:class:`SoloStepper`) or a
-swarm's batch (``swarm.fleet``), which also stagger, join a common frame and hear of failsafes.
+-> land -> disarm. What runs the control steps is a :class:`~esaf2c_offboard.stepper.Stepper`: the flight's own
+(``SoloStepper``) or a swarm's batch (``swarm.fleet``), which also stagger, join a common frame and hear of failsafes.
 
 Clock: in ``vehicle`` mode the loop steps on each LOCAL_POSITION_NED and takes dt from its time_boot_ms, so a SITL
 running K times faster than real time flies a 30 s mission in 30/K s of wall time with the true dt; in ``wall``
@@ -17,14 +17,11 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
-from esaf2c_offboard.config import AppConfig, controller_params
-from esaf2c_offboard.control import AXES, AxisController, controller_from_config
-from esaf2c_offboard.control.base import ControllerState
-from esaf2c_offboard.control.path import ControlPath, VehiclePath
+from esaf2c_offboard.config import AppConfig
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.link.wire import DIALECT
@@ -34,6 +31,7 @@ from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.phases import Action, Phase
 from esaf2c_offboard.report import FlightReport
 from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepPipeline, StepRecord, Vec3
+from esaf2c_offboard.stepper import SoloStepper, Stepper
 from esaf2c_offboard.takeoff import Takeoff, TakeoffState
 
 log = logging.getLogger(__name__)
@@ -71,91 +69,6 @@ class FlightResult:
     def summary(self) -> dict[str, Any]:
         """The summary JSON's dict (:meth:`FlightReport.as_dict`), made anew on each read."""
         return self.report.as_dict()
-
-
-class Stepper(Protocol):
-    """What a :class:`Flight` runs its control steps on and the sequencing a swarm adds (stagger, a common frame)."""
-
-    arm_delay_s: float
-    land_delay_s: float
-    stop_streams: tuple[str, ...]
-
-    def control_path(self) -> ControlPath | VehiclePath: ...
-    def controller_states(self) -> list[ControllerState]: ...
-    async def run_ticks(self, flight: Flight) -> None: ...
-    def step(self, flight: Flight, st: StepRecord) -> None: ...
-    def record(self, flight: Flight, st: StepRecord, sent: Vec3, latency_us: float | None, phase: Phase) -> None: ...
-    async def join(self, flight: Flight) -> None: ...
-    def tripped(self, flight: Flight, fs: Failsafe) -> None: ...
-
-
-async def wall_deadlines(period_s: float) -> AsyncIterator[float]:
-    """Absolute monotonic deadlines every ``period_s`` (no drift), each yielded once it has come; deadlines
-    already a period behind are skipped (logged at debug), not run in a burst."""
-    start = time.monotonic()
-    k = 0
-    while True:
-        k += 1
-        deadline = start + k * period_s
-        delay = deadline - time.monotonic()
-        if delay > 0:
-            await asyncio.sleep(delay)
-        elif -delay > period_s:
-            behind = int(-delay / period_s)
-            log.debug("%d deadlines skipped (%.2f ms late)", behind, -delay * 1e3)
-            k += behind
-        yield start + k * period_s
-
-
-class SoloStepper:
-    """A single flight's steps: its own control path (one controller per axis) and tick loop, no stagger."""
-
-    arm_delay_s = 0.0
-    land_delay_s = 0.0
-    stop_streams: tuple[str, ...] = ()
-
-    def __init__(self, cfg: AppConfig) -> None:
-        self.controllers: list[AxisController] = [controller_from_config(controller_params(cfg, a), a) for a in AXES]
-        self.path = ControlPath(cfg.loop.path_settings(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2),
-                                self.controllers)
-
-    def control_path(self) -> ControlPath:
-        return self.path
-
-    def controller_states(self) -> list[ControllerState]:
-        return [c.state for c in self.controllers]
-
-    async def run_ticks(self, flight: Flight) -> None:
-        """Tick ``flight`` on each position (vehicle clock) or each wall deadline, until cancelled."""
-        vehicle = flight.vehicle
-        if flight.cfg.loop.clock == "vehicle":
-            while True:
-                pos = await vehicle.next_position(2.0 * flight.period_s / vehicle.clock.speed)
-                latest = pos if pos is not None else vehicle.position
-                flight.tick(latest, pos is not None, latest.t_s if latest is not None else 0.0)
-        last_seen: Position | None = None
-        async for deadline in wall_deadlines(flight.period_s):
-            pos = vehicle.position
-            flight.tick(pos, pos is not None and pos is not last_seen, deadline)
-            last_seen = pos
-
-    def step(self, flight: Flight, st: StepRecord) -> None:
-        pipeline = flight.pipeline
-        assert pipeline is not None
-        pipeline.path_step(st)
-        pipeline.after(st)
-        if self.path.estimate():   # once the setpoint is out: the online estimate is not in its latency
-            flight.log_model()
-
-    def record(self, flight: Flight, st: StepRecord, sent: Vec3, latency_us: float | None, phase: Phase) -> None:
-        assert flight.recorder is not None
-        flight.recorder(st, sent, latency_us, phase)
-
-    async def join(self, flight: Flight) -> None:
-        return None
-
-    def tripped(self, flight: Flight, fs: Failsafe) -> None:
-        return None
 
 
 class Flight:

@@ -7,7 +7,6 @@ import math
 import pytest
 
 from esaf2c_offboard.config import load_config
-from esaf2c_offboard.flight import SoloStepper
 from esaf2c_offboard.link.autopilot import PX4
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.link.vehicle import VehicleState
@@ -15,6 +14,7 @@ from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.phases import Action, Phase
 from esaf2c_offboard.step import MODE_CONFIRM_S, Failsafe, FailsafeReason, StepPipeline, StepRecord
+from esaf2c_offboard.stepper import SoloStepper
 
 HOVER = "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=10.0}]"
 

@@ -34,7 +34,7 @@ from esaf2c_offboard.control.batch import BatchFuzzySlidingModeController
 from esaf2c_offboard.control.esaf2c import FuzzyConfig
 from esaf2c_offboard.control.factory import batch_controller_from_config
 from esaf2c_offboard.control.path import BatchControlPath, VehiclePath
-from esaf2c_offboard.flight import Flight, FlightError, FlightResult, wall_deadlines
+from esaf2c_offboard.flight import Flight, FlightError, FlightResult
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.log import FlightLog
@@ -42,6 +42,7 @@ from esaf2c_offboard.mission import MissionTable
 from esaf2c_offboard.phases import Action, Phase
 from esaf2c_offboard.report import SwarmPlace
 from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepRecord
+from esaf2c_offboard.stepper import Flying, wall_deadlines
 from esaf2c_offboard.swarm.formation import (
     Vec3,
     formation_slots,
@@ -340,7 +341,7 @@ class Swarm:
 
 
 class SwarmVehicle:
-    """Vehicle ``index`` of a :class:`Swarm`: the :class:`~esaf2c_offboard.flight.Stepper` its :attr:`flight` runs on
+    """Vehicle ``index`` of a :class:`Swarm`: the :class:`~esaf2c_offboard.stepper.Stepper` its :attr:`flight` runs on
     (the swarm's frame, clock, batch step, guard and policy); its control steps are rows of the swarm's batch step."""
 
     def __init__(self, cfg: AppConfig, link: VehicleLink, flight_log: FlightLog, swarm: Swarm, index: int) -> None:
@@ -364,7 +365,7 @@ class SwarmVehicle:
         i = self.index
         return [axis[i] for axis in self.swarm.controller_states()]
 
-    async def run_ticks(self, flight: Flight) -> None:
+    async def run_ticks(self, flight: Flying) -> None:
         """The swarm's clock ticks this vehicle (:meth:`Swarm.tick`) until the flight ends."""
         self.ticking = True
         self.swarm.ticking += 1
@@ -375,15 +376,15 @@ class SwarmVehicle:
             self.ticking = False
             self.swarm.ticking -= 1
 
-    def step(self, flight: Flight, st: StepRecord) -> None:
+    def step(self, flight: Flying, st: StepRecord) -> None:
         """A step that passed its checks waits for the swarm's batch step."""
         self.swarm._pending.append((self, st))
 
-    def record(self, flight: Flight, st: StepRecord, sent: Vec3, latency_us: float | None, phase: Phase) -> None:
+    def record(self, flight: Flying, st: StepRecord, sent: Vec3, latency_us: float | None, phase: Phase) -> None:
         """Logged once every vehicle of the batch step has its setpoint sent (the log is not in the latency)."""
         self.swarm._unlogged.append((self, st, sent, latency_us, phase))
 
-    async def join(self, flight: Flight) -> None:
+    async def join(self, flight: Flying) -> None:
         """Wait for this vehicle's home and every other's, then fly in the common frame (``Swarm.local_config``)."""
         sw = self.swarm
         timeout = sw.scfg.home_timeout_s
@@ -394,7 +395,7 @@ class SwarmVehicle:
             raise FlightError(f"not every vehicle reported its home within swarm.home_timeout_s = {timeout:g} s")
         flight.cfg = sw.local_config(self.index)
 
-    def tripped(self, flight: Flight, fs: Failsafe) -> None:
+    def tripped(self, flight: Flying, fs: Failsafe) -> None:
         self.swarm.vehicle_failsafe(self.index, fs)
 
     # -- the swarm's own -------------------------------------------------------------------

@@ -258,9 +258,9 @@ async def until(pred: Callable[[], bool], timeout_s: float = 20.0, what: str = "
 async def until_mission_time(flight: Flight, t_s: float, timeout_s: float = 20.0) -> None:
     """Wait until the flight's mission clock reaches ``t_s`` (vehicle seconds)."""
     def reached() -> bool:
-        p = flight.vehicle.position
-        mission = flight.track is flight.mission and flight._t0 is not None   # past the take-off
-        return mission and p is not None and p.t_s - flight._t0 >= t_s
+        p, pl = flight.vehicle.position, flight.pipeline
+        t0 = pl.t0_s if pl is not None and pl.track is flight.mission else None   # past the take-off
+        return t0 is not None and p is not None and p.t_s - t0 >= t_s
     await until(reached, timeout_s, f"mission time {t_s} s")
 
 

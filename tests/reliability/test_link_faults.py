@@ -54,8 +54,8 @@ def _cut_scenario(sitl, cut_s: float, record: dict, hand_back: bool):
             return s.t_s, s.vehicle.boot_time_s(s.t_s), s.t_s - s.vehicle.last_setpoint_age_s(s.t_s)
         record["cut_t"], record["cut_boot"], record["last_setpoint_t"] = await asyncio.to_thread(sitl.call, cut)
         await until(lambda: flight.log.samples[-1].phase == "stale", what="zero-velocity setpoints")
-        assert flight.vehicle.position is not None and flight.stale_since_s is not None
-        record["last_position_t"], record["app_stale_t"] = flight.vehicle.position.t_s, flight.stale_since_s
+        assert flight.vehicle.position is not None and flight.pipeline.stale_since_s is not None
+        record["last_position_t"], record["app_stale_t"] = flight.vehicle.position.t_s, flight.pipeline.stale_since_s
         await until(lambda: flight.failsafe is not None, what="the app's failsafe")
         record["app_trip_t"] = flight.failsafe.vehicle_t_s
         end = await asyncio.to_thread(sitl.wait_until, lambda st: st.t_s > record["cut_t"] + cut_s + 1.0, 10.0)
@@ -145,8 +145,8 @@ def test_app_sends_zero_velocity_within_its_configured_position_age_of_a_cut(sit
             return s.vehicle.boot_time_s(s.t_s)
         rec["cut_boot"] = await asyncio.to_thread(sitl.call, cut)
         await until(lambda: flight.log.samples[-1].phase == "stale", what="zero-velocity setpoints")
-        assert flight.vehicle.position is not None and flight.stale_since_s is not None
-        rec["last_position_t"], rec["stale_since"] = flight.vehicle.position.t_s, flight.stale_since_s
+        assert flight.vehicle.position is not None and flight.pipeline.stale_since_s is not None
+        rec["last_position_t"], rec["stale_since"] = flight.vehicle.position.t_s, flight.pipeline.stale_since_s
 
     _, flight, _ = fly(sitl, ["mission.points=[{x_m=0.0, y_m=0.0, alt_m=0.8, hold_s=2.5}]",
                               "failsafe.stale_zero_s=2.0"], scenario)

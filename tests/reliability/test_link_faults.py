@@ -63,8 +63,8 @@ def _cut_scenario(sitl, cut_s: float, record: dict, hand_back: bool):
             return s.t_s, s.vehicle.boot_time_s(s.t_s), s.t_s - s.vehicle.last_setpoint_age_s(s.t_s)
         record["cut_t"], record["cut_boot"], record["last_setpoint_t"] = await asyncio.to_thread(sitl.call, cut)
         await until(lambda: flight.log.samples[-1].phase == "stale", what="zero-velocity setpoints")
-        assert flight.vehicle.position is not None and flight.stale_since_s is not None
-        record["last_position_t"], record["app_stale_t"] = flight.vehicle.position.t_s, flight.stale_since_s
+        assert flight.vehicle.position is not None and flight.pipeline.stale_since_s is not None
+        record["last_position_t"], record["app_stale_t"] = flight.vehicle.position.t_s, flight.pipeline.stale_since_s
         await until(lambda: flight.failsafe is not None, what="the app's failsafe")
         record["app_trip_t"] = flight.failsafe.vehicle_t_s
         record["stall_s"], record["clock_speed"] = lag.stop(), flight.vehicle.clock.speed
@@ -169,8 +169,8 @@ def test_app_sends_zero_velocity_within_its_configured_position_age_of_a_cut(sit
             return s.vehicle.boot_time_s(s.t_s)
         rec["cut_boot"] = await asyncio.to_thread(sitl.call, cut)
         await until(lambda: flight.log.samples[-1].phase == "stale", what="zero-velocity setpoints")
-        assert flight.vehicle.position is not None and flight.stale_since_s is not None
-        rec["last_position_t"], rec["stale_since"] = flight.vehicle.position.t_s, flight.stale_since_s
+        assert flight.vehicle.position is not None and flight.pipeline.stale_since_s is not None
+        rec["last_position_t"], rec["stale_since"] = flight.vehicle.position.t_s, flight.pipeline.stale_since_s
         rec["stall_s"], rec["clock_speed"] = lag.stop(), flight.vehicle.clock.speed
 
     _, flight, _ = fly(sitl, ["mission.points=[{x_m=0.0, y_m=0.0, alt_m=0.8, hold_s=2.5}]",
@@ -183,8 +183,8 @@ def test_app_sends_zero_velocity_within_its_configured_position_age_of_a_cut(sit
 
 def _reboot(sitl, flight: Flight, rec: dict) -> None:
     """Reboot the vehicle; ``rec`` gets, in the SITL's thread before the reboot is heard, its sim time, its counters
-    and the mission time then (the app's mission clock started at ``flight._t0`` on the old boot's clock)."""
-    t0 = flight._t0
+    and the mission time then (the app's mission clock started at ``flight.pipeline.t0_s`` on the old boot's clock)."""
+    t0 = flight.pipeline.t0_s
 
     def reboot(s) -> None:
         rec["restart_mission_t"] = s.vehicle.boot_time_s(s.t_s) - t0

@@ -378,6 +378,22 @@ class Observer:
                 time.sleep(0.01)
         raise AssertionError(f"parameter {name} not read within {timeout_s:g} s")
 
+    def set_param(self, name: str, value: float, timeout_s: float = 10.0) -> None:
+        """PARAM_SET ``name`` to ``value`` (REAL32), sent again every 0.5 s until its PARAM_VALUE echoes it."""
+        self._params.pop(name, None)
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            done = threading.Event()
+            self._jobs.put((lambda: self.conn.mav.param_set_send(self.system_id, 1, name.encode(), value,
+                                                                 dialect.MAV_PARAM_TYPE_REAL32), done))
+            done.wait(1.0)
+            stop = time.monotonic() + 0.5
+            while time.monotonic() < stop:
+                if abs(self._params.get(name, math.nan) - value) < 1e-3:
+                    return
+                time.sleep(0.01)
+        raise AssertionError(f"parameter {name} not set to {value:g} within {timeout_s:g} s")
+
     def set_mode(self, mode: str) -> int | None:
         """MAV_CMD_DO_SET_MODE to ``mode`` (the app's own encoding of the flavour's modes)."""
         return self.command(dialect.MAV_CMD_DO_SET_MODE, *self.flavour.mode_params(mode))

@@ -1,0 +1,254 @@
+"""The figure-8 flown on a real autopilot by its own position controller and by the app, in one sitting (opt-in).
+
+    python tests/autopilot_tracking.py --px4 PX4_BUILD_DIR --ardupilot ARDUPILOT_SRC_DIR [--wind-mps 2] [--out DIR]
+
+For each autopilot given (PX4 SIH: ``.../build/px4_sitl_default``; ArduCopter SITL: the source folder that holds
+``build/sitl/bin/arducopter``) one autopilot process flies, one after the other, the app's default figure-8
+(``mission.kind = "figure8"``: 2.4 x 1.2 m, 14 s a lap, three laps, peak 0.76 m/s):
+
+- ``own``: the autopilot's own position controller, given the trajectory's position, velocity and acceleration
+  at 50 Hz in SET_POSITION_TARGET_LOCAL_NED (PX4 OFFBOARD, ArduCopter GUIDED), from a pymavlink client;
+- ``esaf2c`` and ``pid``: the app (``esaf2c-offboard``, its shipped SITL config for that autopilot).
+
+Every flight starts from a hover at 1 m, its trajectory placed at the hover's north and east, and is scored the
+same way: the RMSE per NED axis (eq. 35) of each LOCAL_POSITION_NED against the trajectory at that sample's
+mission time, over the whole trajectory and its final hold. Decision: the app's score is recomputed from its
+flight log against the mission's own reference, not read from its summary, whose reference runs one dead time
+ahead (the control path's prediction), so both controllers are held to the same reference. ArduCopter flies in
+wind (SIM_WIND_SPD ``--wind-mps`` from 45 deg, SIM_WIND_TURB 1, SIM_WIND_T 1); SIH has no wind model.
+Prints a Markdown table and writes ``OUT/tracking.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as dialect
+
+from esaf2c_offboard.config import MissionConfig
+from esaf2c_offboard.mission import Mission
+from real_autopilots import (
+    AppRun,
+    AutopilotProcess,
+    Observer,
+    Relay,
+    ardupilot_process,
+    free_udp_port,
+    px4_process,
+)
+
+HOVER_ALT_M = 1.0
+RATE_HZ = 50.0
+#: PX4 refuses to arm for its first seconds ("Resolve system health failures first")
+PX4_SETTLED_S = 12.0
+#: position, velocity and acceleration used; force, yaw and yaw rate ignored (POSITION_TARGET_TYPEMASK)
+TYPE_MASK = (dialect.POSITION_TARGET_TYPEMASK_FORCE_SET | dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+             | dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+
+
+def figure8(start_ned_m: tuple[float, float, float]) -> Mission:
+    """The app's default figure-8 about ``start_ned_m`` (the app's own mission code: one definition)."""
+    return Mission(MissionConfig(kind="figure8"), start_ned_m)
+
+
+def rmse_per_axis(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray) -> list[float]:
+    """RMSE (m) per NED axis of the positions against the mission's reference at their mission times."""
+    keep = (t_s >= 0.0) & (t_s <= mission.duration_s)
+    ref = np.array([mission.reference(float(t))[0] for t in t_s[keep]])
+    return [float(v) for v in np.sqrt(np.mean((pos_ned_m[keep] - ref) ** 2, axis=0))]
+
+
+class OwnController:
+    """A pymavlink client that flies the figure-8 with the autopilot's own position controller."""
+
+    def __init__(self, ap: AutopilotProcess, url: str) -> None:
+        self.ap = ap
+        self.conn = mavutil.mavlink_connection(url, source_system=250, source_component=191, dialect="ardupilotmega")
+        self.pos: tuple[float, float, float] | None = None
+        self.vehicle_s = 0.0
+        self.mode = ""
+        self.armed = False
+        self.track: list[tuple[float, float, float, float]] = []
+        self.texts: list[str] = []
+
+    def pump(self, duration_s: float = 0.0) -> None:
+        """Read what arrived (for ``duration_s`` wall seconds at least)."""
+        end = time.monotonic() + duration_s
+        while True:
+            msg = self.conn.recv_match(blocking=True, timeout=0.005)
+            if msg is not None and msg.get_srcSystem() == self.ap.system_id and msg.get_srcComponent() == 1:
+                kind = msg.get_type()
+                if kind == "LOCAL_POSITION_NED":
+                    self.vehicle_s, self.pos = msg.time_boot_ms / 1000.0, (msg.x, msg.y, msg.z)
+                    self.track.append((self.vehicle_s, msg.x, msg.y, msg.z))
+                elif kind == "STATUSTEXT":
+                    self.texts.append(str(msg.text))
+                elif kind == "HEARTBEAT":
+                    self.mode = self.ap.flavour.mode_name(int(msg.custom_mode))
+                    self.armed = bool(msg.base_mode & dialect.MAV_MODE_FLAG_SAFETY_ARMED)
+            if msg is None and time.monotonic() >= end:
+                return
+
+    def until(self, pred: Any, timeout_s: float, what: str, send: Any = None, ask: Any = None) -> None:
+        """Pump (``send()`` at 50 Hz, ``ask()`` at 1 Hz) until ``pred()``; RuntimeError naming ``what`` after
+        ``timeout_s`` wall seconds."""
+        end = time.monotonic() + timeout_s
+        next_ask = 0.0
+        while not pred():
+            now = time.monotonic()
+            if now > end:
+                raise RuntimeError(f"{what} not reached within {timeout_s:g} s (mode {self.mode}, armed {self.armed}, "
+                                   f"position {self.pos}, last texts {self.texts[-3:]})")
+            if send is not None:
+                send()
+            if ask is not None and now >= next_ask:
+                ask()
+                next_ask = now + 1.0
+            self.pump(1.0 / RATE_HZ)
+
+    def command(self, command: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.conn.mav.command_long_send(self.ap.system_id, 1, command, 0, *p)
+
+    def target(self, pos: Any, vel: Any = (0.0, 0.0, 0.0), acc: Any = (0.0, 0.0, 0.0)) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED (NED m, m/s, m/s^2; yaw held)."""
+        self.conn.mav.set_position_target_local_ned_send(
+            0, self.ap.system_id, 1, dialect.MAV_FRAME_LOCAL_NED, TYPE_MASK, *map(float, pos), *map(float, vel),
+            *map(float, acc), 0.0, 0.0)
+
+    def fly(self) -> dict[str, Any]:
+        """Take off to the hover, fly the figure-8, land; the per-axis RMSE."""
+        fl = self.ap.flavour
+        self.conn.mav.heartbeat_send(dialect.MAV_TYPE_GCS, dialect.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        self.until(lambda: self.mode != "", 60.0, "a HEARTBEAT")
+        self.command(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / RATE_HZ)
+        self.until(lambda: self.pos is not None and self.vehicle_s >= (PX4_SETTLED_S if fl.name == "px4" else 0.0),
+                   120.0, "a settled position")
+        assert self.pos is not None
+        x0, y0, _ = self.pos
+        hover = (x0, y0, -HOVER_ALT_M)
+        if fl.name == "px4":
+            self.until(lambda: self.mode == fl.offboard_mode and self.armed, 60.0, "OFFBOARD and armed",
+                       send=lambda: self.target(hover), ask=lambda: (
+                           self.command(dialect.MAV_CMD_DO_SET_MODE, *fl.mode_params(fl.offboard_mode)),
+                           self.command(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)))
+        else:
+            self.until(lambda: self.mode == fl.offboard_mode and self.armed, 90.0, "GUIDED and armed", ask=lambda: (
+                self.command(dialect.MAV_CMD_DO_SET_MODE, *fl.mode_params(fl.offboard_mode)),
+                self.command(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)))
+            self.command(dialect.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, HOVER_ALT_M)
+        self.until(lambda: self.pos is not None and -self.pos[2] >= HOVER_ALT_M - 0.1, 60.0, "the hover altitude",
+                   send=lambda: self.target(hover) if fl.name == "px4" else None)
+        settle_end = self.vehicle_s + 5.0
+        self.until(lambda: self.vehicle_s >= settle_end, 30.0, "5 s of hover", send=lambda: self.target(hover))
+        assert self.pos is not None
+        mission = figure8((self.pos[0], self.pos[1], -HOVER_ALT_M))
+        traj = mission.trajectory
+        assert traj is not None
+        t0 = self.vehicle_s
+        start = len(self.track)
+
+        def send() -> None:
+            p, v, a = traj.state(np.array(self.vehicle_s - t0))
+            self.target(p + mission.offset_ned_m, v, a)
+
+        self.until(lambda: self.vehicle_s - t0 >= mission.duration_s, mission.duration_s * 3.0 + 30.0,
+                   "the trajectory's end", send=send)
+        track = np.array(self.track[start:])
+        self.command(dialect.MAV_CMD_DO_SET_MODE, *fl.mode_params(fl.land_mode))
+        self.until(lambda: not self.armed, 90.0, "disarmed after LAND",
+                   ask=lambda: self.command(dialect.MAV_CMD_DO_SET_MODE, *fl.mode_params(fl.land_mode)))
+        self.conn.close()
+        return {"rmse_m": rmse_per_axis(mission, track[:, 0] - t0, track[:, 1:]), "samples": len(track)}
+
+
+def app_flight(ap: AutopilotProcess, app_port: int, controller: str, work_dir: Path) -> dict[str, Any]:
+    """The app flies the figure-8 with ``controller``; its RMSE recomputed from its log (module docstring)."""
+    config = "configs/px4-sitl.toml" if ap.flavour.name == "px4" else "configs/ardupilot-sitl.toml"
+    run = AppRun(["-c", config, "--url", f"udpin://127.0.0.1:{app_port}", "--controller", controller,
+                  "--set", 'mission.kind="figure8"', "--set", f"mission.shape_alt_m={HOVER_ALT_M}"], work_dir)
+    run.start()
+    try:
+        summary = run.finish(timeout_s=300.0)
+    finally:
+        run.kill()
+    (log,) = sorted(work_dir.glob("flight-*.csv"))[-1:]
+    with log.open(newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["phase"] == "control"]
+    t = np.array([float(r["t_s"]) for r in rows])
+    pos = np.array([[float(r["x_m"]), float(r["y_m"]), float(r["z_m"])] for r in rows])
+    first_ref = (float(rows[0]["x_ref_m"]), float(rows[0]["y_ref_m"]), float(rows[0]["z_ref_m"]))
+    mission = figure8((first_ref[0], first_ref[1], -HOVER_ALT_M))   # the reference starts at rest at its start
+    return {"rmse_m": rmse_per_axis(mission, t, pos), "summary_rmse_m": summary.get("rmse_m"),
+            "exit": summary.get("exit"), "exit_code": run.exit_code, "samples": len(rows)}
+
+
+def set_wind(observer: Observer, wind_mps: float) -> None:
+    """ArduCopter's SITL wind: ``wind_mps`` from 45 deg, turbulence 1, SIM_WIND_T 1."""
+    for name, value in (("SIM_WIND_SPD", wind_mps), ("SIM_WIND_DIR", 45.0), ("SIM_WIND_TURB", 1.0),
+                        ("SIM_WIND_T", 1.0)):
+        observer.set_param(name, value)
+
+
+def fly_autopilot(ap: AutopilotProcess, out: Path, wind_mps: float) -> dict[str, Any]:
+    """Own, ESAF2C and PID, one after the other, on one autopilot process."""
+    app_port = free_udp_port()
+    relay = Relay(ap.offboard_port, app_port)
+    ap.start()
+    observer = Observer(ap)
+    results: dict[str, Any] = {}
+    try:
+        observer.wait(lambda s: s.mode != "", 60.0, "the autopilot's HEARTBEAT")
+        if ap.flavour.name == "ardupilot":
+            set_wind(observer, wind_mps)
+        own = OwnController(ap, f"udpin:127.0.0.1:{app_port}")
+        results["own"] = own.fly()
+        for controller in ("esaf2c", "pid"):
+            observer.wait(lambda s: not s.armed, 60.0, "disarmed")
+            results[controller] = app_flight(ap, app_port, controller, out / f"{ap.flavour.name}-{controller}")
+    finally:
+        observer.close()
+        relay.close()
+        ap.stop()
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--px4", type=Path, help="PX4 build folder (.../build/px4_sitl_default)")
+    parser.add_argument("--ardupilot", type=Path, help="ArduPilot source folder holding build/sitl/bin/arducopter")
+    parser.add_argument("--wind-mps", type=float, default=2.0, help="ArduCopter's SIM_WIND_SPD, m/s (default 2)")
+    parser.add_argument("--out", type=Path, default=None, help="folder for the logs and tracking.json")
+    args = parser.parse_args(argv)
+    if args.px4 is None and args.ardupilot is None:
+        parser.error("give --px4 and/or --ardupilot")
+    out = args.out or Path(tempfile.mkdtemp(prefix="tracking-"))
+    out.mkdir(parents=True, exist_ok=True)
+    table: dict[str, Any] = {}
+    if args.px4 is not None:
+        table["px4"] = fly_autopilot(px4_process(args.px4, out / "px4-run", 1.0), out, args.wind_mps)
+    if args.ardupilot is not None:
+        table["ardupilot"] = fly_autopilot(ardupilot_process(args.ardupilot, out / "apm-run", 1.0), out,
+                                           args.wind_mps)
+    (out / "tracking.json").write_text(json.dumps(table, indent=2))
+    print("| autopilot | controller | RMSE x / y / z (m) |\n|---|---|---|")
+    for name, flights in table.items():
+        for controller, r in flights.items():
+            x, y, z = r["rmse_m"]
+            print(f"| {name} | {controller} | {x:.3f} / {y:.3f} / {z:.3f} |")
+    print(f"(logs in {out})", file=sys.stderr)
+    return 0 if all(math.isfinite(v) for f in table.values() for r in f.values() for v in r["rmse_m"]) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

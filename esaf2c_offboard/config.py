@@ -169,10 +169,12 @@ class MissionConfig:
     sine_duration_s: float = _opt(30.0, 0.0, 1e5, lo_open=True, doc="sine: duration, s")
     takeoff_in_case: bool = _opt(False, doc="the paper's way: the mission clock starts on the ground and the climb "
                                  "counts in the figures; false: take-off to the first altitude, then the clock starts")
-    identify_axes: tuple[str, ...] = _opt(AXES, min_len=1, choices=AXES, doc="identify: the NED axes excited, in turn (x, y, z)")
+    identify_axes: tuple[str, ...] = _opt(AXES, min_len=1, choices=AXES,
+                                          doc="identify: the NED axes excited, in turn (x, y, z)")
     identify_amplitude_mps: float = _opt(0.5, 0.0, 2.0, lo_open=True, doc="identify: doublet velocity, m/s")
     identify_step_s: float = _opt(1.2, 0.0, 10.0, lo_open=True,
-                                  doc="identify: each half of the first doublet, s (the next ones alternate with half of it)")
+                                  doc="identify: each half of the first doublet, s (the next ones alternate with "
+                                      "half of it)")
     identify_repeats: int = _opt(3, 1, 20, doc="identify: doublets per axis, alternating in sign")
     identify_rest_s: float = _opt(2.0, 0.0, 60.0, doc="identify: hold at the start point after each doublet, s")
     trajectory_file: str = _opt("", doc="trajectory: CSV t_s,x_m,y_m,alt_m[,vx_mps,vy_mps,vz_mps][,ax_mps2,ay_mps2,"
@@ -190,7 +192,8 @@ class MissionConfig:
     source: str = _opt("config", choices=("config", "vehicle"),
                        doc="vehicle: fly the mission uploaded to the autopilot (downloaded before take-off)")
     route_accel_mps2: float = _opt(1.0, 0.0, 100.0, lo_open=True,
-                                   doc="plan, vehicle: the largest acceleration of the route's corners and stops, m/s^2")
+                                   doc="plan, vehicle: the largest acceleration of the route's corners and stops, "
+                                       "m/s^2")
 
     def flown_kind(self) -> str:
         """What flies: "vehicle" (``source``), "plan" (a ``plan`` file), else ``kind``."""
@@ -363,15 +366,17 @@ def _check_identify(cfg: AppConfig) -> None:
     m, f = cfg.mission, cfg.failsafe
     bad = [a for a in m.identify_axes if a not in AXES]
     if bad or len(set(m.identify_axes)) != len(m.identify_axes):
-        raise ConfigError(f"mission.identify_axes: expected distinct axes of {', '.join(AXES)}, got {list(m.identify_axes)}")
+        raise ConfigError(f"mission.identify_axes: expected distinct axes of {', '.join(AXES)}, "
+                          f"got {list(m.identify_axes)}")
     p, r = m.points[0], m.identify_excursion_m()
-    span = {"x": (p.x_m, f.fence_north_m), "y": (p.y_m, f.fence_east_m), "z": (p.alt_m, (IDENTIFY_MIN_ALT_M, f.fence_alt_max_m))}
+    span = {"x": (p.x_m, f.fence_north_m), "y": (p.y_m, f.fence_east_m),
+            "z": (p.alt_m, (IDENTIFY_MIN_ALT_M, f.fence_alt_max_m))}
     for a in m.identify_axes:
         c, (lo, hi) = span[a]
         if not (lo < c - r and c + r < hi):
             raise ConfigError(f"mission.identify_amplitude_mps x identify_step_s: the {a} excursion of {r:g} m from "
-                              f"points[0] ({c:g} m) leaves [{lo:g}, {hi:g}] m (failsafe.fence_*, or {IDENTIFY_MIN_ALT_M:g} m "
-                              "above ground)")
+                              f"points[0] ({c:g} m) leaves [{lo:g}, {hi:g}] m (failsafe.fence_*, or "
+                              f"{IDENTIFY_MIN_ALT_M:g} m above ground)")
 
 
 def _check_trajectory(cfg: AppConfig) -> None:

@@ -10,8 +10,8 @@ import pytest
 
 from esaf2c_offboard.control import CONFIGS, make_batch_controller, make_controller
 from esaf2c_offboard.control.batch import BatchFuzzySlidingModeController
-from esaf2c_offboard.control.factory import controller_config
 from esaf2c_offboard.control.estimator import EstimatorSettings, ResponseEstimator, UniformSampler
+from esaf2c_offboard.control.factory import controller_config
 from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.control.path import (
     BatchControlPath,
@@ -249,7 +249,7 @@ def test_masked_batch_steps_equal_each_vehicles_own_path(name: str, joint: bool,
     steps = np.zeros(n, dtype=int)       # each vehicle's own step count: its clock
     start = np.array([0.0, 0.4, 1.1])    # and its own mission start
     worst, held, masked = 0.0, 0, 0
-    for k in range(500):
+    for _ in range(500):
         which = rng.random(n) < [1.0, 0.7, 0.4]
         if not which.any():
             continue

@@ -49,7 +49,8 @@ def without_study(tmp_path: Path) -> dict[str, str]:
     (site / "sitecustomize.py").write_text(BLOCKER, encoding="utf-8")
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(site), str(ROOT)])
-    probe = subprocess.run([sys.executable, "-c", "import matplotlib"], check=False, env=env, capture_output=True, timeout=30)
+    probe = subprocess.run([sys.executable, "-c", "import matplotlib"], check=False, env=env, capture_output=True,
+                           timeout=30)
     assert probe.returncode != 0, "the blocker did not block"
     return env
 

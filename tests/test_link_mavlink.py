@@ -7,10 +7,10 @@ import math
 
 import pytest
 
+from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.autopilot import ARDUPILOT, PX4
 from esaf2c_offboard.link.mavlink import MavlinkLink
-from esaf2c_offboard.link.telemetry import VelocityLimits
 from esaf2c_offboard.link.wire import DIALECT, parse_bytes, setup_signing
 
 PX4_OFFBOARD = PX4.custom_mode("OFFBOARD")

@@ -60,8 +60,8 @@ def test_items_are_converted_in_relative_and_amsl_frames_with_return_to_launch()
              MissionItem(2, 6, 16, x=HOME[0], y=HOME[1] + 1e-5, z=1.0), MissionItem(3, 2, 20)]
     route = mission_from_items(items, HOME, 1.0)
     assert route.takeoff_alt_m == 2.0
-    assert np.array([p.ned_m for p in route.points]) == pytest.approx(np.array([(1.1132, 0.0, -1.5), (0.0, 0.7534, -1.0),
-                                                             (0.0, 0.0, -1.0)]), abs=1e-3)
+    expected_ned_m = np.array([(1.1132, 0.0, -1.5), (0.0, 0.7534, -1.0), (0.0, 0.0, -1.0)])
+    assert np.array([p.ned_m for p in route.points]) == pytest.approx(expected_ned_m, abs=1e-3)
 
 
 @pytest.mark.parametrize(("items", "needle"), [
@@ -109,8 +109,8 @@ def test_cli_exits_2_with_one_line_on_a_bad_file_and_never_takes_off(tmp_path: P
     args = ["--set", override.format(bad=bad)]
     if "trajectory" in override:
         args += ["--set", f'mission.trajectory_file="{csv}"']
-    proc = subprocess.run([sys.executable, "-m", "esaf2c_offboard", "--sitl", *args], capture_output=True, text=True, check=False,
-                          timeout=60)
+    proc = subprocess.run([sys.executable, "-m", "esaf2c_offboard", "--sitl", *args], capture_output=True, text=True,
+                          check=False, timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("esaf2c-offboard: config error: mission.")

@@ -145,7 +145,8 @@ def test_csv_figure8_is_tracked_on_the_sitl_in_gusts_within_5_cm(tmp_path: Path)
     summary = tmp_path / "summary.json"
     proc = subprocess.run([sys.executable, "-m", "esaf2c_offboard", "--sitl", "--speed", "3", "--set",
                            'mission.kind="trajectory"', "--set", f'mission.trajectory_file="{path}"', "--set",
-                           'log.dir=""', "--summary-json", str(summary)], capture_output=True, text=True, check=False, timeout=120)
+                           'log.dir=""', "--summary-json", str(summary)],
+                          capture_output=True, text=True, check=False, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     result = json.loads(summary.read_text())
     assert result["landed"] and result["mission_time_s"] > 17.0

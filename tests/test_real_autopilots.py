@@ -513,6 +513,6 @@ def test_px4_swarm_of_three_instances_flies_from_one_app_process_and_lands(px4_s
     seen_m = least_separation_seen_m(rigs, max(a[0] for a in armed), min(d[0] for d in disarmed))
     assert seen_m > 2.0
     print(f"swarm of {len(rigs)} PX4: least separation {summary['min_separation_m']:.2f} m (PX4's own positions "
-          f"{seen_m:.2f} m), loop {summary['loop_rate_hz']:.1f} Hz, latency p50 / p99 {summary['latency_us']['p50']:.0f}"
-          f" / {summary['latency_us']['p99']:.0f} us; RMSE x/y/z m " + ", ".join(
+          f"{seen_m:.2f} m), loop {summary['loop_rate_hz']:.1f} Hz, latency p50 / p99 "
+          f"{summary['latency_us']['p50']:.0f} / {summary['latency_us']['p99']:.0f} us; RMSE x/y/z m " + ", ".join(
               "/".join(f"{v['rmse_m'][a]:.3f}" for a in "xyz") for v in vehicles))

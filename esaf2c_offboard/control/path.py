@@ -157,7 +157,8 @@ class ControlPath:
 
     def step(self, t_s: float, pos_ned_m: Vec3, vel_ned_mps: Vec3, mission_t_s: float,
              reference: Callable[[float], tuple[Vec3, Vec3]], dt_s: float, estimate: bool = True) -> PathStep:
-        """One step from the sample taken at vehicle time ``t_s`` (mission time ``mission_t_s``), ``dt_s`` after the last.
+        """One step from the sample taken at vehicle time ``t_s`` (mission time ``mission_t_s``), ``dt_s`` after
+        the last.
 
         ``estimate`` False leaves the online estimate's part of the step to :meth:`estimate`."""
         s = self.settings
@@ -309,8 +310,8 @@ class BatchControlPath:
 
         ``dt_s`` (N,) the controllers' step per vehicle (default: ``period_s``); ``which`` (N,) the vehicles
         stepped (default: all): the others' rows of the result are not meaningful and their state is kept.
-        ``estimate`` False leaves the online estimate's part of the step to :meth:`estimate` (see there); ``vel_ned_mps``
-        and ``which`` are read then, so they must not change before.
+        ``estimate`` False leaves the online estimate's part of the step to :meth:`estimate` (see there);
+        ``vel_ned_mps`` and ``which`` are read then, so they must not change before.
         """
         s = self.settings
         pred = self.predictor
@@ -394,7 +395,8 @@ class BatchControlPath:
         return True
 
     def _difference(self, e: np.ndarray, dt: float | np.ndarray, which: np.ndarray | None) -> np.ndarray:
-        """The low-pass filtered difference of e (N, 3), zero at a vehicle's first step, as :meth:`ControlPath._difference`."""
+        """The low-pass filtered difference of e (N, 3), zero at a vehicle's first step, as
+        :meth:`ControlPath._difference`."""
         stepped = np.ones(self.n, dtype=bool) if which is None else which
         first = stepped & ~self._e_seen
         going = stepped & self._e_seen

@@ -8,13 +8,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
+from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.link.autopilot import ARDUPILOT, FLAVOURS, PX4, Autopilot
-from esaf2c_offboard.link.telemetry import (
-    LinkCounters,
-    Position,
-    VehicleClock,
-    VelocityLimits,
-)
+from esaf2c_offboard.link.telemetry import LinkCounters, Position, VehicleClock
 from esaf2c_offboard.link.url import DEFAULT_URL, LinkUrl, parse_url
 from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 

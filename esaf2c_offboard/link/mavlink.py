@@ -34,9 +34,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, forced_flavour
 from esaf2c_offboard.link.mission_protocol import MissionDownload, MissionDownloadError
-from esaf2c_offboard.link.telemetry import Position, PositionValidator, SequenceTracker, VelocityLimits
+from esaf2c_offboard.link.telemetry import Position, PositionValidator, SequenceTracker
 from esaf2c_offboard.link.url import LinkUrl, format_address, parse_address, parse_url
 from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 from esaf2c_offboard.link.wire import DIALECT, parse_bytes, reset_parser, setup_signing, unknown_header

@@ -32,10 +32,11 @@ from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
 from mavsdk.logging import log_subscribe
 
+from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, forced_flavour
 from esaf2c_offboard.link.mavlink import MavlinkLink
 from esaf2c_offboard.link.mission_protocol import MissionDownloadError, item_from_message
-from esaf2c_offboard.link.telemetry import Position, PositionValidator, VelocityLimits
+from esaf2c_offboard.link.telemetry import Position, PositionValidator
 from esaf2c_offboard.link.url import LinkUrl, format_address, parse_address, parse_url
 from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 from esaf2c_offboard.link.wire import DIALECT
@@ -177,7 +178,8 @@ class MavsdkLink:
         if changed:
             counters.setpoints_guarded += 1
         if self._offboard is not None:
-            task = asyncio.ensure_future(self._offboard.set_velocity_ned(VelocityNedYaw(v[0], v[1], v[2], self.yaw_deg)))
+            setpoint = VelocityNedYaw(v[0], v[1], v[2], self.yaw_deg)
+            task = asyncio.ensure_future(self._offboard.set_velocity_ned(setpoint))
             self._pending.add(task)
             task.add_done_callback(self._pending.discard)
             counters.setpoints_sent += 1

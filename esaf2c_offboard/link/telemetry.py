@@ -9,8 +9,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from esaf2c_offboard.control.limits import VelocityLimits  # noqa: F401 - the link's last guard holds these
-
 
 @dataclass(frozen=True)
 class Position:

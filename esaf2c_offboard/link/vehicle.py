@@ -28,7 +28,8 @@ CommandSender = Callable[..., Awaitable[int | None]]
 #: A time stamp this far behind the clock (vehicle s) is a late message, not the clock (a restart shows in positions).
 _LATE_STAMP_S = 5.0
 #: what :meth:`VehicleState.note_second_source` advises by default: the settings that pick one source
-PICK_ONE_SOURCE = 'set link.vehicle_address = "HOST:PORT" to the vehicle\'s address, or sign the link (link.signing_key)'
+PICK_ONE_SOURCE = ('set link.vehicle_address = "HOST:PORT" to the vehicle\'s address, '
+                   "or sign the link (link.signing_key)")
 #: the mean earth radius of the flat-earth conversions, m
 EARTH_RADIUS_M = 6_371_000.0
 #: Accepted positions kept for the control loop until it steps on them; older ones beyond are dropped (missed).
@@ -128,7 +129,8 @@ class VehicleState:
         with ``advice`` (the settings that pick one)."""
         if self.source_conflict is not None:
             return
-        self.source_conflict = f"two sources claim vehicle system {system}: {locked} (heard first) and {other}; {advice}"
+        self.source_conflict = (f"two sources claim vehicle system {system}: {locked} (heard first) and {other}; "
+                                f"{advice}")
         log.warning("%s", self.source_conflict)
 
     def accept_position(self, pos: Position) -> None:
@@ -235,7 +237,8 @@ class VehicleCommands:
     async def request_rates(self, position_hz: float, stop: tuple[str, ...] = ()) -> None:
         """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``position_hz``, EXTENDED_SYS_STATE at 5 Hz, and the
         messages named in ``stop`` off (interval -1)."""
-        wanted = [(DIALECT.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_hz), (DIALECT.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
+        wanted = [(DIALECT.MAVLINK_MSG_ID_LOCAL_POSITION_NED, position_hz),
+                  (DIALECT.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
                   *((getattr(DIALECT, f"MAVLINK_MSG_ID_{name}"), 0.0) for name in stop)]
         for msg_id, hz in wanted:
             result = await self._send(DIALECT.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz if hz > 0.0 else -1.0)

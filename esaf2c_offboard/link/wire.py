@@ -19,6 +19,17 @@ from typing import Any
 
 from pymavlink.dialects.v20 import all as DIALECT
 
+__all__ = [
+    "DIALECT",
+    "SIGNING_EPOCH_S",
+    "parse_bytes",
+    "parse_datagram",
+    "reset_parser",
+    "setup_signing",
+    "signing_timestamp",
+    "unknown_header",
+]
+
 #: MAVLink 2 signing epoch, 2015-01-01 00:00 UTC in Unix seconds (as ``mavutil.mavfile.setup_signing``);
 #: signing timestamps count 10 us steps from it.
 SIGNING_EPOCH_S = 1420070400

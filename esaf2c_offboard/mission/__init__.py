@@ -250,9 +250,10 @@ class MissionTable:
     """The references of N vehicles' missions at once, each axis at its own time (a swarm's batch step).
 
     :meth:`Mission.reference` vectorised: every mission's segments padded (with its last one) into (N, S)
-    arrays, a sine mission's constants per row, the rows of a trajectory they share in one spline call. The same arithmetic on the same numbers, so the same
-    references, up to the last bit of numpy's sine and cosine against the math module's. ``shift_ned_m``
-    (N, 3) is added to each row's position (the local frame's resets, see ``Flight._reference``).
+    arrays, a sine mission's constants per row, the rows of a trajectory they share in one spline call. The same
+    arithmetic on the same numbers, so the same references, up to the last bit of numpy's sine and cosine against
+    the math module's. ``shift_ned_m`` (N, 3) is added to each row's position (the local frame's resets, see
+    ``Flight._reference``).
     """
 
     def __init__(self, missions: list[Mission | None], shift_ned_m: list[Vec3]) -> None:

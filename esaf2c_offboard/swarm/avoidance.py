@@ -185,7 +185,8 @@ def _orca_planes(p: np.ndarray, v: np.ndarray, nb: np.ndarray, radius: np.ndarra
         inside, 1.0, d2 - r2)
     t_leg = (b + np.sqrt(np.maximum(b * b - d2 * c, 0.0))) / np.maximum(d2, _EPS)
     scale = np.where(inside, inv_dt, np.where(cap, inv_h, t_leg))   # 1/s: the boundary's distance = radius x scale
-    w = np.where(inside[..., None], rel_v - inv_dt * rel_p, np.where(cap[..., None], w_cut, rel_v - t_leg[..., None] * rel_p))
+    w = np.where(inside[..., None], rel_v - inv_dt * rel_p,
+                 np.where(cap[..., None], w_cut, rel_v - t_leg[..., None] * rel_p))
     w_len = np.sqrt(np.einsum("mkc,mkc->mk", w, w))
     normal = w / np.maximum(w_len, _EPS)[..., None]
     undefined = w_len < 1e-6

@@ -186,5 +186,6 @@ def crossing(n: int, seed: int) -> Scenario:
 def suite(quick: bool) -> dict[str, float]:
     """The figures of :data:`FIGURES` (``quick``: fewer repeats, a crossing of 16 instead of 50)."""
     r = fly([crossing(16 if quick else 50, 50)])[0]
-    return {"avoid_step_us_n50": step_us(50, 20 if quick else 200), "avoid_step_us_n200": step_us(200, 20 if quick else 200),
+    return {"avoid_step_us_n50": step_us(50, 20 if quick else 200),
+            "avoid_step_us_n200": step_us(200, 20 if quick else 200),
             "avoid_n50_least_separation_m": r.least_m, "avoid_n50_reached": float(sum(r.reached))}

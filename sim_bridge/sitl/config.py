@@ -90,7 +90,8 @@ class SwarmSpawn:
     columns: int = option(0, 0, 500, doc="spawn grid columns; 0 = ceil(sqrt(vehicles))")
     gust_front_mps: float = option(5.0, 0.1, 100.0, doc="speed a gust front crosses the swarm at, m/s")
     batch_from: int = option(20, 1, 501, doc="swarms this large step one numpy batch plant (501 = never); the measured "
-                             "crossover: a step of 10 vehicles costs 0.6 ms scalar, 1.4 ms batched; of 50, 2.6 ms and 0.9 ms")
+                             "crossover: a step of 10 vehicles costs 0.6 ms scalar, 1.4 ms batched; "
+                             "of 50, 2.6 ms and 0.9 ms")
 
     def __post_init__(self) -> None:
         validate(self)

@@ -59,7 +59,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``esaf2c-study run``."""
     add_loop_arguments(parser)
     add_dask_arguments(parser)
-    parser.add_argument("--case", default="disturbance", help="nominal, sine, disturbance, noise or tracking (or 'all')")
+    parser.add_argument("--case", default="disturbance",
+                        help="nominal, sine, disturbance, noise or tracking (or 'all')")
     parser.add_argument("--seeds", type=int, default=10, help="evaluation seeds per controller")
     parser.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list of controllers")
     parser.add_argument("--plant", default="nominal",

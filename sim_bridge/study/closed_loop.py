@@ -7,7 +7,8 @@ dead time ahead; the controllers give ``u_raw``; the slew and velocity limits gi
 which reaches the plant after the loop's latency (``[loop] latency_s`` on top of the plant's own
 command latency) unless the link loses it (a perturbation's ``setpoint_loss``: the vehicle keeps
 the last one). The vehicle starts where its reference says (``references.start_ned_m``): landed at
-the origin, as the paper's take-off, or in hover at the figure-8's first point; altitude is ``-z``. Every controller learns from zero in every run. The Monte-Carlo path (:func:`simulate`)
+the origin, as the paper's take-off, or in hover at the figure-8's first point; altitude is ``-z``.
+Every controller learns from zero in every run. The Monte-Carlo path (:func:`simulate`)
 flies every case, plant, controller and seed in lockstep in one
 :class:`~sim_bridge.autopilot.plant.QuadrotorBatch` on one
 :class:`~esaf2c_offboard.control.path.BatchControlPath` (each controller type one batched controller

@@ -8,13 +8,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.link.telemetry import (
     LinkCounters,
     Position,
     PositionValidator,
     SequenceTracker,
     VehicleClock,
-    VelocityLimits,
 )
 
 anything = st.floats(allow_nan=True, allow_infinity=True)

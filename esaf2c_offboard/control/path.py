@@ -436,7 +436,7 @@ class VehiclePath:
         """The response model its prediction uses now (the online estimate's, else the fixed one)."""
         src = self.batch.estimator if self.batch.estimator is not None else self.batch.predictor
         i = self.i
-        return ResponseModel(tuple(src.gain[i].tolist()), tuple(src.tau_s[i].tolist()),  # type: ignore[arg-type]
+        return ResponseModel(tuple(src.gain[i].tolist()), tuple(src.tau_s[i].tolist()),
                              tuple(src.delay_s[i].tolist()))
 
     @property

@@ -10,6 +10,7 @@ skips. The conversion of MISSION_ITEM_INT's integers to :class:`MissionItem` is 
 from __future__ import annotations
 
 import asyncio
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -51,6 +52,11 @@ def _result_name(result: int) -> str:
     return entry.name if entry is not None else str(result)
 
 
+def _is_item(seq: int, msg: Any) -> bool:
+    """Whether ``msg`` is the MISSION_ITEM_INT of item ``seq``."""
+    return bool(msg.get_type() == "MISSION_ITEM_INT" and msg.seq == seq)
+
+
 class MissionDownload:
     """One download through a pymavlink ``mav`` (its ``*_send`` methods) to ``target``; the link hands it the
     mission messages the locked vehicle sends (:meth:`feed`)."""
@@ -77,9 +83,8 @@ class MissionDownload:
         count = int(count_msg.count)
         items = []
         for seq in range(count):
-            msg = await self._ask(lambda seq=seq: self._mav.mission_request_int_send(ts, tc, seq, mission),
-                                  lambda m, seq=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == seq,
-                                  f"MISSION_ITEM_INT {seq} (of {count})", deadline)
+            msg = await self._ask(functools.partial(self._mav.mission_request_int_send, ts, tc, seq, mission),
+                                  functools.partial(_is_item, seq), f"MISSION_ITEM_INT {seq} (of {count})", deadline)
             items.append(item_from_message(msg))
         self._mav.mission_ack_send(ts, tc, DIALECT.MAV_MISSION_ACCEPTED, mission)
         return items

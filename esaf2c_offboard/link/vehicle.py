@@ -209,7 +209,8 @@ class VehicleCommands:
         self._state = state
 
     async def _accepted(self, command: int, *params: float) -> bool:
-        return await self._send(command, *params) == DIALECT.MAV_RESULT_ACCEPTED
+        result = await self._send(command, *params)
+        return result is not None and result == int(DIALECT.MAV_RESULT_ACCEPTED)
 
     async def set_mode(self, mode: str) -> bool:
         """Ask for ``mode`` with MAV_CMD_DO_SET_MODE; True once ACKed (the HEARTBEAT is checked by the caller)."""

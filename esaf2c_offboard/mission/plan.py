@@ -123,7 +123,9 @@ def _item(path: str | Path, i: int, it: Any) -> MissionItem:
         if p is not None and not _finite(p):
             raise PlanError(f"{path}: mission.items[{i}].params[{j}]: {p!r} is not a number")
         values.append(math.nan if p is None else float(p))
-    return MissionItem(i, frame, command, *values, autocontinue=bool(it.get("autoContinue", True)))
+    param1, param2, param3, param4, x, y, z = values
+    return MissionItem(i, frame, command, param1, param2, param3, param4, x, y, z,
+                       autocontinue=bool(it.get("autoContinue", True)))
 
 
 def mission_from_items(items: Sequence[MissionItem], home_lat_lon_alt: tuple[float, float, float],

@@ -156,7 +156,8 @@ def transit_duration_s(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mp
     rise = np.broadcast_to(np.asarray(up_m, dtype=float), length.shape)
     never = np.full(length.shape, np.inf)
     vz = speed_mps if climb_mps is None else climb_mps
-    return 2.0 * _leg(rise, vz, accel_mps2, never)[2] + _leg(length, speed_mps, accel_mps2, never)[2]
+    duration_s: np.ndarray = 2.0 * _leg(rise, vz, accel_mps2, never)[2] + _leg(length, speed_mps, accel_mps2, never)[2]
+    return duration_s
 
 
 def transit_layers_m(n: int, layers: int, spacing_m: float) -> np.ndarray:

@@ -30,7 +30,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TypeVar
 
 import numpy as np
 
@@ -45,6 +45,9 @@ from esaf2c_offboard.fuzzy import (
 from esaf2c_offboard.fuzzy.reduce import eiasc
 
 log = logging.getLogger(__name__)
+
+_Case = TypeVar("_Case")
+_TheirCase = TypeVar("_TheirCase")
 
 Suite = Callable[[bool], dict[str, float]]
 
@@ -90,7 +93,7 @@ def register(name: str, suite: Suite, figures: tuple[str, ...] = ()) -> None:
     _FIGURES[name] = tuple(figures)
 
 
-def median_us(fn: Callable[[Any], object], cases: list[Any], repeats: int, loops: int) -> float:
+def median_us(fn: Callable[[_Case], object], cases: list[_Case], repeats: int, loops: int) -> float:
     """Median over ``repeats`` of the mean time of ``fn(case)`` over ``loops`` passes of ``cases``, us."""
     samples = []
     for _ in range(repeats):
@@ -107,8 +110,8 @@ def _repeats(quick: bool) -> tuple[int, int]:
     return (3, 1) if quick else (15, 20)
 
 
-def interleaved_us(ours: Callable[[Any], object], ours_cases: list[Any], theirs: Callable[[Any], object],
-                   theirs_cases: list[Any], repeats: int, loops: int) -> tuple[float, float, float]:
+def interleaved_us(ours: Callable[[_Case], object], ours_cases: list[_Case], theirs: Callable[[_TheirCase], object],
+                   theirs_cases: list[_TheirCase], repeats: int, loops: int) -> tuple[float, float, float]:
     """Medians of two timings taken alternately (so machine load hits both alike) and the median ratio theirs/ours."""
     a, b, r = [], [], []
     for _ in range(repeats):
@@ -206,10 +209,10 @@ def core_suite(quick: bool) -> dict[str, float]:
 
     n = 1000
     batch = make_batch_controller("esaf2c", "x", n)
-    e = np.array([rng.gauss(0.0, 1.5) for _ in range(n)])
-    edot = np.array([rng.gauss(0.0, 1.0) for _ in range(n)])
-    batch.update(e, edot, 0.01)
-    per_call_us = median_us(lambda _: batch.update(e, edot, 0.01), [None], repeats, max(3, loops))
+    e_batch = np.array([rng.gauss(0.0, 1.5) for _ in range(n)])
+    edot_batch = np.array([rng.gauss(0.0, 1.0) for _ in range(n)])
+    batch.update(e_batch, edot_batch, 0.01)
+    per_call_us = median_us(lambda _: batch.update(e_batch, edot_batch, 0.01), [None], repeats, max(3, loops))
     out["batch_axis_update_ns_per_system"] = per_call_us * 1e3 / n
 
     try:

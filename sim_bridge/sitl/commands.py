@@ -303,7 +303,8 @@ def _param_set(host: Host, ep: Endpoint, msg: Any) -> None:
         lo, hi = PARAM_RANGES[name]
         if not (math.isfinite(msg.param_value) and lo <= msg.param_value <= hi):
             raise ValueError(f"{name} must be in [{lo:g}, {hi:g}], got {msg.param_value!r}")
-        new = replace(host.rules, **{field_name: float(msg.param_value) / scale})
+        change: dict[str, Any] = {field_name: float(msg.param_value) / scale}   # one field, named by the table
+        new = replace(host.rules, **change)
     except ValueError as exc:
         host.counters["rx_bad_values"] += 1
         log.info("PARAM_SET refused: %s", exc)

@@ -48,7 +48,11 @@ class FaultControl:
 
     def clear(self) -> None:
         """No faults in either direction."""
-        self._h.call(lambda s: [setattr(i, "faults", LinkFaults()) for i in (s.rx_faults, s.tx_faults)])
+        def clear_both(sitl: Sitl) -> None:
+            for injector in (sitl.rx_faults, sitl.tx_faults):
+                injector.faults = LinkFaults()
+
+        self._h.call(clear_both)
 
 
 class SitlHandle:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import errno
+import functools
 import heapq
 import logging
 import math
@@ -114,20 +115,24 @@ class Sitl:
         A taken local port falls back to any free port: the vehicle sends first, so clients find it.
         """
         cfg = self.config
-        loop = asyncio.get_running_loop()
         links = [("offboard", cfg.local_port, (cfg.remote_host, cfg.remote_port))]
         if cfg.gcs:
             links.append(("gcs", cfg.gcs_local_port, (cfg.remote_host, cfg.gcs_remote_port)))
         for i, (name, port, remote) in enumerate(links):
-            ep = self.add_endpoint(name, remote)
-            try:
-                await loop.create_datagram_endpoint(lambda ep=ep: ep, local_addr=(cfg.bind_host, port))
-            except OSError as exc:
-                if port == 0 or exc.errno != errno.EADDRINUSE:
-                    raise
-                log.warning("%s link: port %d is taken, binding any free port (clients hear us first)", name, port)
-                await loop.create_datagram_endpoint(lambda ep=ep: ep, local_addr=(cfg.bind_host, 0))
+            await self._bind(self.add_endpoint(name, remote), port)
             log.info("%s link: bound %s:%d, streaming to %s:%d", name, cfg.bind_host, self.local_ports[i], *remote)
+
+    async def _bind(self, ep: Endpoint, port: int) -> None:
+        """Bind ``ep`` on the local ``port``, or on any free port when that one is taken (and not 0)."""
+        loop = asyncio.get_running_loop()
+        host = self.config.bind_host
+        try:
+            await loop.create_datagram_endpoint(lambda: ep, local_addr=(host, port))
+        except OSError as exc:
+            if port == 0 or exc.errno != errno.EADDRINUSE:
+                raise
+            log.warning("%s link: port %d is taken, binding any free port (clients hear us first)", ep.name, port)
+            await loop.create_datagram_endpoint(lambda: ep, local_addr=(host, 0))
 
     def add_endpoint(self, name: str, remote: tuple[str, int]) -> Endpoint:
         """A new link streaming to ``remote``, not bound yet (:meth:`open` binds the configured ones)."""
@@ -299,7 +304,7 @@ class Sitl:
                 if release <= self.t_s:
                     ep.send_to(buf, peer)
                 else:
-                    self._schedule(release, lambda ep=ep, peer=peer: ep.send_to(buf, peer))
+                    self._schedule(release, functools.partial(ep.send_to, buf, peer))
 
     def send_message(self, ep: Endpoint, mid: int) -> None:
         """Encode and send message ``mid`` (one of ``messages.ENCODERS``) on ``ep`` from the current state."""

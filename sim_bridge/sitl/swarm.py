@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import replace
+from typing import cast
 
 import numpy as np
 
@@ -29,6 +30,8 @@ from sim_bridge.world.wind import GustTrain, gust_shape
 _EARTH_RADIUS_M = 6378137.0
 #: port step per instance: PX4 +1, ArduPilot +10
 PORT_STEP = {"px4": 1, "ardupilot": 10}
+#: one output of every vehicle, a row each: the batch plant's (N, 3) array or the scalar plants' tuples
+Rows = np.ndarray | list[tuple[float, float, float]]
 
 
 def spawn_points(n: int, spacing_m: float, columns: int = 0) -> list[tuple[float, float]]:
@@ -142,12 +145,12 @@ class SwarmPlant:
         self.snapshot()
 
     def snapshot(self) -> None:
-        """Read the outputs once per step for every vehicle's view (rows of (N, 3) arrays)."""
+        """Read the outputs once per step for every vehicle's view (rows of (N, 3) arrays, or of tuples)."""
         b = self.batch
         if b is not None:
             self.on_ground = b.on_ground.copy()
-            self.snap = {"pos": b.pos_ned_m, "meas": b.measured_pos_ned_m(), "vel": b.vel_ned_mps,
-                         "euler": b.euler_rad, "rates": b.rates_body_radps, "wind": b.wind_ned_mps}
+            self.snap: dict[str, Rows] = {"pos": b.pos_ned_m, "meas": b.measured_pos_ned_m(), "vel": b.vel_ned_mps,
+                                          "euler": b.euler_rad, "rates": b.rates_body_radps, "wind": b.wind_ned_mps}
             return
         qs = self.scalars
         self.on_ground = np.array([q.on_ground for q in qs])
@@ -173,11 +176,11 @@ class PlantView:
         """Resting on the ground."""
         return bool(self.batch.on_ground[self.i])
 
-    def measured_pos_ned_m(self) -> np.ndarray:
+    def measured_pos_ned_m(self) -> np.ndarray | tuple[float, float, float]:
         """Position with the measurement noise, NED m."""
         return self.batch.snap["meas"][self.i]
 
-    def __getattr__(self, name: str) -> np.ndarray:
+    def __getattr__(self, name: str) -> np.ndarray | tuple[float, float, float]:
         keys = {"pos_ned_m": "pos", "vel_ned_mps": "vel", "euler_rad": "euler", "rates_body_radps": "rates",
                 "wind_ned_mps": "wind"}
         if name not in keys:
@@ -205,7 +208,8 @@ class SwarmSitl(Sitl):
                else load_environment(config.environment or None))
         self.batch = SwarmPlant(params, env, [c.seed for c in configs], self.spawn_ne_m, config.swarm.gust_front_mps,
                                 batch=n >= config.swarm.batch_from)
-        self.vehicles = [Sitl(replace(c, vehicle=params, environment=env), PlantView(self.batch, i))
+        # a view reads as the Quadrotor a Sitl reads (it is never stepped: this class steps the batch)
+        self.vehicles = [Sitl(replace(c, vehicle=params, environment=env), cast(Quadrotor, PlantView(self.batch, i)))
                          for i, c in enumerate(configs)]
         self.config = config
         self.counters = self.vehicles[0].counters
@@ -237,7 +241,7 @@ class SwarmSitl(Sitl):
                 total[k] = total.get(k, 0) + c
         return total
 
-    def state(self, i: int = 0) -> SitlSnapshot:  # type: ignore[override]
+    def state(self, i: int = 0) -> SitlSnapshot:
         """Vehicle ``i`` now (its local NED frame)."""
         return self.vehicles[i].state()
 

@@ -15,8 +15,8 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Any
 
-from esaf2c_offboard.config import MissionConfig, Waypoint
 from esaf2c_offboard.mission import Mission
+from esaf2c_offboard.mission.config import MissionConfig, Waypoint
 
 Vec3 = tuple[float, float, float]
 

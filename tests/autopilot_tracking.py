@@ -35,8 +35,8 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
-from esaf2c_offboard.config import MissionConfig
 from esaf2c_offboard.mission import Mission
+from esaf2c_offboard.mission.config import MissionConfig
 from real_autopilots import (
     AppRun,
     AutopilotProcess,
@@ -80,11 +80,15 @@ class OwnController:
         self.armed = False
         self.track: list[tuple[float, float, float, float]] = []
         self.texts: list[str] = []
+        self._next_heartbeat_s = 0.0
 
     def pump(self, duration_s: float = 0.0) -> None:
         """Read what arrived (for ``duration_s`` wall seconds at least)."""
         end = time.monotonic() + duration_s
         while True:
+            if time.monotonic() >= self._next_heartbeat_s:   # PX4 arms and talks only to a link it hears
+                self.conn.mav.heartbeat_send(dialect.MAV_TYPE_GCS, dialect.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                self._next_heartbeat_s = time.monotonic() + 1.0
             msg = self.conn.recv_match(blocking=True, timeout=0.005)
             if msg is not None and msg.get_srcSystem() == self.ap.system_id and msg.get_srcComponent() == 1:
                 kind = msg.get_type()
@@ -129,7 +133,6 @@ class OwnController:
     def fly(self) -> dict[str, Any]:
         """Take off to the hover, fly the figure-8, land; the per-axis RMSE."""
         fl = self.ap.flavour
-        self.conn.mav.heartbeat_send(dialect.MAV_TYPE_GCS, dialect.MAV_AUTOPILOT_INVALID, 0, 0, 0)
         self.until(lambda: self.mode != "", 60.0, "a HEARTBEAT")
         self.command(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / RATE_HZ)
         self.until(lambda: self.pos is not None and self.vehicle_s >= (PX4_SETTLED_S if fl.name == "px4" else 0.0),

@@ -11,11 +11,12 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from esaf2c_offboard.config import MissionConfig, Waypoint, load_config
+from esaf2c_offboard.config import load_config
 from esaf2c_offboard.control import AXES, make_controller
 from esaf2c_offboard.control.path import ControlPath, PathSettings
 from esaf2c_offboard.log import FlightLog, FlightSummary, Sample
 from esaf2c_offboard.mission import Mission, MissionTable
+from esaf2c_offboard.mission.config import MissionConfig, Waypoint
 
 
 def test_case1_reference_steps_to_the_point_then_to_1_2_m_after_5_s_in_ned():

@@ -11,7 +11,6 @@ import pytest
 
 from esaf2c_offboard.cli import main
 from esaf2c_offboard.config import (
-    CASE1_POINTS,
     AppConfig,
     ConfigError,
     config_from_dict,
@@ -20,6 +19,7 @@ from esaf2c_offboard.config import (
     parse_override,
 )
 from esaf2c_offboard.control import controller_config
+from esaf2c_offboard.mission.config import CASE1_POINTS
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

@@ -7,11 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from esaf2c_offboard.config import MissionConfig, load_config
+from esaf2c_offboard.config import load_config
 from esaf2c_offboard.control import AXES, make_batch_controller, make_controller
 from esaf2c_offboard.control.estimator import EstimatorSettings
 from esaf2c_offboard.control.path import BatchControlPath, ControlPath, PathSettings
 from esaf2c_offboard.mission import Mission, MissionTable
+from esaf2c_offboard.mission.config import MissionConfig
 
 T = 0.01
 

@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from esaf2c_offboard.config import ConfigError, MissionConfig, load_config
+from esaf2c_offboard.config import ConfigError, load_config
 from esaf2c_offboard.mission import Mission, MissionTable
+from esaf2c_offboard.mission.config import MissionConfig
 from esaf2c_offboard.mission.trajectory import TrajectoryError, read_trajectory_csv, shape_samples
 
 

@@ -25,8 +25,8 @@ def test_px4_climbs_with_the_controllers_on_a_track_straight_above_the_start():
 
 
 def test_ardupilot_climbs_on_its_command_and_the_log_follows_the_takeoff_altitude():
-    from esaf2c_offboard.config import MissionConfig, Waypoint
     from esaf2c_offboard.mission import Mission
+    from esaf2c_offboard.mission.config import MissionConfig, Waypoint
 
     to = make()
     assert to.begin(1.5, (0.0, 0.0, 0.0), by_command=True, now_s=0.0) == TakeoffState.COMMANDED
@@ -36,8 +36,8 @@ def test_ardupilot_climbs_on_its_command_and_the_log_follows_the_takeoff_altitud
 
 
 def test_in_the_case_the_controllers_fly_the_mission_and_the_climb_is_only_watched():
-    from esaf2c_offboard.config import MissionConfig, Waypoint
     from esaf2c_offboard.mission import Mission
+    from esaf2c_offboard.mission.config import MissionConfig, Waypoint
 
     to = make(in_case=True)
     assert to.begin(1.0, (0.0, 0.0, 0.0), by_command=False, now_s=0.0) == TakeoffState.IN_CASE

@@ -13,15 +13,12 @@ import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .config import TRAJECTORY_KINDS, MissionConfig
 from .plan import PlanError, Route, mission_from_items, read_plan, route_trajectory
 from .trajectory import Trajectory, TrajectoryError, read_trajectory_csv, shape_samples
-
-if TYPE_CHECKING:
-    from esaf2c_offboard.config import MissionConfig
 
 __all__ = [
     "TRAJECTORY_KINDS",
@@ -39,7 +36,6 @@ __all__ = [
 
 Vec3 = tuple[float, float, float]
 #: the kinds flown as a trajectory about the take-off point: a CSV file or a built-in shape
-TRAJECTORY_KINDS = ("trajectory", "circle", "figure8", "helix")
 
 
 def _ned(x_m: float, y_m: float, alt_m: float) -> Vec3:

@@ -2,7 +2,7 @@
 
 One dataclass per table, loaded through ``esaf2c_offboard.tomlconfig``: errors name the key path
 (``tune.ranges.pid.kp``). Defaults are the paper's values where it gives them; the references are
-the app's mission (Case 1's hover points, ``esaf2c_offboard.config.CASE1_POINTS``, and its sine).
+the app's mission (Case 1's hover points, ``esaf2c_offboard.mission.config.CASE1_POINTS``, and its sine).
 """
 
 from __future__ import annotations
@@ -12,9 +12,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from esaf2c_offboard.config import CASE1_POINTS, AppConfig, MissionConfig, load_config
+from esaf2c_offboard.config import AppConfig, load_config
 from esaf2c_offboard.control import AXES, NAMES, controller_config
 from esaf2c_offboard.control.path import PathSettings
+from esaf2c_offboard.mission.config import CASE1_POINTS, MissionConfig
 from esaf2c_offboard.tomlconfig import ConfigError, LowLimits, build, option, read_toml, validate
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "study.toml"

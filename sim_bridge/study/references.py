@@ -14,8 +14,8 @@ import functools
 
 import numpy as np
 
-from esaf2c_offboard.config import MissionConfig, Waypoint
 from esaf2c_offboard.mission import Mission, MissionTable
+from esaf2c_offboard.mission.config import MissionConfig, Waypoint
 from esaf2c_offboard.tomlconfig import ConfigError
 from sim_bridge.study.config import REFERENCE_KINDS, References, StudyConfig, Timing
 

@@ -30,10 +30,10 @@ from typing import Any
 
 import numpy as np
 
-from esaf2c_offboard.config import MissionConfig, Waypoint
 from esaf2c_offboard.control import AXES
 from esaf2c_offboard.control.response import fit_fopdt
 from esaf2c_offboard.mission import Mission
+from esaf2c_offboard.mission.config import MissionConfig, Waypoint
 from esaf2c_offboard.tomlconfig import ConfigError, read_toml
 from sim_bridge.autopilot.plant import Quadrotor
 from sim_bridge.study.config import Perturbation

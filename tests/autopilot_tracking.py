@@ -51,9 +51,8 @@ HOVER_ALT_M = 1.0
 RATE_HZ = 50.0
 #: PX4 refuses to arm for its first seconds ("Resolve system health failures first")
 PX4_SETTLED_S = 12.0
-#: position, velocity and acceleration used; force, yaw and yaw rate ignored (POSITION_TARGET_TYPEMASK)
-TYPE_MASK = (dialect.POSITION_TARGET_TYPEMASK_FORCE_SET | dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE
-             | dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+#: position, velocity and acceleration used (as acceleration, not force); yaw and yaw rate ignored
+TYPE_MASK = dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE | dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
 
 def figure8(start_ned_m: tuple[float, float, float]) -> Mission:

@@ -31,7 +31,7 @@ train_count = 2
 [tune]
 case = "disturbance"
 budget = 4
-local_fraction = 0.5
+population = 4
 [tune.ranges.esaf2c]
 lam = { low = 0.5, high = 20.0, log = true }
 beta = { low = 0.01, high = 0.5, log = true }
@@ -55,14 +55,6 @@ def test_unit_cube_round_trip_stays_inside_the_ranges(point):
 def test_log_range_midpoint_is_the_geometric_mean():
     values = tune.from_unit({"k": TuneRange(0.1, 10.0, True)}, np.array([0.5]))
     assert values["k"] == pytest.approx(1.0)
-
-
-def test_local_hypercube_stays_in_its_box_and_the_cube():
-    pts = tune.hypercube(3, 16, 1, centre=np.array([0.05, 0.5, 0.98]), width=0.1)
-    assert pts.shape == (16, 3)
-    assert np.all(pts[:, 0] >= 0.0) and np.all(pts[:, 0] <= 0.15)
-    assert np.all(np.abs(pts[:, 1] - 0.5) <= 0.1)
-    assert np.all(pts[:, 2] <= 1.0) and np.all(pts[:, 2] >= 0.88)
 
 
 def _tune_cli(tmp_path: Path, *extra: str) -> tuple[int, Path]:
@@ -101,7 +93,7 @@ def test_tiny_budget_tune_returns_parameters_in_range_and_a_toml_that_loads(tmp_
 def test_without_the_chattering_weight_the_best_rmse_beats_every_random_set(tmp_path: Path):
     cfg_path = tmp_path / "study.toml"
     weights = "tv_weight_s = 0.0\nlimit_weight_m = 0.0\ncalm_weight = 0.0"
-    cfg_path.write_text(TINY_TOML.replace("local_fraction = 0.5", "local_fraction = 0.5\n" + weights))
+    cfg_path.write_text(TINY_TOML.replace("population = 4", "population = 4\n" + weights))
     cfg = load_study_config(cfg_path)
     params = load_vehicle_params()
     result = tune.tune(cfg, "pid", 4, "disturbance", params, load_environment(),

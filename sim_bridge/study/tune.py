@@ -1,6 +1,6 @@
-"""Fair, robust tuning (``esaf2c-study tune``): the same seeded Latin-hypercube budget for every controller.
+"""Fair, robust tuning (``esaf2c-study tune``): the same seeded CMA-ES budget for every controller.
 
-The budget K is the number of parameter sets tried per axis. Each set flies the app's control path
+The budget K is the number of parameter sets tried per axis and stage. Each set flies the app's control path
 on every training seed (kept apart from the evaluation seeds) of one case on every plant of
 ``tune.plants`` (default: nominal, +50 ms latency, a velocity loop half as fast, +15 % mass, a fifth
 of the setpoints lost, +100 ms), and its cost on an axis is, each term's mean over the seeds on the
@@ -31,12 +31,17 @@ not its whole run's, because a dead zone's offset is a few centimetres under the
 The search runs in two stages because the axes are not independent: a vehicle whose
 altitude controller is poor takes off late, and that spoils its x and y errors. Stage z tunes the
 altitude controller with x and y on the starting parameters; stage xy then tunes x and y (flown
-together, scored separately) with z on the stage-z winner. Each stage spends ``1 - local_fraction``
-of K on a hypercube over the whole ranges (log scale where configured) and the rest on a second
-hypercube around the best point so far (``local_width`` of each range). The candidates of a stage
-fly as Dask tasks (:mod:`.distribute`), each a batch of candidates x plants x seeds. The random sets
-of the first hypercube give the spread of RMSE over parameter sets (how forgiving a controller is
-to tune), and the best cost after each set in search order is the tuning curve.
+together, scored separately) with z on the stage-z winner. Each stage searches every axis it tunes
+with its own CMA-ES (:func:`cma_search`) in the unit cube of the ranges (log scale where configured),
+started at the search's starting values with step ``sigma0``: K sets are ``ceil(K / population)``
+generations of ``population`` sets (``tune.population``), the last one cut to what the budget leaves.
+Each generation flies as Dask tasks (:mod:`.distribute`), each a batch of candidates x plants x seeds;
+in stage xy the j-th set of x and of y fly together. The first generation's sets give the spread of RMSE
+over parameter sets (how forgiving a controller is to tune, around its start: CMA-ES's first generation
+is its start's Gaussian, not the whole ranges), and the best cost after each set in search order is the
+tuning curve. Decision: CMA-ES from ``cmaes`` (CyberAgent's; numpy only, box bounds, ask / tell), not
+pycma or Optuna: the smallest well-kept library that takes a batch per generation and a seed, so the
+search is one loop over generations and gives the same sets given the seed whatever the scheduler.
 """
 
 from __future__ import annotations
@@ -44,7 +49,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -81,16 +86,37 @@ def from_unit(ranges: Mapping[str, TuneRange], point: np.ndarray) -> dict[str, f
     return out
 
 
-def hypercube(d: int, n: int, seed: int, centre: np.ndarray | None = None, width: float = 1.0) -> np.ndarray:
-    """``n`` Latin-hypercube points in [0, 1]^d, or in the box ``centre +- width`` clipped to the cube."""
-    from scipy.stats import qmc  # here, not at module level: scipy.stats slows the CLI's start
+def cma_search(starts: Mapping[str, np.ndarray], budget: int, population: int, sigma0: float, seed: int,
+               cost: Callable[[list[dict[str, np.ndarray]]], np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Minimise ``cost`` over the unit cube with one CMA-ES per key of ``starts``, ``budget`` points each.
 
-    pts = qmc.LatinHypercube(d=d, seed=seed).random(n)
-    if centre is None:
-        return pts
-    lo = np.clip(centre - width, 0.0, 1.0)
-    hi = np.clip(centre + width, 0.0, 1.0)
-    return lo + pts * (hi - lo)
+    ``starts`` maps a key (an axis) to its start in [0, 1]^d; ``sigma0`` is the initial step (cube units).
+    The budget is ``ceil(budget / population)`` generations of ``population`` points, the last one cut to
+    the budget's remainder and, nothing being asked after it, not told back.
+    ``cost`` is called once a generation with its points (each maps every key to its point) and returns
+    their costs, shape (points, keys) in the keys' order; a NaN counts as infinity. Key i's optimizer is
+    seeded ``seed + i``. Returns key -> (points (budget, d), costs (budget,)) in the order flown.
+    """
+    from cmaes import CMA  # here, with the other search-only imports: the CLI's start stays light
+
+    keys = list(starts)
+    opts = {k: CMA(mean=np.clip(np.asarray(x0, float), 0.0, 1.0), sigma=sigma0,
+                   bounds=np.tile([0.0, 1.0], (len(x0), 1)), seed=seed + i, population_size=population)
+            for i, (k, x0) in enumerate(starts.items())}
+    points: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    costs: list[np.ndarray] = []
+    for g in range(-(-budget // population)):
+        n = min(population, budget - g * population)
+        asked = {k: [opts[k].ask() for _ in range(n)] for k in keys}
+        c = np.asarray(cost([{k: asked[k][j] for k in keys} for j in range(n)]), float).reshape(n, len(keys))
+        c = np.where(np.isnan(c), np.inf, c)
+        costs.append(c)
+        for i, k in enumerate(keys):
+            points[k] += asked[k]
+            if n == population:
+                opts[k].tell(list(zip(asked[k], c[:, i].tolist())))
+    all_costs = np.concatenate(costs)
+    return {k: (np.array(points[k]), all_costs[:, i]) for i, k in enumerate(keys)}
 
 
 def evaluate(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[Mapping[str, Mapping[str, Any]]],
@@ -213,51 +239,43 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
             controller_config(name, "x", **{**built_in, **probe})
     seeds = cfg.seeds.training()
     plants = dict(plants) if plants is not None else tuning_plants(cfg, params)
-    d = len(ranges)
-    n_local = round(budget * cfg.tune.local_fraction)
-    n_global = budget - n_local
+    t = cfg.tune
     best: dict[str, dict[str, float]] = {}
     cost: dict[str, float] = {}
     rmse: dict[str, float] = {}
-    random_rmse: dict[str, np.ndarray] = {}
+    first_rmse: dict[str, np.ndarray] = {}
     curve: dict[str, list[float]] = {}
-    stage_axes = (("z",), ("x", "y"))
-    for stage, axes in enumerate(stage_axes):
+    for stage, axes in enumerate((("z",), ("x", "y"))):
         base = {a: ({**start[a], **best[a]} if a in best else start[a]) for a in AXES}
-        pts = hypercube(d, n_global, cfg.tune.search_seed + 100 * stage)
-        sets = [from_unit(ranges, p) for p in pts]
-        flown = [_candidate(name, base, axes, {a: v for a in axes}) for v in sets]
-        costs, rmses = _evaluate_all(cfg, case_name, name, flown, seeds, plants, env, client, progress,
-                                     f"tune {name} {'+'.join(axes)} global")
-        local: dict[str, list[dict[str, float]]] = {}
+        flown: list[dict[str, dict[str, Any]]] = []
+        rmses: list[np.ndarray] = []
+
+        def fly(batch: list[dict[str, np.ndarray]]) -> np.ndarray:
+            """One generation flown as one batch of Dask tasks: its costs on ``axes``; records what it flew."""
+            cands = [_candidate(name, base, axes, {a: from_unit(ranges, p[a]) for a in axes}) for p in batch]
+            c, r = _evaluate_all(cfg, case_name, name, cands, seeds, plants, env, client, progress,
+                                 f"tune {name} {'+'.join(axes)} generation {len(rmses) + 1}")
+            flown.extend(cands)
+            rmses.append(r)
+            return c[:, [AXES.index(a) for a in axes]]
+
+        starts = {a: to_unit(ranges, {p: base[a][p] for p in ranges}) for a in axes}
+        found = cma_search(starts, budget, t.population, t.sigma0, t.search_seed + 100 * stage, fly)
+        all_rmse = np.concatenate(rmses)
         for a in axes:
             i = AXES.index(a)
-            random_rmse[a] = rmses[:, i].copy()
-            curve[a] = costs[:, i].tolist()
-            k = int(np.argmin(costs[:, i]))
-            best[a], cost[a], rmse[a] = flown[k][a], float(costs[k, i]), float(rmses[k, i])
-            if n_local:
-                centre = to_unit(ranges, sets[k])
-                local[a] = [from_unit(ranges, p) for p in
-                            hypercube(d, n_local, cfg.tune.search_seed + 100 * stage + 1 + i, centre,
-                                      cfg.tune.local_width)]
-        if n_local:
-            cands = [_candidate(name, base, axes, {a: local[a][j] for a in axes}) for j in range(n_local)]
-            costs2, rmses2 = _evaluate_all(cfg, case_name, name, cands, seeds, plants, env, client, progress,
-                                           f"tune {name} {'+'.join(axes)} local")
-            for a in axes:
-                i = AXES.index(a)
-                curve[a] += costs2[:, i].tolist()
-                k = int(np.argmin(costs2[:, i]))
-                if costs2[k, i] < cost[a]:
-                    best[a], cost[a], rmse[a] = cands[k][a], float(costs2[k, i]), float(rmses2[k, i])
+            costs = found[a][1]
+            k = int(np.argmin(costs))
+            best[a], cost[a], rmse[a] = flown[k][a], float(costs[k]), float(all_rmse[k, i])
+            first_rmse[a] = rmses[0][:, i]
+            curve[a] = costs.tolist()
     on_bound = {a: _on_bound(ranges, best[a], cfg.tune.bound_margin) for a in AXES}
     for a, names in on_bound.items():
         if names:
             log.warning("%s %s: tuned %s ended on the search bound; widen the range", name, a, ", ".join(names))
-    spread = {a: _spread(random_rmse[a], rmse[a]) for a in AXES}
+    spread = {a: _spread(first_rmse[a], rmse[a]) for a in AXES}
     return {"controller": name, "case": case_name, "budget": budget, "seeds": seeds,
-            "search_seed": cfg.tune.search_seed,
+            "search_seed": t.search_seed, "population": t.population, "sigma0": t.sigma0,
             "ranges": {p: {"low": r.low, "high": r.high, "log": r.log} for p, r in ranges.items()},
             "plants": list(plants), "tv_weight_s": cfg.tune.tv_weight_s, "limit_weight_m": cfg.tune.limit_weight_m,
             "steady_weight": cfg.tune.steady_weight, "calm_weight": cfg.tune.calm_weight, "calm_case": cfg.tune.calm_case,
@@ -272,7 +290,7 @@ def _candidate(name: str, base: Mapping[str, Mapping[str, Any]], axes: Sequence[
     """The per-axis overrides of one set: ``values`` on ``axes``, ``base`` elsewhere.
 
     The lower plateau of the IT2 sets is searched over the same range as the upper one and held
-    at or below it (a point above it is the type-1 set c = d), so the hypercube stays a box.
+    at or below it (a point above it is the type-1 set c = d), so the search space stays a box.
     """
     out = {a: ({**base[a], **values[a]} if a in axes else dict(base[a])) for a in AXES}
     for a in axes:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 from typing import Any
 
@@ -56,7 +57,7 @@ def test_cma_search_finds_each_keys_minimum_of_a_quadratic_also_near_a_bound():
 
 def test_cma_search_beats_its_own_first_generation_by_far_on_a_quadratic():
     targets = {"z": np.array([0.3, 0.6, 0.4, 0.75, 0.2, 0.55])}
-    points, costs = tune.cma_search({"z": np.full(6, 0.5)}, 64, 8, 0.2, 11, _quadratic(targets, []))["z"]
+    _, costs = tune.cma_search({"z": np.full(6, 0.5)}, 64, 8, 0.2, 11, _quadratic(targets, []))["z"]
     assert costs.min() < 0.1 * costs[:8].min()
 
 
@@ -114,14 +115,14 @@ def tiny_result(tiny: tuple[StudyConfig, Any, Any, dict[str, Any]]) -> dict[str,
 
 
 def test_a_tiny_tune_returns_values_inside_the_ranges_at_the_cost_the_evaluation_gives(tiny, tiny_result):
-    cfg, params, env, plants = tiny
+    cfg, _, env, plants = tiny
     r = tiny_result
     ranges = cfg.tune.ranges["esaf2c"]
     for a in AXES:
         for p, rng in ranges.items():
             assert rng.low <= r["best"][a][p] <= rng.high
         c = r["curve"][a]
-        assert len(c) == 6 and all(later <= earlier for earlier, later in zip(c, c[1:])) and c[-1] == r["cost"][a]
+        assert len(c) == 6 and all(b <= a_ for a_, b in itertools.pairwise(c)) and c[-1] == r["cost"][a]
         assert r["spread"][a]["p10"] <= r["spread"][a]["p90"]   # over the first generation's 4 sets
     costs, rmses = tune.evaluate(cfg, "disturbance", "esaf2c", [r["params"]], cfg.seeds.training(), plants, env)
     for i, a in enumerate(AXES):   # the winner's cost is the current cost function's, flown again

@@ -47,6 +47,7 @@ search is one loop over generations and gives the same sets given the seed whate
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -249,16 +250,8 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
         base = {a: ({**start[a], **best[a]} if a in best else start[a]) for a in AXES}
         flown: list[dict[str, dict[str, Any]]] = []
         rmses: list[np.ndarray] = []
-
-        def fly(batch: list[dict[str, np.ndarray]]) -> np.ndarray:
-            """One generation flown as one batch of Dask tasks: its costs on ``axes``; records what it flew."""
-            cands = [_candidate(name, base, axes, {a: from_unit(ranges, p[a]) for a in axes}) for p in batch]
-            c, r = _evaluate_all(cfg, case_name, name, cands, seeds, plants, env, client, progress,
-                                 f"tune {name} {'+'.join(axes)} generation {len(rmses) + 1}")
-            flown.extend(cands)
-            rmses.append(r)
-            return c[:, [AXES.index(a) for a in axes]]
-
+        fly = functools.partial(_fly, cfg, case_name, name, ranges, base, axes, seeds, plants, env, client, progress,
+                                flown, rmses)
         starts = {a: to_unit(ranges, {p: base[a][p] for p in ranges}) for a in axes}
         found = cma_search(starts, budget, t.population, t.sigma0, t.search_seed + 100 * stage, fly)
         all_rmse = np.concatenate(rmses)
@@ -283,6 +276,22 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
             "cost": cost, "rmse": rmse,
             "on_bound": on_bound, "spread": spread,
             "curve": {a: np.minimum.accumulate(np.asarray(curve[a])).tolist() for a in AXES}}
+
+
+def _fly(cfg: StudyConfig, case_name: str, name: str, ranges: Mapping[str, TuneRange],
+         base: Mapping[str, Mapping[str, Any]], axes: Sequence[str], seeds: Sequence[int], plants: Mapping[str, Any],
+         env: Any, client: Any, progress: bool, flown: list[dict[str, dict[str, Any]]], rmses: list[np.ndarray],
+         batch: list[dict[str, np.ndarray]]) -> np.ndarray:
+    """One generation of unit-cube points on ``axes`` flown as one batch of Dask tasks: its costs, (points, axes).
+
+    Appends the candidates flown to ``flown`` and their RMSEs (points, 3) to ``rmses``.
+    """
+    cands = [_candidate(name, base, axes, {a: from_unit(ranges, p[a]) for a in axes}) for p in batch]
+    c, r = _evaluate_all(cfg, case_name, name, cands, seeds, plants, env, client, progress,
+                         f"tune {name} {'+'.join(axes)} generation {len(rmses) + 1}")
+    flown.extend(cands)
+    rmses.append(r)
+    return c[:, [AXES.index(a) for a in axes]]
 
 
 def _candidate(name: str, base: Mapping[str, Mapping[str, Any]], axes: Sequence[str], values: Mapping[str, Mapping[str, float]]

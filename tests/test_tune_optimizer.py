@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from pathlib import Path
 from typing import Any
@@ -9,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from esaf2c_offboard.control import AXES
+from esaf2c_offboard.control import AXES, ESAF2CConfig
 from sim_bridge.study import tune
 from sim_bridge.study.config import StudyConfig, load_study_config
 from sim_bridge.world.environment import load_environment
@@ -124,10 +125,11 @@ def test_a_tiny_tune_returns_values_inside_the_ranges_at_the_cost_the_evaluation
         c = r["curve"][a]
         assert len(c) == 6 and all(b <= a_ for a_, b in itertools.pairwise(c)) and c[-1] == r["cost"][a]
         assert r["spread"][a]["p10"] <= r["spread"][a]["p90"]   # over the first generation's 4 sets
-    costs, rmses = tune.evaluate(cfg, "disturbance", "esaf2c", [r["params"]], cfg.seeds.training(), plants, env)
-    for i, a in enumerate(AXES):   # the winner's cost is the current cost function's, flown again
-        assert costs[0, i] == pytest.approx(r["cost"][a], rel=1e-9)
-        assert rmses[0, i] == pytest.approx(r["rmse"][a], rel=1e-9)
+    # stage z's winner flown again as it was scored (x and y on the built-in start): the current cost function's
+    z_won = {a: (r["params"]["z"] if a == "z" else dataclasses.asdict(ESAF2CConfig())) for a in AXES}
+    costs, rmses = tune.evaluate(cfg, "disturbance", "esaf2c", [z_won], cfg.seeds.training(), plants, env)
+    assert costs[0, 2] == pytest.approx(r["cost"]["z"], rel=1e-9)
+    assert rmses[0, 2] == pytest.approx(r["rmse"]["z"], rel=1e-9)
     assert r["population"] == 4 and r["sigma0"] == 0.3
 
 

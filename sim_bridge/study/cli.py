@@ -143,7 +143,8 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
                         help="parameter sets tried per axis (default: the config's tune.budget)")
     parser.add_argument("--case", default=None, help="case to tune on (default: the config's tune.case)")
     parser.add_argument("--config", default=None, help="study TOML (default configs/study.toml)")
-    parser.add_argument("--params", default=None, help="starting parameters TOML: where the search starts (default: the built-in values)")
+    parser.add_argument("--params", default=None,
+                        help="starting parameters TOML: where the search starts (default: the built-in values)")
     parser.add_argument("--vehicle", default=None, help="vehicle parameters TOML (default: the plant's)")
     parser.add_argument("--environment", default=None, help="environment TOML (default: the plant's)")
     parser.add_argument("--vehicle-id", default=None, metavar="TOML",

@@ -17,13 +17,23 @@ PerAxis = dict[str, "float | None"]
 @dataclass(frozen=True)
 class SwarmPlace:
     """A vehicle's place in a swarm: its index, system id, separation holds, link URL and home in the common frame
-    (NED m; None before the frame was fixed)."""
+    (NED m; None before the frame was fixed), the message that gave its home, and its slot: reached (within
+    ``swarm.slot_tolerance_m`` at the end of its hold), since when (s of its mission), how far at the end (m),
+    how long the separation guard braked it and the avoidance changed its setpoints (s), and those in steps."""
 
     vehicle: int
     system_id: int
     separation_holds: int
     url: str = ""
     home_offset_ned_m: list[float] | None = None
+    home_source: str | None = None
+    reached: bool = False
+    time_to_slot_s: float | None = None
+    slot_distance_m: float | None = None
+    held_s: float = 0.0
+    avoiding_s: float = 0.0
+    guard_steps: int = 0
+    avoid_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -65,7 +75,8 @@ class FlightReport:
 @dataclass(frozen=True)
 class SwarmReport:
     """A swarm's summary: each vehicle's report, the least separation seen (m; None: never two flying) and its
-    limit, the separation holds, whether all landed, how it ended, the pooled loop rate (Hz) and latency (us)."""
+    limit, the separation holds, whether all landed, how it ended, the pooled loop rate (Hz) and latency (us), and
+    the vehicle steps the separation guard braked, the avoidance changed, and it left unresolved."""
 
     vehicles: list[FlightReport]
     min_separation_m: float | None
@@ -77,6 +88,9 @@ class SwarmReport:
     loop_rate_hz: float | None
     missed_deadlines: int
     latency_us: dict[str, float | None]
+    guard_steps: int = 0
+    avoid_steps: int = 0
+    avoid_unresolved: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         """The swarm summary JSON's dict."""

@@ -354,6 +354,15 @@ class BatchControlPath:
         self._sampled[slice(None) if which is None else which] = True
         return BatchStep(ref, ref_vel, pos_hat, vel_hat, e, edot, u_raw, u, ff)
 
+    def replace_sent(self, u_ned_mps: np.ndarray, which: np.ndarray) -> None:
+        """The setpoints (N, 3) NED m/s sent instead of the last step's ``u`` by the vehicles ``which`` (N,) (a
+        swarm's collision avoidance changed them): the last setpoint, the newest one in flight of the prediction
+        and the online estimate's sample of the step become them."""
+        self.last[which] = u_ned_mps[which]
+        self.predictor.newest[which] = u_ned_mps[which]
+        if self._unestimated is not None:   # a step's estimate left for later holds a copy of its u
+            self._unestimated[0][which] = u_ned_mps[which]
+
     def _held_periods(self, dt_s: np.ndarray | None, which: np.ndarray | None) -> np.ndarray | None:
         """Per vehicle, the periods beyond one its last setpoint was held before this step (dt in whole periods,
         0 at a first step); None when every one is 0."""

@@ -36,6 +36,7 @@ from esaf2c_offboard.control.factory import batch_controller_from_config
 from esaf2c_offboard.control.path import BatchControlPath, VehiclePath
 from esaf2c_offboard.flight import Flight, FlightError, FlightResult
 from esaf2c_offboard.link import VehicleLink
+from esaf2c_offboard.link.home import wait_for_home
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.mission import MissionTable
@@ -43,9 +44,12 @@ from esaf2c_offboard.phases import Action, Phase
 from esaf2c_offboard.report import SwarmPlace
 from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepRecord
 from esaf2c_offboard.stepper import Flying, wall_deadlines
+from esaf2c_offboard.swarm.avoidance import AvoidanceSettings, avoid
 from esaf2c_offboard.swarm.formation import (
+    SlotTracker,
     Vec3,
     formation_slots,
+    home_conflicts,
     home_offsets_ned,
     separations,
 )
@@ -87,6 +91,15 @@ class Swarm:
         self.flying = np.zeros(n, dtype=bool)
         self.min_separation_m = math.inf
         self.separation_holds = 0
+        #: the homes' conflicts (:func:`home_conflicts`) found when the frame was fixed: the swarm refuses to fly
+        self.refused: list[str] = []
+        self.avoidance = AvoidanceSettings.from_config(cfg.swarm, cfg.vehicle, 1.0 / cfg.loop.rate_hz)
+        self.avoid_steps = 0        # vehicle steps whose setpoint the avoidance changed, and of those it could
+        self.avoid_unresolved = 0   # not keep clear of every neighbour (the guard underneath then)
+        self.guard_steps = 0        # vehicle steps the separation guard braked or held
+        #: per vehicle, its slot (where its mission ends, common frame, NED m; NaN until its mission starts)
+        self.slot_ned_m = np.full((n, 3), np.nan)
+        self.tracker = SlotTracker(n, cfg.swarm.slot_tolerance_m, cfg.swarm.max_hold_s)
         self.flights: list[SwarmVehicle] = []
         self.landing_all: str | None = None
         #: the batch controllers across the vehicles (one for the three axes of a fuzzy controller, else one per
@@ -111,6 +124,9 @@ class Swarm:
         self._conflict = np.zeros(n, dtype=bool)
         self._braking = np.zeros(n, dtype=bool)   # braking for the separation guard, until it clears
         self._suspect = np.zeros(n, dtype=bool)
+        self._adjusted = np.zeros(n, dtype=bool)   # the avoidance changed its setpoint in the last batch step
+        self._rx_ns = np.zeros(n, dtype=np.int64)  # each vehicle's newest stepped position's arrival (perf ns)
+        self._speed = np.ones(n)                   # and its clock's speed (vehicle s per wall s)
         self._table: MissionTable | None = None
         self._least = np.full(n, math.inf)
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -131,6 +147,10 @@ class Swarm:
                 self.offsets = [next(it) if h is not None else (0.0, 0.0, 0.0) for h in self.homes]
                 log.info("swarm frame fixed: homes at %s m", ", ".join(
                     f"({o[0]:.1f}, {o[1]:.1f}, {o[2]:.1f})" for o in self.offsets))
+                self.refused = home_conflicts(known, self.scfg.min_separation_m,
+                                              [i for i, h in enumerate(self.homes) if h is not None])
+                for line in self.refused:
+                    log.error("swarm refused: %s", line)
         return self.offsets is not None
 
     def local_config(self, i: int) -> AppConfig:
@@ -286,13 +306,59 @@ class Swarm:
             table = self._table = MissionTable(tracks, shifts)
         return table
 
-    def avoid(self, pos: np.ndarray, vel: np.ndarray, u: np.ndarray, active: np.ndarray) -> np.ndarray:
+    def avoid(self, pos: np.ndarray, vel: np.ndarray, u: np.ndarray, ask: np.ndarray, last: np.ndarray,
+              active: np.ndarray, age_s: np.ndarray, dead_time_s: np.ndarray) -> np.ndarray:
         """The collision-avoidance stage of a batch step, between the batched control path and the separation guard:
-        the vehicles' positions ``pos[N,3]`` in the common frame (NED m), velocities ``vel[N,3]`` (m/s), shaped
-        setpoints ``u[N,3]`` (m/s) and which of them step now ``active[N]``; returns the setpoints to send,
-        ``u_safe[N,3]`` (a new array when it changes any; rows of vehicles not active are ignored), within the same
-        velocity limits. The hook where ``swarm.avoidance`` plugs in; today the setpoints pass unchanged."""
-        return u
+        the vehicles' positions ``pos[N,3]`` in the common frame (NED m), velocities ``vel[N,3]`` (m/s), the path's
+        shaped setpoints ``u[N,3]`` and the controllers' ask they were shaped from ``ask[N,3]`` (m/s, the output
+        plus the feed-forward) and the setpoints sent before ``last[N,3]`` (m/s), which of them step now
+        ``active[N]``, each position's age ``age_s[N]`` and the dead time before a new setpoint acts
+        ``dead_time_s[N]`` (s); returns the setpoints to send, ``u_safe[N,3]`` (a new array
+        when it changes any; rows of vehicles not active are ignored), within the same velocity limits.
+        ``swarm.avoidance``: ORCA (:func:`~.avoidance.avoid`) among every flying vehicle (one not stepping now is a
+        neighbour at its last position, carried over its age), preferring the ask (a slewed setpoint stays near
+        the last safe one, and a 4 x 4 swap jammed on it); off: ``u``."""
+        if not self.scfg.avoidance:
+            return u
+        step = avoid(pos, vel, ask, last, self.flying, self.avoidance, dead_time_s, age_s)
+        changed = step.adjusted & active
+        self._adjusted = changed
+        if not changed.any():
+            return u
+        self.avoid_steps += int(changed.sum())
+        self.avoid_unresolved += int((step.unresolved & active).sum())
+        out = u.copy()
+        out[changed] = step.u_safe[changed]
+        return out
+
+    def _ages_s(self) -> np.ndarray:
+        """Each vehicle's newest position's age now (N,), s of its vehicle clock (wall age x the clock's speed)."""
+        return np.maximum(time.perf_counter_ns() - self._rx_ns, 0) * 1e-9 * self._speed
+
+    def _track_slots(self, steps: list[tuple[SwarmVehicle, StepRecord]], which: np.ndarray,
+                     braked: np.ndarray) -> None:
+        """Feed the slot tracker the vehicles of this batch step that fly their mission. Decision: a vehicle's slot
+        is where its mission's reference ends (common frame), fixed when its mission starts, so "reached" means
+        the mission flown to its last point, whatever the mission."""
+        flying = np.zeros(self.n, dtype=bool)
+        t_m = np.zeros(self.n)
+        assert self.offsets is not None
+        for f, st in steps:
+            pipeline, mission = f.flight.pipeline, f.flight.mission
+            if f.flight.phase != Phase.CONTROL or pipeline is None or mission is None or pipeline.track is not mission:
+                continue
+            i = f.index
+            if np.isnan(self.slot_ned_m[i, 0]):
+                end = np.add(mission.reference(mission.duration_s)[0], pipeline.reference_shift())
+                self.slot_ned_m[i] = end + np.asarray(self.offsets[i])
+            flying[i] = True
+            t_m[i] = st.t_m
+        if flying.any():
+            dt = np.array([st.dt for _, st in steps])
+            dts = np.zeros(self.n)
+            dts[[f.index for f, _ in steps]] = dt
+            self.tracker.update(flying & which, t_m, self.pos, np.nan_to_num(self.slot_ned_m), dts, braked,
+                                self._adjusted)
 
     def _step_batch(self, steps: list[tuple[SwarmVehicle, StepRecord]]) -> None:
         """One batch step of the control path for the vehicles of ``steps`` (their checks before it passed), the
@@ -312,6 +378,9 @@ class Swarm:
         def reference(t_s: np.ndarray, ahead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return table.reference(t_s[:, None] + ahead_s)
 
+        self._rx_ns[idx] = [st.pos.rx_ns for _, st in steps]
+        self._speed[idx] = [f.flight.vehicle.clock.speed for f, _ in steps]
+        last = self.path.last
         out = self.path.step(pos, vel, t_m, reference, dt, which, estimate=False)
         self._states = None
         self.batch_steps += 1
@@ -320,12 +389,17 @@ class Swarm:
         self.pos[which] = pos[which] + np.asarray(self.offsets)[which]
         self.vel[which] = vel[which]
         self.flying[which] = True
-        u_safe = self.avoid(self.pos, self.vel, out.u, which)
+        age_s, dead_s = self._ages_s(), self.path.predictor.delay_s.max(axis=1)
+        u_safe = self.avoid(self.pos, self.vel, out.u, out.u_raw + out.u_ff, last, which, age_s, dead_s)
         if u_safe is not out.u:   # what is sent is what the path's predictor holds as in flight
-            self.path.last[which] = u_safe[which]
+            self.path.replace_sent(u_safe, which)
         limit = np.where(self._braking, RELEASE_MARGIN, 1.0) * self.scfg.min_separation_m
-        self._conflict, self._least = separations(self.pos, self.vel, self.flying, limit, self.scfg.horizon_s)
+        self._conflict, self._least = separations(self.pos, self.vel, self.flying, limit, self.scfg.horizon_s,
+                                                  lead_s=age_s + dead_s)
         self.min_separation_m = min(self.min_separation_m, float(self._least[idx].min()))
+        guarded_now = self._conflict & which
+        self.guard_steps += int(guarded_now.sum())
+        self._track_slots(steps, which, guarded_now)
         fs_cfg = self.cfg.failsafe   # the vehicles whose runaway check can trip, in one pass (the rest pass it)
         with np.errstate(invalid="ignore"):
             self._suspect = ~((np.abs(out.u_raw) <= fs_cfg.runaway_u_mps).all(axis=1)
@@ -385,14 +459,22 @@ class SwarmVehicle:
         self.swarm._unlogged.append((self, st, sent, latency_us, phase))
 
     async def join(self, flight: Flying) -> None:
-        """Wait for this vehicle's home and every other's, then fly in the common frame (``Swarm.local_config``)."""
+        """Ask for this vehicle's home (:func:`~esaf2c_offboard.link.home.wait_for_home`: HOME_POSITION, else
+        GPS_GLOBAL_ORIGIN, else the first GLOBAL_POSITION_INT), wait for every other's, then fly in the common frame
+        (``Swarm.local_config``); a FlightError when the homes of two vehicles are under ``swarm.min_separation_m``
+        apart (every vehicle refused, none takes off). ``swarm.home_timeout_s`` is vehicle s (wall s x the
+        clock's speed)."""
         sw = self.swarm
         timeout = sw.scfg.home_timeout_s
-        if not await flight.wait_until(lambda: flight.vehicle.home is not None, timeout):
-            raise FlightError(f"no HOME_POSITION within swarm.home_timeout_s = {timeout:g} s")
-        sw.homes[self.index] = flight.vehicle.home
+        try:
+            home = await wait_for_home(self.flight.link, timeout / flight.vehicle.clock.speed)
+        except TimeoutError as exc:
+            raise FlightError(f"{exc} (swarm.home_timeout_s = {timeout:g} s)") from None
+        sw.homes[self.index] = home
         if not await flight.wait_until(sw.frame_ready, timeout):
             raise FlightError(f"not every vehicle reported its home within swarm.home_timeout_s = {timeout:g} s")
+        if sw.refused:
+            raise FlightError("refused: " + "; ".join(sw.refused))
         flight.cfg = sw.local_config(self.index)
 
     def tripped(self, flight: Flying, fs: Failsafe) -> None:
@@ -409,7 +491,8 @@ class SwarmVehicle:
         if result.exit_code != 0 and result.stop is not None:
             self.swarm.vehicle_failsafe(self.index, result.stop)
         result.report = replace(result.report, swarm=SwarmPlace(self.index, self.flight.link.target_system,
-                                                                self.separation_holds))
+                                                                self.separation_holds,
+                                                                home_source=self.flight.vehicle.home_source))
         return result
 
     def land_for_swarm(self, detail: str) -> None:

@@ -90,10 +90,13 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     return conflict, least
 
 
-def home_conflicts(homes: Sequence[tuple[float, float, float]], min_m: float) -> list[str]:
+def home_conflicts(homes: Sequence[tuple[float, float, float]], min_m: float,
+                   ids: Sequence[int] | None = None) -> list[str]:
     """One line per pair of vehicles whose homes (lat, lon deg, alt AMSL m) are under ``min_m`` apart horizontally
     (several instances left at one simulator default home): the swarm refuses them before take-off, as their
-    separation is undefined. Empty when every pair is far enough apart."""
+    separation is undefined. Empty when every pair is far enough apart. ``ids``: the vehicles' numbers in the
+    lines (default 0, 1, ...)."""
+    names = list(range(len(homes))) if ids is None else list(ids)
     if len(homes) < 2:
         return []
     ne = np.asarray(home_offsets_ned(homes))[:, :2]
@@ -101,7 +104,7 @@ def home_conflicts(homes: Sequence[tuple[float, float, float]], min_m: float) ->
     lines = []
     for i, j in zip(*np.nonzero(np.triu(d < min_m, 1))):
         hi, hj = homes[int(i)], homes[int(j)]
-        lines.append(f"vehicles {int(i)} and {int(j)} report homes {d[i, j]:.2f} m apart (under "
+        lines.append(f"vehicles {names[int(i)]} and {names[int(j)]} report homes {d[i, j]:.2f} m apart (under "
                      f"swarm.min_separation_m = {min_m:g} m): {hi[0]:.7f}, {hi[1]:.7f} and {hj[0]:.7f}, {hj[1]:.7f}")
     return lines
 

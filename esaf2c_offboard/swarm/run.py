@@ -27,6 +27,7 @@ from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.phases import Phase
 from esaf2c_offboard.report import SwarmReport
 from esaf2c_offboard.swarm.fleet import Swarm, SwarmVehicle
+from esaf2c_offboard.swarm.formation import swarm_exit
 
 
 @dataclass
@@ -117,29 +118,48 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
         for link in links:
             await link.close()
     offsets = swarm.offsets or [(0.0, 0.0, 0.0)] * n
-    for i, r in enumerate(results):
+    outcomes = swarm.tracker.outcomes()
+    for i, (r, o) in enumerate(zip(results, outcomes)):
         assert r.report.swarm is not None
-        r.report = replace(r.report, swarm=replace(r.report.swarm, url=urls[i], home_offset_ned_m=list(
-            offsets[i]) if swarm.offsets else None))
-    return SwarmResult(0 if all(r.exit_code == 0 for r in results) else 1, swarm_report(swarm, results),
-                       results, offsets)
+        r.report = replace(r.report, swarm=replace(
+            r.report.swarm, url=urls[i], home_offset_ned_m=list(offsets[i]) if swarm.offsets else None,
+            reached=o.reached, time_to_slot_s=o.time_to_slot_s,
+            slot_distance_m=o.distance_m if math.isfinite(o.distance_m) else None, held_s=o.held_s,
+            avoiding_s=o.avoiding_s, guard_steps=o.guard_steps, avoid_steps=o.avoid_steps))
+    report = swarm_report(swarm, results)
+    return SwarmResult(0 if report.exit == "ok" else 1, report, results, offsets)
+
+
+def swarm_exit_reason(swarm: Swarm, results: Sequence[FlightResult]) -> str:
+    """Why the swarm failed, or "ok": the homes' conflicts when it refused to fly, else each failed flight's
+    reason, then each vehicle that flew to the end but failed its slot (:func:`swarm_exit`: not reached, or braked
+    over ``swarm.max_hold_s``). Decision: a vehicle is named once, by its flight's failure when it has one."""
+    if swarm.refused:
+        return "refused: " + "; ".join(swarm.refused)
+    bad = [f"vehicle {i}: {r.exit_reason}" for i, r in enumerate(results) if r.exit_code != 0]
+    failed = {i for i, r in enumerate(results) if r.exit_code != 0}
+    code, slots = swarm_exit([o for o in swarm.tracker.outcomes() if o.vehicle not in failed], swarm.scfg.max_hold_s)
+    if code != 0:
+        bad.append(slots)
+    return "; ".join(bad) if bad else "ok"
 
 
 def swarm_report(swarm: Swarm, results: Sequence[FlightResult]) -> SwarmReport:
-    """The swarm's report: each vehicle's, the least separation seen, the pooled loop rate and latency."""
+    """The swarm's report: each vehicle's, the least separation seen, the pooled loop rate and latency, the guard's
+    and the avoidance's activity, how it ended (:func:`swarm_exit_reason`)."""
     lat = metrics.LogHistogram()   # pooled over the vehicles' steps
     for r in results:
         lat.merge(r.latency_us)
     rates = [r.report.loop_rate_hz for r in results if r.report.loop_rate_hz]
-    bad = [f"vehicle {i}: {r.exit_reason}" for i, r in enumerate(results) if r.exit_code != 0]
     return SwarmReport(
         vehicles=[r.report for r in results],
         min_separation_m=swarm.min_separation_m if math.isfinite(swarm.min_separation_m) else None,
         min_separation_limit_m=swarm.scfg.min_separation_m, separation_holds=swarm.separation_holds,
-        landed=all(r.landed for r in results), exit="; ".join(bad) if bad else "ok", landing_all=swarm.landing_all,
-        loop_rate_hz=float(np.mean(rates)) if rates else None,
+        landed=all(r.landed for r in results), exit=swarm_exit_reason(swarm, results),
+        landing_all=swarm.landing_all, loop_rate_hz=float(np.mean(rates)) if rates else None,
         missed_deadlines=sum(r.report.missed_deadlines for r in results),
-        latency_us={"p50": lat.percentile(50), "p99": lat.percentile(99)})
+        latency_us={"p50": lat.percentile(50), "p99": lat.percentile(99)}, guard_steps=swarm.guard_steps,
+        avoid_steps=swarm.avoid_steps, avoid_unresolved=swarm.avoid_unresolved)
 
 
 def format_swarm_summary(summary: dict[str, Any]) -> str:
@@ -149,12 +169,13 @@ def format_swarm_summary(summary: dict[str, Any]) -> str:
         r = v.get("rmse_m") or {}
         rmse = "/".join("-" if r.get(a) is None else f"{r[a]:.3f}" for a in ("x", "y", "z"))
         lines.append(f"vehicle {v.get('vehicle')}: exit {v['exit']}, landed {v['landed']}, rmse x/y/z {rmse} m, "
-                     f"separation holds {v.get('separation_holds', 0)}")
+                     f"separation holds {v.get('separation_holds', 0)}, slot reached {v.get('reached')}")
     def num(v: float | None, fmt: str) -> str:
         return "-" if v is None else format(v, fmt)
 
     lines.append(f"swarm: exit {summary['exit']}, all landed {summary['landed']}, least separation "
-                 f"{num(summary['min_separation_m'], '.2f')} m, holds {summary['separation_holds']}, loop "
+                 f"{num(summary['min_separation_m'], '.2f')} m, holds {summary['separation_holds']}, avoidance "
+                 f"steps {summary.get('avoid_steps', 0)}, loop "
                  f"{num(summary['loop_rate_hz'], '.1f')} Hz, latency p99 {num(summary['latency_us']['p99'], '.0f')} us")
     return "\n".join(lines)
 

@@ -54,9 +54,10 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     closest approach within ``horizon_s`` (both moving straight at their velocities) comes under its ``min_m``
     (one, or (N,)), and the least distance now (m; inf with no other vehicle flying). Both (N,).
 
-    ``lead_s`` (one, or (N,)): each position's age plus the dead time before a brake acts, s; the prediction
-    starts from the positions carried that far at their velocities, so a late step does not let a pair creep
-    closer (the least distance "now" stays that of the measured positions).
+    ``lead_s`` (one, or (N,)): each position's age plus the dead time before a brake acts, s; a pair's closest
+    approach is sought over the horizon plus the larger of its two leads, from the measured positions, so a late
+    step does not let a pair creep closer. Decision: the window grows rather than the start moving, as positions
+    carried past each other predicted a crossing pair as parting.
 
     The closest approach of a pair is at t = clip(-dp.dv / dv.dv, 0, horizon), its squared distance
     dp.dp + 2 t dp.dv + t^2 dv.dv. The three pair products come from Gram matrices,
@@ -70,19 +71,16 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     p, v = pos_ned_m[idx], vel_ned_mps[idx]
     now = p - p.mean(axis=0)
     lead = np.broadcast_to(np.asarray(lead_s, dtype=float), (n,))[idx]
-    p = now + v * lead[:, None] if np.any(lead) else now
+    window = horizon_s + np.maximum(lead[:, None], lead[None, :])
+    p = now
     gp, gv, gx = p @ p.T, v @ v.T, p @ v.T   # gx[i, j] = pi.vj
     sp, sv, sx = gp.diagonal(), gv.diagonal(), gx.diagonal()
     pp = sp[:, None] + sp[None, :] - 2.0 * gp
     vv = sv[:, None] + sv[None, :] - 2.0 * gv
     pv = sx[:, None] + sx[None, :] - gx - gx.T
-    t = np.clip(-pv / np.where(vv > 0.0, vv, 1.0), 0.0, horizon_s)
+    t = np.clip(-pv / np.where(vv > 0.0, vv, 1.0), 0.0, window)
     ahead = pp + t * (2.0 * pv + t * vv)
     np.fill_diagonal(ahead, np.inf)
-    if p is not now:
-        g = now @ now.T
-        d = g.diagonal()
-        pp = d[:, None] + d[None, :] - 2.0 * g
     np.fill_diagonal(pp, np.inf)
     limit = np.broadcast_to(min_m, (n,))[idx]
     conflict[idx] = (ahead < (limit * limit)[:, None]).any(axis=1)

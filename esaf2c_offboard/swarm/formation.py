@@ -54,9 +54,10 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     closest approach within ``horizon_s`` (both moving straight at their velocities) comes under its ``min_m``
     (one, or (N,)), and the least distance now (m; inf with no other vehicle flying). Both (N,).
 
-    ``lead_s`` (one, or (N,)): each position's age plus the dead time before a brake acts, s; the prediction
-    starts from the positions carried that far at their velocities, so a late step does not let a pair creep
-    closer (the least distance "now" stays that of the measured positions).
+    ``lead_s`` (one, or (N,)): each position's age plus the dead time before a brake acts, s; a pair's closest
+    approach is sought over the horizon plus the larger of its two leads, from the measured positions, so a late
+    step does not let a pair creep closer. Decision: the window grows rather than the start moving, as positions
+    carried past each other predicted a crossing pair as parting.
 
     The closest approach of a pair is at t = clip(-dp.dv / dv.dv, 0, horizon), its squared distance
     dp.dp + 2 t dp.dv + t^2 dv.dv. The three pair products come from Gram matrices,
@@ -70,19 +71,16 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     p, v = pos_ned_m[idx], vel_ned_mps[idx]
     now = p - p.mean(axis=0)
     lead = np.broadcast_to(np.asarray(lead_s, dtype=float), (n,))[idx]
-    p = now + v * lead[:, None] if np.any(lead) else now
+    window = horizon_s + np.maximum(lead[:, None], lead[None, :])
+    p = now
     gp, gv, gx = p @ p.T, v @ v.T, p @ v.T   # gx[i, j] = pi.vj
     sp, sv, sx = gp.diagonal(), gv.diagonal(), gx.diagonal()
     pp = sp[:, None] + sp[None, :] - 2.0 * gp
     vv = sv[:, None] + sv[None, :] - 2.0 * gv
     pv = sx[:, None] + sx[None, :] - gx - gx.T
-    t = np.clip(-pv / np.where(vv > 0.0, vv, 1.0), 0.0, horizon_s)
+    t = np.clip(-pv / np.where(vv > 0.0, vv, 1.0), 0.0, window)
     ahead = pp + t * (2.0 * pv + t * vv)
     np.fill_diagonal(ahead, np.inf)
-    if p is not now:
-        g = now @ now.T
-        d = g.diagonal()
-        pp = d[:, None] + d[None, :] - 2.0 * g
     np.fill_diagonal(pp, np.inf)
     limit = np.broadcast_to(min_m, (n,))[idx]
     conflict[idx] = (ahead < (limit * limit)[:, None]).any(axis=1)
@@ -90,10 +88,13 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     return conflict, least
 
 
-def home_conflicts(homes: Sequence[tuple[float, float, float]], min_m: float) -> list[str]:
+def home_conflicts(homes: Sequence[tuple[float, float, float]], min_m: float,
+                   ids: Sequence[int] | None = None) -> list[str]:
     """One line per pair of vehicles whose homes (lat, lon deg, alt AMSL m) are under ``min_m`` apart horizontally
     (several instances left at one simulator default home): the swarm refuses them before take-off, as their
-    separation is undefined. Empty when every pair is far enough apart."""
+    separation is undefined. Empty when every pair is far enough apart. ``ids``: the vehicles' numbers in the
+    lines (default 0, 1, ...)."""
+    names = list(range(len(homes))) if ids is None else list(ids)
     if len(homes) < 2:
         return []
     ne = np.asarray(home_offsets_ned(homes))[:, :2]
@@ -101,7 +102,7 @@ def home_conflicts(homes: Sequence[tuple[float, float, float]], min_m: float) ->
     lines = []
     for i, j in zip(*np.nonzero(np.triu(d < min_m, 1))):
         hi, hj = homes[int(i)], homes[int(j)]
-        lines.append(f"vehicles {int(i)} and {int(j)} report homes {d[i, j]:.2f} m apart (under "
+        lines.append(f"vehicles {names[int(i)]} and {names[int(j)]} report homes {d[i, j]:.2f} m apart (under "
                      f"swarm.min_separation_m = {min_m:g} m): {hi[0]:.7f}, {hi[1]:.7f} and {hj[0]:.7f}, {hj[1]:.7f}")
     return lines
 

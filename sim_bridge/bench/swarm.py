@@ -81,8 +81,8 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
             child.wait()
     s = result.summary
     s["cpu_s"] = time.process_time() - cpu0
-    child = resource.getrusage(resource.RUSAGE_CHILDREN)
-    s["sitl_cpu_share"] = (child.ru_utime + child.ru_stime - child0.ru_utime - child0.ru_stime) / (
+    used = resource.getrusage(resource.RUSAGE_CHILDREN)
+    s["sitl_cpu_share"] = (used.ru_utime + used.ru_stime - child0.ru_utime - child0.ru_stime) / (
         time.monotonic() - wall0)
     s["steady"] = steady
     s["wall_rate_hz"] = [v["wall_rate_hz"] or 0.0 for v in s["vehicles"]]

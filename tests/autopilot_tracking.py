@@ -70,8 +70,9 @@ def rmse_per_axis(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray) -> l
 class OwnController:
     """A pymavlink client that flies the figure-8 with the autopilot's own position controller."""
 
-    def __init__(self, ap: AutopilotProcess, url: str) -> None:
+    def __init__(self, ap: AutopilotProcess, url: str, csv_path: Path | None = None) -> None:
         self.ap = ap
+        self.csv_path = csv_path
         self.conn = mavutil.mavlink_connection(url, source_system=250, source_component=191, dialect="ardupilotmega")
         self.pos: tuple[float, float, float] | None = None
         self.vehicle_s = 0.0
@@ -167,6 +168,9 @@ class OwnController:
         self.until(lambda: self.vehicle_s - t0 >= mission.duration_s, mission.duration_s * 3.0 + 30.0,
                    "the trajectory's end", send=send)
         track = np.array(self.track[start:])
+        if self.csv_path is not None:
+            np.savetxt(self.csv_path, np.column_stack((track[:, 0] - t0, track[:, 1:])), delimiter=",",
+                       header="t_s,x_m,y_m,z_m", comments="", fmt="%.4f")
         self.command(dialect.MAV_CMD_DO_SET_MODE, *fl.mode_params(fl.land_mode))
         self.until(lambda: not self.armed, 90.0, "disarmed after LAND",
                    ask=lambda: self.command(dialect.MAV_CMD_DO_SET_MODE, *fl.mode_params(fl.land_mode)))
@@ -202,8 +206,8 @@ def set_wind(observer: Observer, wind_mps: float) -> None:
         observer.set_param(name, value)
 
 
-def fly_autopilot(ap: AutopilotProcess, out: Path, wind_mps: float) -> dict[str, Any]:
-    """Own, ESAF2C and PID, one after the other, on one autopilot process."""
+def fly_autopilot(ap: AutopilotProcess, out: Path, wind_mps: float, controllers: list[str]) -> dict[str, Any]:
+    """``controllers`` (own, esaf2c, pid, ...), one after the other, on one autopilot process."""
     app_port = free_udp_port()
     relay = Relay(ap.offboard_port, app_port)
     ap.start()
@@ -213,10 +217,12 @@ def fly_autopilot(ap: AutopilotProcess, out: Path, wind_mps: float) -> dict[str,
         observer.wait(lambda s: s.mode != "", 60.0, "the autopilot's HEARTBEAT")
         if ap.flavour.name == "ardupilot":
             set_wind(observer, wind_mps)
-        own = OwnController(ap, f"udpin:127.0.0.1:{app_port}")
-        results["own"] = own.fly()
-        for controller in ("esaf2c", "pid"):
+        for controller in controllers:
             observer.wait(lambda s: not s.armed, 60.0, "disarmed")
+            if controller == "own":
+                own = OwnController(ap, f"udpin:127.0.0.1:{app_port}", out / f"{ap.flavour.name}-own.csv")
+                results["own"] = own.fly()
+                continue
             results[controller] = app_flight(ap, app_port, controller, out / f"{ap.flavour.name}-{controller}")
     finally:
         observer.close()
@@ -230,6 +236,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--px4", type=Path, help="PX4 build folder (.../build/px4_sitl_default)")
     parser.add_argument("--ardupilot", type=Path, help="ArduPilot source folder holding build/sitl/bin/arducopter")
     parser.add_argument("--wind-mps", type=float, default=2.0, help="ArduCopter's SIM_WIND_SPD, m/s (default 2)")
+    parser.add_argument("--controllers", default="own,esaf2c,pid",
+                        help="what flies, in turn: own (the autopilot's) and the app's controllers (default "
+                             "own,esaf2c,pid)")
     parser.add_argument("--out", type=Path, default=None, help="folder for the logs and tracking.json")
     args = parser.parse_args(argv)
     if args.px4 is None and args.ardupilot is None:
@@ -237,11 +246,12 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path(tempfile.mkdtemp(prefix="tracking-"))
     out.mkdir(parents=True, exist_ok=True)
     table: dict[str, Any] = {}
+    controllers = args.controllers.split(",")
     if args.px4 is not None:
-        table["px4"] = fly_autopilot(px4_process(args.px4, out / "px4-run", 1.0), out, args.wind_mps)
+        table["px4"] = fly_autopilot(px4_process(args.px4, out / "px4-run", 1.0), out, args.wind_mps, controllers)
     if args.ardupilot is not None:
         table["ardupilot"] = fly_autopilot(ardupilot_process(args.ardupilot, out / "apm-run", 1.0), out,
-                                           args.wind_mps)
+                                           args.wind_mps, controllers)
     (out / "tracking.json").write_text(json.dumps(table, indent=2))
     print("| autopilot | controller | RMSE x / y / z (m) |\n|---|---|---|")
     for name, flights in table.items():

@@ -215,7 +215,8 @@ class SwarmConfig:
     offsets: tuple[SlotOffset, ...] = _opt((), doc="offsets: one slot per vehicle")
     min_separation_m: float = _opt(1.5, 0.1, 100.0, doc="predicted distance below which both brake and hold, m")
     horizon_s: float = _opt(1.0, 0.0, 10.0, doc="separation guard: prediction horizon, s")
-    avoidance: bool = _opt(True, doc="reciprocal collision avoidance (ORCA) of the setpoints; the guard stays under it")
+    avoidance: bool = _opt(False, doc="reciprocal collision avoidance (ORCA) of the setpoints, the guard under it "
+                            "(off by default: see docs/swarm.md, Avoidance)")
     avoid_horizon_s: float = _opt(2.0, 0.1, 30.0, doc="avoidance: the time ahead a velocity must keep clear, s")
     avoid_margin_m: float = _opt(0.2, 0.0, 10.0, doc="avoidance: kept on top of min_separation_m (slew lag), m")
     avoid_neighbours: int = _opt(6, 1, 12, doc="avoidance: the nearest vehicles each one avoids")

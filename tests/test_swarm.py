@@ -184,9 +184,9 @@ def test_three_vehicles_fly_their_slots_and_land(sitl_swarm) -> None:
         steps0, batches0 = sw.vehicle_steps, sw.batch_steps
         await asyncio.sleep(1.0)
         seen["batch"] = (sw.vehicle_steps - steps0) / max(sw.batch_steps - batches0, 1)
-        seen["attitude_hz"] = swarm.call(lambda s: [1.0 / v.endpoints[0].intervals[DIALECT.MAVLINK_MSG_ID_ATTITUDE]
-                                                    if v.endpoints[0].intervals[DIALECT.MAVLINK_MSG_ID_ATTITUDE] else 0.0
-                                                    for v in s.vehicles])
+        att = DIALECT.MAVLINK_MSG_ID_ATTITUDE
+        seen["attitude_hz"] = swarm.call(lambda s: [1.0 / v.endpoints[0].intervals[att]
+                                                    if v.endpoints[0].intervals[att] else 0.0 for v in s.vehicles])
 
     result = fly(swarm, ["swarm.stagger_s=0.5"], watch)
     s = result.summary
@@ -236,7 +236,7 @@ def assert_all_reached(result, least_m: float = 1.2) -> None:
                    "of its slots (measured at load average 16-18 on 2 cores); remove once it holds")
 def test_the_avoidance_lets_a_head_on_pair_pass_and_reach_its_slots(sitl_swarm) -> None:
     swarm = sitl_swarm(2, speed=2.0, **ROBUST)
-    assert_all_reached(fly(swarm, HEAD_ON, timeout_s=90.0))
+    assert_all_reached(fly(swarm, ["swarm.avoidance=true", *HEAD_ON], timeout_s=90.0))
 
 
 @pytest.mark.xfail(strict=True, reason="issue #25 wiring: under load the pair still closes to < 1 m / stops short "
@@ -244,7 +244,8 @@ def test_the_avoidance_lets_a_head_on_pair_pass_and_reach_its_slots(sitl_swarm) 
 def test_four_vehicles_given_each_others_slots_cross_and_all_reach_them(sitl_swarm) -> None:
     swarm = sitl_swarm(4, speed=2.0, **ROBUST)
     # spawn grid (2 x 2, 4 m): each vehicle's slot is the diagonally opposite one, so every path crosses the middle
-    result = fly(swarm, ['swarm.formation="offsets"', "swarm.min_separation_m=1.5", "failsafe.max_error_m=10.0",
+    result = fly(swarm, ["swarm.avoidance=true", 'swarm.formation="offsets"', "swarm.min_separation_m=1.5",
+                         "failsafe.max_error_m=10.0",
                          "swarm.offsets=[{north_m=2.0, east_m=2.0}, {north_m=2.0, east_m=-2.0}, "
                          "{north_m=-2.0, east_m=2.0}, {north_m=-2.0, east_m=-2.0}]",
                          "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=14.0}]"], timeout_s=120.0)
@@ -255,7 +256,7 @@ def test_four_vehicles_given_each_others_slots_cross_and_all_reach_them(sitl_swa
                    "of its slots (measured at load average 16-18 on 2 cores); remove once it holds")
 def test_a_slot_outside_the_geofence_fails_that_vehicle_and_the_others_land(sitl_swarm) -> None:
     swarm = sitl_swarm(3, speed=2.0, **ROBUST)
-    result = fly(swarm, ['swarm.formation="offsets"', "failsafe.fence_east_m=[-12.0, 12.0]",
+    result = fly(swarm, ["swarm.avoidance=true", 'swarm.formation="offsets"', "failsafe.fence_east_m=[-12.0, 12.0]",
                          "swarm.offsets=[{east_m=-4.0}, {east_m=0.0}, {east_m=14.0}]", "failsafe.max_error_m=20.0"])
     s = result.summary
     assert result.exit_code == 1 and "vehicle 2:" in s["exit"] and "vehicle 0" not in s["exit"], s["exit"]

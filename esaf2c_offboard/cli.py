@@ -21,6 +21,7 @@ from typing import Any, NoReturn
 
 from esaf2c_offboard.config import AppConfig, ConfigError, dump_config, load_config
 from esaf2c_offboard.control import NAMES
+from esaf2c_offboard.extras import MissingExtra, require
 from esaf2c_offboard.flight import Flight, FlightResult
 from esaf2c_offboard.link import BACKENDS, FLAVOURS, PX4, VehicleLink
 from esaf2c_offboard.log import (
@@ -98,7 +99,9 @@ def make_link(cfg: AppConfig) -> VehicleLink:
     common: dict[str, Any] = {"source_system": cfg.link.source_system, "limits": cfg.vehicle.velocity_limits(),
                               "autopilot": cfg.link.autopilot, "target_system": cfg.link.target_system,
                               "max_jump_m": cfg.failsafe.max_jump_m,
-                              "confirm_samples": cfg.failsafe.position_confirm_samples}
+                              "confirm_samples": cfg.failsafe.position_confirm_samples,
+                              "vehicle_address": cfg.link.vehicle_address,
+                              "identity_window_s": cfg.link.identity_window_s}
     if cfg.link.backend == "mavsdk":
         from esaf2c_offboard.link.mavsdk_link import MavsdkLink
 
@@ -245,6 +248,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.speed = SITL_SPEED
     if args.speed <= 0:
         parser.error(f"argument --speed: expected a positive number, got {args.speed:g}")
+    if args.plot:
+        try:
+            require("matplotlib", "study")
+        except MissingExtra as exc:
+            print(f"esaf2c-offboard: --plot: {exc}", file=sys.stderr)
+            return 2
     try:
         cfg = resolve_config(args)
     except ConfigError as exc:

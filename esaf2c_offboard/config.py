@@ -189,6 +189,8 @@ class MissionConfig:
     plan: str = _opt("", doc="a QGroundControl .plan file to fly instead of kind (its home = the local origin)")
     source: str = _opt("config", choices=("config", "vehicle"),
                        doc="vehicle: fly the mission uploaded to the autopilot (downloaded before take-off)")
+    download_timeout_s: float = _opt(15.0, 0.0, 600.0, lo_open=True,
+                                     doc="source = vehicle: wait for the mission's download and the home, wall s")
     route_accel_mps2: float = _opt(1.0, 0.0, 100.0, lo_open=True,
                                    doc="plan, vehicle: the largest acceleration of the route's corners and stops, m/s^2")
 

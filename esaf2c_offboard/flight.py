@@ -17,17 +17,19 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from esaf2c_offboard.config import AppConfig
-from esaf2c_offboard.link import VehicleLink
+from esaf2c_offboard.link import ARDUPILOT, VehicleLink
+from esaf2c_offboard.link.home import wait_for_home
+from esaf2c_offboard.link.mission_protocol import MissionDownloadError
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.log import FlightLog, FlightSummary, Recorder, Sample
 from esaf2c_offboard.metrics import LogHistogram
-from esaf2c_offboard.mission import Mission
+from esaf2c_offboard.mission import Mission, PlanError, Route, mission_from_items
 from esaf2c_offboard.phases import Action, Phase
 from esaf2c_offboard.report import FlightReport
 from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepPipeline, StepRecord, Vec3
@@ -37,6 +39,16 @@ from esaf2c_offboard.takeoff import Takeoff, TakeoffState
 log = logging.getLogger(__name__)
 #: a wait on the vehicle clock ends on the wall clock too, after its timeout (at the clock's speed) and this much
 WALL_SLACK_S = 5.0
+
+
+class Track(Protocol):
+    """What the step pipeline follows: a reference of mission time and its duration (a Mission, a take-off's)."""
+
+    duration_s: float
+
+    def reference(self, t_s: float) -> tuple[Vec3, Vec3]:
+        """Position (NED, m) and velocity (NED, m/s) at mission time ``t_s``."""
+        ...
 
 
 class FlightError(RuntimeError):
@@ -85,6 +97,8 @@ class Flight:
         self.period_s = 1.0 / cfg.loop.rate_hz
         self.phase = Phase.CONNECT
         self.mission: Mission | None = None
+        #: ``mission.source = "vehicle"``: the route downloaded from the vehicle (:meth:`download_route`)
+        self.route: Route | None = None
         self.pipeline: StepPipeline | None = None
         self.recorder: Recorder | None = None
         self.takeoff = Takeoff(in_case=cfg.mission.takeoff_in_case, tolerance_m=cfg.vehicle.takeoff_tolerance_m,
@@ -94,6 +108,11 @@ class Flight:
         self.signal: str | None = None
         #: why the landing was not confirmed (None: landed, or no landing was asked for)
         self.land_failure: str | None = None
+        #: how the flight ended (set once it has: :attr:`ended`): what stopped it (None: flown), landed
+        self.stop: Failsafe | None = None
+        self.landed = False
+        self.ended = False
+        self._ticker: asyncio.Task[None] | None = None
         self._armed_by_us = False
         self._abandon = False
         self._stopped = asyncio.Event()
@@ -104,37 +123,81 @@ class Flight:
     # -- the sequence, top to bottom -------------------------------------------------------
     async def run(self) -> FlightResult:
         """Fly the whole flight; never raises for flight problems (they end in the result)."""
-        stop: Failsafe | None = None
-        landed = False
-        ticker: asyncio.Task[None] | None = None
+        try:
+            if await self.stage(self.start) and await self.stage(self.take_off):
+                await self.stage(self._fly_and_finish)
+        finally:
+            await self.close()
+        return self.result()
+
+    async def _fly_and_finish(self) -> None:
+        await self._fly_mission()
+        await self.end()
+
+    # -- the stages, for run() and the API (esaf2c_offboard.api) -----------------------------
+    async def stage(self, step: Callable[[], Awaitable[None]]) -> bool:
+        """Run one stage of the flight; True when it went on. An error or a signal ends the flight there (as the
+        failsafe actions say: nothing before arming, else land or hold; a second signal exits at once) and False
+        is returned; so it is after the flight has ended (:attr:`ended`)."""
+        if self.ended:
+            return False
         try:
             try:
-                await self._connect()
-                await self._wait_for_position()
-                ticker = asyncio.create_task(self.stepper.run_ticks(self))
-                await self._prestream()
-                await self._enter_offboard_and_arm()
-                await self._take_off()
-                await self._fly_mission()
-                landed = await self._finish()
+                await step()
+                return not self.ended
             except Interrupted:
-                stop = Failsafe(FailsafeReason.SIGNAL, Action(self.cfg.failsafe.signal_action), self.vehicle.now_s(),
-                                self.signal or "")
-                landed = await self._abort_on_ground_or_land()
+                self.stop = Failsafe(FailsafeReason.SIGNAL, Action(self.cfg.failsafe.signal_action),
+                                     self.vehicle.now_s(), self.signal or "")
+                self.landed = await self._abort_on_ground_or_land()
             except FlightError as exc:
-                stop = Failsafe(FailsafeReason.ERROR, Action.EXIT, self.vehicle.now_s(), str(exc))
+                self.stop = Failsafe(FailsafeReason.ERROR, Action.EXIT, self.vehicle.now_s(), str(exc))
                 log.error("%s", exc)
-                landed = await self._abort_on_ground_or_land()
+                self.landed = await self._abort_on_ground_or_land()
         except Abandoned:
-            stop = Failsafe(FailsafeReason.SIGNAL, Action.EXIT, self.vehicle.now_s(), self.signal or "")
-            landed = self.vehicle.on_ground
+            self.stop = Failsafe(FailsafeReason.SIGNAL, Action.EXIT, self.vehicle.now_s(), self.signal or "")
+            self.landed = self.vehicle.on_ground
             log.error("exiting at once, the autopilot's own failsafe in charge; last seen: %s", self.last_seen())
-        finally:
-            if ticker is not None:
-                ticker.cancel()
-                await asyncio.wait([ticker], timeout=1.0)
-            self.log.close()
-        return self._result(stop, landed)
+        self.ended = True
+        return False
+
+    async def start(self) -> None:
+        """Connect, wait for a valid position, start the ticks, pre-stream (PX4): ready to arm."""
+        await self._connect()
+        await self._wait_for_position()
+        self._ticker = asyncio.create_task(self.stepper.run_ticks(self))
+        await self._prestream()
+
+    async def take_off(self) -> None:
+        """Enter OFFBOARD / GUIDED, arm, take off to the mission's first altitude and start the mission."""
+        await self._enter_offboard_and_arm()
+        await self._take_off()
+
+    async def fly(self, track: Track) -> None:
+        """Fly ``track`` (NED, from its time 0 at the next step) to its end, as the mission is flown (the API).
+
+        A failsafe during it acts (:meth:`end`) and ends the flight (:attr:`ended`); after its end the
+        vehicle holds the track's last reference until the next stage.
+        """
+        assert self.pipeline is not None
+        self.pipeline.follow(track)
+        self.pipeline.restart_clock()
+        self.phase = Phase.CONTROL
+        await self._fly_mission()
+        if self.failsafe is not None:
+            await self.end()
+
+    async def end(self) -> None:
+        """Land (or, after a failsafe, its action); the flight has ended."""
+        self.landed = await self._finish()
+        self.ended = True
+
+    async def close(self) -> None:
+        """Stop the ticks and close the log (the link is the caller's)."""
+        if self._ticker is not None:
+            self._ticker.cancel()
+            await asyncio.wait([self._ticker], timeout=1.0)
+            self._ticker = None
+        self.log.close()
 
     async def _connect(self) -> None:
         self.phase = Phase.CONNECT
@@ -151,7 +214,14 @@ class Flight:
         except TimeoutError as exc:
             raise FlightError(str(exc)) from None
         log.info("connected to %s, mode %s", autopilot.name, self.vehicle.mode or "?")
+        self._refuse_second_source()
         await self.request_rates()
+
+    def _refuse_second_source(self) -> None:
+        """Before arming, two sources claiming the vehicle end the flight with the link's one line naming both
+        and the setting that picks one; after arming the link keeps the locked source and counts the other."""
+        if self.vehicle.source_conflict:
+            raise FlightError(self.vehicle.source_conflict)
 
     async def request_rates(self) -> None:
         """The streams the loop needs, at its rate (again after a reboot, which resets them)."""
@@ -160,17 +230,46 @@ class Flight:
     async def _wait_for_position(self) -> None:
         self.phase = Phase.WAIT_POSITION
         timeout = self.cfg.vehicle.position_timeout_s
-        if not await self.wait_until(lambda: self.vehicle.position is not None, timeout, wall_fallback=True):
+        v = self.vehicle
+        if not await self.wait_until(lambda: v.position is not None or v.source_conflict is not None, timeout,
+                                     wall_fallback=True):
             raise FlightError(f"no valid LOCAL_POSITION_NED within {timeout:g} s")
+        self._refuse_second_source()     # a second source heard after the connect (the forger's never sends one)
         await self.stepper.join(self)
+        if self.cfg.mission.flown_kind() == "vehicle":
+            self.route = await self.download_route()
         p = self.vehicle.position
         assert p is not None
         self.prepare(p.pos_ned_m)
         log.info("position valid: NED %.2f %.2f %.2f m", *p.pos_ned_m)
 
+    async def download_route(self) -> Route:
+        """``mission.source = "vehicle"``: the mission stored on the vehicle as a route about its home.
+
+        ArduPilot's item 0 is its home, not a place to fly: it is dropped. The route's local frame is the
+        vehicle's, whose origin is taken to be its home (as the plan's is its planned home). Decision: a download
+        that fails or an item the app cannot fly is a FlightError (exit 1, before take-off): it is what the
+        vehicle holds, not a config key that is wrong.
+        """
+        timeout = self.cfg.mission.download_timeout_s
+        try:
+            items = await self.link.download_mission(timeout)
+            home = await wait_for_home(self.link, timeout)
+        except (MissionDownloadError, TimeoutError) as exc:
+            raise FlightError(f"mission.source = \"vehicle\": {exc}") from None
+        if self.vehicle.autopilot == ARDUPILOT and items and items[0].seq == 0:
+            items = items[1:]
+        try:
+            route = mission_from_items(items, home, self.cfg.mission.cruise_mps)
+        except PlanError as exc:
+            raise FlightError(f"mission.source = \"vehicle\": {exc}") from None
+        log.info("the vehicle's mission: %d items, %d points to fly, home %.7f %.7f %.1f m (%s)", len(items),
+                 len(route.points), *home, self.vehicle.home_source)
+        return route
+
     def prepare(self, start_ned_m: Vec3) -> None:
         """The mission from ``start_ned_m`` (NED m), its recorder and the step pipeline that will fly it."""
-        self.mission = m = Mission(self.cfg.mission, start_ned_m)
+        self.mission = m = Mission(self.cfg.mission, start_ned_m, route=self.route)
         first_end = m.change_times_s[1] if len(m.change_times_s) > 1 else m.duration_s
         self.recorder = Recorder(self.log, FlightSummary(
             change_times_s=m.change_times_s, first_target_ned_m=m.first_target_ned_m, first_segment_end_s=first_end,
@@ -195,6 +294,7 @@ class Flight:
         self.phase = Phase.ARMING_QUIET if autopilot.takeoff_command else Phase.ARMING
         deadline, wall_deadline = self.vehicle.now_s() + timeout, time.monotonic() + self._wall_bound(timeout)
         while True:
+            self._refuse_second_source()
             if self.vehicle.mode != want:
                 await self.link.commands.set_mode(want)
                 await self.wait_until(lambda: self.vehicle.mode == want, 1.0)
@@ -246,7 +346,7 @@ class Flight:
         log.info("take-off: %.2f m reached after %.2f s", alt, to.duration_s)
         if self.phase == Phase.TAKEOFF:
             if not to.in_case:
-                self.mission = Mission(self.cfg.mission, to.mission_start_ned_m())
+                self.mission = Mission(self.cfg.mission, to.mission_start_ned_m(), route=self.route)
             self._start_mission()
 
     def _start_mission(self) -> None:
@@ -496,7 +596,9 @@ class Flight:
         """The loop's clock now (s): the vehicle's, or the monotonic wall clock (``loop.clock``)."""
         return self.vehicle.now_s() if self.cfg.loop.clock == "vehicle" else time.monotonic()
 
-    def _result(self, stop: Failsafe | None, landed: bool) -> FlightResult:
+    def result(self) -> FlightResult:
+        """How the flight went (its end, if it has ended), its report and its steps."""
+        stop, landed = self.stop, self.landed
         fs = self.failsafe.label if self.failsafe else None
         reason = stop.label if stop is not None and stop.reason == FailsafeReason.SIGNAL else (
             stop.detail if stop is not None else (fs or self.land_failure or "ok"))

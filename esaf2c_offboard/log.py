@@ -28,6 +28,7 @@ import numpy as np
 from esaf2c_offboard import metrics
 from esaf2c_offboard.control import AXES
 from esaf2c_offboard.control.base import ControllerState
+from esaf2c_offboard.extras import require
 from esaf2c_offboard.phases import Phase
 from esaf2c_offboard.step.record import StepRecord, Vec3
 
@@ -272,9 +273,8 @@ def write_summary_json(summary: dict[str, Any], path: str | Path) -> None:
 
 
 def plot_flight(samples: Sequence[Sample], path: str | Path) -> None:
-    """PNG of the flight: position vs reference and the setpoints per axis."""
-    import matplotlib
-
+    """PNG of the flight: position vs reference and the setpoints per axis; MissingExtra without ``[study]``."""
+    matplotlib = require("matplotlib", "study")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

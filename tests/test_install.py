@@ -49,7 +49,8 @@ def without_study(tmp_path: Path) -> dict[str, str]:
     (site / "sitecustomize.py").write_text(BLOCKER, encoding="utf-8")
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(site), str(ROOT)])
-    probe = subprocess.run([sys.executable, "-c", "import matplotlib"], check=False, env=env, capture_output=True, timeout=30)
+    probe = subprocess.run([sys.executable, "-c", "import matplotlib"], check=False, env=env, capture_output=True,
+                           timeout=30)
     assert probe.returncode != 0, "the blocker did not block"
     return env
 
@@ -100,3 +101,25 @@ def test_the_app_flies_the_sitl_without_the_study_packages(without_study, tmp_pa
     result = json.loads(summary.read_text())
     assert result["exit"] == "ok" and result["landed"] is True
     assert result["mission_time_s"] == pytest.approx(2.0, abs=0.1)
+
+
+def test_plot_without_the_study_extra_exits_2_before_connecting_naming_it(without_study, tmp_path):
+    cmd = [sys.executable, "-m", "esaf2c_offboard", "--sitl", "--plot", str(tmp_path / "flight.png")]
+    done = subprocess.run(cmd, check=False, env=without_study, cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1, done.stderr
+    assert lines[0].startswith("esaf2c-offboard: --plot: matplotlib is not installed")
+    assert "[study]" in lines[0] and "pip install 'esaf2c-offboard[study]'" in lines[0]
+    assert done.stdout == "" and not (tmp_path / "flight.png").exists()
+
+
+def test_plotting_functions_without_matplotlib_raise_missing_extra_naming_study(without_study):
+    code = ("import sys\nfrom esaf2c_offboard.extras import MissingExtra\nfrom esaf2c_offboard.log import plot_flight\n"
+            "from esaf2c_offboard.swarm.run import plot_top_view\n"
+            "for call in (lambda: plot_flight([], 'x.png'), lambda: plot_top_view(None, 'x.png')):\n"
+            "    try:\n        call()\n    except MissingExtra as exc:\n        print(exc)\n")
+    done = subprocess.run([sys.executable, "-c", code], check=False, env=without_study, capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.count("it comes with the [study] extra") == 2

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -157,3 +160,66 @@ def test_mavsdk_backend_refuses_when_a_forger_claims_the_vehicle_in_its_identity
     line = link.state.source_conflict
     assert line is not None and forger in line and format_address(sitl.vehicle_address) in line
     assert 'link.backend = "pymavlink"' in line
+
+
+def _cli(url: str, *sets: str) -> list[str]:
+    cmd = [sys.executable, "-m", "esaf2c_offboard", "--url", url, "--set", 'log.dir=""',
+           "--set", "link.connect_timeout_s=20.0",
+           "--set", "mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=2.0}]"]
+    for s in sets:
+        cmd += ["--set", s]
+    return cmd
+
+
+def test_the_cli_refuses_to_fly_when_a_forger_is_heard_first_beside_the_sitl(sitl_vehicle):
+    """A forger claims the vehicle until the app answers it (the app locked to it, or gave up), then the lockstep
+    SITL speaks: exit 1 before arming, one line naming both addresses and link.vehicle_address."""
+    sitl = sitl_vehicle(lockstep=True)
+    vehicle = format_address(sitl.vehicle_address)
+    forger = Forger(_port(sitl.url))
+    forger.sock.settimeout(0.02)
+    app = subprocess.Popen(_cli(sitl.url), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 90.0
+    try:
+        while time.monotonic() < deadline and app.poll() is None:   # until the app's first datagram reaches it
+            forger.claim()
+            try:
+                forger.sock.recv(4096)
+                break
+            except TimeoutError:
+                continue
+        while app.poll() is None and time.monotonic() < deadline:
+            sitl.advance(0.1)
+        out, err = app.communicate(timeout=max(deadline - time.monotonic(), 1.0))
+    finally:
+        if app.poll() is None:
+            app.kill()
+            app.communicate()
+        forger.close()
+    assert app.returncode == 1, err[-2000:]
+    conflict = [line for line in out.splitlines() if "heard first" in line]
+    assert conflict, out
+    assert forger.address in conflict[0] and vehicle in conflict[0]
+    assert "link.vehicle_address" in conflict[0]
+    assert sitl.counters.get("setpoints_accepted", 0) == 0 and not sitl.state().armed
+
+
+def test_the_cli_with_vehicle_address_flies_and_lands_beside_a_forger(sitl_vehicle):
+    sitl = sitl_vehicle(autopilot="px4", speed=5.0)
+    forger = Forger(_port(sitl.url))
+    app = subprocess.Popen(_cli(sitl.url, f'link.vehicle_address="{format_address(sitl.vehicle_address)}"'),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 90.0
+    try:
+        while app.poll() is None and time.monotonic() < deadline:
+            forger.claim()
+            time.sleep(0.02)                     # the forger's pace, not a decision
+        out, err = app.communicate(timeout=max(deadline - time.monotonic(), 1.0))
+    finally:
+        if app.poll() is None:
+            app.kill()
+            app.communicate()
+        forger.close()
+    assert app.returncode == 0, err[-2000:]
+    assert "landed yes" in out
+    assert sitl.state().landed and forger.sent > 100

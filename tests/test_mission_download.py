@@ -3,14 +3,21 @@
 from __future__ import annotations
 
 import asyncio
+import csv
+import math
+import subprocess
+import sys
 import time
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from esaf2c_offboard.link.mavlink import MavlinkLink
 from esaf2c_offboard.link.mission_protocol import MissionDownloadError, item_from_int
 from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.mission.items import MissionItem
+from esaf2c_offboard.mission.plan import EARTH_RADIUS_M
 from sim_bridge.sitl.pytest_plugin import MavlinkClient
 
 REL_ALT = DIALECT.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
@@ -172,3 +179,50 @@ def test_mission_item_int_integers_become_degrees_and_metres():
     assert (local.x, local.y, local.autocontinue) == (pytest.approx(1.5), pytest.approx(-0.25), False)
     speed = item_from_int(3, DIALECT.MAV_FRAME_MISSION, DIALECT.MAV_CMD_DO_CHANGE_SPEED, (1, 3.0, -1, 0), 7, 0, 0.0, 1)
     assert (speed.param2, speed.x) == (3.0, 7.0)
+
+
+def _local_item(cmd: int, north_m: float, east_m: float, alt_m: float, home, p1: float = 0.0):
+    """An item at ``north_m``, ``east_m`` from the home (flat earth, as the app converts), ``alt_m`` above it."""
+    lat = home.lat_deg + math.degrees(north_m / EARTH_RADIUS_M)
+    lon = home.lon_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(home.lat_deg))))
+    return (REL_ALT, cmd, p1, 0.0, 0.0, float("nan"), round(lat * 1e7), round(lon * 1e7), alt_m)
+
+
+def _fly_vehicle_mission(sitl, tmp_path: Path) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "esaf2c_offboard", "--url", sitl.url, "--set", 'mission.source="vehicle"',
+           "--set", "mission.hold_end_s=0.5", "--set", f'log.dir="{tmp_path}"', "--set", "link.connect_timeout_s=20.0"]
+    return subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=120)
+
+
+def test_the_vehicles_own_mission_flies_passing_every_waypoint_within_20_cm(sitl_vehicle, tmp_path):
+    sitl = sitl_vehicle(autopilot="px4", speed=2.0)
+    home = sitl.config.home
+    wp = DIALECT.MAV_CMD_NAV_WAYPOINT
+    mission = [_local_item(DIALECT.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 1.0, home),
+               _local_item(wp, 0.6, 0.0, 1.0, home, p1=0.5), _local_item(wp, 0.6, 0.6, 1.2, home),
+               _local_item(wp, 0.0, 0.6, 1.0, home), _local_item(wp, 0.0, 0.0, 1.0, home),
+               _local_item(DIALECT.MAV_CMD_NAV_LAND, 0.0, 0.0, 0.0, home)]
+    assert upload(sitl, mission) == DIALECT.MAV_MISSION_ACCEPTED
+    proc = _fly_vehicle_mission(sitl, tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "landed yes" in proc.stdout and sitl.state().landed
+    (log,) = tmp_path.glob("*.csv")
+    with log.open() as f:
+        flown = np.array([[float(r["x_m"]), float(r["y_m"]), float(r["z_m"])] for r in csv.DictReader(f)
+                          if r["phase"] == "control"])
+    for north, east, alt in ((0.6, 0.0, 1.0), (0.6, 0.6, 1.2), (0.0, 0.6, 1.0), (0.0, 0.0, 1.0)):
+        miss = np.linalg.norm(flown - np.array([north, east, -alt]), axis=1).min()
+        assert miss < 0.2, (north, east, alt, miss)
+
+
+def test_a_vehicle_mission_with_a_do_jump_is_refused_before_take_off_naming_the_item(sitl_vehicle, tmp_path):
+    sitl = sitl_vehicle(autopilot="px4", speed=5.0)
+    home = sitl.config.home
+    jump = (DIALECT.MAV_FRAME_MISSION, DIALECT.MAV_CMD_DO_JUMP, 1.0, 3.0, 0.0, 0.0, 0, 0, 0.0)
+    mission = [_local_item(DIALECT.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 1.0, home),
+               _local_item(DIALECT.MAV_CMD_NAV_WAYPOINT, 0.5, 0.0, 1.0, home), jump]
+    assert upload(sitl, mission) == DIALECT.MAV_MISSION_ACCEPTED
+    proc = _fly_vehicle_mission(sitl, tmp_path)
+    assert proc.returncode == 1
+    assert "mission item 2 (177 MAV_CMD_DO_JUMP)" in proc.stdout
+    assert sitl.counters.get("setpoints_accepted", 0) == 0 and not sitl.state().armed

@@ -20,6 +20,7 @@ import numpy as np
 
 from esaf2c_offboard import metrics
 from esaf2c_offboard.config import AppConfig, ConfigError
+from esaf2c_offboard.extras import require
 from esaf2c_offboard.flight import FlightResult
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.url import parse_url
@@ -161,8 +162,7 @@ def format_swarm_summary(summary: dict[str, Any]) -> str:
 
 def plot_top_view(result: SwarmResult, path: str | Path) -> None:
     """PNG of every vehicle's track seen from above in the common frame (east right, north up), slots marked."""
-    import matplotlib
-
+    matplotlib = require("matplotlib", "study")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

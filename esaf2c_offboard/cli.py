@@ -116,6 +116,14 @@ def make_link(cfg: AppConfig) -> VehicleLink:
                        **common)
 
 
+def flight_log_path(cfg: AppConfig) -> Path | None:
+    """The flight's CSV in ``log.dir``, named by the UTC time and the controller; None without ``log.dir``."""
+    if not cfg.log.dir:
+        return None
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+    return Path(cfg.log.dir) / f"flight-{stamp}-{cfg.controller.name}.csv"
+
+
 #: ``--sitl``'s speed-up of one vehicle when ``--speed`` is not given
 SITL_SPEED = 5.0
 
@@ -134,10 +142,7 @@ async def fly(cfg: AppConfig, args: argparse.Namespace) -> FlightResult:
     """Open the link (and the SITL child with ``--sitl``), fly, close everything."""
     link = make_link(cfg)
     child: asyncio.subprocess.Process | None = None
-    path = None
-    if cfg.log.dir:
-        stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
-        path = Path(cfg.log.dir) / f"flight-{stamp}-{cfg.controller.name}.csv"
+    path = flight_log_path(cfg)
     flight = Flight(cfg, link, FlightLog(path, cfg.log.flush_s, keep_samples=bool(args.plot)))
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

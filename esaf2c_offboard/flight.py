@@ -18,10 +18,10 @@ import asyncio
 import logging
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
-from esaf2c_offboard.config import AppConfig
+from esaf2c_offboard.config import AppConfig, MissionConfig
 from esaf2c_offboard.link import ARDUPILOT, VehicleLink
 from esaf2c_offboard.link.home import wait_for_home
 from esaf2c_offboard.link.mission_protocol import MissionDownloadError
@@ -171,6 +171,14 @@ class Flight:
         """Enter OFFBOARD / GUIDED, arm, take off to the mission's first altitude and start the mission."""
         await self._enter_offboard_and_arm()
         await self._take_off()
+
+    def set_mission(self, mission: MissionConfig) -> None:
+        """Before the take-off: fly ``mission`` instead of the config's, from where the vehicle is (the API's
+        take-off altitude)."""
+        p = self.vehicle.position
+        assert p is not None and not self._armed_by_us
+        self.cfg = replace(self.cfg, mission=mission)
+        self.prepare(p.pos_ned_m)
 
     async def fly(self, track: Track) -> None:
         """Fly ``track`` (NED, from its time 0 at the next step) to its end, as the mission is flown (the API).

@@ -1,0 +1,59 @@
+"""The API's examples, run as a user runs them, each against its own SITL (real UDP on 127.0.0.1, 3x real time)."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from esaf2c_offboard.mission import mission_from_items
+from esaf2c_offboard.mission.plan import read_plan
+
+ROOT = Path(__file__).resolve().parents[1]
+PLAN = ROOT / "configs" / "square.plan"
+
+
+def run_example(sitl, name: str, tmp_path: Path, *args: str) -> tuple[subprocess.CompletedProcess[str], np.ndarray]:
+    """Run ``examples/<name>`` against ``sitl``; the process and the positions of its controlled steps (NED m)."""
+    cmd = [sys.executable, str(ROOT / "examples" / name), sitl.url, "--set", f'log.dir="{tmp_path}"', *args]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False, timeout=120)
+    logs = list(tmp_path.glob("*.csv"))
+    if len(logs) != 1:
+        return proc, np.zeros((0, 3))
+    with logs[0].open() as f:
+        rows = [r for r in csv.DictReader(f) if r["phase"] == "control"]
+    return proc, np.array([[float(r["x_m"]), float(r["y_m"]), float(r["z_m"])] for r in rows])
+
+
+def flown_and_landed(proc: subprocess.CompletedProcess[str], sitl) -> None:
+    assert proc.returncode == 0, proc.stdout[-1500:] + proc.stderr[-2000:]
+    assert "exit ok, landed yes" in proc.stdout
+    assert sitl.state().landed and not sitl.state().armed
+
+
+def test_the_figure8_example_flies_the_shape_and_lands(sitl_vehicle, tmp_path):
+    sitl = sitl_vehicle(autopilot="px4", speed=3.0)
+    proc, flown = run_example(sitl, "figure8.py", tmp_path, "--size", "1.2", "0.6", "--period", "8")
+    flown_and_landed(proc, sitl)
+    north, east = np.ptp(flown[:, 0]), np.ptp(flown[:, 1])
+    assert north == pytest.approx(1.2, abs=0.15) and east == pytest.approx(0.6, abs=0.15)
+
+
+def test_the_plan_file_example_passes_every_waypoint_within_20_cm(sitl_vehicle, tmp_path):
+    sitl = sitl_vehicle(autopilot="px4", speed=3.0)
+    proc, flown = run_example(sitl, "plan_file.py", tmp_path, "--plan", str(PLAN))
+    flown_and_landed(proc, sitl)
+    plan = read_plan(PLAN)
+    for p in mission_from_items(plan.items, plan.home_lat_lon_alt, 0.5).points:
+        assert np.linalg.norm(flown - np.array(p.ned_m), axis=1).min() < 0.2, p
+
+
+def test_the_own_reference_example_flies_the_users_circle_and_lands(sitl_vehicle, tmp_path):
+    sitl = sitl_vehicle(autopilot="ardupilot", speed=3.0)
+    proc, flown = run_example(sitl, "own_reference.py", tmp_path, "--radius", "0.5", "--period", "10")
+    flown_and_landed(proc, sitl)
+    assert np.ptp(flown[:, 1]) == pytest.approx(1.0, abs=0.15)     # the circle's diameter east

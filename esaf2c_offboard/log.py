@@ -3,7 +3,8 @@
 Columns: ``t_s`` (loop clock, s: mission time; in ``takeoff`` rows the time since the take-off
 began, as the mission clock starts at its altitude), ``wall_s``, the phase, NED position (m),
 velocity (m/s), reference (m), then per axis e (m), edot (m/s), S, u_raw (controller output,
-m/s), u (the setpoint sent, m/s) and the controller's adaptive parameters, then the
+m/s), u_ff (the feed-forward added to it, m/s), u (the setpoint sent, m/s) and the controller's adaptive
+parameters, then the
 failsafe state, the position-to-setpoint latency (us) and the link counters so far (lost,
 duplicate or late, malformed, foreign, rejected telemetry). The file is flushed at least
 every ``flush_s`` of wall time, so a SIGKILL loses at most that much. Neither keeps the steps
@@ -62,6 +63,7 @@ class Sample:
     failsafe: str
     latency_us: float | None
     link: tuple[int, int, int, int, int] = (0, 0, 0, 0, 0)
+    u_ff: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass
@@ -86,12 +88,12 @@ class FlightLog:
         header = ["t_s", "wall_s", "phase", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps",
                   "x_ref_m", "y_ref_m", "z_ref_m"]
         for a in AXES:
-            header += [f"e_{a}", f"edot_{a}", f"S_{a}", f"u_raw_{a}", f"u_{a}"]
+            header += [f"e_{a}", f"edot_{a}", f"S_{a}", f"u_raw_{a}", f"u_ff_{a}", f"u_{a}"]
         for a, params in zip(AXES, first.params):
             header += [f"p{i}_{a}" for i in range(len(params))]
         header += ["failsafe", "latency_us", *LINK_COLUMNS]
         self._fh.write(",".join(header) + "\n")
-        n_float = 9 + 15 + sum(len(p) for p in first.params)
+        n_float = 9 + 18 + sum(len(p) for p in first.params)
         self._row_fmt = "%.4f,%.4f,%s," + "%.9g," * n_float + "%s,%s" + ",%d" * len(LINK_COLUMNS) + "\n"
         self._last_flush = time.monotonic()
 
@@ -105,7 +107,7 @@ class FlightLog:
             self._open(sample)
         row: list[Any] = [sample.t_s, sample.wall_s, sample.phase, *sample.pos, *sample.vel, *sample.ref]
         for i in range(3):
-            row += [sample.e[i], sample.edot[i], sample.s[i], sample.u_raw[i], sample.u[i]]
+            row += [sample.e[i], sample.edot[i], sample.s[i], sample.u_raw[i], sample.u_ff[i], sample.u[i]]
         for params in sample.params:
             row += params
         row += [sample.failsafe, "" if sample.latency_us is None else f"{sample.latency_us:.1f}", *sample.link]
@@ -144,7 +146,7 @@ class Recorder:
             t_s=st.t_m, wall_s=st.wall_s, phase=phase, pos=st.pos.pos_ned_m, vel=st.pos.vel_ned_mps,
             ref=st.ref, e=st.e, edot=st.edot, s=(s[0].s, s[1].s, s[2].s), u_raw=st.u_raw, u=sent,
             params=(s[0].params, s[1].params, s[2].params), failsafe="stale" if phase == Phase.STALE else "",
-            latency_us=latency_us, link=link_columns(self.counters()))
+            latency_us=latency_us, link=link_columns(self.counters()), u_ff=st.u_ff)
         self.log.add(sample)
         self.summary.add(sample)
 

@@ -17,16 +17,17 @@ ROOT = Path(__file__).resolve().parents[1]
 PLAN = ROOT / "configs" / "square.plan"
 
 
-def run_example(sitl, name: str, tmp_path: Path, *args: str) -> tuple[subprocess.CompletedProcess[str], np.ndarray]:
-    """Run ``examples/<name>`` against ``sitl``; the process and the positions of its controlled steps (NED m)."""
+def run_example(sitl, name: str, tmp_path: Path, *args: str, columns: tuple[str, ...] = ("x_m", "y_m", "z_m")
+                ) -> tuple[subprocess.CompletedProcess[str], np.ndarray]:
+    """Run ``examples/<name>`` against ``sitl``; the process and ``columns`` of its controlled steps' log rows."""
     cmd = [sys.executable, str(ROOT / "examples" / name), sitl.url, "--set", f'log.dir="{tmp_path}"', *args]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False, timeout=120)
     logs = list(tmp_path.glob("*.csv"))
     if len(logs) != 1:
-        return proc, np.zeros((0, 3))
+        return proc, np.zeros((0, len(columns)))
     with logs[0].open() as f:
         rows = [r for r in csv.DictReader(f) if r["phase"] == "control"]
-    return proc, np.array([[float(r["x_m"]), float(r["y_m"]), float(r["z_m"])] for r in rows])
+    return proc, np.array([[float(r[c]) for c in columns] for r in rows])
 
 
 def flown_and_landed(proc: subprocess.CompletedProcess[str], sitl) -> None:
@@ -37,10 +38,12 @@ def flown_and_landed(proc: subprocess.CompletedProcess[str], sitl) -> None:
 
 def test_the_figure8_example_flies_the_shape_and_lands(sitl_vehicle, tmp_path):
     sitl = sitl_vehicle(autopilot="px4", speed=3.0)
-    proc, flown = run_example(sitl, "figure8.py", tmp_path, "--size", "1.2", "0.6", "--period", "8")
+    proc, flown = run_example(sitl, "figure8.py", tmp_path, "--size", "1.2", "0.6", "--period", "8",
+                              columns=("x_m", "y_m", "z_m", "u_ff_x"))
     flown_and_landed(proc, sitl)
     north, east = np.ptp(flown[:, 0]), np.ptp(flown[:, 1])
     assert north == pytest.approx(1.2, abs=0.15) and east == pytest.approx(0.6, abs=0.15)
+    assert np.abs(flown[:, 3]).max() > 0.2          # the shape's velocity reached the log as the feed-forward
 
 
 def test_the_plan_file_example_passes_every_waypoint_within_20_cm(sitl_vehicle, tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -117,3 +118,16 @@ def test_flight_log_is_flushed_while_it_is_written(tmp_path: Path):
     assert rows[0][-5:] == ["lost", "dup_or_late", "malformed", "foreign", "rejected"]
     assert float(rows[-1][rows[0].index("x_m")]) == pytest.approx(0.4)
     flog.close()
+
+
+def test_the_feed_forward_is_logged_next_to_the_controller_output(tmp_path: Path):
+    path = tmp_path / "f.csv"
+    flog = FlightLog(path, flush_s=1e-6)
+    flog.add(replace(_sample(0.0, 0.1), u_raw=(0.25, 0.0, 0.0), u_ff=(0.5, -0.125, 0.0625), u=(0.75, -0.125, 0.0625)))
+    flog.close()
+    header, row = list(csv.reader(path.open()))
+    for a, ff in zip("xyz", (0.5, -0.125, 0.0625)):
+        i = header.index(f"u_ff_{a}")
+        assert header[i - 1] == f"u_raw_{a}" and header[i + 1] == f"u_{a}"
+        assert float(row[i]) == ff
+    assert float(row[header.index("u_raw_x")]) == 0.25 and float(row[header.index("u_x")]) == 0.75

@@ -131,7 +131,7 @@ class StepPipeline:
         pos, path = st.pos, self.path
         assert isinstance(path, ControlPath)
         out = path.step(pos.t_s, pos.pos_ned_m, pos.vel_ned_mps, st.t_m, self.reference, st.dt, estimate=False)
-        st.ref, st.e, st.edot, st.u_raw, st.u = out.ref, out.e, out.edot, out.u_raw, out.u
+        st.ref, st.e, st.edot, st.u_raw, st.u_ff, st.u = out.ref, out.e, out.edot, out.u_raw, out.u_ff, out.u
 
     def after(self, st: StepRecord, guard: Guard | None = None, *, check_runaway: bool = True) -> None:
         """The checks after the path (runaway unless the caller knows it passes; then ``guard``), the send and the

@@ -57,7 +57,8 @@ class StepRecord:
     In: the position, whether it is new, the step's time ``tick_s`` (loop clock, s: the position's time_boot_ms
     or the wall deadline), the vehicle's clock now ``now_v`` (s), the monotonic wall time ``wall_s`` (s, for the
     log only) and the flight's phase. Out: dt (s), mission time ``t_m`` (s), the reference (NED m), e (m),
-    edot (m/s), the controllers' output ``u_raw`` and the shaped setpoint ``u`` (NED m/s).
+    edot (m/s), the controllers' output ``u_raw``, the feed-forward ``u_ff`` (the path's ``PathStep.u_ff``) and
+    the shaped setpoint ``u`` (NED m/s).
     """
 
     pos: Position
@@ -72,4 +73,5 @@ class StepRecord:
     e: Vec3 = ZERO
     edot: Vec3 = ZERO
     u_raw: Vec3 = ZERO
+    u_ff: Vec3 = ZERO
     u: Vec3 = ZERO

@@ -33,8 +33,6 @@ from dataclasses import replace
 from pathlib import Path
 from types import TracebackType
 
-import numpy as np
-
 from esaf2c_offboard.config import AppConfig, Waypoint, load_config
 from esaf2c_offboard.flight import Flight, FlightResult
 from esaf2c_offboard.link import VehicleLink
@@ -207,8 +205,7 @@ class Vehicle:
             assert self._here is not None
             track = _FunctionTrack(reference, duration_s, self._here)
         await self._stage(lambda: self.flight.fly(track))
-        end = track.reference(track.duration_s)[0]
-        self._here = _vec(np.asarray(end))
+        self._here = track.reference(track.duration_s)[0]
 
     async def hold(self, duration_s: float) -> None:
         """Hold the last reference's point for ``duration_s`` s (mission time)."""

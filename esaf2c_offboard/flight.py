@@ -19,36 +19,27 @@ import logging
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any
 
 from esaf2c_offboard.config import AppConfig, MissionConfig
 from esaf2c_offboard.link import ARDUPILOT, VehicleLink
 from esaf2c_offboard.link.home import wait_for_home
 from esaf2c_offboard.link.mission_protocol import MissionDownloadError
 from esaf2c_offboard.link.telemetry import Position
-from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.log import FlightLog, FlightSummary, Recorder, Sample
 from esaf2c_offboard.metrics import LogHistogram
 from esaf2c_offboard.mission import Mission, PlanError, Route, mission_from_items
 from esaf2c_offboard.phases import Action, Phase
+from esaf2c_offboard.recovery import last_seen, recover
 from esaf2c_offboard.report import FlightReport
 from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepPipeline, StepRecord, Vec3
+from esaf2c_offboard.step.pipeline import Track
 from esaf2c_offboard.stepper import SoloStepper, Stepper
 from esaf2c_offboard.takeoff import Takeoff, TakeoffState
 
 log = logging.getLogger(__name__)
 #: a wait on the vehicle clock ends on the wall clock too, after its timeout (at the clock's speed) and this much
 WALL_SLACK_S = 5.0
-
-
-class Track(Protocol):
-    """What the step pipeline follows: a reference of mission time and its duration (a Mission, a take-off's)."""
-
-    duration_s: float
-
-    def reference(self, t_s: float) -> tuple[Vec3, Vec3]:
-        """Position (NED, m) and velocity (NED, m/s) at mission time ``t_s``."""
-        ...
 
 
 class FlightError(RuntimeError):
@@ -381,7 +372,7 @@ class Flight:
             if fs is None:
                 continue
             log.warning("failsafe: %s -> %s", fs.label, fs.action)
-            if await self._recover(fs):
+            if await recover(self, fs):
                 self.failsafe = None
                 continue
             return
@@ -394,68 +385,7 @@ class Flight:
             self.phase = Phase.RELEASED
         return self.vehicle.on_ground
 
-    # -- failsafe actions ------------------------------------------------------------------
-    async def _recover(self, fs: Failsafe) -> bool:
-        """Act on a failsafe; True when control resumes (the pilot handed the mode back)."""
-        autopilot = self.vehicle.autopilot
-        assert autopilot is not None
-        if fs.action in (Action.LAND, Action.EXIT):
-            return False
-        if fs.action == Action.WAIT:
-            return await self._wait_for_restarted_vehicle()
-        if fs.action == Action.HOLD:
-            self.phase = Phase.HOLD
-            await self.link.commands.set_mode(autopilot.hold_mode)
-        else:
-            log.warning("pilot took the vehicle (mode %s): no more setpoints", self.vehicle.mode)
-            self.phase = Phase.RELEASED
-        if not self.cfg.failsafe.resume_on_mode_return or self.signal is not None:
-            return False
-        return await self._wait_for_hand_back(self.cfg.failsafe.mode_return_wait_s)
-
-    async def _wait_for_restarted_vehicle(self) -> bool:
-        """``on_vehicle_restart = "wait"``: command nothing until the pilot hands the rebooted vehicle back.
-
-        The reboot reset the autopilot's message intervals, so they are asked for again. Control resumes only when
-        the pilot has armed it and handed OFFBOARD / GUIDED back; the app never arms a vehicle that rebooted.
-        Mission time resumes where the reboot stopped it, in the local frame the autopilot reports now.
-        """
-        assert self.vehicle.autopilot is not None and self.pipeline is not None
-        self.phase = Phase.RELEASED
-        log.warning("vehicle rebooted: commanding nothing until it is armed and %s is handed back",
-                    self.vehicle.autopilot.offboard_mode)
-        self.pipeline.vehicle_restarted()
-        await self.request_rates()
-        return self.signal is None and await self._wait_for_hand_back(self.cfg.failsafe.restart_wait_s)
-
-    async def _wait_for_hand_back(self, timeout_s: float) -> bool:
-        """Stream zero velocity (phase ``wait_mode``) until OFFBOARD / GUIDED is handed back, armed, with a fresh
-        position, in a HEARTBEAT newer than the wait's start; True then (phase ``control``), False after
-        ``timeout_s`` of vehicle time. PX4 accepts OFFBOARD only while setpoints stream."""
-        autopilot, pipeline = self.vehicle.autopilot, self.pipeline
-        assert autopilot is not None and pipeline is not None
-        self.phase = Phase.WAIT_MODE
-        log.info("waiting up to %g s for %s to be handed back", timeout_s, autopilot.offboard_mode)
-        mark = self.vehicle.heartbeat_wall_s
-        away = [self.vehicle.mode != autopilot.offboard_mode]  # already out of it (our HOLD, the pilot's mode)
-
-        def handed_back() -> bool:
-            if self.vehicle.heartbeat_wall_s <= mark:
-                return False
-            if self.vehicle.mode != autopilot.offboard_mode:
-                away[0] = True
-                return False
-            p = self.vehicle.position
-            fresh = p is not None and self.vehicle.now_s() - p.t_s <= self.cfg.failsafe.position_max_age_s
-            return away[0] and self.vehicle.armed and fresh
-
-        back = await self.wait_until(handed_back, timeout_s)
-        if back:
-            log.info("%s handed back: resuming control", autopilot.offboard_mode)
-            pipeline.resume()   # it hovered under the autopilot: nothing in flight, no derivative kick
-            self.phase = Phase.CONTROL
-        return back
-
+    # -- the landing -----------------------------------------------------------------------
     async def _land(self) -> bool:
         autopilot = self.vehicle.autopilot
         assert autopilot is not None
@@ -492,12 +422,8 @@ class Flight:
         return False
 
     def last_seen(self) -> str:
-        """What was last seen of the vehicle: mode, armed, altitude (m, up), landed state, the position's age (s)."""
-        v, p = self.vehicle, self.vehicle.position
-        state = DIALECT.enums["MAV_LANDED_STATE"].get(v.landed_state)
-        where = f"altitude {-p.pos_ned_m[2]:.2f} m, position {v.now_s() - p.t_s:.1f} s old" if p else "no position"
-        return (f"mode {v.mode or '?'}, armed {v.armed}, {where}, landed state "
-                f"{state.name if state else v.landed_state}")
+        """What was last seen of the vehicle (:func:`~esaf2c_offboard.recovery.last_seen`)."""
+        return last_seen(self.vehicle)
 
     async def _abort_on_ground_or_land(self) -> bool:
         """After an error or a signal: nothing to do before the app armed the vehicle (it exits at once); else land

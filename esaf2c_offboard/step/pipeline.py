@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from typing import Protocol
 
 from esaf2c_offboard.config import FailsafeConfig
 from esaf2c_offboard.control.path import ControlPath, VehiclePath
 from esaf2c_offboard.link.vehicle import VehicleState
-from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.phases import Action, Phase
 from esaf2c_offboard.step.checks import missed_deadlines, outside_fence, runaway
 from esaf2c_offboard.step.record import ZERO, Failsafe, FailsafeReason, StepRecord, Vec3
@@ -36,6 +36,16 @@ Record = Callable[[StepRecord, Vec3, "float | None", Phase], None]
 Guard = Callable[[StepRecord], bool]
 
 
+class Track(Protocol):
+    """What the pipeline follows: a reference of mission time and its length (a Mission, a take-off's, the API's)."""
+
+    duration_s: float
+
+    def reference(self, t_s: float) -> tuple[Vec3, Vec3]:
+        """Position (NED, m) and velocity (NED, m/s) at mission time ``t_s``."""
+        ...
+
+
 class StepPipeline:
     """The control steps of one vehicle following ``track`` (a take-off's reference, then the mission).
 
@@ -46,7 +56,7 @@ class StepPipeline:
     """
 
     def __init__(self, failsafe: FailsafeConfig, *, period_s: float, vehicle_clock: bool, vehicle: VehicleState,
-                 path: ControlPath | VehiclePath, track: Mission, send: Send, record: Record,
+                 path: ControlPath | VehiclePath, track: Track, send: Send, record: Record,
                  on_trip: Callable[[Failsafe], None]) -> None:
         self.failsafe = failsafe
         self.period_s = period_s
@@ -74,7 +84,7 @@ class StepPipeline:
         self._shift0: Vec3 = vehicle.reset_shift_ned_m
 
     # -- the sequencer's handles -----------------------------------------------------------
-    def follow(self, track: Mission) -> None:
+    def follow(self, track: Track) -> None:
         """Follow ``track`` from the next step on (the mission after the take-off's reference)."""
         self.track = track
         self.mission_done = False

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import csv
 import subprocess
 import sys
@@ -10,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from esaf2c_offboard.mission import mission_from_items
+from esaf2c_offboard.api import Vehicle
+from esaf2c_offboard.mission import Trajectory, TrajectoryError, mission_from_items
 from esaf2c_offboard.mission.plan import read_plan
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,3 +62,29 @@ def test_the_own_reference_example_flies_the_users_circle_and_lands(sitl_vehicle
     proc, flown = run_example(sitl, "own_reference.py", tmp_path, "--radius", "0.5", "--period", "10")
     flown_and_landed(proc, sitl)
     assert np.ptp(flown[:, 1]) == pytest.approx(1.0, abs=0.15)     # the circle's diameter east
+
+
+def test_the_api_refuses_an_infeasible_trajectory_holds_a_failing_function_and_lands_on_leaving(sitl_vehicle, tmp_path):
+    sitl = sitl_vehicle(autopilot="px4", speed=3.0)
+    fast = Trajectory.from_samples(np.array([0.0, 1.0]), np.array([[0.0, 0.0, -1.0], [5.0, 0.0, -1.0]]))
+
+    def nan_after_1s(t_s: float):
+        x = 0.3 * min(t_s, 1.0) if t_s < 1.0 else float("nan")
+        return (x, 0.0, -1.0), (0.3 if t_s < 1.0 else 0.0, 0.0, 0.0)
+
+    async def fly():
+        v = Vehicle.connect(sitl.url, overrides=[f'log.dir="{tmp_path}"'])
+        async with v:
+            await v.takeoff(1.0)
+            with pytest.raises(TrajectoryError, match="vehicle.max_vel_xy_mps"):
+                await v.follow(fast)
+            with pytest.raises(ValueError, match="duration_s"):
+                await v.follow(nan_after_1s)
+            await v.follow(nan_after_1s, duration_s=3.0)
+            held = v.position_ned_m
+        return v, held                                # left without land(): the block lands
+
+    v, held = asyncio.run(fly())
+    assert held is not None and held[0] == pytest.approx(0.3, abs=0.1)   # the last good point, x = 0.3 m
+    assert v.result.exit_code == 0 and v.result.landed
+    assert sitl.state().landed and not sitl.state().armed

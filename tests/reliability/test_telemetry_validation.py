@@ -14,6 +14,7 @@ from rel_helpers import Encoder, fly, udp_socket_queue, until, until_mission_tim
 from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link.autopilot import PX4
 from esaf2c_offboard.link.telemetry import LinkCounters, Position, PositionValidator
+from esaf2c_offboard.link.url import format_address
 
 MISSION = "mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=4.0}]"
 
@@ -24,7 +25,8 @@ def test_a_forger_on_another_port_with_the_vehicles_ids_changes_nothing_and_is_c
     flight: HEARTBEATs in other modes, LOCAL_POSITION_NED with NaN, 50 m away, and with a boot time back at 0.
     An autopilot heard before ours (system 7, ``link.target_system = 1``) and a second vehicle (system 2) too.
     The forger starts once the app has locked onto the vehicle: a forger heard first would win the lock (the
-    limit docs/reliability.md states; signing is the answer to that)."""
+    limit docs/reliability.md states; signing is the answer to that). A second source before arming is refused
+    (tests/test_link_identity.py) unless ``link.vehicle_address`` names the vehicle, as here."""
     sitl = sitl_vehicle(autopilot="px4", speed=2.0, rules={"prearm_delay_s": 0.0})
     forger = Encoder(1, 1)                     # claims to be our vehicle
     stranger = Encoder(7, 1)                   # an autopilot heard before ours
@@ -65,7 +67,8 @@ def test_a_forger_on_another_port_with_the_vehicles_ids_changes_nothing_and_is_c
         kernel_drops.append(udp_socket_queue(app_addr[1])[1])
 
     with caplog.at_level("INFO", logger="esaf2c_offboard"):
-        result, flight, _ = fly(sitl, ["link.target_system=1", MISSION], scenario)
+        result, flight, _ = fly(sitl, ["link.target_system=1", MISSION,
+                                       f'link.vehicle_address="{format_address(sitl.vehicle_address)}"'], scenario)
     c = result.summary["counters"]
     assert result.exit_code == 0 and result.failsafe is None and result.landed, result.exit_reason
     assert flight.link.target_system == 1 and sent["during"] == 60 * 7 and sent["before"] > 0

@@ -21,6 +21,7 @@ from typing import Any, NoReturn
 
 from esaf2c_offboard.config import AppConfig, ConfigError, dump_config, load_config
 from esaf2c_offboard.control import NAMES
+from esaf2c_offboard.extras import MissingExtra, require
 from esaf2c_offboard.flight import Flight, FlightResult
 from esaf2c_offboard.link import BACKENDS, FLAVOURS, PX4, VehicleLink
 from esaf2c_offboard.log import (
@@ -98,7 +99,9 @@ def make_link(cfg: AppConfig) -> VehicleLink:
     common: dict[str, Any] = {"source_system": cfg.link.source_system, "limits": cfg.vehicle.velocity_limits(),
                               "autopilot": cfg.link.autopilot, "target_system": cfg.link.target_system,
                               "max_jump_m": cfg.failsafe.max_jump_m,
-                              "confirm_samples": cfg.failsafe.position_confirm_samples}
+                              "confirm_samples": cfg.failsafe.position_confirm_samples,
+                              "vehicle_address": cfg.link.vehicle_address,
+                              "identity_window_s": cfg.link.identity_window_s}
     if cfg.link.backend == "mavsdk":
         from esaf2c_offboard.link.mavsdk_link import MavsdkLink
 
@@ -111,6 +114,14 @@ def make_link(cfg: AppConfig) -> VehicleLink:
                        accept_unsigned=cfg.link.accept_unsigned, heartbeat_hz=cfg.link.heartbeat_hz,
                        command_timeout_s=cfg.link.command_timeout_s, command_retries=cfg.link.command_retries,
                        **common)
+
+
+def flight_log_path(cfg: AppConfig) -> Path | None:
+    """The flight's CSV in ``log.dir``, named by the UTC time and the controller; None without ``log.dir``."""
+    if not cfg.log.dir:
+        return None
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+    return Path(cfg.log.dir) / f"flight-{stamp}-{cfg.controller.name}.csv"
 
 
 #: ``--sitl``'s speed-up of one vehicle when ``--speed`` is not given
@@ -131,10 +142,7 @@ async def fly(cfg: AppConfig, args: argparse.Namespace) -> FlightResult:
     """Open the link (and the SITL child with ``--sitl``), fly, close everything."""
     link = make_link(cfg)
     child: asyncio.subprocess.Process | None = None
-    path = None
-    if cfg.log.dir:
-        stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
-        path = Path(cfg.log.dir) / f"flight-{stamp}-{cfg.controller.name}.csv"
+    path = flight_log_path(cfg)
     flight = Flight(cfg, link, FlightLog(path, cfg.log.flush_s, keep_samples=bool(args.plot)))
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -245,6 +253,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.speed = SITL_SPEED
     if args.speed <= 0:
         parser.error(f"argument --speed: expected a positive number, got {args.speed:g}")
+    if args.plot:
+        try:
+            require("matplotlib", "study")
+        except MissingExtra as exc:
+            print(f"esaf2c-offboard: --plot: {exc}", file=sys.stderr)
+            return 2
     try:
         cfg = resolve_config(args)
     except ConfigError as exc:

@@ -111,10 +111,12 @@ class FlightLog:
         for params in sample.params:
             row += params
         row += [sample.failsafe, "" if sample.latency_us is None else f"{sample.latency_us:.1f}", *sample.link]
-        self._fh.write(self._row_fmt % tuple(row))  # %-formatting: a quarter of csv.writer's cost per row
+        fh = self._fh
+        assert fh is not None   # opened above
+        fh.write(self._row_fmt % tuple(row))  # %-formatting: a quarter of csv.writer's cost per row
         now = time.monotonic()
         if now - self._last_flush >= self.flush_s:
-            self._fh.flush()
+            fh.flush()
             self._last_flush = now
 
     def close(self) -> None:

@@ -32,6 +32,8 @@ class VehicleLink(Protocol):
 
     state: VehicleState
     commands: VehicleCommands
+    #: the vehicle's MAVLink system id once connected (0 before)
+    target_system: int
 
     async def open(self) -> None:
         """Bind or dial the transport, so the vehicle can be started against ``local_port``."""

@@ -24,6 +24,7 @@ import logging
 import math
 import time
 from dataclasses import replace
+from typing import cast
 
 import numpy as np
 
@@ -39,7 +40,7 @@ from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.home import wait_for_home
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.log import FlightLog
-from esaf2c_offboard.mission import MissionTable
+from esaf2c_offboard.mission import Mission, MissionTable
 from esaf2c_offboard.phases import Action, Phase
 from esaf2c_offboard.report import SwarmPlace
 from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepRecord
@@ -109,7 +110,7 @@ class Swarm:
         phases = fit_phases(n, settings.estimator.refit_s, settings.period_s)
         self.axis_controllers: list[BatchAxisController]
         if all(isinstance(c, FuzzyConfig) for c in configs) and len({(type(c), c.t_norm) for c in configs}) == 1:
-            self.axis_controllers = [BatchFuzzySlidingModeController.stacked(configs, n)]  # type: ignore[arg-type]
+            self.axis_controllers = [BatchFuzzySlidingModeController.stacked(configs, n)]
             self.path = BatchControlPath(settings, [[], [], []], n, fit_phase=phases,
                                          joint=[(slice(None), self.axis_controllers[0])])
         else:
@@ -303,7 +304,7 @@ class Swarm:
         shifts = [p.reference_shift() if p is not None else ZERO for p in pipelines]
         table = self._table
         if table is None or shifts != table.shifts or any(a is not b for a, b in zip(tracks, table.missions)):
-            table = self._table = MissionTable(tracks, shifts)
+            table = self._table = MissionTable(cast(list[Mission | None], tracks), shifts)   # a swarm flies Missions
         return table
 
     def avoid(self, pos: np.ndarray, vel: np.ndarray, u: np.ndarray, ask: np.ndarray, last: np.ndarray,
@@ -375,8 +376,8 @@ class Swarm:
 
         table = self._mission_table()
 
-        def reference(t_s: np.ndarray, ahead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            return table.reference(t_s[:, None] + ahead_s)
+        def reference(t_s: float | np.ndarray, ahead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return table.reference(np.asarray(t_s)[:, None] + ahead_s)
 
         self._rx_ns[idx] = [st.pos.rx_ns for _, st in steps]
         self._speed[idx] = [f.flight.vehicle.clock.speed for f, _ in steps]

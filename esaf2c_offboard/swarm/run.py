@@ -11,7 +11,7 @@ import datetime as dt
 import gc
 import math
 import signal
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Callable, Coroutine, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -57,12 +57,12 @@ def swarm_urls(cfg: AppConfig, n: int) -> list[str]:
             except ValueError as exc:
                 raise ConfigError(f"swarm.urls: {exc}") from None
         return list(cfg.swarm.urls)
-    u = parse_url(cfg.link.url)
-    if u.kind == "serial":
+    first = parse_url(cfg.link.url)
+    if first.kind == "serial":
         raise ConfigError("link.url: a serial link has no next ports; list each vehicle in swarm.urls")
-    if u.port + (n - 1) * cfg.swarm.port_step > 65535:
-        raise ConfigError(f"link.url: {n} vehicles from port {u.port} pass 65535")
-    return [str(replace(u, port=u.port + i * cfg.swarm.port_step)) for i in range(n)]
+    if first.port + (n - 1) * cfg.swarm.port_step > 65535:
+        raise ConfigError(f"link.url: {n} vehicles from port {first.port} pass 65535")
+    return [str(replace(first, port=first.port + i * cfg.swarm.port_step)) for i in range(n)]
 
 
 def vehicle_count(cfg: AppConfig, vehicles: int | None) -> int:
@@ -74,7 +74,7 @@ def vehicle_count(cfg: AppConfig, vehicles: int | None) -> int:
 
 async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[AppConfig], VehicleLink],
                     log_dir: str | None = None,
-                    scenario: Callable[[Swarm], Awaitable[None]] | None = None,
+                    scenario: Callable[[Swarm], Coroutine[Any, Any, None]] | None = None,
                     keep_samples: bool = False) -> SwarmResult:
     """Fly every vehicle at once (links already reachable at ``urls``); Ctrl-C / SIGTERM land all.
 
@@ -104,7 +104,7 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
         # vehicle's latency; in flight they scan only what the flight made.
         gc.freeze()
         clock = asyncio.create_task(swarm.run_clock())
-        side = asyncio.create_task(scenario(swarm)) if scenario else None
+        side: asyncio.Task[None] | None = asyncio.create_task(scenario(swarm)) if scenario else None
         results = list(await asyncio.gather(*(f.run() for f in swarm.flights)))
         if side is not None:
             if side.done() and not side.cancelled() and side.exception() is not None:

@@ -108,3 +108,39 @@ def test_vehicle_clock_measures_the_speed_up_and_extrapolates_only_after_silence
     assert clock.now(0.30) == last_v  # within the grace: the newest timestamp
     # past the grace: extrapolated from the newest message's arrival, so its age is never underestimated
     assert math.isclose(clock.now(0.29 + 0.05 + 0.1), last_v + 0.15 * k, rel_tol=1e-9)
+
+
+def _feed(clock: VehicleClock, vehicle_s: float, wall_s: float, k: float, duration_s: float) -> tuple[float, float]:
+    """Messages every 10 ms of wall time for ``duration_s`` with the vehicle ``k`` times faster; the last reading."""
+    for _ in range(round(duration_s / 0.01)):
+        vehicle_s += k * 0.01
+        wall_s += 0.01
+        clock.observe(vehicle_s, wall_s)
+    return vehicle_s, wall_s
+
+
+def test_vehicle_clock_keeps_its_speed_through_a_simulator_pause_then_times_a_link_cut_at_it():
+    clock = VehicleClock()
+    v, w = _feed(clock, 0.0, 0.0, 10.0, 3.0)
+    assert math.isclose(clock.speed, 10.0, rel_tol=1e-6)
+    w += 1.5                                 # the SITL paused 1.5 s (waited for the app, or was descheduled)
+    v, w = _feed(clock, v, w, 10.0, 0.25)    # one window spans the pause: 2.5 sim s in 1.75 wall s
+    assert math.isclose(clock.speed, 10.0, rel_tol=1e-6)
+    # then the link is cut: 2 s of vehicle time pass in 0.2 s of wall time, not 1.4 s at the paused ratio
+    assert clock.now(w + 0.2) == pytest.approx(v + 2.0, rel=1e-6)
+
+
+def test_vehicle_clock_follows_a_lasting_change_of_speed_within_its_history():
+    clock = VehicleClock()
+    v, w = _feed(clock, 0.0, 0.0, 10.0, 3.0)
+    v, w = _feed(clock, v, w, 2.0, 0.6)
+    assert math.isclose(clock.speed, 10.0, rel_tol=1e-6)   # three slow windows of nine: outvoted
+    _feed(clock, v, w, 2.0, 0.6)
+    assert math.isclose(clock.speed, 2.0, rel_tol=1e-6)    # six of nine: the new pace
+
+
+def test_vehicle_clock_outvotes_a_catch_up_burst_after_a_pause():
+    clock = VehicleClock()
+    v, w = _feed(clock, 0.0, 0.0, 5.0, 2.0)
+    v, w = _feed(clock, v, w, 50.0, 0.2)     # the SITL replays a backlog ten times faster
+    assert math.isclose(clock.speed, 5.0, rel_tol=1e-6)

@@ -7,6 +7,8 @@ times are the vehicle's ``time_boot_ms`` in seconds. Every rejection is counted.
 from __future__ import annotations
 
 import math
+import statistics
+from collections import deque
 from dataclasses import dataclass, field
 
 from esaf2c_offboard.control.limits import VelocityLimits  # noqa: F401 - the link's last guard holds these
@@ -173,24 +175,35 @@ class VehicleClock:
     """The vehicle's time (s) between its timestamps, extrapolated with the measured speed.
 
     A SITL running K times faster than real time advances its ``time_boot_ms`` K times
-    faster than the wall clock; ``speed`` estimates K from timestamps at least
-    ``window_s`` of wall time apart (clamped to [0.1, 1000]), so timeouts measured on
-    this clock mean vehicle seconds even when no message arrives. While messages flow the
-    clock reads the newest timestamp; it extrapolates only after ``grace_s`` of wall-time
-    silence, so scheduling jitter of a sped-up simulator is not mistaken for lost time;
-    past the grace it extrapolates from the newest message's arrival, so the age of that
-    message (and the stale-position failsafe) is never underestimated.
+    faster than the wall clock; ``speed`` estimates K so that timeouts measured on this clock
+    mean vehicle seconds even when no message arrives. Each window of at least ``window_s``
+    of wall time gives one ratio of vehicle time to wall time (clamped to [0.1, 1000]); ``speed``
+    is the median of the last ``windows`` of them. Decision: a median, not the newest window, so
+    a pause of the simulator (it waited for a slow app, or was descheduled), which gives one low
+    window however long it was, and the catch-up after it, one high window, do not move the speed:
+    up to ``windows // 2`` such windows in the history are outvoted, and a link cut that follows
+    them is still timed at the simulator's real pace. A lasting change of pace is followed after
+    ``windows // 2 + 1`` windows (1 s of wall time by default). While messages flow the clock reads the newest
+    timestamp; it extrapolates only after ``grace_s`` of wall-time silence, so scheduling jitter
+    of a sped-up simulator is not mistaken for lost time; past the grace it extrapolates from
+    the newest message's arrival, so the age of that message (and the stale-position failsafe)
+    is never underestimated.
     """
 
     window_s: float = 0.2
+    windows: int = 9
     grace_s: float = 0.05
     speed: float = 1.0
     _vehicle_s: float | None = None
     _wall_s: float = 0.0
     _anchor: tuple[float, float] | None = field(default=None, repr=False)
+    _ratios: deque[float] = field(default_factory=deque, repr=False)
 
     def observe(self, vehicle_s: float, wall_s: float) -> None:
-        """Record that the vehicle's clock read ``vehicle_s`` at wall time ``wall_s``."""
+        """Record that the vehicle's clock read ``vehicle_s`` at wall time ``wall_s``.
+
+        A step back of more than 1 s (the vehicle restarted) starts a new window, the history kept.
+        """
         if self._vehicle_s is not None and vehicle_s < self._vehicle_s - 1.0:
             self._anchor = None
         self._vehicle_s, self._wall_s = vehicle_s, wall_s
@@ -198,8 +211,11 @@ class VehicleClock:
             self._anchor = (vehicle_s, wall_s)
             return
         dv, dw = vehicle_s - self._anchor[0], wall_s - self._anchor[1]
-        if dw >= self.window_s and dv > 0.0:
-            self.speed = min(max(dv / dw, 0.1), 1000.0)
+        if dw >= self.window_s and dv >= 0.0:
+            self._ratios.append(min(max(dv / dw, 0.1), 1000.0))
+            while len(self._ratios) > self.windows:
+                self._ratios.popleft()
+            self.speed = statistics.median(self._ratios)
             self._anchor = (vehicle_s, wall_s)
 
     @property

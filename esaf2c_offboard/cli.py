@@ -121,7 +121,8 @@ def sitl_command(port: int, args: argparse.Namespace) -> list[str]:
     """The ``esaf2c-sitl`` child process that sends to our UDP ``port`` (as PX4 SITL sends to 14540)."""
     speed = args.speed if args.speed is not None else SITL_SPEED
     cmd = [sys.executable, "-m", "sim_bridge.sitl", "--autopilot", args.sitl_autopilot,
-           "--speed", f"{speed:g}", "--port", str(port), "--local-port", "0", "--seed", str(args.seed)]
+           "--speed", f"{speed:g}", "--pace", "app", "--port", str(port), "--local-port", "0",
+           "--seed", str(args.seed)]
     if not args.no_gusts:
         cmd.append("--gusts")
     return cmd

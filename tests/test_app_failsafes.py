@@ -125,7 +125,7 @@ def test_sigterm_lands_waits_until_landed_and_writes_log_and_summary(sitl_vehicl
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
-        sitl.wait_until(lambda st: st.armed and st.alt_m > 0.5, 30.0)
+        sitl.wait_until(lambda st: st.armed and st.alt_m > 0.5, 60.0)   # the app starts in wall time: slow when loaded
         csv = next(tmp_path.glob("flight-*.csv"))
         time.sleep(0.3)
         rows_before = csv.read_text().count("\n")

@@ -8,15 +8,15 @@ import sys
 
 import pytest
 
-from sim_bridge.sitl.pytest_plugin import free_udp_port
 from sim_bridge.sitl.cli import build_parser, main
+from sim_bridge.sitl.pytest_plugin import free_udp_port
 
 FLAGS = ["--config", "--autopilot", "--bind", "--port", "--local-port", "--remote", "--gcs", "--gcs-port",
-         "--gcs-local-port", "--speed", "--seed", "--environment", "--gusts", "--turbulence", "--noise",
+         "--gcs-local-port", "--speed", "--pace", "--seed", "--environment", "--gusts", "--turbulence", "--noise",
          "--vehicle", "--signing-key", "--home",
          "--rate", "--loss", "--delay", "--jitter", "--duplicate", "--reorder", "--prearm-delay",
-         "--offboard-loss-timeout", "--offboard-loss-action", "--guided-timeout", "--system-id", "--vehicles", "--duration",
-         "--verbose"]
+         "--offboard-loss-timeout", "--offboard-loss-action", "--guided-timeout", "--system-id", "--vehicles",
+         "--duration", "--verbose"]
 
 
 def test_help_documents_every_flag(capsys) -> None:

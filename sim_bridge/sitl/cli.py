@@ -11,7 +11,7 @@ from dataclasses import fields, replace
 from typing import NoReturn
 
 from esaf2c_offboard.tomlconfig import merge
-from sim_bridge.sitl.config import STREAMS, SitlConfig, config_from_mapping, load_sitl_config, sitl_document
+from sim_bridge.sitl.config import PACES, STREAMS, SitlConfig, config_from_mapping, load_sitl_config, sitl_document
 from sim_bridge.sitl.faults import LinkFaults
 from sim_bridge.sitl.server import Sitl
 from sim_bridge.sitl.swarm import SwarmSitl
@@ -48,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="UDP port the GCS link binds (default 18570; 0 or taken = any free port)")
     p.add_argument("--speed", type=float, metavar="K",
                    help="real-time factor K: sim runs K times faster than real time (default 1)")
+    p.add_argument("--pace", choices=PACES,
+                   help="wall: the plant follows K x wall time (default); app: it also waits, up to pace_timeout_s, "
+                        "for the app's setpoint after each position it sent (as PX4's lockstep)")
     p.add_argument("--seed", type=int, metavar="N", help="seed of the disturbances and of the link faults (default 0)")
     p.add_argument("--environment", metavar="PATH",
                    help="environment TOML (wind, ground effect, noise), as the study's")
@@ -90,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: flags that set a key of the [sitl] table
 _SITL_FLAGS = ("autopilot", "bind_host", "local_port", "remote_host", "remote_port", "gcs", "gcs_local_port",
-               "gcs_remote_port", "speed", "seed", "environment", "vehicle", "signing_key", "system_id")
+               "gcs_remote_port", "speed", "pace", "seed", "environment", "vehicle", "signing_key", "system_id")
 #: flags that set a key of the flown flavour's rules table
 _RULE_FLAGS = ("prearm_delay_s", "offboard_loss_timeout_s", "offboard_loss_action", "guided_timeout_s")
 

@@ -23,6 +23,8 @@ from sim_bridge.world.params import VehicleParams
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sitl.toml"
 
 MAX_STREAM_HZ = 250.0
+#: what paces the plant (``SitlConfig.pace``)
+PACES = ("wall", "app")
 _HZ: Limits = {"lo": 0.0, "hi": MAX_STREAM_HZ}
 
 
@@ -89,8 +91,9 @@ class SwarmSpawn:
     spacing_m: float = option(4.0, 0.5, 1000.0, doc="grid spacing of the spawn points, m")
     columns: int = option(0, 0, 500, doc="spawn grid columns; 0 = ceil(sqrt(vehicles))")
     gust_front_mps: float = option(5.0, 0.1, 100.0, doc="speed a gust front crosses the swarm at, m/s")
-    batch_from: int = option(20, 1, 501, doc="swarms this large step one numpy batch plant (501 = never); the measured "
-                             "crossover: a step of 10 vehicles costs 0.6 ms scalar, 1.4 ms batched; of 50, 2.6 ms and 0.9 ms")
+    batch_from: int = option(20, 1, 501, doc="swarms this large step one numpy batch plant (501 = never); the "
+                             "measured crossover: a step of 10 vehicles costs 0.6 ms scalar, 1.4 ms batched; of 50, "
+                             "2.6 ms and 0.9 ms")
 
     def __post_init__(self) -> None:
         validate(self)
@@ -120,6 +123,10 @@ class SitlConfig:
     gcs_remote_port: int = _sitl(14550, 1, 65535)
     speed: float = _sitl(1.0, 0.01, 1000.0, doc="sim seconds per wall second")
     lockstep: bool = _sitl(False, doc="advance only when told (SitlHandle.step)")
+    pace: str = _sitl("wall", choices=PACES, doc="'wall': the plant follows speed x wall time; 'app': it also waits "
+                      "for the app's setpoint after each position it sent (docs/sitl.md, Time)")
+    pace_timeout_s: float = _sitl(0.05, 0.001, 10.0, doc="pace = 'app': wall s to wait for the app's answer before "
+                                  "the sim runs on by the wall clock until the app's next setpoint")
     control_dt_s: float = _sitl(0.01, 0.001, 0.05, doc="control step of autopilot and plant, s")
     seed: int = _sitl(0, 0, doc="disturbances and link faults")
     environment: str | EnvironmentConfig = _sitl("", doc="environment TOML; '' = the plant's defaults")

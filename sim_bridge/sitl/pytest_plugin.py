@@ -39,19 +39,20 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
 
 
 def make_sitl_config(autopilot: str = "px4", speed: float = 10.0, lockstep: bool = False, seed: int = 0,
-                     env: str | EnvironmentConfig = "", vehicle: str | VehicleParams = "",
+                     pace: str = "app", env: str | EnvironmentConfig = "", vehicle: str | VehicleParams = "",
                      faults: LinkFaults | None = None,
                      signing_key: bytes | None = None, rules: dict[str, Any] | None = None,
                      **overrides: Any) -> SitlConfig:
     """A SITL config on free 127.0.0.1 ports; ``env``/``vehicle`` are TOML paths or config objects,
-    ``rules`` overrides autopilot timings (e.g. prearm_delay_s)."""
+    ``rules`` overrides autopilot timings (e.g. prearm_delay_s). ``pace`` is "app" (``SitlConfig.pace``): a test's
+    flight does not depend on the machine's load; a test client that sends no setpoint sees the wall-clock pace."""
     from sim_bridge.autopilot.rules import VehicleRules
     from sim_bridge.sitl.config import SitlConfig
     from sim_bridge.sitl.faults import LinkFaults
 
     cfg = SitlConfig(autopilot=autopilot, bind_host="127.0.0.1", local_port=0, remote_host="127.0.0.1",
                      remote_port=free_udp_port(), gcs_local_port=0, gcs_remote_port=free_udp_port(),
-                     speed=speed, lockstep=lockstep, seed=seed, environment=env, vehicle=vehicle,
+                     speed=speed, lockstep=lockstep, pace=pace, seed=seed, environment=env, vehicle=vehicle,
                      faults=faults or LinkFaults(), signing_key=signing_key,
                      **{autopilot: VehicleRules.for_autopilot(autopilot, **(rules or {}))})
     return replace(cfg, **overrides)

@@ -4,8 +4,9 @@ Like PX4 SITL it binds a local UDP port, sends its streams to 127.0.0.1:14540 (t
 port) and answers whoever talks to it; ``gcs`` adds a second link to 14550. Every timestamp it
 sends (time_boot_ms, time_usec, TIMESYNC) is sim time since its boot, and every timer runs on
 sim time. The plant advances in fixed control steps, K times faster than real time (``speed``),
-or only when told to (``lockstep``). Link faults (loss, delay, jitter, duplication, reordering)
-are seeded and counted, in sim seconds. ``handle.SitlHandle`` runs it in a background thread.
+paced by the app's answers too (``pace = "app"``, :meth:`Sitl.run`), or only when told to
+(``lockstep``). Link faults (loss, delay, jitter, duplication, reordering) are seeded and counted,
+in sim seconds. ``handle.SitlHandle`` runs it in a background thread.
 """
 
 from __future__ import annotations
@@ -33,11 +34,17 @@ from sim_bridge.world.params import VehicleParams, load_vehicle_params
 
 log = logging.getLogger(__name__)
 
+_LOCAL_POSITION_NED = DIALECT.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_PACED_BEHAVIOURS = ("offboard", "guided")
+_SETPOINT_HANDLER = RECEIVERS[DIALECT.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED]
+
 #: sim s the real-time loop steps before it reads its sockets again when it is behind
 CATCH_UP_BATCH_S = 0.02
 #: sim s behind ``speed`` x wall time beyond which the backlog is dropped, not replayed (an ``overrun``): half
 #: PX4's COM_OF_LOSS_T, so a replay never ages a setpoint stream past it; a drop makes the sim's clock pause
 MAX_LAG_S = 0.5
+#: wall s between looks at the stop event while the sim waits for the app's answer (``pace = "app"``)
+STOP_POLL_S = 0.05
 
 
 def steps_due(t_s: float, target_s: float, dt_s: float) -> int:
@@ -106,6 +113,13 @@ class Sitl:
         self.endpoints: list[Endpoint] = []
         self._speed = float(config.speed)
         self._rebase = True
+        self._sent_now = 0   # datagrams sent at once (not dropped or delayed by the outgoing faults)
+        #: pace = "app": set when an answer comes (the run loop waits on it); a swarm shares the swarm's
+        self.pace_wake = asyncio.Event()
+        #: pace = "app": a setpoint came since the last pace timeout, so positions sent are waited on
+        self.pace_engaged = False
+        #: pace = "app": a LOCAL_POSITION_NED went out (at once, to a peer) and no answer has come since
+        self.pace_awaiting = False
 
     # ------------------------------------------------------------ lifecycle
     async def open(self) -> None:
@@ -196,6 +210,19 @@ class Sitl:
         beyond ``MAX_LAG_S`` (counted in ``overruns``): replaying a long stall at once would age
         every peer's stream by it in no wall time at all, and trip the offboard-loss failsafe on
         setpoints that were sent on time.
+
+        ``pace = "app"`` (as PX4's lockstep with its simulator): once the app streams setpoints, in OFFBOARD or
+        GUIDED (where it commands the vehicle; a reboot or a mode change ends the pacing at once), a step
+        after a LOCAL_POSITION_NED went out waits until the app has answered it, so the app's latency in
+        sim time is set by the loop, not by the machine's load. Decisions: an answer is a parsed
+        SET_POSITION_TARGET_LOCAL_NED, or any datagram the incoming faults drop or delay (its fate is the
+        test's); only positions sent at once count (not those the outgoing faults drop or delay). The wait
+        is bounded by ``pace_timeout_s`` of wall time (counted in ``pace_timeouts``): then the sim runs on by
+        the wall clock alone until the app's next setpoint, so a silent app (a link cut, a stale test, an
+        app that stopped) still sees time pass at K. Its default, 50 ms, is the app's ``VehicleClock.grace_s``:
+        the app's clock stands still for that long without messages, so a wait the app does not answer
+        never shows in its clock as vehicle time the sim did not fly. The waited wall time is not caught up.
+        Extra answers (two setpoints for one position) let the next step go early; the app sends one per position.
         """
         loop = asyncio.get_running_loop()
         dt = self.config.control_dt_s
@@ -207,8 +234,16 @@ class Sitl:
             target = sim0 + (loop.time() - wall0) * self._speed
             if until_s is not None:
                 target = min(target, until_s + 0.5 * dt)   # to the step nearest until_s
+            paced = False
             for _ in range(min(steps_due(self.t_s, target, dt), batch)):
+                if self.pace_pending():
+                    paced = True
+                    break
                 self.step()
+            if paced:
+                await self._await_answer(stop)
+                wall0, sim0 = loop.time() - dt / self._speed, self.t_s   # the next step is due now
+                continue
             if target - self.t_s > MAX_LAG_S:
                 if not self.counters["overruns"]:
                     log.info("the sim fell %.2f s behind speed x%g: backlog dropped (each time counted in overruns)",
@@ -221,6 +256,41 @@ class Sitl:
                 continue
             try:
                 await asyncio.wait_for(stop.wait(), timeout=wait)
+            except TimeoutError:
+                pass
+
+    # ------------------------------------------------------------ pace = "app"
+    def pace_pending(self) -> bool:
+        """True while the next step waits for the app's answer to the last position (``pace = "app"``): only in
+        OFFBOARD or GUIDED, the modes where an app answers positions with setpoints."""
+        return self.pace_engaged and self.pace_awaiting and self.vehicle.mode.behaviour in _PACED_BEHAVIOURS
+
+    def pace_give_up(self) -> None:
+        """The app did not answer within ``pace_timeout_s``: run on by the wall clock until its next setpoint."""
+        self.pace_engaged = False
+
+    def pace_answered(self, setpoint: bool) -> None:
+        """An answer came (``setpoint``: a SET_POSITION_TARGET_LOCAL_NED, which engages the pacing)."""
+        if self.config.pace != "app":
+            return
+        self.pace_awaiting = False
+        self.pace_engaged = self.pace_engaged or setpoint
+        self.pace_wake.set()
+
+    async def _await_answer(self, stop: asyncio.Event) -> None:
+        """Wait until :meth:`pace_pending` clears, ``stop`` is set or ``pace_timeout_s`` of wall time passed."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.config.pace_timeout_s
+        self.counters["pace_waits"] += 1
+        while self.pace_pending() and not stop.is_set():
+            left = deadline - loop.time()
+            if left <= 0.0:
+                self.counters["pace_timeouts"] += 1
+                self.pace_give_up()
+                return
+            self.pace_wake.clear()
+            try:
+                await asyncio.wait_for(self.pace_wake.wait(), timeout=min(left, STOP_POLL_S))
             except TimeoutError:
                 pass
 
@@ -263,7 +333,10 @@ class Sitl:
         for ep in self.endpoints:
             for mid, interval in ep.intervals.items():
                 if interval > 0.0 and ep.next_t[mid] <= self.t_s + 1e-9:
+                    sent = self._sent_now
                     self.send_message(ep, mid)
+                    if mid == _LOCAL_POSITION_NED and self._sent_now > sent and self.config.pace == "app":
+                        self.pace_awaiting = True
                     nxt = ep.next_t[mid] + interval
                     ep.next_t[mid] = nxt if nxt > self.t_s + 1e-9 else self.t_s + interval
 
@@ -298,6 +371,7 @@ class Sitl:
             for release in self.tx_faults.plan(self.t_s):
                 if release <= self.t_s:
                     ep.send_to(buf, peer)
+                    self._sent_now += 1
                 else:
                     self._schedule(release, lambda ep=ep, peer=peer: ep.send_to(buf, peer))
 
@@ -317,7 +391,10 @@ class Sitl:
         """One received datagram: learn the peer, pass it through the incoming faults, then parse it."""
         self.counters["rx_datagrams"] += 1
         ep.learn(addr)
-        for release in self.rx_faults.plan(self.t_s):
+        plan = self.rx_faults.plan(self.t_s)
+        if plan != [self.t_s]:
+            self.pace_answered(setpoint=False)   # dropped, delayed or doubled: the faults decide, the app answered
+        for release in plan:
             if release <= self.t_s:
                 self._parse(ep, data)
             else:
@@ -354,6 +431,8 @@ class Sitl:
             if handler is None:
                 self.counters["rx_ignored"] += 1
                 continue
+            if handler is _SETPOINT_HANDLER:
+                self.pace_answered(setpoint=True)
             try:
                 handler(self, ep, msg)
             except (ValueError, OverflowError, TypeError) as exc:

@@ -13,6 +13,7 @@ each gust reaching a vehicle when its front, travelling along the gust's horizon
 
 from __future__ import annotations
 
+import asyncio
 import math
 from collections.abc import Sequence
 from dataclasses import replace
@@ -213,6 +214,9 @@ class SwarmSitl(Sitl):
         self._speed = float(config.speed)
         self._rebase = True
         self._yaw_sp = np.zeros(n)
+        self.pace_wake = asyncio.Event()
+        for v in self.vehicles:
+            v.pace_wake = self.pace_wake
 
     async def open(self) -> None:
         """Bind every vehicle's sockets."""
@@ -236,6 +240,16 @@ class SwarmSitl(Sitl):
             for k, c in v.all_counters().items():
                 total[k] = total.get(k, 0) + c
         return total
+
+    def pace_pending(self) -> bool:
+        """True while any vehicle's app has not answered its last position (``pace = "app"``)."""
+        return any(v.pace_pending() for v in self.vehicles)
+
+    def pace_give_up(self) -> None:
+        """The apps that did not answer in time: their vehicles run on by the wall clock until their next setpoint."""
+        for v in self.vehicles:
+            if v.pace_pending():
+                v.pace_give_up()
 
     def state(self, i: int = 0) -> SitlSnapshot:  # type: ignore[override]
         """Vehicle ``i`` now (its local NED frame)."""

@@ -45,6 +45,10 @@ CATCH_UP_BATCH_S = 0.02
 MAX_LAG_S = 0.5
 #: wall s between looks at the stop event while the sim waits for the app's answer (``pace = "app"``)
 STOP_POLL_S = 0.05
+#: pace = "app": wall s since the newest answer within which the app counts as pacing the sim
+PACE_ACTIVE_S = 0.1
+#: pace = "app": wall s over which the pace kept with the app is measured
+PACE_WINDOW_S = 0.5
 
 
 def steps_due(t_s: float, target_s: float, dt_s: float) -> int:
@@ -120,6 +124,8 @@ class Sitl:
         self.pace_engaged = False
         #: pace = "app": a LOCAL_POSITION_NED went out (at once, to a peer) and no answer has come since
         self.pace_awaiting = False
+        self._pace_last_answer_s = -math.inf
+        self._free_speed = self._speed   # the pace kept with the app (sim s per wall s), run at when it is silent
 
     # ------------------------------------------------------------ lifecycle
     async def open(self) -> None:
@@ -173,7 +179,7 @@ class Sitl:
         """Change the real-time factor K (sim seconds per wall second)."""
         if not (math.isfinite(speed) and 0.01 <= speed <= 1000.0):
             raise ValueError(f"speed must be in [0.01, 1000], got {speed!r}")
-        self._speed = float(speed)
+        self._speed = self._free_speed = float(speed)
         self._rebase = True
 
     def reboot(self) -> None:
@@ -222,16 +228,34 @@ class Sitl:
         app that stopped) still sees time pass at K. Its default, 50 ms, is the app's ``VehicleClock.grace_s``:
         the app's clock stands still for that long without messages, so a wait the app does not answer
         never shows in its clock as vehicle time the sim did not fly. The waited wall time is not caught up.
+        While no answer came for ``PACE_ACTIVE_S`` (the app is silent, or the link cut), the sim runs at the
+        pace it kept with the app over the last ``PACE_WINDOW_S`` window (at most K), not at K: that is the
+        speed the app's clock measured, so a stale-position or link-loss timer in the app runs as fast as the
+        sim's, however slow the load made the paced flight.
         Extra answers (two setpoints for one position) let the next step go early; the app sends one per position.
         """
         loop = asyncio.get_running_loop()
         dt = self.config.control_dt_s
         batch = max(1, round(CATCH_UP_BATCH_S / dt))
         wall0 = sim0 = 0.0
+        scale = self._speed
+        window: tuple[float, float] | None = None   # (wall s, sim s) where the newest paced window began
         while not stop.is_set() and (until_s is None or self.t_s < until_s - 0.5 * dt):
+            now = loop.time()
+            paced_now = self.config.pace == "app" and now - self.pace_last_answer_s() <= PACE_ACTIVE_S
+            if paced_now and window is None:
+                window = (now, self.t_s)
+            elif paced_now and window is not None and now - window[0] >= PACE_WINDOW_S:
+                self._free_speed = min(max((self.t_s - window[1]) / (now - window[0]), 0.01), self._speed)
+                window = (now, self.t_s)
+            elif not paced_now:
+                window = None
+            want = self._speed if paced_now else min(self._free_speed, self._speed)
+            if want != scale:
+                scale, self._rebase = want, True
             if self._rebase:
-                wall0, sim0, self._rebase = loop.time(), self.t_s, False
-            target = sim0 + (loop.time() - wall0) * self._speed
+                wall0, sim0, self._rebase = now, self.t_s, False
+            target = sim0 + (now - wall0) * scale
             if until_s is not None:
                 target = min(target, until_s + 0.5 * dt)   # to the step nearest until_s
             paced = False
@@ -242,15 +266,15 @@ class Sitl:
                 self.step()
             if paced:
                 await self._await_answer(stop)
-                wall0, sim0 = loop.time() - dt / self._speed, self.t_s   # the next step is due now
+                wall0, sim0 = loop.time() - dt / scale, self.t_s   # the next step is due now
                 continue
             if target - self.t_s > MAX_LAG_S:
                 if not self.counters["overruns"]:
                     log.info("the sim fell %.2f s behind speed x%g: backlog dropped (each time counted in overruns)",
-                             target - self.t_s, self._speed)
+                             target - self.t_s, scale)
                 self.counters["overruns"] += 1
                 self._rebase = True
-            wait = (self.t_s + dt - target) / self._speed
+            wait = (self.t_s + dt - target) / scale
             if wait <= 0.0:
                 await asyncio.sleep(0)          # still behind: read the sockets, then the next batch
                 continue
@@ -265,6 +289,10 @@ class Sitl:
         OFFBOARD or GUIDED, the modes where an app answers positions with setpoints."""
         return self.pace_engaged and self.pace_awaiting and self.vehicle.mode.behaviour in _PACED_BEHAVIOURS
 
+    def pace_last_answer_s(self) -> float:
+        """Loop time (wall s) of the newest answer to a position the sim waited for (-inf: none yet)."""
+        return self._pace_last_answer_s
+
     def pace_give_up(self) -> None:
         """The app did not answer within ``pace_timeout_s``: run on by the wall clock until its next setpoint."""
         self.pace_engaged = False
@@ -273,6 +301,8 @@ class Sitl:
         """An answer came (``setpoint``: a SET_POSITION_TARGET_LOCAL_NED, which engages the pacing)."""
         if self.config.pace != "app":
             return
+        if self.pace_pending():
+            self._pace_last_answer_s = asyncio.get_running_loop().time()
         self.pace_awaiting = False
         self.pace_engaged = self.pace_engaged or setpoint
         self.pace_wake.set()

@@ -211,7 +211,7 @@ class SwarmSitl(Sitl):
         self.config = config
         self.counters = self.vehicles[0].counters
         self.t_s = self.batch.t_s
-        self._speed = float(config.speed)
+        self._speed = self._free_speed = float(config.speed)
         self._rebase = True
         self._yaw_sp = np.zeros(n)
         self.pace_wake = asyncio.Event()
@@ -244,6 +244,10 @@ class SwarmSitl(Sitl):
     def pace_pending(self) -> bool:
         """True while any vehicle's app has not answered its last position (``pace = "app"``)."""
         return any(v.pace_pending() for v in self.vehicles)
+
+    def pace_last_answer_s(self) -> float:
+        """Loop time (wall s) of the newest answer on any vehicle to a position the sim waited for."""
+        return max(v.pace_last_answer_s() for v in self.vehicles)
 
     def pace_give_up(self) -> None:
         """The apps that did not answer in time: their vehicles run on by the wall clock until their next setpoint."""

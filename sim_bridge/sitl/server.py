@@ -225,7 +225,7 @@ class Sitl:
         test's); only positions sent at once count (not those the outgoing faults drop or delay). The wait
         is bounded by ``pace_timeout_s`` of wall time (counted in ``pace_timeouts``): then the sim runs on by
         the wall clock alone until the app's next setpoint, so a silent app (a link cut, a stale test, an
-        app that stopped) still sees time pass at K. Its default, 50 ms, is the app's ``VehicleClock.grace_s``:
+        app that stopped) still sees time pass. Its default, 50 ms, is the app's ``VehicleClock.grace_s``:
         the app's clock stands still for that long without messages, so a wait the app does not answer
         never shows in its clock as vehicle time the sim did not fly. The waited wall time is not caught up.
         While no answer came for ``PACE_ACTIVE_S`` (the app is silent, or the link cut), the sim runs at the

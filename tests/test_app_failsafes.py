@@ -20,6 +20,9 @@ from esaf2c_offboard.control.path import PathSettings, shape_setpoint
 from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.step import outside_fence, runaway
 
+#: SITL flights on the wall clock: run beside a busy core with --cpu-hog
+pytestmark = pytest.mark.timing
+
 
 def test_stale_position_sends_zero_velocity_then_switches_to_hold(sitl_vehicle):
     sitl = sitl_vehicle(autopilot="px4", speed=4.0)

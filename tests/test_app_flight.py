@@ -24,6 +24,9 @@ from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.phases import Phase
 from esaf2c_offboard.step import missed_deadlines
 
+#: SITL flights on the wall clock: run beside a busy core with --cpu-hog
+pytestmark = pytest.mark.timing
+
 SHORT_CASE1 = "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=5.0}, {x_m=0.7, y_m=0.8, alt_m=1.2, hold_s=7.0}]"
 HOVER_6S = "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=6.0}]"
 

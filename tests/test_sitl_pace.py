@@ -9,6 +9,9 @@ from esaf2c_offboard.link.wire import DIALECT
 from sim_bridge.autopilot.rules import MavResult
 from sim_bridge.sitl.pytest_plugin import MavlinkClient
 
+#: SITL flights on the wall clock: run beside a busy core with --cpu-hog
+pytestmark = pytest.mark.timing
+
 ARM, SET_MODE = DIALECT.MAV_CMD_COMPONENT_ARM_DISARM, DIALECT.MAV_CMD_DO_SET_MODE
 
 

@@ -35,7 +35,8 @@ def test_mavsdk_flies_an_offboard_velocity_mission(sitl_vehicle) -> None:
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
     from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
-    sitl = sitl_vehicle(speed=4.0, rules={"prearm_delay_s": 0.5})
+    # pace "wall": this script sets a velocity once and MAVSDK resends it at 20 Hz, it does not answer each position
+    sitl = sitl_vehicle(speed=4.0, pace="wall", rules={"prearm_delay_s": 0.5})
 
     async def fly() -> None:
         cfg = mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION)

@@ -13,12 +13,15 @@ import time
 from pathlib import Path
 
 import pytest
-from test_app_flight import HOVER_6S, fly, pilot_sets_mode, until_mission_time
 
 from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.control.path import PathSettings, shape_setpoint
 from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.step import outside_fence, runaway
+from test_app_flight import HOVER_6S, fly, pilot_sets_mode, until_mission_time
+
+#: SITL flights on the wall clock: run beside a busy core with --cpu-hog
+pytestmark = pytest.mark.timing
 
 
 def test_stale_position_sends_zero_velocity_then_switches_to_hold(sitl_vehicle):
@@ -98,8 +101,9 @@ def test_runaway_controller_output_lands(sitl_vehicle):
 
 def test_leaving_the_geofence_lands(sitl_vehicle):
     sitl = sitl_vehicle(autopilot="px4", speed=4.0)
-    result, _ = fly(sitl, ['mission.kind="sine"', "mission.sine_amplitude_m=[1.5, 0.0, 0.0]", "mission.sine_period_s=8.0",
-                           "mission.sine_duration_s=10.0", "failsafe.fence_north_m=[-1.0, 1.0]"])
+    result, _ = fly(sitl, ['mission.kind="sine"', "mission.sine_amplitude_m=[1.5, 0.0, 0.0]",
+                           "mission.sine_period_s=8.0", "mission.sine_duration_s=10.0",
+                           "failsafe.fence_north_m=[-1.0, 1.0]"])
     assert result.failsafe == "geofence" and result.exit_code == 1 and result.landed
     last = [s for s in result.samples if s.phase == "control"][-1]
     assert abs(last.pos[0]) > 0.9
@@ -125,7 +129,7 @@ def test_sigterm_lands_waits_until_landed_and_writes_log_and_summary(sitl_vehicl
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
-        sitl.wait_until(lambda st: st.armed and st.alt_m > 0.5, 30.0)
+        sitl.wait_until(lambda st: st.armed and st.alt_m > 0.5, 60.0)   # the app starts in wall time: slow when loaded
         csv = next(tmp_path.glob("flight-*.csv"))
         time.sleep(0.3)
         rows_before = csv.read_text().count("\n")

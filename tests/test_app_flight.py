@@ -24,6 +24,9 @@ from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.phases import Phase
 from esaf2c_offboard.step import missed_deadlines
 
+#: SITL flights on the wall clock: run beside a busy core with --cpu-hog
+pytestmark = pytest.mark.timing
+
 SHORT_CASE1 = "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=5.0}, {x_m=0.7, y_m=0.8, alt_m=1.2, hold_s=7.0}]"
 HOVER_6S = "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=6.0}]"
 
@@ -88,16 +91,15 @@ def settled(result: FlightResult) -> dict[str, float]:
 
 def test_px4_flies_case1_on_the_vehicle_clock_and_lands(sitl_vehicle):
     sitl = sitl_vehicle(autopilot="px4", speed=5.0)
-    t0 = time.monotonic()
     result, _ = fly(sitl, [SHORT_CASE1])
-    wall = time.monotonic() - t0
     assert result.exit_code == 0 and result.exit_reason == "ok" and result.landed
     assert all(v < 0.1 for v in settled(result).values()), settled(result)
     assert result.summary["mission_time_s"] == pytest.approx(12.0, abs=0.1)
     t = np.array([s.t_s for s in result.samples if s.phase == "control"])
     dt = np.diff(t)  # the controllers' dt is vehicle time (about one 10 ms step), not wall time (a fifth of it)
     assert dt.min() >= 0.005 and np.median(dt) <= 0.02 + 1e-6
-    assert wall < 12.0  # 12 s of mission (plus boot and landing) at 5x
+    wall_ctl = result.samples[-1].wall_s - next(s.wall_s for s in result.samples if s.phase == "control")
+    assert wall_ctl < 12.0 / 1.5  # faster than real time (x5 asked; the paced SITL keeps the app's pace when loaded)
     assert result.summary["t_r_s"]["x"] is not None and 0.5 < result.summary["t_r_s"]["x"] < 4.0
     state = sitl.state()
     assert not state.armed and state.landed and state.pos_ned_m[0] == pytest.approx(0.7, abs=0.15)
@@ -135,7 +137,8 @@ def test_every_autopilot_takes_off_apart_and_starts_the_mission_clock_at_the_tak
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_takeoff_in_case_starts_the_mission_clock_on_the_ground_and_counts_the_climb(sitl_vehicle, autopilot):
     sitl = sitl_vehicle(autopilot=autopilot, speed=5.0, rules={"prearm_delay_s": 0.0})
-    result, _ = fly(sitl, ["mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=4.0}]", "mission.takeoff_in_case=true"])
+    result, _ = fly(sitl, ["mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=4.0}]",
+                           "mission.takeoff_in_case=true"])
     assert result.exit_code == 0 and result.landed, result.exit_reason
     flown = [s for s in result.samples if s.phase in ("takeoff", "control")]
     assert flown[0].t_s < 0.1 and -flown[0].pos[2] < 0.2                    # mission time 0 on the ground

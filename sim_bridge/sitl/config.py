@@ -23,6 +23,8 @@ from sim_bridge.world.params import VehicleParams
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sitl.toml"
 
 MAX_STREAM_HZ = 250.0
+#: what paces the plant (``SitlConfig.pace``)
+PACES = ("wall", "app")
 _HZ: Limits = {"lo": 0.0, "hi": MAX_STREAM_HZ}
 
 
@@ -121,6 +123,10 @@ class SitlConfig:
     gcs_remote_port: int = _sitl(14550, 1, 65535)
     speed: float = _sitl(1.0, 0.01, 1000.0, doc="sim seconds per wall second")
     lockstep: bool = _sitl(False, doc="advance only when told (SitlHandle.step)")
+    pace: str = _sitl("wall", choices=PACES, doc="'wall': the plant follows speed x wall time; 'app': it also waits "
+                      "for the app's setpoint after each position it sent (docs/sitl.md, Time)")
+    pace_timeout_s: float = _sitl(0.05, 0.001, 10.0, doc="pace = 'app': wall s to wait for the app's answer before "
+                                  "the sim runs on by the wall clock until the app's next setpoint")
     control_dt_s: float = _sitl(0.01, 0.001, 0.05, doc="control step of autopilot and plant, s")
     seed: int = _sitl(0, 0, doc="disturbances and link faults")
     environment: str | EnvironmentConfig = _sitl("", doc="environment TOML; '' = the plant's defaults")

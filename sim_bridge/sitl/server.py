@@ -4,8 +4,9 @@ Like PX4 SITL it binds a local UDP port, sends its streams to 127.0.0.1:14540 (t
 port) and answers whoever talks to it; ``gcs`` adds a second link to 14550. Every timestamp it
 sends (time_boot_ms, time_usec, TIMESYNC) is sim time since its boot, and every timer runs on
 sim time. The plant advances in fixed control steps, K times faster than real time (``speed``),
-or only when told to (``lockstep``). Link faults (loss, delay, jitter, duplication, reordering)
-are seeded and counted, in sim seconds. ``handle.SitlHandle`` runs it in a background thread.
+paced by the app's answers too (``pace = "app"``, :meth:`Sitl.run`), or only when told to
+(``lockstep``). Link faults (loss, delay, jitter, duplication, reordering) are seeded and counted,
+in sim seconds. ``handle.SitlHandle`` runs it in a background thread.
 """
 
 from __future__ import annotations
@@ -34,11 +35,21 @@ from sim_bridge.world.params import VehicleParams, load_vehicle_params
 
 log = logging.getLogger(__name__)
 
+_LOCAL_POSITION_NED = DIALECT.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_PACED_BEHAVIOURS = ("offboard", "guided")
+_SETPOINT_HANDLER = RECEIVERS[DIALECT.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED]
+
 #: sim s the real-time loop steps before it reads its sockets again when it is behind
 CATCH_UP_BATCH_S = 0.02
 #: sim s behind ``speed`` x wall time beyond which the backlog is dropped, not replayed (an ``overrun``): half
 #: PX4's COM_OF_LOSS_T, so a replay never ages a setpoint stream past it; a drop makes the sim's clock pause
 MAX_LAG_S = 0.5
+#: wall s between looks at the stop event while the sim waits for the app's answer (``pace = "app"``)
+STOP_POLL_S = 0.05
+#: pace = "app": wall s since the newest answer within which the app counts as pacing the sim
+PACE_ACTIVE_S = 0.1
+#: pace = "app": wall s over which the pace kept with the app is measured
+PACE_WINDOW_S = 0.5
 
 
 def steps_due(t_s: float, target_s: float, dt_s: float) -> int:
@@ -107,6 +118,15 @@ class Sitl:
         self.endpoints: list[Endpoint] = []
         self._speed = float(config.speed)
         self._rebase = True
+        self._sent_now = 0   # datagrams sent at once (not dropped or delayed by the outgoing faults)
+        #: pace = "app": set when an answer comes (the run loop waits on it); a swarm shares the swarm's
+        self.pace_wake = asyncio.Event()
+        #: pace = "app": a setpoint came since the last pace timeout, so positions sent are waited on
+        self.pace_engaged = False
+        #: pace = "app": a LOCAL_POSITION_NED went out (at once, to a peer) and no answer has come since
+        self.pace_awaiting = False
+        self._pace_last_answer_s = -math.inf
+        self._free_speed = self._speed   # the pace kept with the app (sim s per wall s), run at when it is silent
 
     # ------------------------------------------------------------ lifecycle
     async def open(self) -> None:
@@ -164,7 +184,7 @@ class Sitl:
         """Change the real-time factor K (sim seconds per wall second)."""
         if not (math.isfinite(speed) and 0.01 <= speed <= 1000.0):
             raise ValueError(f"speed must be in [0.01, 1000], got {speed!r}")
-        self._speed = float(speed)
+        self._speed = self._free_speed = float(speed)
         self._rebase = True
 
     def reboot(self) -> None:
@@ -201,31 +221,111 @@ class Sitl:
         beyond ``MAX_LAG_S`` (counted in ``overruns``): replaying a long stall at once would age
         every peer's stream by it in no wall time at all, and trip the offboard-loss failsafe on
         setpoints that were sent on time.
+
+        ``pace = "app"`` (as PX4's lockstep with its simulator): once the app streams setpoints, in OFFBOARD or
+        GUIDED (where it commands the vehicle; a reboot or a mode change ends the pacing at once), a step
+        after a LOCAL_POSITION_NED went out waits until the app has answered it, so the app's latency in
+        sim time is set by the loop, not by the machine's load. Decisions: an answer is a parsed
+        SET_POSITION_TARGET_LOCAL_NED, or any datagram the incoming faults drop or delay (its fate is the
+        test's); only positions sent at once count (not those the outgoing faults drop or delay). The wait
+        is bounded by ``pace_timeout_s`` of wall time (counted in ``pace_timeouts``): then the sim runs on by
+        the wall clock alone until the app's next setpoint, so a silent app (a link cut, a stale test, an
+        app that stopped) still sees time pass. Its default, 50 ms, is the app's ``VehicleClock.grace_s``:
+        the app's clock stands still for that long without messages, so a wait the app does not answer
+        never shows in its clock as vehicle time the sim did not fly. The waited wall time is not caught up.
+        While no answer came for ``PACE_ACTIVE_S`` (the app is silent, or the link cut), the sim runs at the
+        pace it kept with the app over the last ``PACE_WINDOW_S`` window (at most K), not at K: that is the
+        speed the app's clock measured, so a stale-position or link-loss timer in the app runs as fast as the
+        sim's, however slow the load made the paced flight.
+        Extra answers (two setpoints for one position) let the next step go early; the app sends one per position.
         """
         loop = asyncio.get_running_loop()
         dt = self.config.control_dt_s
         batch = max(1, round(CATCH_UP_BATCH_S / dt))
         wall0 = sim0 = 0.0
+        scale = self._speed
+        window: tuple[float, float] | None = None   # (wall s, sim s) where the newest paced window began
         while not stop.is_set() and (until_s is None or self.t_s < until_s - 0.5 * dt):
+            now = loop.time()
+            paced_now = self.config.pace == "app" and now - self.pace_last_answer_s() <= PACE_ACTIVE_S
+            if paced_now and window is None:
+                window = (now, self.t_s)
+            elif paced_now and window is not None and now - window[0] >= PACE_WINDOW_S:
+                self._free_speed = min(max((self.t_s - window[1]) / (now - window[0]), 0.01), self._speed)
+                window = (now, self.t_s)
+            elif not paced_now:
+                window = None
+            want = self._speed if paced_now else min(self._free_speed, self._speed)
+            if want != scale:
+                scale, self._rebase = want, True
             if self._rebase:
-                wall0, sim0, self._rebase = loop.time(), self.t_s, False
-            target = sim0 + (loop.time() - wall0) * self._speed
+                wall0, sim0, self._rebase = now, self.t_s, False
+            target = sim0 + (now - wall0) * scale
             if until_s is not None:
                 target = min(target, until_s + 0.5 * dt)   # to the step nearest until_s
+            paced = False
             for _ in range(min(steps_due(self.t_s, target, dt), batch)):
+                if self.pace_pending():
+                    paced = True
+                    break
                 self.step()
+            if paced:
+                await self._await_answer(stop)
+                wall0, sim0 = loop.time() - dt / scale, self.t_s   # the next step is due now
+                continue
             if target - self.t_s > MAX_LAG_S:
                 if not self.counters["overruns"]:
                     log.info("the sim fell %.2f s behind speed x%g: backlog dropped (each time counted in overruns)",
-                             target - self.t_s, self._speed)
+                             target - self.t_s, scale)
                 self.counters["overruns"] += 1
                 self._rebase = True
-            wait = (self.t_s + dt - target) / self._speed
+            wait = (self.t_s + dt - target) / scale
             if wait <= 0.0:
                 await asyncio.sleep(0)          # still behind: read the sockets, then the next batch
                 continue
             try:
                 await asyncio.wait_for(stop.wait(), timeout=wait)
+            except TimeoutError:
+                pass
+
+    # ------------------------------------------------------------ pace = "app"
+    def pace_pending(self) -> bool:
+        """True while the next step waits for the app's answer to the last position (``pace = "app"``): only in
+        OFFBOARD or GUIDED, the modes where an app answers positions with setpoints."""
+        return self.pace_engaged and self.pace_awaiting and self.vehicle.mode.behaviour in _PACED_BEHAVIOURS
+
+    def pace_last_answer_s(self) -> float:
+        """Loop time (wall s) of the newest answer to a position the sim waited for (-inf: none yet)."""
+        return self._pace_last_answer_s
+
+    def pace_give_up(self) -> None:
+        """The app did not answer within ``pace_timeout_s``: run on by the wall clock until its next setpoint."""
+        self.pace_engaged = False
+
+    def pace_answered(self, setpoint: bool) -> None:
+        """An answer came (``setpoint``: a SET_POSITION_TARGET_LOCAL_NED, which engages the pacing)."""
+        if self.config.pace != "app":
+            return
+        if self.pace_pending():
+            self._pace_last_answer_s = asyncio.get_running_loop().time()
+        self.pace_awaiting = False
+        self.pace_engaged = self.pace_engaged or setpoint
+        self.pace_wake.set()
+
+    async def _await_answer(self, stop: asyncio.Event) -> None:
+        """Wait until :meth:`pace_pending` clears, ``stop`` is set or ``pace_timeout_s`` of wall time passed."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.config.pace_timeout_s
+        self.counters["pace_waits"] += 1
+        while self.pace_pending() and not stop.is_set():
+            left = deadline - loop.time()
+            if left <= 0.0:
+                self.counters["pace_timeouts"] += 1
+                self.pace_give_up()
+                return
+            self.pace_wake.clear()
+            try:
+                await asyncio.wait_for(self.pace_wake.wait(), timeout=min(left, STOP_POLL_S))
             except TimeoutError:
                 pass
 
@@ -268,7 +368,10 @@ class Sitl:
         for ep in self.endpoints:
             for mid, interval in ep.intervals.items():
                 if interval > 0.0 and ep.next_t[mid] <= self.t_s + 1e-9:
+                    sent = self._sent_now
                     self.send_message(ep, mid)
+                    if mid == _LOCAL_POSITION_NED and self._sent_now > sent and self.config.pace == "app":
+                        self.pace_awaiting = True
                     nxt = ep.next_t[mid] + interval
                     ep.next_t[mid] = nxt if nxt > self.t_s + 1e-9 else self.t_s + interval
 
@@ -303,6 +406,7 @@ class Sitl:
             for release in self.tx_faults.plan(self.t_s):
                 if release <= self.t_s:
                     ep.send_to(buf, peer)
+                    self._sent_now += 1
                 else:
                     self._schedule(release, functools.partial(ep.send_to, buf, peer))
 
@@ -322,7 +426,10 @@ class Sitl:
         """One received datagram: learn the peer, pass it through the incoming faults, then parse it."""
         self.counters["rx_datagrams"] += 1
         ep.learn(addr)
-        for release in self.rx_faults.plan(self.t_s):
+        plan = self.rx_faults.plan(self.t_s)
+        if plan != [self.t_s]:
+            self.pace_answered(setpoint=False)   # dropped, delayed or doubled: the faults decide, the app answered
+        for release in plan:
             if release <= self.t_s:
                 self._parse(ep, data)
             else:
@@ -359,6 +466,8 @@ class Sitl:
             if handler is None:
                 self.counters["rx_ignored"] += 1
                 continue
+            if handler is _SETPOINT_HANDLER:
+                self.pace_answered(setpoint=True)
             try:
                 handler(self, ep, msg)
             except (ValueError, OverflowError, TypeError) as exc:

@@ -24,6 +24,8 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
+from esaf2c_offboard.link.mavlink import MavlinkLink
 from rel_helpers import (
     ARM,
     SET_MODE,
@@ -38,8 +40,6 @@ from rel_helpers import (
     udp_socket_queue,
     vehicle_corpus,
 )
-
-from esaf2c_offboard.link.mavlink import MavlinkLink
 from sim_bridge.sitl.endpoint import Endpoint
 from sim_bridge.sitl.pytest_plugin import MavlinkClient, make_sitl_config
 from sim_bridge.sitl.server import Sitl

@@ -10,11 +10,11 @@ import logging
 import math
 
 import pytest
-from rel_helpers import LoopLag, arm_command, fly, mode_command, send_to_vehicle, until, until_mission_time
 
 from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link.telemetry import LinkCounters, SequenceTracker
 from esaf2c_offboard.log import format_summary
+from rel_helpers import LoopLag, arm_command, fly, mode_command, send_to_vehicle, until, until_mission_time
 from sim_bridge.sitl.faults import LinkFaults
 from sim_bridge.world.environment import load_environment
 
@@ -51,7 +51,8 @@ def test_hover_holds_within_0_3_m_rms_under_loss_delay_jitter_duplicates_reorder
 
 
 def _cut_scenario(sitl, cut_s: float, record: dict, hand_back: bool):
-    """Cut both directions at mission time 1.5 s; record sim times of the cut, the vehicle's failsafes, the app's phases."""
+    """Cut both directions at mission time 1.5 s; record sim times of the cut, the vehicle's failsafes, the app's
+    phases."""
     async def scenario(flight: Flight) -> None:
         await until_mission_time(flight, 1.5)
         lag = LoopLag()

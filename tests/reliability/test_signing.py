@@ -9,7 +9,17 @@ import time
 import pytest
 
 from esaf2c_offboard.flight import Flight
-from rel_helpers import ARM, LAND, REQUEST_MESSAGE, SET_MODE, VEL_ONLY, Encoder, fly, send_to_vehicle, until_mission_time
+from rel_helpers import (
+    ARM,
+    LAND,
+    REQUEST_MESSAGE,
+    SET_MODE,
+    VEL_ONLY,
+    Encoder,
+    fly,
+    send_to_vehicle,
+    until_mission_time,
+)
 from sim_bridge.sitl.pytest_plugin import MavlinkClient
 
 KEY = bytes(range(101, 133))

@@ -9,12 +9,12 @@ import socket
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from rel_helpers import Encoder, fly, udp_socket_queue, until, until_mission_time
 
 from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link.autopilot import PX4
 from esaf2c_offboard.link.telemetry import LinkCounters, Position, PositionValidator
 from esaf2c_offboard.link.url import format_address
+from rel_helpers import Encoder, fly, udp_socket_queue, until, until_mission_time
 
 MISSION = "mission.points=[{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s=4.0}]"
 

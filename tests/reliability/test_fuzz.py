@@ -164,7 +164,8 @@ def test_app_keeps_flying_through_hostile_datagrams_and_counts_them(sitl_vehicle
         kernel_drops = udp_socket_queue(app_port)[1] - drops0
         t_fuzz = sitl.state().t_s - t_start
         wall = time.monotonic() - wall0
-        sitl.wait_until(lambda s: s.t_s > t_start + t_fuzz + 1.0, 10.0)      # one more second of hover
+        # one more second of hover, and at least 5 s of it: the settled figures skip log.settle_s (3 s) of it
+        sitl.wait_until(lambda s: s.t_s > t_start + max(t_fuzz + 1.0, 5.0), 20.0)
         proc.send_signal(signal.SIGTERM)                                     # then land it
         _, err = proc.communicate(timeout=60)
     finally:

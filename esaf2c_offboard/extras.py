@@ -12,7 +12,7 @@ from types import ModuleType
 
 #: extra -> the modules it brings (import names), as ``[project.optional-dependencies]`` declares them
 EXTRAS: dict[str, tuple[str, ...]] = {
-    "study": ("dask", "distributed", "matplotlib", "tqdm", "pyulog"),
+    "study": ("dask", "distributed", "matplotlib", "tqdm", "pyulog", "cmaes"),
 }
 
 

@@ -15,7 +15,7 @@ import pytest
 from esaf2c_offboard.extras import EXTRAS, MissingExtra, require, require_extra
 
 ROOT = Path(__file__).resolve().parents[1]
-STUDY_ONLY = ("dask", "distributed", "matplotlib", "tqdm", "pyulog")
+STUDY_ONLY = ("dask", "distributed", "matplotlib", "tqdm", "pyulog", "cmaes")
 
 #: a ``sitecustomize`` that refuses the study's packages in every Python started with it on the path (the SITL
 #: child the app starts inherits it), as if they were not installed
@@ -66,7 +66,7 @@ def test_the_study_extra_brings_the_study_packages_and_the_test_extra_includes_i
     requires = importlib.metadata.requires("esaf2c-offboard") or []
     study = {project_name(r) for r in requires if re.search(r"""extra\s*==\s*['"]study['"]""", r)}
     test = {project_name(r) for r in requires if re.search(r"""extra\s*==\s*['"]test['"]""", r)}
-    assert study == {"dask", "matplotlib", "tqdm", "pyulog"}
+    assert study == {"dask", "matplotlib", "tqdm", "pyulog", "cmaes"}
     assert "esaf2c-offboard" in test                        # [test] = [study] + the test tools
     assert set(EXTRAS["study"]) == set(STUDY_ONLY)          # dask[distributed] brings the distributed module
 

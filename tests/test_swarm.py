@@ -208,8 +208,6 @@ def test_three_vehicles_fly_their_slots_and_land(sitl_swarm) -> None:
         assert last.ref[1] + o[1] == pytest.approx(slot[1], abs=1e-6)
 
 
-@pytest.mark.xfail(strict=True, reason="issue #25 wiring: under load the pair still closes to < 1 m / stops short "
-                   "of its slots (measured at load average 16-18 on 2 cores); remove once it holds")
 def test_separation_guard_alone_brakes_a_head_on_pair_with_the_avoidance_off(sitl_swarm) -> None:
     swarm = sitl_swarm(2, speed=2.0, **ROBUST)
     result = fly(swarm, ["swarm.avoidance=false", *HEAD_ON])
@@ -232,15 +230,11 @@ def assert_all_reached(result, least_m: float = 1.2) -> None:
         assert v["home_source"] == "HOME_POSITION"
 
 
-@pytest.mark.xfail(strict=True, reason="issue #25 wiring: under load the pair still closes to < 1 m / stops short "
-                   "of its slots (measured at load average 16-18 on 2 cores); remove once it holds")
 def test_the_avoidance_lets_a_head_on_pair_pass_and_reach_its_slots(sitl_swarm) -> None:
     swarm = sitl_swarm(2, speed=2.0, **ROBUST)
     assert_all_reached(fly(swarm, ["swarm.avoidance=true", *HEAD_ON], timeout_s=90.0))
 
 
-@pytest.mark.xfail(strict=True, reason="issue #25 wiring: under load the pair still closes to < 1 m / stops short "
-                   "of its slots (measured at load average 16-18 on 2 cores); remove once it holds")
 def test_four_vehicles_given_each_others_slots_cross_and_all_reach_them(sitl_swarm) -> None:
     swarm = sitl_swarm(4, speed=2.0, **ROBUST)
     # spawn grid (2 x 2, 4 m): each vehicle's slot is the diagonally opposite one, so every path crosses the middle
@@ -252,8 +246,6 @@ def test_four_vehicles_given_each_others_slots_cross_and_all_reach_them(sitl_swa
     assert_all_reached(result)
 
 
-@pytest.mark.xfail(strict=True, reason="issue #25 wiring: under load the pair still closes to < 1 m / stops short "
-                   "of its slots (measured at load average 16-18 on 2 cores); remove once it holds")
 def test_a_slot_outside_the_geofence_fails_that_vehicle_and_the_others_land(sitl_swarm) -> None:
     swarm = sitl_swarm(3, speed=2.0, **ROBUST)
     result = fly(swarm, ["swarm.avoidance=true", 'swarm.formation="offsets"', "failsafe.fence_east_m=[-12.0, 12.0]",

@@ -180,8 +180,8 @@ class SlotFailure(Enum):
 
 @dataclass(frozen=True)
 class SlotOutcome:
-    """One vehicle's slot at the end of its hold: ``reached`` (within ``swarm.slot_tolerance_m`` then), the time
-    since which it has been there (s of its mission, None if not there), its distance then (m), the time the
+    """One vehicle's slot at the end of its hold: ``reached`` (within ``swarm.slot_tolerance_m`` at some step of its
+    mission), when it first was (s of its mission, None if never), its distance at the end (m), the time the
     separation guard held it braked and the avoidance changed its setpoints (s), those as step counts, and the
     failure if any."""
 
@@ -205,14 +205,19 @@ class SlotOutcome:
 
 
 class SlotTracker:
-    """Per vehicle of a swarm, while it flies its mission: whether and since when it is at its slot, and how long
-    the guard and the avoidance acted on it (pure; fed once per batch step). Slots and positions in the common
-    frame, NED m."""
+    """Per vehicle of a swarm, while it flies its mission: when it first reached its slot and since when it is
+    there, and how long the guard and the avoidance acted on it (pure; fed once per batch step). Slots and
+    positions in the common frame, NED m.
+
+    Decision: a vehicle has reached its slot once it has been within the tolerance during its mission, whatever
+    its last sample says (its distance at the end is reported beside it): a position estimate's noise (PX4 SIH's
+    GPS, 0.2 m) put a vehicle hovering at its slot 0.32 m from it on the last step."""
 
     def __init__(self, n: int, tolerance_m: float, max_hold_s: float) -> None:
         self.tolerance_m = tolerance_m
         self.max_hold_s = max_hold_s
-        self.since_s = np.full(n, np.nan)   # mission time of the last entry into the tolerance, s
+        self.first_s = np.full(n, np.nan)   # mission time of the first entry into the tolerance, s
+        self.since_s = np.full(n, np.nan)   # mission time of the last entry into the tolerance (NaN outside), s
         self.distance_m = np.full(n, np.inf)
         self.held_s = np.zeros(n)
         self.avoiding_s = np.zeros(n)
@@ -228,6 +233,7 @@ class SlotTracker:
         dt = np.broadcast_to(np.asarray(dt_s, dtype=float), (n,))
         dist = np.linalg.norm(pos_ned_m - slot_ned_m, axis=1)
         inside = dist <= self.tolerance_m
+        self.first_s = np.where(which & inside & np.isnan(self.first_s), t, self.first_s)
         self.since_s = np.where(which & inside & np.isnan(self.since_s), t, self.since_s)
         self.since_s = np.where(which & ~inside, np.nan, self.since_s)
         self.distance_m = np.where(which, dist, self.distance_m)
@@ -239,8 +245,8 @@ class SlotTracker:
     def outcomes(self) -> list[SlotOutcome]:
         """Every vehicle's outcome now (call it at the end of the hold)."""
         out = []
-        for i in range(len(self.since_s)):
-            since = float(self.since_s[i])
+        for i in range(len(self.first_s)):
+            since = float(self.first_s[i])
             reached = not math.isnan(since)
             failure = (SlotFailure.HELD if self.held_s[i] > self.max_hold_s
                        else None if reached else SlotFailure.NOT_REACHED)

@@ -126,16 +126,22 @@ class _Vehicle(asyncio.DatagramProtocol):
                                                                1, 1, 0, 0, 0, 0, 473977420, 85455940, 2.0, 0))
 
 
+async def _connected(command_timeout_s: float, command_retries: int) -> tuple[_Vehicle, MavlinkLink]:
+    """A silent-after-item-0 vehicle on a UDP socket of its own and the app's link, connected to it."""
+    vehicle = _Vehicle()
+    await asyncio.get_running_loop().create_datagram_endpoint(lambda: vehicle, local_addr=("127.0.0.1", 0))
+    link = MavlinkLink("udpin://127.0.0.1:0", command_timeout_s=command_timeout_s, command_retries=command_retries)
+    await link.open()
+    vehicle.app = ("127.0.0.1", link.local_port)
+    for _ in range(2):
+        vehicle.send(vehicle.mav.heartbeat_encode(DIALECT.MAV_TYPE_QUADROTOR, DIALECT.MAV_AUTOPILOT_PX4, 0, 0, 0))
+    await link.connect(2.0)
+    return vehicle, link
+
+
 def test_a_vehicle_that_stops_answering_mid_download_is_a_bounded_error_naming_the_item():
     async def go():
-        vehicle = _Vehicle()
-        await asyncio.get_running_loop().create_datagram_endpoint(lambda: vehicle, local_addr=("127.0.0.1", 0))
-        link = MavlinkLink("udpin://127.0.0.1:0", command_timeout_s=0.05, command_retries=3)
-        await link.open()
-        vehicle.app = ("127.0.0.1", link.local_port)
-        for _ in range(2):
-            vehicle.send(vehicle.mav.heartbeat_encode(DIALECT.MAV_TYPE_QUADROTOR, DIALECT.MAV_AUTOPILOT_PX4, 0, 0, 0))
-        await link.connect(2.0)
+        vehicle, link = await _connected(command_timeout_s=0.05, command_retries=3)
         t0 = time.monotonic()
         try:
             with pytest.raises(MissionDownloadError, match=r"no MISSION_ITEM_INT 1 \(of 3\) .* after 3 tries") as err:
@@ -151,14 +157,7 @@ def test_a_vehicle_that_stops_answering_mid_download_is_a_bounded_error_naming_t
 
 def test_the_whole_download_is_bounded_even_when_every_try_would_fit():
     async def go():
-        vehicle = _Vehicle()
-        await asyncio.get_running_loop().create_datagram_endpoint(lambda: vehicle, local_addr=("127.0.0.1", 0))
-        link = MavlinkLink("udpin://127.0.0.1:0", command_timeout_s=0.2, command_retries=20)
-        await link.open()
-        vehicle.app = ("127.0.0.1", link.local_port)
-        for _ in range(2):
-            vehicle.send(vehicle.mav.heartbeat_encode(DIALECT.MAV_TYPE_QUADROTOR, DIALECT.MAV_AUTOPILOT_PX4, 0, 0, 0))
-        await link.connect(2.0)
+        vehicle, link = await _connected(command_timeout_s=0.2, command_retries=20)
         t0 = time.monotonic()
         try:
             with pytest.raises(MissionDownloadError, match="before the download's time was up"):

@@ -171,6 +171,14 @@ def _cli(url: str, *sets: str) -> list[str]:
     return cmd
 
 
+def _end(app: subprocess.Popen[str], forger: Forger) -> None:
+    """Kill the app if it still runs (its own pid), and close the forger's socket."""
+    if app.poll() is None:
+        app.kill()
+        app.communicate()
+    forger.close()
+
+
 def test_the_cli_refuses_to_fly_when_a_forger_is_heard_first_beside_the_sitl(sitl_vehicle):
     """A forger claims the vehicle until the app answers it (the app locked to it, or gave up), then the lockstep
     SITL speaks: exit 1 before arming, one line naming both addresses and link.vehicle_address."""
@@ -192,10 +200,7 @@ def test_the_cli_refuses_to_fly_when_a_forger_is_heard_first_beside_the_sitl(sit
             sitl.advance(0.1)
         out, err = app.communicate(timeout=max(deadline - time.monotonic(), 1.0))
     finally:
-        if app.poll() is None:
-            app.kill()
-            app.communicate()
-        forger.close()
+        _end(app, forger)
     assert app.returncode == 1, err[-2000:]
     conflict = [line for line in out.splitlines() if "heard first" in line]
     assert conflict, out
@@ -216,10 +221,7 @@ def test_the_cli_with_vehicle_address_flies_and_lands_beside_a_forger(sitl_vehic
             time.sleep(0.02)                     # the forger's pace, not a decision
         out, err = app.communicate(timeout=max(deadline - time.monotonic(), 1.0))
     finally:
-        if app.poll() is None:
-            app.kill()
-            app.communicate()
-        forger.close()
+        _end(app, forger)
     assert app.returncode == 0, err[-2000:]
     assert "landed yes" in out
     assert sitl.state().landed and forger.sent > 100

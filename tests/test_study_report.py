@@ -135,7 +135,7 @@ def test_shipped_study_config_loads_and_keeps_training_seeds_apart():
     assert not set(cfg.seeds.evaluation(cfg.seeds.eval_max)) & set(cfg.seeds.training())
     assert set(cfg.tune.ranges) == set(CONTROLLERS)
     assert set(cfg.perturbations) == {"mass", "rotor", "battery", "vel_loop", "latency", "latency100", "lossy",
-                                      "slow_loop"}
+                                      "slow_loop", "no_integral", "fast_loop", "guided"}
     assert set(cfg.tune.plants) <= {"nominal", *cfg.perturbations}
 
 

@@ -1,7 +1,8 @@
 """The plant the controllers under test fly: the world's quadrotor body with the autopilot's onboard loops (pure).
 
 What an offboard velocity setpoint meets on a PX4-like vehicle (Fig. 5): the setpoint limits,
-the command latency, then the onboard cascade every substep, whose rotor thrusts drive the body.
+on an ArduCopter-like one GUIDED's acceleration and jerk shaping (``VehicleParams``' ``sp_`` fields,
+:mod:`.shaping`), the command latency, then the onboard cascade every substep, whose rotor thrusts drive the body.
 It lives here, not in ``world``, because everything but the rigid body is the autopilot's; it is
 a body (subclass) so that the state, the disturbances and the outputs read as the body's.
 ``Quadrotor`` is the scalar path (the SITL's), ``QuadrotorBatch`` N vehicles for the study.
@@ -16,6 +17,7 @@ import numpy as np
 
 from esaf2c_offboard.control.limits import clamp_rows
 from sim_bridge.autopilot.loops import OnboardLoops, OnboardLoopsBatch
+from sim_bridge.autopilot.shaping import SetpointShaper, SetpointShaperBatch
 from sim_bridge.world.body import QuadrotorBody, check_number, check_vec, substeps
 from sim_bridge.world.body_batch import QuadrotorBodyBatch, sincos
 from sim_bridge.world.environment import EnvironmentConfig
@@ -38,6 +40,9 @@ class Quadrotor(QuadrotorBody):
         self._limits = params.velocity_limits()
         n_lat = int(round(params.cmd_latency_s / params.substep_s))
         self._fifo: deque | None = deque([(0.0, 0.0, 0.0)] * n_lat) if n_lat else None
+        shaped = params.sp_accel_xy_mps2 > 0.0 or params.sp_accel_z_mps2 > 0.0
+        self.shaper = SetpointShaper(params.sp_accel_xy_mps2, params.sp_jerk_xy_mps3, params.sp_accel_z_mps2,
+                                     params.sp_jerk_z_mps3) if shaped else None
         if not self.on_ground:
             self.set_rotor_thrusts([self.loops.trim(self.ground_effect_ratio())] * 4)
 
@@ -55,6 +60,10 @@ class Quadrotor(QuadrotorBody):
             self.loops.yaw_sp_rad = float(yaw_sp_rad)
         cx, cy, cz = cmd = self._limits.clamp((cmd[0], cmd[1], cmd[2]))
         on = bool(motors_on)
+        if self.shaper is not None:
+            if not on:
+                self.shaper.reset()
+            cx, cy, cz = cmd = self.shaper.step(cmd, dt_s)
         loops = self.loops
         fifo = self._fifo
         for _ in range(n_sub):
@@ -83,6 +92,9 @@ class QuadrotorBatch(QuadrotorBodyBatch):
         self._lat_len = int(self._lat.max()) + 1
         self._lat_buf = np.zeros((self._lat_len, 3, n)) if self._lat_len > 1 else None
         self._cols = np.arange(n)
+        shaped = np.any(np.asarray(a["sp_accel_xy_mps2"]) > 0.0) or np.any(np.asarray(a["sp_accel_z_mps2"]) > 0.0)
+        self.shaper = SetpointShaperBatch(n, a["sp_accel_xy_mps2"], a["sp_jerk_xy_mps3"], a["sp_accel_z_mps2"],
+                                          a["sp_jerk_z_mps3"]) if shaped else None
         self.set_rotor_thrusts(self.loops.trim(self._weight, self.ground_effect_ratio(), ~self.on_ground))
 
     def step(self, vel_sp_ned_mps: np.ndarray, dt_s: float, yaw_sp_rad: np.ndarray | float | None = None,
@@ -104,7 +116,11 @@ class QuadrotorBatch(QuadrotorBodyBatch):
             self.loops.yaw_sp_rad = ysp.copy()
         on = np.broadcast_to(np.asarray(motors_on, dtype=bool), (n,)).copy()
         a = self._a
-        cmd = clamp_rows(cmd, a["vel_xy_max_mps"], a["climb_max_mps"], a["descent_max_mps"]).T.copy()
+        cmd = clamp_rows(cmd, a["vel_xy_max_mps"], a["climb_max_mps"], a["descent_max_mps"])
+        if self.shaper is not None:
+            self.shaper.reset(~on)
+            cmd = self.shaper.step(cmd, dt_s)
+        cmd = cmd.T.copy()
         for _ in range(n_sub):
             c = cmd
             if self._lat_buf is not None:

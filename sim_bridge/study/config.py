@@ -202,6 +202,28 @@ class Perturbation:
 #: a fit of one flight. z takes the same scale (the plant has one for both loops).
 SLOW_LOOP = {"vel_loop_speed_scale": 0.44, "cmd_latency_s": 0.18}
 
+#: ``no_integral``: a velocity loop without integral action against linear drag, a = -k_v (v - v_cmd) - c_d v / m,
+#: as RotorPy's ``cmd_vel`` (and guided modes that fly a velocity P loop). RotorPy's Crazyflie holds 0.976 / 0.982
+#: (x, y / z) of a velocity step: k_v = 10 1/s against rotor drag of 0.244 / 0.180 1/s at hover (c_d / m = 4 omega
+#: k_d / m). The plant keeps its own velocity P gains (3.5 / 4.0 1/s), drops the integrators and the quadratic drag,
+#: and takes the linear drag (N s/m, on its 0.429 kg) that gives the same ratio c_d / (m k_v), so the same share of a
+#: step (0.976: 0.4881 m/s of 0.5, as RotorPy's) and of the wind is left to the position controller.
+NO_INTEGRAL = {"vel_ki_xy_ps2": 0.0, "vel_ki_z_ps2": 0.0, "drag_lin_nspm": (0.0367, 0.0367, 0.0309),
+               "drag_quad_ns2pm2": (0.0, 0.0, 0.0)}
+
+#: ``fast_loop``: a Crazyflie-like fast velocity loop with a small dead time. RotorPy's Crazyflie in ``cmd_vel``
+#: fits (``fit_fopdt``, random velocity steps) tau 0.18 / 0.15 s, dead time 0.09 / 0.03 s (x, y / z), with 26 %
+#: overshoot on x and y; this plant's loops twice as fast (velocity loop, attitude P 12 1/s, rate P 50 1/s, 15 ms
+#: motors) fit tau 0.16 / 0.17 s, dead time 0.07 / 0.02 s, 13 % overshoot. The integrators stay (a PX4-like PI).
+FAST_LOOP = {"vel_loop_speed_scale": 2.0, "att_kp_rp_ps": 12.0, "rate_kp_rp_ps": 50.0, "motor_tau_s": 0.015}
+
+#: ``guided``: ArduCopter GUIDED's shaping of a velocity setpoint (``sim_bridge.autopilot.shaping``) at ArduPilot's
+#: defaults: WPNAV_ACCEL 2.5 m/s^2 and PSC_JERK_XY 5 m/s^3 horizontally, WPNAV_ACCEL_Z 1 m/s^2 and PSC_JERK_Z 5 m/s^3
+#: vertically, in front of the nominal loop. Decision: no slower loop and no extra latency behind it: the shaping
+#: alone makes the response ArduCopter's (fit tau 0.73 / 0.69 s, dead time 0.38 s on x / y against the SITL's
+#: 0.65 / 0.68 s and 0.30 / 0.33 s, ``SLOW_LOOP``), while the shaping in front of ``slow_loop`` fits tau 2 s.
+GUIDED = {"sp_accel_xy_mps2": 2.5, "sp_jerk_xy_mps3": 5.0, "sp_accel_z_mps2": 1.0, "sp_jerk_z_mps3": 5.0}
+
 
 def _default_perturbations() -> dict[str, Perturbation]:
     """The plants of the robustness study (paper, Sec. I: "mechanical wear, rotor damage, battery drain")."""
@@ -214,6 +236,9 @@ def _default_perturbations() -> dict[str, Perturbation]:
         "latency100": Perturbation("latency100", add={"cmd_latency_s": 0.1}),
         "lossy": Perturbation("lossy", setpoint_loss=0.2),
         "slow_loop": Perturbation("slow_loop", set=dict(SLOW_LOOP)),
+        "no_integral": Perturbation("no_integral", set=dict(NO_INTEGRAL)),
+        "fast_loop": Perturbation("fast_loop", set=dict(FAST_LOOP)),
+        "guided": Perturbation("guided", set=dict(GUIDED)),
     }
 
 
@@ -292,8 +317,8 @@ class TuneSettings:
     calm_weight: float = option(1.0, 0.0, doc="cost weight of the calm-air terms on the first plant "
                                             "(its steady RMSE, command variation and share at the limit)")
     calm_case: str = option("nominal", doc="the calm-air case those terms fly (a step without wind)")
-    plants: tuple[str, ...] = option(("nominal", "latency", "latency100", "vel_loop", "mass", "lossy", "slow_loop"),
-                                     min_len=1,
+    plants: tuple[str, ...] = option(("nominal", "latency", "latency100", "vel_loop", "mass", "lossy", "slow_loop",
+                                      "no_integral", "fast_loop", "guided"), min_len=1,
                                      doc="the plants every parameter set is scored on")
     ranges: dict[str, dict[str, TuneRange]] = option(default_factory=_default_ranges)
 

@@ -33,7 +33,8 @@ class VehicleParams:
     ``ff_mass_kg`` is the mass the onboard loop assumes for its thrust feed-forward (None: the
     true ``mass_kg``); ``load_vehicle_params`` keeps it at the file's mass when only ``mass_kg``
     is overridden, so a heavier vehicle is a disturbance the autopilot was not told about.
-    The last block are the robustness-study perturbations, all neutral by default.
+    The last block are the robustness-study perturbations, all neutral by default; its ``sp_`` fields are
+    ArduCopter GUIDED's acceleration and jerk shaping of the velocity setpoint (``autopilot.shaping``).
     """
 
     mass_kg: float = option(0.429, **_POS)
@@ -77,12 +78,22 @@ class VehicleParams:
     battery_sag_floor: float = option(0.5, hi=1.0, **_POS)
     vel_loop_speed_scale: float = option(1.0, **_POS)
     cmd_latency_s: float = option(0.0, 0.0, doc="velocity setpoint latency, s: a multiple of substep_s")
+    sp_accel_xy_mps2: float = option(0.0, 0.0, doc="GUIDED shaping: horizontal setpoint acceleration limit, m/s^2 "
+                                     "(ArduCopter WPNAV_ACCEL), 0 = no shaping")
+    sp_jerk_xy_mps3: float = option(0.0, 0.0, doc="GUIDED shaping: horizontal jerk limit, m/s^3 (PSC_JERK_XY)")
+    sp_accel_z_mps2: float = option(0.0, 0.0, doc="GUIDED shaping: vertical setpoint acceleration limit, m/s^2 "
+                                    "(WPNAV_ACCEL_Z), 0 = no shaping")
+    sp_jerk_z_mps3: float = option(0.0, 0.0, doc="GUIDED shaping: vertical jerk limit, m/s^3 (PSC_JERK_Z)")
 
     def __post_init__(self) -> None:
         validate(self)
         if self.rotor_thrust_max_n * sum(self.rotor_thrust_scale) <= self.mass_kg * self.g_mps2:
             raise ValueError(f"rotor_thrust_max_n = {self.rotor_thrust_max_n} N x 4 rotors cannot lift "
                              f"mass_kg = {self.mass_kg} kg: the vehicle could never hover")
+        for accel, jerk in (("sp_accel_xy_mps2", "sp_jerk_xy_mps3"), ("sp_accel_z_mps2", "sp_jerk_z_mps3")):
+            if (getattr(self, accel) > 0.0) != (getattr(self, jerk) > 0.0):
+                raise ValueError(f"{accel} = {getattr(self, accel)} and {jerk} = {getattr(self, jerk)}: the "
+                                 "setpoint shaping needs both (> 0) or neither (0)")
         n_lat = self.cmd_latency_s / self.substep_s
         if abs(n_lat - round(n_lat)) > 1e-6:
             raise ValueError(f"cmd_latency_s = {self.cmd_latency_s} s must be a multiple of "

@@ -1,12 +1,12 @@
 """The controller in your own loop: one step of the app's control path, from a position sample to a velocity setpoint.
 
-Embed this, not a bare ``make_controller(name, axis).update(e, edot, dt)``: the shipped controller values were
-tuned inside the control path (:mod:`esaf2c_offboard.control.path`: delay compensation over the loop's dead
-time, the reference read one dead time ahead, the reference's velocity fed forward, the slew and velocity
-limits), and they are safe there, not bare (flown bare on a fast loop without integral action, RotorPy's
-Crazyflie in 1.8 m/s of wind, IT2-FSMC sinks from 1 m to below the ground and PID is 0.3 m off 10 s after a step). :class:`Embedded` is that path for one vehicle with the
-app config's ``[loop]``, ``[vehicle]`` limits and ``[controller]``, the same arithmetic the app flies; it reads
-no clock and does no I/O: the times are the samples' own.
+Embed this, not a bare ``make_controller(name, axis).update(e, edot, dt)``: the shipped controller values were tuned
+inside the control path (:mod:`esaf2c_offboard.control.path`: delay compensation over the loop's dead time, the
+reference read one dead time ahead, the reference's velocity fed forward, the slew and velocity limits), and they
+are safe there, not bare (flown bare on a fast loop without integral action, RotorPy's Crazyflie in 1.8 m/s of wind,
+IT2-FSMC sinks from 1 m to below the ground and PID is 0.3 m off 10 s after a step). :class:`Embedded` is that path
+for one vehicle with the app config's ``[loop]``, ``[vehicle]`` limits and ``[controller]``, the same arithmetic the
+app flies; it reads no clock and does no I/O: the times are the samples' own.
 
     from esaf2c_offboard.embed import make_control_path
 

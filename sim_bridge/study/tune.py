@@ -1,11 +1,11 @@
 """Fair, robust tuning (``esaf2c-study tune``): the same seeded CMA-ES budget for every controller.
 
-The budget K is the number of parameter sets tried per axis and stage. Each set flies the app's control path
-on every training seed (kept apart from the evaluation seeds) of one case on every plant of
-``tune.plants`` (default: nominal, +50 ms and +100 ms latency, a velocity loop half as fast, +15 % mass, a fifth
-of the setpoints lost, ArduCopter's slow loop, a velocity loop without integral action against drag, a fast
-Crazyflie-like loop, ArduCopter GUIDED's acceleration and jerk shaping; ``study.config``), and its cost on an axis is, each term's mean over the seeds on the
-worst plant for that term,
+The budget K is the number of parameter sets tried per axis and stage. Each set flies the app's control path on
+every training seed (kept apart from the evaluation seeds) of one case on every plant of ``tune.plants``
+(default: nominal, +50 ms and +100 ms latency, a velocity loop half as fast, +15 % mass, a fifth of the
+setpoints lost, ArduCopter's slow loop, a velocity loop without integral action against drag, a fast Crazyflie-
+like loop, ArduCopter GUIDED's acceleration and jerk shaping; ``study.config``), and its cost on an axis is,
+each term's mean over the seeds on the worst plant for that term,
 
     max RMSE (eq. 35, m) + ``tv_weight_s`` x max command variation per second in the steady window
                          + ``limit_weight_m`` x max share of the run the controller sits at u_max,

@@ -27,6 +27,8 @@ import numpy as np
 import pytest
 
 from esaf2c_offboard.cli import free_udp_ports
+from esaf2c_offboard.link.url import format_address
+from forger import ForgerThread
 from real_autopilots import (
     AppRun,
     AutopilotProcess,
@@ -360,6 +362,88 @@ def test_px4_mode_taken_by_a_second_client_stops_the_app_and_leaves_the_vehicle_
     assert -rig.observer.seen.pos_ned_m[2] > 0.5 * FIRST_ALT_M, "PX4's HOLD keeps its altitude"
 
 
+# -- bounded exits on a real autopilot: a landing it does not confirm in time, a second source on the app's port --
+#: a hover so short the bounded-exit tests reach their landing soon after the take-off
+SHORT_HOVER = f"mission.points=[{{x_m=0.0, y_m=0.0, alt_m={FIRST_ALT_M}, hold_s=3.0}}]"
+#: a landing bound far shorter than a landing from the first altitude (PX4 descends at MPC_LAND_SPEED 0.7 m/s,
+#: ArduCopter at LAND_SPEED 0.5 m/s, and both detect the touch-down a second or more later)
+LAND_TIMEOUT_S = 0.5
+
+
+def check_land_not_confirmed(rig: Rig, run: AppRun, summary: dict[str, Any]) -> None:
+    """The app's side (exit 1, the bound and what it last saw named, not landed) and the vehicle's: it goes on
+    landing in its land mode by itself and disarms, and the app sent no setpoint after asking for it."""
+    assert run.exit_code == 1, run.output[-3000:]
+    assert summary["landed"] is False and summary["failsafes"] == [], summary
+    assert summary["exit"].startswith(f"not landed within vehicle.land_timeout_s = {LAND_TIMEOUT_S:g} s"), summary
+    assert "last seen:" in summary["exit"] and "the autopilot's own failsafe in charge" in run.output
+    land = rig.ap.flavour.land_mode
+    obs = rig.observer
+    obs.wait(lambda s: not s.armed, 60.0 * rig.wall_per_vehicle_s() + 30.0, f"landed and disarmed in {land}")
+    landing = next(c.wall_s for c in obs.seen.changes if c.armed and c.mode == land)
+    assert rig.relay.setpoints_after(landing + 0.5) == []
+
+
+@pytest.mark.timeout(180)
+def test_px4_landing_not_confirmed_in_its_bound_exits_1_and_px4_lands_by_itself(px4_rig: Rig, tmp_path: Path) -> None:
+    run = px4_rig.app(tmp_path / "app", "pymavlink", "--set", SHORT_HOVER,
+                      "--set", f"vehicle.land_timeout_s={LAND_TIMEOUT_S}")
+    try:
+        summary = run.finish(timeout_s=120.0)
+    finally:
+        run.kill()
+    check_land_not_confirmed(px4_rig, run, summary)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.timeout(180)
+def test_px4_second_source_on_the_apps_port_is_refused_before_arming(px4_rig: Rig, tmp_path: Path,
+                                                                     backend: str) -> None:
+    """A forger claims PX4's system id on the app's port before the app starts: the app exits 1 within 90 s
+    naming both sources (pymavlink: the forger's and the relay's addresses) and PX4 is never armed."""
+    rig = px4_rig
+    forger = ForgerThread(rig.app_port, rig.ap.system_id)  # PX4's own ids
+    try:
+        start = time.monotonic()
+        run = rig.app(tmp_path / "app", backend)
+        try:
+            summary = run.finish(timeout_s=90.0)
+        finally:
+            run.kill()
+    finally:
+        forger.stop()
+    assert run.exit_code == 1, run.output[-3000:]
+    assert summary["exit"] != "ok", summary
+    # the one line naming the conflict and the setting that settles it (MAVSDK's: the pymavlink backend)
+    setting = "link.vehicle_address" if backend == "pymavlink" else 'link.backend = "pymavlink"'
+    lines = [line for line in run.output.splitlines() if forger.forger.address in line and setting in line]
+    assert lines, run.output[-3000:]
+    if backend == "pymavlink":
+        assert format_address(rig.relay.app_sock.getsockname()) in lines[0], lines[0]
+    assert not any(c.armed for c in rig.observer.seen.changes if c.wall_s > start)
+    assert rig.relay.setpoints_after(start) == []
+
+
+@pytest.mark.timeout(180)
+def test_px4_with_vehicle_address_flies_and_lands_beside_a_second_source(px4_rig: Rig, tmp_path: Path) -> None:
+    rig = px4_rig
+    forger = ForgerThread(rig.app_port, rig.ap.system_id)  # PX4's own ids
+    relay = format_address(rig.relay.app_sock.getsockname())
+    try:
+        run = rig.app(tmp_path / "app", "pymavlink", "--set", SHORT_HOVER,
+                      "--set", f'link.vehicle_address="{relay}"')
+        try:
+            summary = run.finish(timeout_s=120.0)
+        finally:
+            run.kill()
+    finally:
+        forger.stop()
+    assert run.exit_code == 0, run.output[-3000:]
+    assert (summary["exit"], summary["landed"]) == ("ok", True), summary
+    assert summary["counters"].get("foreign_source", 0) > 0 and forger.forger.sent > 100, summary["counters"]
+    assert all(abs(float(r["x_m"])) < 1.0 for r in control_rows(tmp_path / "app")), "flew on the forger's word"
+
+
 # -- ArduCopter: one instance for all (its EKF takes ~40 s), landed after each test ---------------------
 @pytest.mark.timeout(300)
 def test_ardupilot_flies_the_mission_and_lands(apm_flight: Flight) -> None:
@@ -414,6 +498,21 @@ def test_ardupilot_mode_taken_by_a_second_client_stops_the_app_and_leaves_the_ve
         t_seen, summary = take_mode(rig, run, "LOITER", hover_s=4.0)
         # LOITER flies the pilot's sticks: with the SITL's RC throttle low, ArduCopter descends (and lands)
         check_mode_taken(rig, run, "LOITER", t_seen, summary)
+    finally:
+        run.kill()
+        land_and_wait(rig)
+
+
+@pytest.mark.timeout(240)
+def test_ardupilot_landing_not_confirmed_in_its_bound_exits_1_and_it_lands_by_itself(apm_rig: Rig,
+                                                                                      tmp_path: Path) -> None:
+    rig = apm_rig
+    rig.observer.wait(lambda s: not s.armed, 60.0, "disarmed before the flight")
+    run = rig.app(tmp_path / "app", "pymavlink", "--set", SHORT_HOVER,
+                  "--set", f"vehicle.land_timeout_s={LAND_TIMEOUT_S}")
+    try:
+        summary = run.finish(timeout_s=150.0)
+        check_land_not_confirmed(rig, run, summary)
     finally:
         run.kill()
         land_and_wait(rig)

@@ -46,6 +46,42 @@ def test_forger_heard_first_beside_the_sitl_is_a_conflict_naming_both_addresses(
     assert link.vehicle_source == forger and link.state.counters.foreign_source > 0
 
 
+
+@pytest.mark.parametrize("target_system", [0, 1])
+def test_another_vehicle_heard_first_is_a_conflict_unless_target_system_names_ours(sitl_vehicle, target_system):
+    """An autopilot of system 2 heard first beside the SITL (system 1): with ``link.target_system`` 0 (the first
+    heard) which vehicle is meant is a guess, one line names both and the setting; with 1 the SITL is locked."""
+    sitl = sitl_vehicle(lockstep=True)
+    vehicle = format_address(sitl.vehicle_address)
+
+    async def go():
+        link = MavlinkLink(sitl.url, target_system=target_system)
+        await link.open()
+        other = Forger(link.local_port, system=2)
+        other.claim()
+        connecting = asyncio.create_task(link.connect(5.0))
+        while link.state.counters.datagrams < 2:   # the other vehicle's HEARTBEAT and position are in
+            await asyncio.sleep(0.005)
+        sitl.advance(0.3)
+        while not connecting.done():
+            other.claim()                          # it goes on sending beside the SITL
+            sitl.advance(0.1)
+            await asyncio.sleep(0.005)
+        await connecting
+        await link.close()
+        other.close()
+        return link, other.address
+
+    link, other = asyncio.run(go())
+    line = link.state.source_conflict
+    if target_system == 0:
+        assert line == (f"two vehicles on this link: system 2 at {other} (heard first) and system 1 at {vehicle}; "
+                        "set link.target_system to the one to fly")
+        assert link.vehicle_source == other
+    else:
+        assert line is None and link.vehicle_source == vehicle
+        assert link.state.counters.foreign_address > 0
+
 def test_with_vehicle_address_the_real_vehicle_flies_and_lands_beside_a_forger(sitl_vehicle):
     sitl = sitl_vehicle(autopilot="px4", speed=5.0)
     vehicle = format_address(sitl.vehicle_address)

@@ -326,6 +326,7 @@ class MavlinkLink:
             return
         if src_sys != self.target_system:
             counters.foreign_system += 1
+            self._other_vehicle(msg, kind, src_sys, addr)
             return
         if src_comp != self.target_component:
             return
@@ -362,11 +363,26 @@ class MavlinkLink:
         claims = src_sys == self.target_system and (src_comp == self.target_component or (
             kind == "HEARTBEAT" and msg.type not in _NOT_VEHICLES and msg.autopilot != DIALECT.MAV_AUTOPILOT_INVALID))
         if not claims:
+            self._other_vehicle(msg, kind, src_sys, addr)
             return
         counters.foreign_source += 1
         if not self._identity_certain and self._vehicle_addr is not None:
             self.state.note_second_source(src_sys, format_address(self._vehicle_addr), format_address(addr))
             self._identified.set()
+
+    def _other_vehicle(self, msg: Any, kind: str, src_sys: int, addr: tuple[str, int] | None) -> None:
+        """An autopilot HEARTBEAT of another system than the locked one, with ``target_system`` 0 (the first
+        heard): a second vehicle on the link (:meth:`VehicleState.note_second_vehicle`). Decision: with a
+        ``target_system`` set, or the identity certain (``vehicle_address``, signing), other systems are only
+        counted (``foreign_system``): the user has said which vehicle is theirs."""
+        if (kind != "HEARTBEAT" or self.want_system or self._identity_certain or msg.type in _NOT_VEHICLES
+                or msg.autopilot == DIALECT.MAV_AUTOPILOT_INVALID):
+            return
+        here = self._vehicle_addr if self._vehicle_addr is not None else addr
+        self.state.note_second_vehicle(
+            (self.target_system, format_address(here) if here is not None else str(self.url)),
+            (src_sys, format_address(addr) if addr is not None else str(self.url)))
+        self._identified.set()
 
     def _try_lock(self, msg: Any, src_sys: int, src_comp: int, addr: tuple[str, int] | None) -> None:
         flavour = autopilot_from_heartbeat(msg.autopilot)

@@ -133,6 +133,16 @@ class VehicleState:
                                 f"{advice}")
         log.warning("%s", self.source_conflict)
 
+    def note_second_vehicle(self, locked: tuple[int, str], other: tuple[int, str]) -> None:
+        """An autopilot of another system (``other``: system id, address) is heard beside the locked one while
+        ``link.target_system`` is 0 ("the first autopilot heard"): which one the user means is a guess, so this is a
+        conflict as :meth:`note_second_source`'s, refused before arming and counted in flight."""
+        if self.source_conflict is not None:
+            return
+        self.source_conflict = (f"two vehicles on this link: system {locked[0]} at {locked[1]} (heard first) and "
+                                f"system {other[0]} at {other[1]}; set link.target_system to the one to fly")
+        log.warning("%s", self.source_conflict)
+
     def accept_position(self, pos: Position) -> None:
         """Validate a LOCAL_POSITION_NED; an accepted one (a restart's or a reset's too) sets the clock and the
         position."""

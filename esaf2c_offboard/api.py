@@ -34,11 +34,12 @@ from pathlib import Path
 from types import TracebackType
 
 from esaf2c_offboard.config import AppConfig, load_config
-from esaf2c_offboard.flight import Flight, FlightResult
+from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.mission.config import Waypoint
 from esaf2c_offboard.mission.trajectory import Trajectory, check_feasible
+from esaf2c_offboard.report import FlightResult
 from esaf2c_offboard.step import Vec3
 
 __all__ = ["FlightAborted", "Reference", "Vehicle"]

@@ -22,7 +22,7 @@ from typing import Any, NoReturn
 from esaf2c_offboard.config import AppConfig, ConfigError, dump_config, load_config
 from esaf2c_offboard.control import NAMES
 from esaf2c_offboard.extras import MissingExtra, require
-from esaf2c_offboard.flight import Flight, FlightResult
+from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link import BACKENDS, FLAVOURS, PX4, VehicleLink
 from esaf2c_offboard.log import (
     FlightLog,
@@ -30,6 +30,7 @@ from esaf2c_offboard.log import (
     plot_flight,
     write_summary_json,
 )
+from esaf2c_offboard.report import FlightResult
 from esaf2c_offboard.swarm.run import (
     SwarmResult,
     fly_swarm,

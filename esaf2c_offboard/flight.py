@@ -9,7 +9,8 @@ the step pipeline (:class:`~esaf2c_offboard.step.StepPipeline`: the checks, the 
 Clock: in ``vehicle`` mode the loop steps on each LOCAL_POSITION_NED and takes dt from its time_boot_ms, so a SITL
 running K times faster than real time flies a 30 s mission in 30/K s of wall time with the true dt; in ``wall``
 mode it steps on absolute monotonic deadlines (no drift) with the newest position. Timeouts are measured on the
-vehicle clock and bounded on the wall clock too (:meth:`Flight.wait_until`).
+vehicle clock and bounded on the wall clock too (:class:`~esaf2c_offboard.waits.VehicleWaits`); the bodies of the
+steps are small units of their own: ``arming``, ``takeoff``, ``recovery``, ``landing``, ``mission.download``.
 """
 
 from __future__ import annotations
@@ -18,61 +19,29 @@ import asyncio
 import logging
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, field, replace
-from typing import Any
+from dataclasses import replace
 
+from esaf2c_offboard.arming import connect, enter_offboard_and_arm, refuse_second_source
+from esaf2c_offboard.climb import reach_altitude, start_climb
 from esaf2c_offboard.config import AppConfig
-from esaf2c_offboard.link import ARDUPILOT, VehicleLink
-from esaf2c_offboard.link.home import wait_for_home
+from esaf2c_offboard.landing import hold, land
+from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.mission_protocol import MissionDownloadError
 from esaf2c_offboard.link.telemetry import Position
-from esaf2c_offboard.log import FlightLog, FlightSummary, Recorder, Sample
-from esaf2c_offboard.metrics import LogHistogram
-from esaf2c_offboard.mission import Mission, PlanError, Route, mission_from_items
+from esaf2c_offboard.log import FlightLog, FlightSummary, Recorder
+from esaf2c_offboard.mission import Mission, Route
 from esaf2c_offboard.mission.config import MissionConfig
+from esaf2c_offboard.mission.download import download_route
 from esaf2c_offboard.phases import Action, Phase
 from esaf2c_offboard.recovery import last_seen, recover
-from esaf2c_offboard.report import FlightReport
+from esaf2c_offboard.report import FlightReport, FlightResult, exit_reason, response_report
 from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepPipeline, StepRecord, Vec3
 from esaf2c_offboard.step.pipeline import Track
 from esaf2c_offboard.stepper import SoloStepper, Stepper
 from esaf2c_offboard.takeoff import Takeoff, TakeoffState
+from esaf2c_offboard.waits import Abandoned, FlightError, Interrupted, VehicleWaits
 
 log = logging.getLogger(__name__)
-#: a wait on the vehicle clock ends on the wall clock too, after its timeout (at the clock's speed) and this much
-WALL_SLACK_S = 5.0
-
-
-class FlightError(RuntimeError):
-    """The flight could not start or continue (vehicle never ready, link lost, ...)."""
-
-
-class Interrupted(Exception):
-    """A signal (Ctrl-C, SIGTERM) arrived before the controllers took over."""
-
-
-class Abandoned(Exception):
-    """A second signal: exit now, the autopilot's own failsafe (COM_OF_LOSS_T, GUID_TIMEOUT) in charge."""
-
-
-@dataclass
-class FlightResult:
-    """How the flight ended: exit code (0 ok, 1 failsafe or error), reason (the summary's ``exit``), what stopped it
-    (typed; None: it flew), landed, the report; the steps if its log kept any; its steps' latency histogram (us)."""
-
-    exit_code: int
-    exit_reason: str
-    failsafe: str | None
-    landed: bool
-    report: FlightReport
-    samples: list[Sample]
-    latency_us: LogHistogram = field(default_factory=LogHistogram)
-    stop: Failsafe | None = None
-
-    @property
-    def summary(self) -> dict[str, Any]:
-        """The summary JSON's dict (:meth:`FlightReport.as_dict`), made anew on each read."""
-        return self.report.as_dict()
 
 
 class Flight:
@@ -87,9 +56,10 @@ class Flight:
         self.stepper: Stepper = stepper if stepper is not None else SoloStepper(cfg)
         self.path = self.stepper.control_path()
         self.period_s = 1.0 / cfg.loop.rate_hz
+        self.waits = VehicleWaits(self.vehicle, vehicle_clock=cfg.loop.clock == "vehicle")
         self.phase = Phase.CONNECT
         self.mission: Mission | None = None
-        #: ``mission.source = "vehicle"``: the route downloaded from the vehicle (:meth:`download_route`)
+        #: ``mission.source = "vehicle"``: the route downloaded from the vehicle
         self.route: Route | None = None
         self.pipeline: StepPipeline | None = None
         self.recorder: Recorder | None = None
@@ -97,7 +67,6 @@ class Flight:
                                timeout_s=cfg.vehicle.takeoff_timeout_s)
         self.failsafe: Failsafe | None = None
         self.failsafe_history: list[str] = []
-        self.signal: str | None = None
         #: why the landing was not confirmed (None: landed, or no landing was asked for)
         self.land_failure: str | None = None
         #: how the flight ended (set once it has: :attr:`ended`): what stopped it (None: flown), landed
@@ -106,10 +75,6 @@ class Flight:
         self.ended = False
         self._ticker: asyncio.Task[None] | None = None
         self._armed_by_us = False
-        self._abandon = False
-        self._stopped = asyncio.Event()
-        self._event = asyncio.Event()
-        self._tick = asyncio.Event()
         self._estimates_logged = 0
 
     # -- the sequence, top to bottom -------------------------------------------------------
@@ -139,29 +104,38 @@ class Flight:
                 return not self.ended
             except Interrupted:
                 self.stop = Failsafe(FailsafeReason.SIGNAL, Action(self.cfg.failsafe.signal_action),
-                                     self.vehicle.now_s(), self.signal or "")
+                                     self.vehicle.now_s(), self.waits.signal or "")
                 self.landed = await self._abort_on_ground_or_land()
             except FlightError as exc:
                 self.stop = Failsafe(FailsafeReason.ERROR, Action.EXIT, self.vehicle.now_s(), str(exc))
                 log.error("%s", exc)
                 self.landed = await self._abort_on_ground_or_land()
         except Abandoned:
-            self.stop = Failsafe(FailsafeReason.SIGNAL, Action.EXIT, self.vehicle.now_s(), self.signal or "")
+            self.stop = Failsafe(FailsafeReason.SIGNAL, Action.EXIT, self.vehicle.now_s(), self.waits.signal or "")
             self.landed = self.vehicle.on_ground
-            log.error("exiting at once, the autopilot's own failsafe in charge; last seen: %s", self.last_seen())
+            log.error("exiting at once, the autopilot's own failsafe in charge; last seen: %s", last_seen(self.vehicle))
         self.ended = True
         return False
 
     async def start(self) -> None:
         """Connect, wait for a valid position, start the ticks, pre-stream (PX4): ready to arm."""
-        await self._connect()
+        self.phase = Phase.CONNECT
+        await connect(self.link, self.waits, self.cfg.link.connect_timeout_s)
+        await self.request_rates()
         await self._wait_for_position()
         self._ticker = asyncio.create_task(self.stepper.run_ticks(self))
-        await self._prestream()
+        assert self.vehicle.autopilot is not None
+        if not self.vehicle.autopilot.takeoff_command:
+            self.phase = Phase.PRESTREAM
+            await self.waits.pause(self.cfg.vehicle.prestream_s)
 
     async def take_off(self) -> None:
         """Enter OFFBOARD / GUIDED, arm, take off to the mission's first altitude and start the mission."""
-        await self._enter_offboard_and_arm()
+        await self.waits.pause(self.stepper.arm_delay_s)
+        assert self.vehicle.autopilot is not None
+        self.phase = Phase.ARMING_QUIET if self.vehicle.autopilot.takeoff_command else Phase.ARMING
+        await enter_offboard_and_arm(self.link, self.waits, self.cfg.vehicle)
+        self._armed_by_us = True
         await self._take_off()
 
     def set_mission(self, mission: MissionConfig) -> None:
@@ -188,7 +162,13 @@ class Flight:
 
     async def end(self) -> None:
         """Land (or, after a failsafe, its action); the flight has ended."""
-        self.landed = await self._finish()
+        fs = self.failsafe
+        if fs is None or fs.action == Action.LAND:
+            self.landed = await self._land()
+        else:
+            if fs.action != Action.HOLD:
+                self.phase = Phase.RELEASED
+            self.landed = self.vehicle.on_ground
         self.ended = True
 
     async def close(self) -> None:
@@ -199,30 +179,6 @@ class Flight:
             self._ticker = None
         self.log.close()
 
-    async def _connect(self) -> None:
-        self.phase = Phase.CONNECT
-        connect = asyncio.ensure_future(self.link.connect(self.cfg.link.connect_timeout_s))
-        stopped = asyncio.ensure_future(self._stopped.wait())
-        await asyncio.wait((connect, stopped), return_when=asyncio.FIRST_COMPLETED)
-        stopped.cancel()
-        if not connect.done():
-            connect.cancel()
-            await asyncio.wait((connect,))
-            raise Interrupted()
-        try:
-            autopilot = connect.result()
-        except TimeoutError as exc:
-            raise FlightError(str(exc)) from None
-        log.info("connected to %s, mode %s", autopilot.name, self.vehicle.mode or "?")
-        self._refuse_second_source()
-        await self.request_rates()
-
-    def _refuse_second_source(self) -> None:
-        """Before arming, two sources claiming the vehicle end the flight with the link's one line naming both
-        and the setting that picks one; after arming the link keeps the locked source and counts the other."""
-        if self.vehicle.source_conflict:
-            raise FlightError(self.vehicle.source_conflict)
-
     async def request_rates(self) -> None:
         """The streams the loop needs, at its rate (again after a reboot, which resets them)."""
         await self.link.commands.request_rates(self.cfg.loop.rate_hz, self.stepper.stop_streams)
@@ -231,41 +187,21 @@ class Flight:
         self.phase = Phase.WAIT_POSITION
         timeout = self.cfg.vehicle.position_timeout_s
         v = self.vehicle
-        if not await self.wait_until(lambda: v.position is not None or v.source_conflict is not None, timeout,
-                                     wall_fallback=True):
+        if not await self.waits.wait_until(lambda: v.position is not None or v.source_conflict is not None, timeout,
+                                           wall_fallback=True):
             raise FlightError(f"no valid LOCAL_POSITION_NED within {timeout:g} s")
-        self._refuse_second_source()     # a second source heard after the connect (the forger's never sends one)
+        refuse_second_source(v)     # a second source heard after the connect (the forger's never sends one)
         await self.stepper.join(self)
         if self.cfg.mission.flown_kind() == "vehicle":
-            self.route = await self.download_route()
+            try:
+                self.route = await download_route(self.link, self.cfg.mission.download_timeout_s,
+                                                  self.cfg.mission.cruise_mps)
+            except MissionDownloadError as exc:   # what the vehicle holds, not a config key: exit 1, before take-off
+                raise FlightError(str(exc)) from None
         p = self.vehicle.position
         assert p is not None
         self.prepare(p.pos_ned_m)
         log.info("position valid: NED %.2f %.2f %.2f m", *p.pos_ned_m)
-
-    async def download_route(self) -> Route:
-        """``mission.source = "vehicle"``: the mission stored on the vehicle as a route about its home.
-
-        ArduPilot's item 0 is its home, not a place to fly: it is dropped. The route's local frame is the
-        vehicle's, whose origin is taken to be its home (as the plan's is its planned home). Decision: a download
-        that fails or an item the app cannot fly is a FlightError (exit 1, before take-off): it is what the
-        vehicle holds, not a config key that is wrong.
-        """
-        timeout = self.cfg.mission.download_timeout_s
-        try:
-            items = await self.link.download_mission(timeout)
-            home = await wait_for_home(self.link, timeout)
-        except (MissionDownloadError, TimeoutError) as exc:
-            raise FlightError(f"mission.source = \"vehicle\": {exc}") from None
-        if self.vehicle.autopilot == ARDUPILOT and items and items[0].seq == 0:
-            items = items[1:]
-        try:
-            route = mission_from_items(items, home, self.cfg.mission.cruise_mps)
-        except PlanError as exc:
-            raise FlightError(f"mission.source = \"vehicle\": {exc}") from None
-        log.info("the vehicle's mission: %d items, %d points to fly, home %.7f %.7f %.1f m (%s)", len(items),
-                 len(route.points), *home, self.vehicle.home_source)
-        return route
 
     def prepare(self, start_ned_m: Vec3) -> None:
         """The mission from ``start_ned_m`` (NED m), its recorder and the step pipeline that will fly it."""
@@ -280,70 +216,20 @@ class Flight:
             vehicle=self.vehicle, path=self.path, track=m, send=self.link.send_velocity_ned,
             record=lambda st, sent, lat, phase: self.stepper.record(self, st, sent, lat, phase), on_trip=self.trip)
 
-    async def _prestream(self) -> None:
-        assert self.vehicle.autopilot is not None
-        if not self.vehicle.autopilot.takeoff_command:
-            self.phase = Phase.PRESTREAM
-            await self.wait_until(lambda: False, self.cfg.vehicle.prestream_s)
-
-    async def _enter_offboard_and_arm(self) -> None:
-        await self.wait_until(lambda: False, self.stepper.arm_delay_s)
-        autopilot = self.vehicle.autopilot
-        assert autopilot is not None
-        want, timeout = autopilot.offboard_mode, self.cfg.vehicle.ready_timeout_s
-        self.phase = Phase.ARMING_QUIET if autopilot.takeoff_command else Phase.ARMING
-        deadline, wall_deadline = self.vehicle.now_s() + timeout, time.monotonic() + self._wall_bound(timeout)
-        while True:
-            self._refuse_second_source()
-            if self.vehicle.mode != want:
-                await self.link.commands.set_mode(want)
-                await self.wait_until(lambda: self.vehicle.mode == want, 1.0)
-            if self.vehicle.mode == want and not self.vehicle.armed:
-                await self.link.commands.arm()
-                await self.wait_until(lambda: self.vehicle.armed, 1.0)
-            if self.vehicle.mode == want and self.vehicle.armed:
-                log.info("%s and armed", want)
-                self._armed_by_us = True
-                return
-            if self.vehicle.now_s() > deadline or time.monotonic() > wall_deadline:
-                last = self.vehicle.statustexts[-1] if self.vehicle.statustexts else "none"
-                raise FlightError(f"vehicle not ready within vehicle.ready_timeout_s = {timeout:g} s "
-                                  f"(mode {self.vehicle.mode or '?'}, armed {self.vehicle.armed}; "
-                                  f"last autopilot message: {last})")
-            await self.wait_until(lambda: False, self.cfg.vehicle.arm_retry_s)
-
     async def _take_off(self) -> None:
-        """The take-off to the mission's first altitude, a phase of its own (see :mod:`esaf2c_offboard.takeoff`);
-        a failsafe acts during it as in the mission."""
+        """The take-off to the mission's first altitude, a phase of its own (:mod:`esaf2c_offboard.takeoff`, flown
+        by :mod:`esaf2c_offboard.climb`); a failsafe acts during it as in the mission."""
         autopilot, mission, pipeline, start = self.vehicle.autopilot, self.mission, self.pipeline, self.vehicle.position
         assert autopilot is not None and mission is not None and pipeline is not None and start is not None
-        alt, to = -mission.first_target_ned_m[2], self.takeoff
-        state = to.begin(alt, start.pos_ned_m, by_command=autopilot.takeoff_command, now_s=self._loop_now())
-        if state == TakeoffState.IN_CASE:
+        to = self.takeoff
+        if to.begin(-mission.first_target_ned_m[2], start.pos_ned_m, by_command=autopilot.takeoff_command,
+                    now_s=self.waits.loop_now()) == TakeoffState.IN_CASE:
             self._start_mission()        # the controllers fly the mission from the ground; the climb is watched
         else:
             self.phase = Phase.TAKEOFF
-            if to.track is not None:
-                pipeline.follow(to.track)
-                log.info("taking off to %.2f m: the controllers climb straight up", alt)
-            else:
-                if to.in_case:
-                    pipeline.restart_clock(to.start_s)
-                log.info("taking off to %.2f m with MAV_CMD_NAV_TAKEOFF", alt)
-                if not await self.link.commands.takeoff(alt):
-                    raise FlightError(f"MAV_CMD_NAV_TAKEOFF to {alt:.2f} m refused")
-
-        def over() -> bool:
-            p = self.vehicle.position
-            done = to.update(p.pos_ned_m if p is not None else None, self._loop_now()) == TakeoffState.REACHED
-            return done or self.failsafe is not None or pipeline.mission_done
-
-        await self.wait_until(over, to.timeout_s)
-        if to.state != TakeoffState.REACHED:
-            if self.failsafe is not None or pipeline.mission_done:
-                return  # the mission loop acts on it
-            raise FlightError(f"take-off to {alt:.2f} m not reached within {to.timeout_s:g} s")
-        log.info("take-off: %.2f m reached after %.2f s", alt, to.duration_s)
+            await start_climb(to, self.link, pipeline)
+        if not await reach_altitude(to, self.waits, lambda: self.failsafe is not None or pipeline.mission_done):
+            return  # the mission loop acts on it
         if self.phase == Phase.TAKEOFF:
             if not to.in_case:
                 self.mission = Mission(self.cfg.mission, to.mission_start_ned_m(), route=self.route)
@@ -360,14 +246,13 @@ class Flight:
     async def _fly_mission(self) -> None:
         assert self.pipeline is not None
         while True:
-            await self._event.wait()
-            self._event.clear()
+            await self.waits.woken()
             if self.pipeline.mission_done:
                 log.info("mission complete")
                 return
-            if self.signal is not None and self.failsafe is None:
+            if self.waits.signal is not None and self.failsafe is None:
                 self.failsafe = Failsafe(FailsafeReason.SIGNAL, Action(self.cfg.failsafe.signal_action),
-                                         self.vehicle.now_s(), self.signal)
+                                         self.vehicle.now_s(), self.waits.signal)
                 self.failsafe_history.append(self.failsafe.label)
             fs = self.failsafe
             if fs is None:
@@ -378,53 +263,15 @@ class Flight:
                 continue
             return
 
-    async def _finish(self) -> bool:
-        fs = self.failsafe
-        if fs is None or fs.action == Action.LAND:
-            return await self._land()
-        if fs.action != Action.HOLD:
-            self.phase = Phase.RELEASED
-        return self.vehicle.on_ground
-
-    # -- the landing -----------------------------------------------------------------------
     async def _land(self) -> bool:
-        autopilot = self.vehicle.autopilot
-        assert autopilot is not None
+        """Land (:func:`~esaf2c_offboard.landing.land`), after a swarm's stagger unless a signal hurries it."""
         delay = self.stepper.land_delay_s
-        if delay > 0.0 and self.signal is None and not self.vehicle.on_ground:
+        if delay > 0.0 and self.waits.signal is None and not self.vehicle.on_ground:
             self.phase = Phase.HOLD
-            await self.link.commands.set_mode(autopilot.hold_mode)
-            await self.wait_until(lambda: False, delay, interruptible=False)
+            await hold(self.link, self.waits, delay)
         self.phase = Phase.LAND
-        timeout = self.cfg.vehicle.land_timeout_s
-        deadline, wall_deadline = self.vehicle.now_s() + timeout, time.monotonic() + self._wall_bound(timeout)
-        while self.vehicle.mode != autopilot.land_mode and not self.vehicle.on_ground:
-            await self.link.commands.set_mode(autopilot.land_mode)
-            if await self.wait_until(lambda: self.vehicle.mode == autopilot.land_mode or self.vehicle.on_ground, 1.0,
-                                     interruptible=False):
-                break
-            if self.vehicle.now_s() > deadline or time.monotonic() > wall_deadline:
-                return self._not_landed(f"vehicle did not accept {autopilot.land_mode} within "
-                                        f"vehicle.land_timeout_s = {timeout:g} s")
-        log.info("landing")
-        remaining = max(deadline - self.vehicle.now_s(), 0.0)
-        if not await self.wait_until(lambda: self.vehicle.on_ground, remaining, interruptible=False):
-            return self._not_landed(f"not landed within vehicle.land_timeout_s = {timeout:g} s")
-        if self.vehicle.armed and not await self.wait_until(lambda: not self.vehicle.armed, 3.0, interruptible=False):
-            await self.link.commands.disarm()
-            await self.wait_until(lambda: not self.vehicle.armed, 2.0, interruptible=False)
-        log.info("landed%s", "" if not self.vehicle.armed else " (still armed)")
-        return True
-
-    def _not_landed(self, why: str) -> bool:
-        """The landing was not confirmed: say what was last seen; the autopilot's own failsafe is in charge."""
-        self.land_failure = f"{why} (last seen: {self.last_seen()})"
-        log.error("%s; exiting, the autopilot's own failsafe in charge", self.land_failure)
-        return False
-
-    def last_seen(self) -> str:
-        """What was last seen of the vehicle (:func:`~esaf2c_offboard.recovery.last_seen`)."""
-        return last_seen(self.vehicle)
+        self.land_failure = await land(self.link, self.waits, self.cfg.vehicle.land_timeout_s)
+        return self.land_failure is None
 
     async def _abort_on_ground_or_land(self) -> bool:
         """After an error or a signal: nothing to do before the app armed the vehicle (it exits at once); else land
@@ -432,7 +279,7 @@ class Flight:
         if not self._armed_by_us or not self.vehicle.armed or self.vehicle.autopilot is None:
             self.phase = Phase.RELEASED
             return self.vehicle.on_ground
-        if self.signal is not None and self.cfg.failsafe.signal_action == Action.HOLD:
+        if self.waits.signal is not None and self.cfg.failsafe.signal_action == Action.HOLD:
             self.phase = Phase.HOLD
             await self.link.commands.set_mode(self.vehicle.autopilot.hold_mode)
             return self.vehicle.on_ground
@@ -442,20 +289,15 @@ class Flight:
     def request_stop(self, name: str) -> None:
         """Ctrl-C / SIGTERM: before arming exit at once; in flight land (or hold), bounded; a second one exits at once
         (exit 1), leaving the autopilot's own failsafe in charge."""
-        if self.signal is not None:
+        if self.waits.signal is not None:
             log.warning("%s again: exiting now", name)
-            self._abandon = True
-            self._event.set()
-            self._tick.set()
+            self.waits.abandon()
             return
         log.warning("%s: %s", name, "landing" if self.cfg.failsafe.signal_action == Action.LAND else "holding")
-        self.signal = name
-        self._stopped.set()
+        self.waits.interrupt(name)
         if self.phase == Phase.CONTROL:
             self.trip(Failsafe(FailsafeReason.SIGNAL, Action(self.cfg.failsafe.signal_action), self.vehicle.now_s(),
                                name))
-        self._event.set()
-        self._tick.set()
 
     def trip(self, fs: Failsafe) -> None:
         """A failsafe tripped: the mission stops (phase ``failsafe``) and its action follows, unless one has."""
@@ -463,7 +305,7 @@ class Flight:
             self.failsafe = fs
             self.failsafe_history.append(fs.label)
             self.phase = Phase.FAILSAFE
-            self._event.set()
+            self.waits.wake()
             self.stepper.tripped(self, fs)
 
     def tick(self, pos: Position | None, fresh: bool, tick_s: float) -> None:
@@ -478,13 +320,13 @@ class Flight:
                 if pipeline.before(st):
                     self.stepper.step(self, st)
                 if pipeline.mission_done:
-                    self._event.set()
+                    self.waits.wake()
             elif fresh:   # the autopilot's own climb (ArduCopter's NAV_TAKEOFF): logged, nothing sent
                 assert self.mission is not None
                 st.t_m = tick_s - self.takeoff.start_s
                 st.ref = self.takeoff.climb_reference(pos.pos_ned_m, st.t_m, self.mission)
                 self.stepper.record(self, st, ZERO, None, Phase.TAKEOFF)
-        self._tick.set()
+        self.waits.ticked()
 
     def log_model(self) -> None:
         """Log the velocity response each time an online estimate changes it."""
@@ -495,60 +337,18 @@ class Flight:
                      "/".join(f"{d * 1e3:.0f}" for d in m.delay_s), "/".join(f"{t:.2f}" for t in m.tau_s),
                      "/".join(f"{g:.2f}" for g in m.gain))
 
-    def _wall_bound(self, timeout_s: float) -> float:
-        """Wall s a wait of ``timeout_s`` vehicle s may take at most: at the clock's speed, plus a slack."""
-        return timeout_s / max(self.vehicle.clock.speed, 1.0) + WALL_SLACK_S
-
-    async def wait_until(self, pred: Callable[[], bool], timeout_s: float, *, interruptible: bool = True,
-                         wall_fallback: bool = False) -> bool:
-        """Wait until ``pred()`` or ``timeout_s`` of vehicle time; :class:`Interrupted` on a signal if interruptible.
-
-        Bounded on the wall clock too (:meth:`_wall_bound`), so a vehicle clock that stops advancing (forged
-        traffic) never holds it. ``wall_fallback``: before the vehicle has sent a timestamp, the timeout runs on
-        the wall clock. Decision: the wall bound divides by the clock's speed-up, at least 1.
-        """
-        start_v, start_w = self.vehicle.now_s(), time.monotonic()
-        while True:
-            if pred():
-                return True
-            if self._abandon:
-                raise Abandoned()
-            if interruptible and self.signal is not None:
-                raise Interrupted()
-            elapsed = self.vehicle.now_s() - start_v
-            wall = time.monotonic() - start_w
-            if wall_fallback and not self.vehicle.clock.started:
-                elapsed = wall
-            if elapsed >= timeout_s or wall >= self._wall_bound(timeout_s):
-                return False
-            self._tick.clear()
-            try:
-                await asyncio.wait_for(self._tick.wait(), 0.02)
-            except TimeoutError:
-                pass
-
-    def _loop_now(self) -> float:
-        """The loop's clock now (s): the vehicle's, or the monotonic wall clock (``loop.clock``)."""
-        return self.vehicle.now_s() if self.cfg.loop.clock == "vehicle" else time.monotonic()
-
     def result(self) -> FlightResult:
         """How the flight went (its end, if it has ended), its report and its steps."""
-        stop, landed = self.stop, self.landed
         fs = self.failsafe.label if self.failsafe else None
-        reason = stop.label if stop is not None and stop.reason == FailsafeReason.SIGNAL else (
-            stop.detail if stop is not None else (fs or self.land_failure or "ok"))
-        stop = stop or self.failsafe
-        recorder = self.recorder or Recorder(self.log, FlightSummary(
+        reason = exit_reason(self.stop, fs, self.land_failure)
+        summary = self.recorder.summary if self.recorder is not None else FlightSummary(
             change_times_s=[0.0], first_target_ned_m=ZERO, first_segment_end_s=0.0, settle_s=self.cfg.log.settle_s,
-            takeoff_in_case=self.cfg.mission.takeoff_in_case), self.stepper.controller_states,
-            self.vehicle.counters.as_dict)
-        summary = recorder.summary.result(
-            rate_hz=self.cfg.loop.rate_hz, counters=self.vehicle.counters.as_dict(), failsafe=fs, landed=landed,
+            takeoff_in_case=self.cfg.mission.takeoff_in_case)
+        report = FlightReport(**summary.result(
+            rate_hz=self.cfg.loop.rate_hz, counters=self.vehicle.counters.as_dict(), failsafe=fs, landed=self.landed,
             exit_reason=reason, missed_deadlines=self.pipeline.missed_deadlines if self.pipeline else 0,
-            controller=self.cfg.controller.name,
-            autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot else "none", takeoff=self.takeoff.report())
-        m = self.path.model
-        report = FlightReport(**summary, failsafes=list(self.failsafe_history), response={
-            "gain": list(m.gain), "tau_s": list(m.tau_s), "delay_s": list(m.delay_s), "estimates": self.path.estimates})
-        return FlightResult(0 if reason == "ok" else 1, reason, fs, landed, report, self.log.samples,
-                            recorder.summary.latency, stop)
+            controller=self.cfg.controller.name, autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot
+            else "none", takeoff=self.takeoff.report()), failsafes=list(self.failsafe_history),
+            response=response_report(self.path.model, self.path.estimates))
+        return FlightResult(0 if reason == "ok" else 1, reason, fs, self.landed, report, self.log.samples,
+                            summary.latency, self.stop or self.failsafe)

@@ -22,11 +22,10 @@ log = logging.getLogger(__name__)
 
 
 class Recovering(Flying, Protocol):
-    """What the failsafe actions use of the flight: its link, its phase, the signal heard (None: none)."""
+    """What the failsafe actions use of the flight: its link and its phase (and, as every stepper, its waits)."""
 
     link: VehicleLink
     phase: Phase
-    signal: str | None
 
     async def request_rates(self) -> None: ...
 
@@ -45,7 +44,7 @@ async def recover(flight: Recovering, fs: Failsafe) -> bool:
     else:
         log.warning("pilot took the vehicle (mode %s): no more setpoints", flight.vehicle.mode)
         flight.phase = Phase.RELEASED
-    if not flight.cfg.failsafe.resume_on_mode_return or flight.signal is not None:
+    if not flight.cfg.failsafe.resume_on_mode_return or flight.waits.signal is not None:
         return False
     return await wait_for_hand_back(flight, flight.cfg.failsafe.mode_return_wait_s)
 
@@ -63,7 +62,7 @@ async def wait_for_restarted_vehicle(flight: Recovering) -> bool:
                 flight.vehicle.autopilot.offboard_mode)
     flight.pipeline.vehicle_restarted()
     await flight.request_rates()
-    return flight.signal is None and await wait_for_hand_back(flight, flight.cfg.failsafe.restart_wait_s)
+    return flight.waits.signal is None and await wait_for_hand_back(flight, flight.cfg.failsafe.restart_wait_s)
 
 
 async def wait_for_hand_back(flight: Recovering, timeout_s: float) -> bool:
@@ -87,7 +86,7 @@ async def wait_for_hand_back(flight: Recovering, timeout_s: float) -> bool:
         fresh = p is not None and vehicle.now_s() - p.t_s <= flight.cfg.failsafe.position_max_age_s
         return away[0] and vehicle.armed and fresh
 
-    back = await flight.wait_until(handed_back, timeout_s)
+    back = await flight.waits.wait_until(handed_back, timeout_s)
     if back:
         log.info("%s handed back: resuming control", autopilot.offboard_mode)
         pipeline.resume()   # it hovered under the autopilot: nothing in flight, no derivative kick

@@ -11,6 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from esaf2c_offboard.control.response import ResponseModel
+from esaf2c_offboard.log import Sample
+from esaf2c_offboard.metrics import LogHistogram
+from esaf2c_offboard.step import Failsafe, FailsafeReason
+
 PerAxis = dict[str, "float | None"]
 
 
@@ -97,3 +102,38 @@ class SwarmReport:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
         out["vehicles"] = [v.as_dict() for v in self.vehicles]
         return out
+
+
+@dataclass
+class FlightResult:
+    """How the flight ended: exit code (0 ok, 1 failsafe or error), reason (the summary's ``exit``), what stopped it
+    (typed; None: it flew), landed, the report; the steps if its log kept any; its steps' latency histogram (us)."""
+
+    exit_code: int
+    exit_reason: str
+    failsafe: str | None
+    landed: bool
+    report: FlightReport
+    samples: list[Sample]
+    latency_us: LogHistogram = field(default_factory=LogHistogram)
+    stop: Failsafe | None = None
+
+    @property
+    def summary(self) -> dict[str, Any]:
+        """The summary JSON's dict (:meth:`FlightReport.as_dict`), made anew on each read."""
+        return self.report.as_dict()
+
+
+def exit_reason(stop: Failsafe | None, failsafe: str | None, land_failure: str | None) -> str:
+    """The summary's ``exit``: what stopped the flight (a signal's label, ``"signal:SIGINT"``, else its detail,
+    an error's text), else the mission's failsafe's label, else why the landing was not confirmed, else ``"ok"``."""
+    if stop is not None:
+        return stop.label if stop.reason == FailsafeReason.SIGNAL else stop.detail
+    return failsafe or land_failure or "ok"
+
+
+def response_report(model: ResponseModel, estimates: int) -> dict[str, Any]:
+    """The summary's ``response``: the velocity response flown with (gain, tau_s s, delay_s s per NED axis) and
+    how many online estimates changed it."""
+    return {"gain": list(model.gain), "tau_s": list(model.tau_s), "delay_s": list(model.delay_s),
+            "estimates": estimates}

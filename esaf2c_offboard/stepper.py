@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 from typing import Protocol
 
 from esaf2c_offboard.config import AppConfig, controller_params
@@ -23,6 +23,7 @@ from esaf2c_offboard.link.vehicle import VehicleState
 from esaf2c_offboard.log import Recorder
 from esaf2c_offboard.phases import Phase
 from esaf2c_offboard.step import Failsafe, StepPipeline, StepRecord, Vec3
+from esaf2c_offboard.waits import VehicleWaits
 
 log = logging.getLogger(__name__)
 
@@ -36,10 +37,10 @@ class Flying(Protocol):
     pipeline: StepPipeline | None
     recorder: Recorder | None
 
+    waits: VehicleWaits
+
     def tick(self, pos: Position | None, fresh: bool, tick_s: float) -> None: ...
     def log_model(self) -> None: ...
-    async def wait_until(self, pred: Callable[[], bool], timeout_s: float, *, interruptible: bool = True,
-                         wall_fallback: bool = False) -> bool: ...
 
 
 class Stepper(Protocol):

@@ -17,11 +17,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from esaf2c_offboard.cli import make_link
 from esaf2c_offboard.config import load_config
-from esaf2c_offboard.flight import Flight, FlightResult
+from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link.autopilot import FLAVOURS, PX4
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.phases import Phase
+from esaf2c_offboard.report import FlightResult
 from esaf2c_offboard.step import missed_deadlines
 
 #: SITL flights on the wall clock: run beside a busy core with --cpu-hog

@@ -35,14 +35,14 @@ from esaf2c_offboard.control.batch import BatchFuzzySlidingModeController
 from esaf2c_offboard.control.esaf2c import FuzzyConfig
 from esaf2c_offboard.control.factory import batch_controller_from_config
 from esaf2c_offboard.control.path import BatchControlPath, VehiclePath
-from esaf2c_offboard.flight import Flight, FlightError, FlightResult
+from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.home import wait_for_home
 from esaf2c_offboard.link.telemetry import Position
 from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.mission import Mission, MissionTable
 from esaf2c_offboard.phases import Action, Phase
-from esaf2c_offboard.report import SwarmPlace
+from esaf2c_offboard.report import FlightResult, SwarmPlace
 from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepRecord
 from esaf2c_offboard.stepper import Flying, wall_deadlines
 from esaf2c_offboard.swarm.avoidance import AvoidanceSettings, avoid
@@ -54,6 +54,7 @@ from esaf2c_offboard.swarm.formation import (
     home_offsets_ned,
     separations,
 )
+from esaf2c_offboard.waits import FlightError
 
 log = logging.getLogger(__name__)
 #: a braking vehicle resumes only once the predicted distance clears ``min_separation_m`` by this factor
@@ -472,7 +473,7 @@ class SwarmVehicle:
         except TimeoutError as exc:
             raise FlightError(f"{exc} (swarm.home_timeout_s = {timeout:g} s)") from None
         sw.homes[self.index] = home
-        if not await flight.wait_until(sw.frame_ready, timeout):
+        if not await flight.waits.wait_until(sw.frame_ready, timeout):
             raise FlightError(f"not every vehicle reported its home within swarm.home_timeout_s = {timeout:g} s")
         if sw.refused:
             raise FlightError("refused: " + "; ".join(sw.refused))

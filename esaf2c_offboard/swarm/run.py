@@ -21,12 +21,11 @@ import numpy as np
 from esaf2c_offboard import metrics
 from esaf2c_offboard.config import AppConfig, ConfigError
 from esaf2c_offboard.extras import require
-from esaf2c_offboard.flight import FlightResult
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.url import parse_url
 from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.phases import Phase
-from esaf2c_offboard.report import SwarmReport
+from esaf2c_offboard.report import FlightResult, SwarmReport
 from esaf2c_offboard.swarm.fleet import Swarm, SwarmVehicle
 from esaf2c_offboard.swarm.formation import swarm_exit
 

@@ -18,10 +18,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from esaf2c_offboard.cli import make_link
 from esaf2c_offboard.config import load_config
-from esaf2c_offboard.flight import Flight, FlightResult
+from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link.autopilot import FLAVOURS
 from esaf2c_offboard.link.mavlink import TYPE_MASK_VELOCITY_ONLY as VEL_ONLY
 from esaf2c_offboard.link.wire import DIALECT, setup_signing
+from esaf2c_offboard.report import FlightResult
 from sim_bridge.autopilot.rules import MASK_VX, MASK_VY, MASK_VZ, MASK_X, MASK_Y, MASK_Z
 
 #: SET_POSITION_TARGET_LOCAL_NED type_mask: position only, the velocity-only mask with the two swapped.

@@ -1,9 +1,9 @@
-"""Getting the vehicle ready, as MAVSDK's offboard example does: connect, one source only, OFFBOARD / GUIDED and arm.
+"""Getting the vehicle ready, as MAVSDK's offboard example does: connect, a valid position, one source only,
+OFFBOARD / GUIDED and arm.
 
 Each step is bounded (:class:`~esaf2c_offboard.waits.VehicleWaits`) and ends in a
 :class:`~esaf2c_offboard.waits.FlightError` naming what was not reached; the flight (``flight.py``) sets the
-phases around them. Decision: these lines log as the flight (logger ``esaf2c_offboard.flight``), where they were
-written first and where a user's log filter looks for them.
+phases around them.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.vehicle import VehicleState
 from esaf2c_offboard.waits import FlightError, VehicleWaits
 
-log = logging.getLogger("esaf2c_offboard.flight")
+log = logging.getLogger(__name__)
 
 
 async def connect(link: VehicleLink, waits: VehicleWaits, timeout_s: float) -> None:
@@ -26,6 +26,16 @@ async def connect(link: VehicleLink, waits: VehicleWaits, timeout_s: float) -> N
         raise FlightError(str(exc)) from None
     log.info("connected to %s, mode %s", autopilot.name, link.state.mode or "?")
     refuse_second_source(link.state)
+
+
+async def wait_for_position(waits: VehicleWaits, timeout_s: float) -> None:
+    """Wait for a valid LOCAL_POSITION_NED (``vehicle.position_timeout_s``, on the wall clock until the vehicle's
+    has started); a FlightError after it, or when a second source was heard after the connect."""
+    v = waits.vehicle
+    if not await waits.wait_until(lambda: v.position is not None or v.source_conflict is not None, timeout_s,
+                                  wall_fallback=True):
+        raise FlightError(f"no valid LOCAL_POSITION_NED within {timeout_s:g} s")
+    refuse_second_source(v)     # a second source heard after the connect (the forger never sends a position)
 
 
 def refuse_second_source(vehicle: VehicleState) -> None:

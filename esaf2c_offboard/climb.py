@@ -2,8 +2,7 @@
 
 ``takeoff.py`` says who climbs and when the altitude is reached (pure); this starts the climb (the controllers on
 its track, or MAV_CMD_NAV_TAKEOFF) and waits for the altitude, bounded by ``vehicle.takeoff_timeout_s``. The
-flight (``flight.py``) sets the phases around it. Decision: these lines log as the flight (logger
-``esaf2c_offboard.flight``), where they were written first and where a user's log filter looks for them.
+flight (``flight.py``) sets the phases around it.
 """
 
 from __future__ import annotations
@@ -16,7 +15,7 @@ from esaf2c_offboard.step import StepPipeline
 from esaf2c_offboard.takeoff import Takeoff, TakeoffState
 from esaf2c_offboard.waits import FlightError, VehicleWaits
 
-log = logging.getLogger("esaf2c_offboard.flight")
+log = logging.getLogger(__name__)
 
 
 async def start_climb(to: Takeoff, link: VehicleLink, pipeline: StepPipeline) -> None:

@@ -21,10 +21,10 @@ import time
 from collections.abc import Awaitable, Callable
 from dataclasses import replace
 
-from esaf2c_offboard.arming import connect, enter_offboard_and_arm, refuse_second_source
+from esaf2c_offboard.arming import connect, enter_offboard_and_arm, wait_for_position
 from esaf2c_offboard.climb import reach_altitude, start_climb
 from esaf2c_offboard.config import AppConfig
-from esaf2c_offboard.landing import hold, land
+from esaf2c_offboard.landing import abort, finish
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.mission_protocol import MissionDownloadError
 from esaf2c_offboard.link.telemetry import Position
@@ -33,7 +33,7 @@ from esaf2c_offboard.mission import Mission, Route
 from esaf2c_offboard.mission.config import MissionConfig
 from esaf2c_offboard.mission.download import download_route
 from esaf2c_offboard.phases import Action, Phase
-from esaf2c_offboard.recovery import last_seen, recover
+from esaf2c_offboard.recovery import fly_mission, last_seen
 from esaf2c_offboard.report import FlightReport, FlightResult, exit_reason, response_report
 from esaf2c_offboard.step import ZERO, Failsafe, FailsafeReason, StepPipeline, StepRecord, Vec3
 from esaf2c_offboard.step.pipeline import Track
@@ -88,7 +88,7 @@ class Flight:
         return self.result()
 
     async def _fly_and_finish(self) -> None:
-        await self._fly_mission()
+        await fly_mission(self)
         await self.end()
 
     # -- the stages, for run() and the API (esaf2c_offboard.api) -----------------------------
@@ -105,11 +105,11 @@ class Flight:
             except Interrupted:
                 self.stop = Failsafe(FailsafeReason.SIGNAL, Action(self.cfg.failsafe.signal_action),
                                      self.vehicle.now_s(), self.waits.signal or "")
-                self.landed = await self._abort_on_ground_or_land()
+                self.landed = await abort(self, self._armed_by_us)
             except FlightError as exc:
                 self.stop = Failsafe(FailsafeReason.ERROR, Action.EXIT, self.vehicle.now_s(), str(exc))
                 log.error("%s", exc)
-                self.landed = await self._abort_on_ground_or_land()
+                self.landed = await abort(self, self._armed_by_us)
         except Abandoned:
             self.stop = Failsafe(FailsafeReason.SIGNAL, Action.EXIT, self.vehicle.now_s(), self.waits.signal or "")
             self.landed = self.vehicle.on_ground
@@ -156,19 +156,13 @@ class Flight:
         self.pipeline.follow(track)
         self.pipeline.restart_clock()
         self.phase = Phase.CONTROL
-        await self._fly_mission()
+        await fly_mission(self)
         if self.failsafe is not None:
             await self.end()
 
     async def end(self) -> None:
-        """Land (or, after a failsafe, its action); the flight has ended."""
-        fs = self.failsafe
-        if fs is None or fs.action == Action.LAND:
-            self.landed = await self._land()
-        else:
-            if fs.action != Action.HOLD:
-                self.phase = Phase.RELEASED
-            self.landed = self.vehicle.on_ground
+        """Land (or, after a failsafe, its action: :func:`~esaf2c_offboard.landing.finish`); the flight has ended."""
+        self.landed = await finish(self, self.failsafe)
         self.ended = True
 
     async def close(self) -> None:
@@ -185,12 +179,7 @@ class Flight:
 
     async def _wait_for_position(self) -> None:
         self.phase = Phase.WAIT_POSITION
-        timeout = self.cfg.vehicle.position_timeout_s
-        v = self.vehicle
-        if not await self.waits.wait_until(lambda: v.position is not None or v.source_conflict is not None, timeout,
-                                           wall_fallback=True):
-            raise FlightError(f"no valid LOCAL_POSITION_NED within {timeout:g} s")
-        refuse_second_source(v)     # a second source heard after the connect (the forger's never sends one)
+        await wait_for_position(self.waits, self.cfg.vehicle.position_timeout_s)
         await self.stepper.join(self)
         if self.cfg.mission.flown_kind() == "vehicle":
             try:
@@ -206,11 +195,8 @@ class Flight:
     def prepare(self, start_ned_m: Vec3) -> None:
         """The mission from ``start_ned_m`` (NED m), its recorder and the step pipeline that will fly it."""
         self.mission = m = Mission(self.cfg.mission, start_ned_m, route=self.route)
-        first_end = m.change_times_s[1] if len(m.change_times_s) > 1 else m.duration_s
-        self.recorder = Recorder(self.log, FlightSummary(
-            change_times_s=m.change_times_s, first_target_ned_m=m.first_target_ned_m, first_segment_end_s=first_end,
-            settle_s=self.cfg.log.settle_s, takeoff_in_case=self.cfg.mission.takeoff_in_case),
-            self.stepper.controller_states, self.vehicle.counters.as_dict)
+        self.recorder = Recorder(self.log, self._summary(m), self.stepper.controller_states,
+                                 self.vehicle.counters.as_dict)
         self.pipeline = StepPipeline(
             self.cfg.failsafe, period_s=self.period_s, vehicle_clock=self.cfg.loop.clock == "vehicle",
             vehicle=self.vehicle, path=self.path, track=m, send=self.link.send_velocity_ned,
@@ -242,48 +228,6 @@ class Flight:
         if not self.cfg.mission.takeoff_in_case:
             self.pipeline.restart_clock()
         self.phase = Phase.CONTROL
-
-    async def _fly_mission(self) -> None:
-        assert self.pipeline is not None
-        while True:
-            await self.waits.woken()
-            if self.pipeline.mission_done:
-                log.info("mission complete")
-                return
-            if self.waits.signal is not None and self.failsafe is None:
-                self.failsafe = Failsafe(FailsafeReason.SIGNAL, Action(self.cfg.failsafe.signal_action),
-                                         self.vehicle.now_s(), self.waits.signal)
-                self.failsafe_history.append(self.failsafe.label)
-            fs = self.failsafe
-            if fs is None:
-                continue
-            log.warning("failsafe: %s -> %s", fs.label, fs.action)
-            if await recover(self, fs):
-                self.failsafe = None
-                continue
-            return
-
-    async def _land(self) -> bool:
-        """Land (:func:`~esaf2c_offboard.landing.land`), after a swarm's stagger unless a signal hurries it."""
-        delay = self.stepper.land_delay_s
-        if delay > 0.0 and self.waits.signal is None and not self.vehicle.on_ground:
-            self.phase = Phase.HOLD
-            await hold(self.link, self.waits, delay)
-        self.phase = Phase.LAND
-        self.land_failure = await land(self.link, self.waits, self.cfg.vehicle.land_timeout_s)
-        return self.land_failure is None
-
-    async def _abort_on_ground_or_land(self) -> bool:
-        """After an error or a signal: nothing to do before the app armed the vehicle (it exits at once); else land
-        (or hold, as ``failsafe.signal_action`` says)."""
-        if not self._armed_by_us or not self.vehicle.armed or self.vehicle.autopilot is None:
-            self.phase = Phase.RELEASED
-            return self.vehicle.on_ground
-        if self.waits.signal is not None and self.cfg.failsafe.signal_action == Action.HOLD:
-            self.phase = Phase.HOLD
-            await self.link.commands.set_mode(self.vehicle.autopilot.hold_mode)
-            return self.vehicle.on_ground
-        return await self._land()
 
     # -- entry points for the stepper, the CLI and the swarm -------------------------------
     def request_stop(self, name: str) -> None:
@@ -337,13 +281,15 @@ class Flight:
                      "/".join(f"{d * 1e3:.0f}" for d in m.delay_s), "/".join(f"{t:.2f}" for t in m.tau_s),
                      "/".join(f"{g:.2f}" for g in m.gain))
 
+    def _summary(self, mission: Mission | None) -> FlightSummary:
+        return FlightSummary.of_mission(mission, settle_s=self.cfg.log.settle_s,
+                                        takeoff_in_case=self.cfg.mission.takeoff_in_case)
+
     def result(self) -> FlightResult:
         """How the flight went (its end, if it has ended), its report and its steps."""
         fs = self.failsafe.label if self.failsafe else None
         reason = exit_reason(self.stop, fs, self.land_failure)
-        summary = self.recorder.summary if self.recorder is not None else FlightSummary(
-            change_times_s=[0.0], first_target_ned_m=ZERO, first_segment_end_s=0.0, settle_s=self.cfg.log.settle_s,
-            takeoff_in_case=self.cfg.mission.takeoff_in_case)
+        summary = self.recorder.summary if self.recorder is not None else self._summary(None)
         report = FlightReport(**summary.result(
             rate_hz=self.cfg.loop.rate_hz, counters=self.vehicle.counters.as_dict(), failsafe=fs, landed=self.landed,
             exit_reason=reason, missed_deadlines=self.pipeline.missed_deadlines if self.pipeline else 0,

@@ -1,29 +1,72 @@
-"""The landing: the autopilot's land mode until it is accepted, then touchdown and disarm, bounded.
+"""How a flight ends: the landing (the autopilot's land mode until it is accepted, then touchdown and disarm,
+bounded), or what a failsafe, an error or a signal asks for instead, through the :class:`Ending` view of the flight.
 
-The waits are not interruptible (a signal during the landing lets it go on; a second one abandons it); past
-``vehicle.land_timeout_s`` it says what it last saw and leaves the autopilot's own failsafe in charge. The flight
-(``flight.py``) sets the phases around it. Decision: these lines log as the flight (logger
-``esaf2c_offboard.flight``), where they were written first and where a user's log filter looks for them.
+The landing's waits are not interruptible (a signal during the landing lets it go on; a second one abandons it);
+past ``vehicle.land_timeout_s`` it says what it last saw and leaves the autopilot's own failsafe in charge.
 """
 
 from __future__ import annotations
 
 import logging
+from typing import Protocol
 
 from esaf2c_offboard.link import VehicleLink
-from esaf2c_offboard.recovery import last_seen
+from esaf2c_offboard.phases import Action, Phase
+from esaf2c_offboard.recovery import Recovering, last_seen
+from esaf2c_offboard.step import Failsafe
+from esaf2c_offboard.stepper import Stepper
 from esaf2c_offboard.waits import VehicleWaits
 
-log = logging.getLogger("esaf2c_offboard.flight")
+log = logging.getLogger(__name__)
 #: after touchdown: how long the autopilot may take to disarm by itself, then how long after our DISARM (vehicle s)
 AUTO_DISARM_S, DISARM_S = 3.0, 2.0
 
 
-async def hold(link: VehicleLink, waits: VehicleWaits, delay_s: float) -> None:
-    """Hold (the autopilot's hold mode) for ``delay_s`` of vehicle time: a swarm's stagger before it lands."""
-    assert link.state.autopilot is not None
-    await link.commands.set_mode(link.state.autopilot.hold_mode)
-    await waits.pause(delay_s, interruptible=False)
+class Ending(Recovering, Protocol):
+    """What the end of a flight uses of it: its stepper (a swarm's stagger) and where it says why the landing was
+    not confirmed (None: landed, or no landing was asked for)."""
+
+    stepper: Stepper
+    land_failure: str | None
+
+
+async def finish(flight: Ending, fs: Failsafe | None) -> bool:
+    """The end of a flight that flew, after the failsafe ``fs`` (None: none): land unless ``fs`` holds or let the
+    pilot have the vehicle (phase ``released``); True when it is on the ground."""
+    if fs is None or fs.action == Action.LAND:
+        return await land_flight(flight)
+    if fs.action != Action.HOLD:
+        flight.phase = Phase.RELEASED
+    return flight.vehicle.on_ground
+
+
+async def abort(flight: Ending, armed_by_us: bool) -> bool:
+    """After an error or a signal: nothing to do before the app armed the vehicle (it exits at once); else land
+    (or hold, as ``failsafe.signal_action`` says); True when it is on the ground."""
+    vehicle = flight.vehicle
+    if not armed_by_us or not vehicle.armed or vehicle.autopilot is None:
+        flight.phase = Phase.RELEASED
+        return vehicle.on_ground
+    if flight.waits.signal is not None and flight.cfg.failsafe.signal_action == Action.HOLD:
+        flight.phase = Phase.HOLD
+        await flight.link.commands.set_mode(vehicle.autopilot.hold_mode)
+        return vehicle.on_ground
+    return await land_flight(flight)
+
+
+async def land_flight(flight: Ending) -> bool:
+    """Land (:func:`land`), after a swarm's stagger (hold for the stepper's ``land_delay_s``) unless a signal
+    hurries it; True once on the ground, else ``flight.land_failure`` says why not."""
+    delay = flight.stepper.land_delay_s
+    autopilot = flight.vehicle.autopilot
+    assert autopilot is not None
+    if delay > 0.0 and flight.waits.signal is None and not flight.vehicle.on_ground:
+        flight.phase = Phase.HOLD
+        await flight.link.commands.set_mode(autopilot.hold_mode)
+        await flight.waits.pause(delay, interruptible=False)
+    flight.phase = Phase.LAND
+    flight.land_failure = await land(flight.link, flight.waits, flight.cfg.vehicle.land_timeout_s)
+    return flight.land_failure is None
 
 
 async def land(link: VehicleLink, waits: VehicleWaits, timeout_s: float) -> str | None:

@@ -30,6 +30,7 @@ from esaf2c_offboard import metrics
 from esaf2c_offboard.control import AXES
 from esaf2c_offboard.control.base import ControllerState
 from esaf2c_offboard.extras import require
+from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.phases import Phase
 from esaf2c_offboard.step.record import StepRecord, Vec3
 
@@ -185,6 +186,18 @@ class FlightSummary:
         self.n = 0
         #: the latency of the counted steps (us): a swarm pools its vehicles' histograms
         self.latency = metrics.LogHistogram()
+
+    @classmethod
+    def of_mission(cls, mission: Mission | None, *, settle_s: float, takeoff_in_case: bool) -> FlightSummary:
+        """The summary of ``mission``'s flight: its reference changes, its first target and the end of its first
+        segment (its end if it has one segment); None: no mission was made (one change at 0, target the origin)."""
+        if mission is None:
+            return cls(change_times_s=[0.0], first_target_ned_m=(0.0, 0.0, 0.0), first_segment_end_s=0.0,
+                       settle_s=settle_s, takeoff_in_case=takeoff_in_case)
+        changes = mission.change_times_s
+        return cls(change_times_s=changes, first_target_ned_m=mission.first_target_ned_m,
+                   first_segment_end_s=changes[1] if len(changes) > 1 else mission.duration_s, settle_s=settle_s,
+                   takeoff_in_case=takeoff_in_case)
 
     def add(self, sample: Sample) -> None:
         """One logged step; only the mission's controlled ones count (phase ``control``, and ``takeoff`` when the

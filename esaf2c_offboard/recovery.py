@@ -1,5 +1,6 @@
-"""The failsafe actions' bodies and what was last seen of the vehicle: what the flight (``flight.py``, the
-sequencer) does when it cannot go on as planned, through the :class:`Recovering` view of it.
+"""The mission loop, the failsafe actions' bodies and what was last seen of the vehicle: what the flight
+(``flight.py``, the sequencer) does while the mission flies and when it cannot go on as planned, through the
+:class:`Recovering` view of it.
 
 HOLD switches to the autopilot's hold mode, a pilot's mode is left alone (no more setpoints); both may wait for
 OFFBOARD / GUIDED to be handed back (``failsafe.resume_on_mode_return``). A rebooted vehicle (``wait``) is
@@ -15,19 +16,47 @@ from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.vehicle import VehicleState
 from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.phases import Action, Phase
-from esaf2c_offboard.step import Failsafe
+from esaf2c_offboard.step import Failsafe, FailsafeReason
 from esaf2c_offboard.stepper import Flying
 
 log = logging.getLogger(__name__)
 
 
 class Recovering(Flying, Protocol):
-    """What the failsafe actions use of the flight: its link and its phase (and, as every stepper, its waits)."""
+    """What the failsafe actions use of the flight: its link, its phase, the failsafe that has it (None: none) and
+    the labels of those that tripped (and, as every stepper, its waits)."""
 
     link: VehicleLink
     phase: Phase
+    failsafe: Failsafe | None
+    failsafe_history: list[str]
 
     async def request_rates(self) -> None: ...
+
+
+async def fly_mission(flight: Recovering) -> None:
+    """Fly until the mission's end or a failsafe that ends it. On each wake (``VehicleWaits.wake``) a signal heard
+    outside a control step becomes a failsafe (``failsafe.signal_action``); a failsafe acts (:func:`recover`)
+    and, when the pilot hands the mode back, control resumes."""
+    assert flight.pipeline is not None
+    while True:
+        await flight.waits.woken()
+        if flight.pipeline.mission_done:
+            log.info("mission complete")
+            return
+        signal = flight.waits.signal
+        if signal is not None and flight.failsafe is None:
+            flight.failsafe = Failsafe(FailsafeReason.SIGNAL, Action(flight.cfg.failsafe.signal_action),
+                                       flight.vehicle.now_s(), signal)
+            flight.failsafe_history.append(flight.failsafe.label)
+        fs = flight.failsafe
+        if fs is None:
+            continue
+        log.warning("failsafe: %s -> %s", fs.label, fs.action)
+        if await recover(flight, fs):
+            flight.failsafe = None
+            continue
+        return
 
 
 async def recover(flight: Recovering, fs: Failsafe) -> bool:

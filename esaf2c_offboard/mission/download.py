@@ -14,7 +14,7 @@ from esaf2c_offboard.link.home import wait_for_home
 from esaf2c_offboard.link.mission_protocol import MissionDownloadError
 from esaf2c_offboard.mission.plan import PlanError, Route, mission_from_items
 
-log = logging.getLogger("esaf2c_offboard.flight")
+log = logging.getLogger(__name__)
 
 
 async def download_route(link: VehicleLink, timeout_s: float, cruise_mps: float) -> Route:
@@ -23,7 +23,7 @@ async def download_route(link: VehicleLink, timeout_s: float, cruise_mps: float)
     ArduPilot's item 0 is its home, not a place to fly: it is dropped. The route's local frame is the
     vehicle's, whose origin is taken to be its home (as the plan's is its planned home). A download that fails
     or an item the app cannot fly is a :class:`MissionDownloadError` whose message starts ``mission.source =
-    "vehicle":``. Decision: it logs as the flight (logger ``esaf2c_offboard.flight``), where the line was first.
+    "vehicle":``.
     """
     vehicle = link.state
     try:

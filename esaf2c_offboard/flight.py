@@ -9,8 +9,8 @@ the step pipeline (:class:`~esaf2c_offboard.step.StepPipeline`: the checks, the 
 Clock: in ``vehicle`` mode the loop steps on each LOCAL_POSITION_NED and takes dt from its time_boot_ms, so a SITL
 running K times faster than real time flies a 30 s mission in 30/K s of wall time with the true dt; in ``wall``
 mode it steps on absolute monotonic deadlines (no drift) with the newest position. Timeouts are measured on the
-vehicle clock and bounded on the wall clock too (:class:`~esaf2c_offboard.waits.VehicleWaits`); the bodies of the
-steps are small units of their own: ``arming``, ``takeoff``, ``recovery``, ``landing``, ``mission.download``.
+vehicle clock and bounded on the wall clock too (:class:`~esaf2c_offboard.waits.VehicleWaits`). The stages' bodies
+are units of their own: ``arming``, ``climb`` (over ``takeoff``), ``recovery`` (the mission loop), ``landing``.
 """
 
 from __future__ import annotations

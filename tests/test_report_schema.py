@@ -11,6 +11,9 @@ import jsonschema
 import pytest
 
 from esaf2c_offboard import cli
+from esaf2c_offboard.phases import Action
+from esaf2c_offboard.report import exit_reason
+from esaf2c_offboard.step import Failsafe, FailsafeReason
 
 SCHEMA = json.loads((Path(__file__).resolve().parents[1] / "docs" / "summary.schema.json").read_text())
 SHORT = ['mission.points=[{x_m=0.0, y_m=0.0, alt_m=0.8, hold_s=2.0}]', 'log.dir=""']
@@ -73,3 +76,13 @@ def test_a_real_swarms_summary_validates_and_has_every_key_of_before(tmp_path):
     assert set(summary) >= SWARM_KEYS and len(summary["vehicles"]) == 2
     for v in summary["vehicles"]:
         assert VEHICLE_KEYS <= dotted(v)
+
+
+def test_the_exit_is_a_signals_label_or_an_errors_text_else_the_failsafe_else_the_failed_landing_else_ok():
+    signal = Failsafe(FailsafeReason.SIGNAL, Action.LAND, 3.0, "SIGINT")
+    error = Failsafe(FailsafeReason.ERROR, Action.EXIT, 3.0, "vehicle not ready")
+    assert exit_reason(signal, "geofence", "not landed") == "signal:SIGINT"
+    assert exit_reason(error, "geofence", None) == "vehicle not ready"
+    assert exit_reason(None, "geofence", "not landed") == "geofence"
+    assert exit_reason(None, None, "not landed") == "not landed"
+    assert exit_reason(None, None, None) == "ok"

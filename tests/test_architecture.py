@@ -175,7 +175,6 @@ SIM_KNOWN_REACHES = {
                                       "_weight", "_s", "_sub"},
     "sim_bridge/bench/memory.py": {"_fly"},
     "sim_bridge/cli.py": {"_main"},
-    "sim_bridge/sitl/swarm.py": {"_cfg", "_release_due", "_update_wind", "_read_plant", "_send_due_streams"},
     "sim_bridge/world/body.py": {"_check_seed"},
     "sim_bridge/world/body_batch.py": {"_check_seed"},
     "sim_bridge/world/wind.py": {"_check_nonneg"},

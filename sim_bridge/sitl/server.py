@@ -100,7 +100,7 @@ class Sitl:
         self.plant = plant if plant is not None else Quadrotor(self.params, self.environment, seed=config.seed)
         self.t_s = float(self.plant.t_s)
         #: what the autopilot sees of the plant now (the position noisy when the environment says so)
-        self.sample = self._read_plant()
+        self.sample = self.read_plant()
         self.rules = rules_within_plant(config.rules, self.params)
         self.vehicle = Vehicle(self.rules, boot_t_s=self.t_s, sample=self.sample)
         #: an injected estimator fault: the reported local position is the true one plus this (NED, m)
@@ -336,7 +336,9 @@ class Sitl:
             await asyncio.sleep(0)
 
     # ------------------------------------------------------------ the control step
-    def _read_plant(self) -> PlantSample:
+    def read_plant(self) -> PlantSample:
+        """The plant now as the autopilot sees it: time, measured position (NED m), velocity (NED m/s), yaw, on the
+        ground."""
         q = self.plant
         p = tuple(float(v) for v in q.measured_pos_ned_m())
         v = tuple(float(x) for x in q.vel_ned_mps)
@@ -349,7 +351,7 @@ class Sitl:
         plant substeps) up to each stream's due time, so streams faster than the control rate
         (up to 250 Hz) carry fresh samples.
         """
-        self._release_due()
+        self.release_due()
         act = self.vehicle.step(self.t_s, self.sample)
         self.flush_statustext()
         h = self.params.substep_s
@@ -361,10 +363,11 @@ class Sitl:
             self.plant.step(vel_sp_ned_mps=act.vel_sp_ned_mps, dt_s=piece,
                             yaw_sp_rad=act.yaw_sp_rad, motors_on=act.motors_on)
             self.t_s = float(self.plant.t_s)
-            self.sample = self._read_plant()
-            self._send_due_streams()
+            self.sample = self.read_plant()
+            self.send_due_streams()
 
-    def _send_due_streams(self) -> None:
+    def send_due_streams(self) -> None:
+        """Send every stream due by now on each endpoint, and schedule its next time."""
         for ep in self.endpoints:
             for mid, interval in ep.intervals.items():
                 if interval > 0.0 and ep.next_t[mid] <= self.t_s + 1e-9:
@@ -392,7 +395,8 @@ class Sitl:
         self._queue_seq += 1
         heapq.heappush(self._queue, (release_t, self._queue_seq, fn))
 
-    def _release_due(self) -> None:
+    def release_due(self) -> None:
+        """Hand the autopilot the datagrams (and faults' events) whose release time has come."""
         while self._queue and self._queue[0][0] <= self.t_s + 1e-9:
             heapq.heappop(self._queue)[2]()
 

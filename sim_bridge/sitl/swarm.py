@@ -92,7 +92,7 @@ class _FrontGust:
         """Gust velocity NED (m/s) at this point at ``t_s`` (non-decreasing times), as :meth:`GustTrain.at`."""
         while t_s >= self.end_s:
             self.advance()
-        k = gust_shape(t_s - self.start_s, self._train._cfg.gust_duration_s)
+        k = gust_shape(t_s - self.start_s, self._train.duration_s)
         return (k * self.peak_ned_mps[0], k * self.peak_ned_mps[1], k * self.peak_ned_mps[2])
 
 
@@ -120,15 +120,11 @@ class SwarmPlant:
         if batch:
             b = self.batch = QuadrotorBatch(params, env, seeds)
             if gusts is not None:
-                b._gusts = gusts  # type: ignore[assignment]
-                b._g_start = np.array([g.start_s for g in gusts])
-                b._g_end = np.array([g.end_s for g in gusts])
-                b._g_peak = np.array([g.peak_ned_mps for g in gusts]).T.copy()
-                b._update_wind()
+                b.set_gusts(gusts)
         else:
             self.scalars = [Quadrotor(params, env, seed=s) for s in seeds]
             for q, g in zip(self.scalars, gusts or []):
-                q._gusts = g  # type: ignore[assignment]
+                q.set_gusts(g)
         self.snapshot()
 
     @property
@@ -269,7 +265,7 @@ class SwarmSitl(Sitl):
         cmd = np.zeros((len(self.vehicles), 3))
         on = np.zeros(len(self.vehicles), dtype=bool)
         for i, v in enumerate(self.vehicles):
-            v._release_due()
+            v.release_due()
             act = v.vehicle.step(v.t_s, v.sample)
             v.flush_statustext()
             cmd[i] = act.vel_sp_ned_mps
@@ -287,5 +283,5 @@ class SwarmSitl(Sitl):
             self.t_s = b.t_s
             for v in self.vehicles:
                 v.t_s = self.t_s
-                v.sample = v._read_plant()
-                v._send_due_streams()
+                v.sample = v.read_plant()
+                v.send_due_streams()

@@ -27,7 +27,7 @@ from typing import Any
 from sim_bridge.world.environment import EnvironmentConfig
 from sim_bridge.world.noise import NormalStream, _check_seed
 from sim_bridge.world.params import VehicleParams
-from sim_bridge.world.wind import DrydenDiscrete, GustTrain
+from sim_bridge.world.wind import DrydenDiscrete, Gusts, GustTrain
 
 _TWO_PI = 2.0 * math.pi
 
@@ -144,7 +144,7 @@ class QuadrotorBody:
         if self._dry is not None:
             self._dry_stream = NormalStream(seed, env.wind.dryden_seed, 5)
             self._dry_state = self._dry.initial(self._dry_stream.next_row())
-        self._gusts = GustTrain(env.wind, seed) if env.wind.gusts_enabled else None
+        self._gusts: Gusts | None = GustTrain(env.wind, seed) if env.wind.gusts_enabled else None
         self._noise_stream = NormalStream(seed, env.noise.seed, 3) if env.noise.enabled else None
         self._noise_std = math.sqrt(env.noise.variance_m2)
         self._noise = (0.0, 0.0, 0.0)
@@ -333,6 +333,10 @@ class QuadrotorBody:
             self._update_wind()
         if self._sub % self._noise_every == 0:
             self._update_noise()
+
+    def set_gusts(self, gusts: Gusts) -> None:
+        """Fly through ``gusts`` from the next wind sample on (a swarm's gust front gives each vehicle its own)."""
+        self._gusts = gusts
 
     def _update_wind(self) -> None:
         """Draw the wind sample held until the next wind sample time."""

@@ -16,7 +16,7 @@ from sim_bridge.world.environment import EnvironmentConfig
 from sim_bridge.world.ground import ground_effect_ratio_array
 from sim_bridge.world.noise import BLOCK_ROWS, NormalStream, _check_seed
 from sim_bridge.world.params import VehicleParams, param_arrays, stack_rows
-from sim_bridge.world.wind import DrydenDiscrete, GustTrain
+from sim_bridge.world.wind import DrydenDiscrete, Gusts, GustTrain
 
 _TWO_PI = 2.0 * np.pi
 
@@ -166,11 +166,9 @@ class QuadrotorBodyBatch:
             self._dry_block = np.stack([st.next_block() for st in self._dry_streams], axis=-1)
             self._dry_row = 1
             self._dry_state = self._dry.initial(self._dry_block[0])
-        self._gusts = [GustTrain(w, s) for s in seeds] if w.gusts_enabled else None
-        if self._gusts is not None:
-            self._g_start = np.array([g.start_s for g in self._gusts])
-            self._g_end = np.array([g.end_s for g in self._gusts])
-            self._g_peak = np.array([g.peak_ned_mps for g in self._gusts]).T.copy()
+        self._gusts: list[Gusts] | None = None
+        if w.gusts_enabled:
+            self._hold_gusts([GustTrain(w, s) for s in seeds])
         if noise_power is not None:
             powers = np.asarray(noise_power, dtype=float)
             if powers.shape != (n,) or not np.all(np.isfinite(powers)) or np.any(powers < 0.0):
@@ -324,6 +322,19 @@ class QuadrotorBodyBatch:
             self._update_wind()
         if self._sub % self._noise_every == 0:
             self._update_noise()
+
+    def _hold_gusts(self, gusts: list[Gusts]) -> None:
+        self._gusts = gusts
+        self._g_start = np.array([g.start_s for g in gusts])
+        self._g_end = np.array([g.end_s for g in gusts])
+        self._g_peak = np.array([g.peak_ned_mps for g in gusts]).T.copy()
+
+    def set_gusts(self, gusts: Sequence[Gusts]) -> None:
+        """Fly each vehicle through its own gust train from now (a swarm's gust front: one per vehicle, in order)."""
+        if len(gusts) != self.n:
+            raise ValueError(f"set_gusts: {self.n} gust trains needed, got {len(gusts)}")
+        self._hold_gusts(list(gusts))
+        self._update_wind()
 
     def _update_wind(self) -> None:
         """Draw the wind samples held until the next wind sample time."""

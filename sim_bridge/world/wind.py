@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from scipy.linalg import cholesky, expm, solve_continuous_lyapunov
@@ -148,6 +149,18 @@ def gust_shape(tau_s: float, duration_s: float) -> float:
     return 0.5 * (1.0 - math.cos(2.0 * math.pi * tau_s / duration_s))
 
 
+class Gusts(Protocol):
+    """What a body flies through: the current (or next) gust's start, end (s) and peak (NED m/s), the next one, and
+    the gust velocity at a time (NED m/s): a :class:`GustTrain`, or a swarm's train as seen at one vehicle."""
+
+    start_s: float
+    end_s: float
+    peak_ned_mps: tuple[float, float, float]
+
+    def advance(self) -> None: ...
+    def at(self, t_s: float) -> tuple[float, float, float]: ...
+
+
 class GustTrain:
     """A seeded train of 1-cos gusts, one at a time, separated by exponential gaps (Poisson).
 
@@ -159,6 +172,8 @@ class GustTrain:
     def __init__(self, cfg: WindConfig, seed: int) -> None:
         self._cfg = cfg
         self._u = UniformStream(seed, cfg.gust_seed)
+        #: each gust's length (s)
+        self.duration_s = cfg.gust_duration_s
         self.end_s = 0.0
         self.start_s = 0.0
         self.peak_ned_mps = (0.0, 0.0, 0.0)

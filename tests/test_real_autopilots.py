@@ -395,6 +395,21 @@ def test_px4_landing_not_confirmed_in_its_bound_exits_1_and_px4_lands_by_itself(
     check_land_not_confirmed(px4_rig, run, summary)
 
 
+def fly_beside_a_forger(rig: Rig, tmp_path: Path, backend: str, *extra: str,
+                        timeout_s: float) -> tuple[AppRun, dict[str, Any], ForgerThread]:
+    """The app run to its end while a forger sends PX4's own ids to the app's port from before its start."""
+    forger = ForgerThread(rig.app_port, rig.ap.system_id)
+    try:
+        run = rig.app(tmp_path / "app", backend, *extra)
+        try:
+            summary = run.finish(timeout_s=timeout_s)
+        finally:
+            run.kill()
+    finally:
+        forger.stop()
+    return run, summary, forger
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.timeout(180)
 def test_px4_second_source_on_the_apps_port_is_refused_before_arming(px4_rig: Rig, tmp_path: Path,
@@ -402,16 +417,8 @@ def test_px4_second_source_on_the_apps_port_is_refused_before_arming(px4_rig: Ri
     """A forger claims PX4's system id on the app's port before the app starts: the app exits 1 within 90 s
     naming both sources (pymavlink: the forger's and the relay's addresses) and PX4 is never armed."""
     rig = px4_rig
-    forger = ForgerThread(rig.app_port, rig.ap.system_id)  # PX4's own ids
-    try:
-        start = time.monotonic()
-        run = rig.app(tmp_path / "app", backend)
-        try:
-            summary = run.finish(timeout_s=90.0)
-        finally:
-            run.kill()
-    finally:
-        forger.stop()
+    start = time.monotonic()
+    run, summary, forger = fly_beside_a_forger(rig, tmp_path, backend, timeout_s=90.0)
     assert run.exit_code == 1, run.output[-3000:]
     assert summary["exit"] != "ok", summary
     # the one line naming the conflict and the setting that settles it (MAVSDK's: the pymavlink backend)
@@ -427,17 +434,9 @@ def test_px4_second_source_on_the_apps_port_is_refused_before_arming(px4_rig: Ri
 @pytest.mark.timeout(180)
 def test_px4_with_vehicle_address_flies_and_lands_beside_a_second_source(px4_rig: Rig, tmp_path: Path) -> None:
     rig = px4_rig
-    forger = ForgerThread(rig.app_port, rig.ap.system_id)  # PX4's own ids
     relay = format_address(rig.relay.app_sock.getsockname())
-    try:
-        run = rig.app(tmp_path / "app", "pymavlink", "--set", SHORT_HOVER,
-                      "--set", f'link.vehicle_address="{relay}"')
-        try:
-            summary = run.finish(timeout_s=120.0)
-        finally:
-            run.kill()
-    finally:
-        forger.stop()
+    run, summary, forger = fly_beside_a_forger(rig, tmp_path, "pymavlink", "--set", SHORT_HOVER,
+                                               "--set", f'link.vehicle_address="{relay}"', timeout_s=120.0)
     assert run.exit_code == 0, run.output[-3000:]
     assert (summary["exit"], summary["landed"]) == ("ok", True), summary
     assert summary["counters"].get("foreign_source", 0) > 0 and forger.forger.sent > 100, summary["counters"]

@@ -19,8 +19,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, NoReturn
 
+from esaf2c_offboard import eventloop
 from esaf2c_offboard.config import AppConfig, ConfigError, dump_config, load_config
 from esaf2c_offboard.control import NAMES
+from esaf2c_offboard.eventloop import EVENT_LOOPS
 from esaf2c_offboard.extras import MissingExtra, require
 from esaf2c_offboard.flight import Flight, FlightResult
 from esaf2c_offboard.link import BACKENDS, FLAVOURS, PX4, VehicleLink
@@ -70,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=NAMES, help="controller to fly")
     p.add_argument("--url", help="connection string (link.url), e.g. udpin://0.0.0.0:14540, tcp://127.0.0.1:5760")
     p.add_argument("--backend", choices=BACKENDS, help="link backend (link.backend)")
+    p.add_argument("--event-loop", choices=EVENT_LOOPS,
+                   help="loop.event_loop: auto (uvloop when installed, else asyncio's), uvloop or asyncio; "
+                        "with --sitl the simulator runs on the same")
     p.add_argument("--summary-json", metavar="PATH", help="write the flight summary as JSON")
     p.add_argument("--plot", metavar="PNG", help="write a plot of the flight (keeps every step in memory)")
     p.add_argument("--sitl", action="store_true",
@@ -128,12 +133,13 @@ def flight_log_path(cfg: AppConfig) -> Path | None:
 SITL_SPEED = 5.0
 
 
-def sitl_command(port: int, args: argparse.Namespace) -> list[str]:
-    """The ``esaf2c-sitl`` child process that sends to our UDP ``port`` (as PX4 SITL sends to 14540)."""
+def sitl_command(port: int, args: argparse.Namespace, event_loop: str = "auto") -> list[str]:
+    """The ``esaf2c-sitl`` child process that sends to our UDP ``port`` (as PX4 SITL sends to 14540), on the event
+    loop ``event_loop`` (the app's ``loop.event_loop``)."""
     speed = args.speed if args.speed is not None else SITL_SPEED
     cmd = [sys.executable, "-m", "sim_bridge.sitl", "--autopilot", args.sitl_autopilot,
            "--speed", f"{speed:g}", "--pace", "app", "--port", str(port), "--local-port", "0",
-           "--seed", str(args.seed)]
+           "--seed", str(args.seed), "--event-loop", event_loop]
     if not args.no_gusts:
         cmd.append("--gusts")
     return cmd
@@ -151,7 +157,7 @@ async def fly(cfg: AppConfig, args: argparse.Namespace) -> FlightResult:
     try:
         await link.open()
         if args.sitl:
-            cmd = sitl_command(link.local_port, args)
+            cmd = sitl_command(link.local_port, args, cfg.loop.event_loop)
             log.info("starting the simulator: %s", " ".join(cmd[1:]))
             child = await asyncio.create_subprocess_exec(*cmd, stdin=asyncio.subprocess.DEVNULL,
                                                          start_new_session=True)
@@ -206,7 +212,7 @@ async def fly_many(cfg: AppConfig, args: argparse.Namespace, n: int) -> SwarmRes
                       swarm=replace(cfg.swarm, urls=(), port_step=1))
         if not args.speed_given:
             args.speed = swarm_sitl_speed(n)
-        cmd = [*sitl_command(base, args), "--vehicles", str(n)]
+        cmd = [*sitl_command(base, args, cfg.loop.event_loop), "--vehicles", str(n)]
         log.info("starting the swarm simulator: %s", " ".join(cmd[1:]))
         child = await asyncio.create_subprocess_exec(*cmd, stdin=asyncio.subprocess.DEVNULL, start_new_session=True)
     try:
@@ -236,6 +242,8 @@ def resolve_config(args: argparse.Namespace) -> AppConfig:
         overrides.append(f'link.url="{args.url}"')
     if args.backend:
         overrides.append(f'link.backend="{args.backend}"')
+    if args.event_loop:
+        overrides.append(f'loop.event_loop="{args.event_loop}"')
     if args.sitl:
         overrides.append('link.url="udpin://127.0.0.1:0"' if args.backend != "mavsdk"
                          else f'link.url="udpin://127.0.0.1:{_free_udp_port()}"')
@@ -273,9 +281,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         n = vehicle_count(cfg, args.vehicles)
         if not 1 <= n <= 500:
             raise ConfigError(f"--vehicles / swarm.vehicles: expected 1 to 500, got {n}")
+        log.debug("event loop: %s", eventloop.resolved(cfg.loop.event_loop))
         if n > 1:
-            return _report_swarm(asyncio.run(fly_many(cfg, args, n)), args)
-        result = asyncio.run(fly(cfg, args))
+            return _report_swarm(eventloop.run(fly_many(cfg, args, n), cfg.loop.event_loop), args)
+        result = eventloop.run(fly(cfg, args), cfg.loop.event_loop)
     except ConfigError as exc:
         print(f"esaf2c-offboard: config error: {exc}", file=sys.stderr)
         return 2

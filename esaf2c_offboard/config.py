@@ -22,6 +22,7 @@ from esaf2c_offboard.control.estimator import EstimatorSettings
 from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.control.path import PathSettings
 from esaf2c_offboard.control.response import ResponseModel
+from esaf2c_offboard.eventloop import EVENT_LOOPS
 from esaf2c_offboard.link import BACKENDS, FLAVOURS
 from esaf2c_offboard.link.url import DEFAULT_URL, parse_address, parse_url
 from esaf2c_offboard.link.wire import DIALECT
@@ -103,6 +104,8 @@ class LoopConfig:
                               "output, 0 = off (a hover's reference velocity is 0)")
     feedforward_accel: float = _opt(1.0, 0.0, 5.0, doc="the acceleration term: that velocity read this many "
                                     "velocity-response time constants further ahead (v_ref + k tau a_ref), 0 = off")
+    event_loop: str = _opt("auto", choices=EVENT_LOOPS,
+                           doc="auto: uvloop when installed, else asyncio's; uvloop or asyncio force one")
 
     def path_settings(self, limits: VelocityLimits, max_accel_mps2: float) -> PathSettings:
         """What the control path flies with: these fields and the vehicle's setpoint limits."""

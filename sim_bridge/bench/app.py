@@ -7,7 +7,11 @@ integrates the received velocity setpoints (a kinematic point: enough for the co
 work, the plant does not matter here), ACKs commands and disarms on LAND.
 
 - ``app_latency_p50_us`` / ``app_latency_p99_us``: from each LOCAL_POSITION_NED datagram
-  received to its setpoint sent, vehicle clock, 100 Hz (targets 500 us and 3000 us).
+  received to its setpoint sent, vehicle clock, 100 Hz, on the app's default event loop (``loop.event_loop =
+  "auto"``: uvloop when installed; targets 300 us and 1000 us); ``app_latency_p50_us_asyncio`` /
+  ``_p99_us_asyncio`` and ``_uvloop`` the same flight on each loop forced (the uvloop pair only where it is
+  installed). The peer runs as a batch process (:func:`~sim_bridge.sitl.cli.yield_to_app`), as ``esaf2c-sitl``
+  does, so its wake-ups do not preempt the app on a shared core.
 - ``app_max_rate_hz``: the highest wall-clock loop rate (:data:`RATES_HZ`: 100, 250, 500, 750 Hz, then
   the highest ``loop.rate_hz`` the config accepts) held for 10 s (2 s with ``quick``) with under 1 %
   missed deadlines, flight log on (target 500 Hz).
@@ -44,9 +48,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from esaf2c_offboard import eventloop
 from esaf2c_offboard.config import LoopConfig
 
-FIGURES = ("app_latency_p50_us", "app_latency_p99_us", "app_max_rate_hz", "app_missed_pct_100hz",
+FIGURES = ("app_latency_p50_us", "app_latency_p99_us", "app_latency_p50_us_asyncio", "app_latency_p99_us_asyncio",
+           "app_latency_p50_us_uvloop", "app_latency_p99_us_uvloop", "app_max_rate_hz", "app_missed_pct_100hz",
            "app_baseline_max_rate_hz", "app_baseline_missed_pct_100hz", "app_step_cpu_us",
            "first_flight_missed_pct", "first_flight_loop_rate_hz", "first_flight_position_rate_hz",
            "first_flight_position_gap_p99_ms", "first_flight_position_burst_pct")
@@ -72,6 +78,9 @@ def _peer_main(app_port: int, rate_hz: float, stop_after_s: float, lockstep: boo
     from pymavlink.dialects.v20 import common as mavlink2
 
     from esaf2c_offboard.link.wire import parse_datagram
+    from sim_bridge.sitl.cli import yield_to_app
+
+    yield_to_app()
 
     class Sink:
         data = b""
@@ -147,10 +156,11 @@ def _rss_mb() -> float:
 
 
 def _fly(rate_hz: float, clock: str, duration_s: float, log_dir: str, *, lockstep: bool = False,
-         rss_every_s: float = 0.0) -> dict[str, Any]:
+         rss_every_s: float = 0.0, event_loop: str = "auto") -> dict[str, Any]:
     """One hover flight of the app against the peer: its summary, with ``cpu_s`` (the app's CPU time) and
     ``rss_mb``: with ``rss_every_s``, the app's RSS (MB) at the first controlled step, every that many wall
     seconds after, and at the end of the flight. ``log_dir`` "": the CSV rows go to the null device.
+    ``event_loop``: the app's ``loop.event_loop``.
 
     In ``lockstep`` the app extrapolates the vehicle clock over a stall of its own process at the pair's mean
     speed-up, so a 100 ms stall on a loaded machine reads as a position a second old: that flight allows
@@ -207,7 +217,7 @@ def _fly(rate_hz: float, clock: str, duration_s: float, log_dir: str, *, lockste
                 peer.join()
         return summary
 
-    return asyncio.run(main())
+    return eventloop.run(main(), event_loop)
 
 
 def _first_flight(log_dir: str) -> dict[str, float]:
@@ -237,7 +247,7 @@ def _first_flight(log_dir: str) -> dict[str, float]:
 
         link.state.accept_position = record  # type: ignore[method-assign]  # the bench's tap on the link
         await link.open()
-        child = await asyncio.create_subprocess_exec(*cli.sitl_command(link.local_port, args),
+        child = await asyncio.create_subprocess_exec(*cli.sitl_command(link.local_port, args, cfg.loop.event_loop),
                                                      stdin=asyncio.subprocess.DEVNULL,
                                                      stdout=asyncio.subprocess.DEVNULL, start_new_session=True)
         try:
@@ -248,7 +258,7 @@ def _first_flight(log_dir: str) -> dict[str, float]:
             await child.wait()
         return result.summary, arrivals
 
-    summary, arrivals = asyncio.run(main())
+    summary, arrivals = eventloop.run(main(), cfg.loop.event_loop)
     if summary["exit"] != "ok" or len(arrivals) < 2:
         log.warning("esaf2c-offboard --sitl did not fly its mission (exit %s): no first-flight figures",
                     summary["exit"])
@@ -264,16 +274,36 @@ def _first_flight(log_dir: str) -> dict[str, float]:
             "first_flight_position_burst_pct": 100.0 * float(np.mean(gaps_ms < 0.25 * np.mean(gaps_ms)))}
 
 
-def suite(quick: bool) -> dict[str, float]:
-    """The app figures (see the module docstring)."""
+def _latency(quick: bool, tmp: str) -> dict[str, float]:
+    """The latency figures: a 100 Hz hover on each event loop installed (see the module docstring)."""
+    out: dict[str, float] = {}
+    default = eventloop.resolved("auto")
+    for loop in ("asyncio", "uvloop") if default == "uvloop" else ("asyncio",):
+        s = _fly(100.0, "vehicle", 3.0 if quick else 10.0, tmp, event_loop=loop)
+        out[f"app_latency_p50_us_{loop}"] = float(s["latency_us"]["p50"])
+        out[f"app_latency_p99_us_{loop}"] = float(s["latency_us"]["p99"])
+        if loop == default:
+            out["app_latency_p50_us"] = out[f"app_latency_p50_us_{loop}"]
+            out["app_latency_p99_us"] = out[f"app_latency_p99_us_{loop}"]
+            out["app_step_cpu_us"] = 1e6 * float(s["cpu_s"]) / max(int(s["steps"]), 1)
+    return out
+
+
+def suite(quick: bool, only: str | None = None) -> dict[str, float]:
+    """The app figures (see the module docstring); with ``only``, the flights of the figures it names, not all."""
+    def wanted(*names: str) -> bool:
+        return only is None or any(n.startswith(only) for n in names)
+
     out: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        flights = [f for f in (_first_flight(tmp) for _ in range(1 if quick else FIRST_FLIGHTS)) if f]
-        out.update({k: statistics.median(f[k] for f in flights) for k in (flights[0] if flights else ())})
-        s = _fly(100.0, "vehicle", 3.0 if quick else 10.0, tmp)
-        out["app_latency_p50_us"] = float(s["latency_us"]["p50"])
-        out["app_latency_p99_us"] = float(s["latency_us"]["p99"])
-        out["app_step_cpu_us"] = 1e6 * float(s["cpu_s"]) / max(int(s["steps"]), 1)
+        if wanted(*(f for f in FIGURES if f.startswith("first_flight"))):
+            flights = [f for f in (_first_flight(tmp) for _ in range(1 if quick else FIRST_FLIGHTS)) if f]
+            out.update({k: statistics.median(f[k] for f in flights) for k in (flights[0] if flights else ())})
+        if wanted(*(f for f in FIGURES if f.startswith("app_latency")), "app_step_cpu_us"):
+            out.update(_latency(quick, tmp))
+        if not wanted("app_max_rate_hz", "app_missed_pct_100hz", "app_baseline_max_rate_hz",
+                      "app_baseline_missed_pct_100hz"):
+            return out
         hold_s = 2.0 if quick else 10.0
         best = 0.0
         for rate in RATES_HZ:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import importlib
+import inspect
 import json
 import logging
 import math
@@ -267,7 +268,8 @@ def run(quick: bool = False, only: str | None = None) -> dict[str, float]:
 
     A suite whose name matches runs whole; otherwise it runs only when one of the figure
     names it declares (``register(..., figures)`` or a module's ``FIGURES``) matches, and
-    only its matching figures are kept. A suite that declares none is selected by name only.
+    only its matching figures are kept (a suite with an ``only`` keyword is handed the prefix, to skip the
+    work of the others). A suite that declares none is selected by name only.
     """
     suites = {name: (suite, _FIGURES.get(name, ())) for name, suite in _REGISTRY.items()}
     for name, (suite, names) in _external_suites().items():
@@ -277,7 +279,8 @@ def run(quick: bool = False, only: str | None = None) -> dict[str, float]:
         if not only or name.startswith(only):
             figures.update(suite(quick))
         elif any(n.startswith(only) for n in names):
-            figures.update({k: v for k, v in suite(quick).items() if k.startswith(only)})
+            picked = suite(quick, only=only) if "only" in inspect.signature(suite).parameters else suite(quick)
+            figures.update({k: v for k, v in picked.items() if k.startswith(only)})
     for ratio, (num, den) in RATIOS.items():
         if ratio not in figures and num in figures and den in figures:
             figures[ratio] = figures[num] / figures[den]

@@ -5,11 +5,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import signal
 import sys
 from dataclasses import fields, replace
 from typing import NoReturn
 
+from esaf2c_offboard import eventloop
+from esaf2c_offboard.eventloop import EVENT_LOOPS
 from esaf2c_offboard.tomlconfig import merge
 from sim_bridge.sitl.config import PACES, STREAMS, SitlConfig, config_from_mapping, load_sitl_config, sitl_document
 from sim_bridge.sitl.faults import LinkFaults
@@ -85,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicles", type=int, metavar="N",
                    help="N vehicles on one plant (swarm.vehicles), instance i: system id 1+i, ports +i (PX4) "
                         "or +10 i (ArduPilot), spawned swarm.spacing_m apart (default 1)")
+    p.add_argument("--event-loop", dest="event_loop", choices=EVENT_LOOPS,
+                   help="event loop: auto (uvloop when installed, else asyncio's; default), uvloop or asyncio")
     p.add_argument("--duration", type=float, default=0.0, metavar="S",
                    help="stop after this many sim seconds (default 0 = run until interrupted)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -93,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: flags that set a key of the [sitl] table
 _SITL_FLAGS = ("autopilot", "bind_host", "local_port", "remote_host", "remote_port", "gcs", "gcs_local_port",
-               "gcs_remote_port", "speed", "pace", "seed", "environment", "vehicle", "signing_key", "system_id")
+               "gcs_remote_port", "speed", "pace", "seed", "environment", "vehicle", "signing_key", "system_id",
+               "event_loop")
 #: flags that set a key of the flown flavour's rules table
 _RULE_FLAGS = ("prearm_delay_s", "offboard_loss_timeout_s", "offboard_loss_action", "guided_timeout_s")
 
@@ -144,6 +150,24 @@ def config_from_args(args: argparse.Namespace) -> SitlConfig:
     return cfg
 
 
+def yield_to_app() -> bool:
+    """Run this process as a batch one (Linux ``SCHED_BATCH``), where the platform has it; True when it does.
+
+    A normal process woken by a datagram preempts whatever runs on its core: on a machine the app shares with the
+    simulator, the app's own ``sendto`` of a setpoint then returns only after the simulator has stepped, and that
+    time is counted in the app's latency. A batch process is never woken into a preemption, so the app keeps its
+    core until it blocks; the simulator still gets its full share of the CPU. Decision: on by default
+    (``sitl.sched_batch``), since a vehicle is another machine and its steps are not the app's latency.
+    """
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except OSError:
+        return False
+    return True
+
+
 async def _serve(sitl: Sitl, duration_s: float) -> None:
     await sitl.open()
     vehicles = sitl.vehicles if isinstance(sitl, SwarmSitl) else [sitl]
@@ -170,11 +194,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = config_from_args(args)
         sitl = SwarmSitl(cfg) if cfg.swarm.vehicles > 1 else Sitl(cfg)
+        eventloop.loop_factory(cfg.event_loop)   # uvloop asked for and not installed: exit 2 here
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    if cfg.sched_batch:
+        yield_to_app()
     try:
-        asyncio.run(_serve(sitl, args.duration))
+        eventloop.run(_serve(sitl, args.duration), cfg.event_loop)
     except OSError as exc:
         print(f"{PROG}: error: cannot open the UDP link: {exc.strerror or exc}", file=sys.stderr)
         return 2

@@ -11,6 +11,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from esaf2c_offboard.eventloop import EVENT_LOOPS
 from esaf2c_offboard.link.wire import DIALECT
 from esaf2c_offboard.tomlconfig import ConfigError, Limits, build, option, read_toml, validate
 from sim_bridge.autopilot.modes import AUTOPILOTS
@@ -133,6 +134,10 @@ class SitlConfig:
     vehicle: str | VehicleParams = _sitl("", doc="vehicle parameters TOML; '' = the plant's defaults")
     signing_key: bytes | None = _sitl(None, parse=_signing_key, doc="64 hex digits: MAVLink 2 signing; '' = off")
     system_id: int = _sitl(1, 1, 255, doc="our MAVLink system id (a swarm's instance i is 1 + i)")
+    event_loop: str = _sitl("auto", choices=EVENT_LOOPS,
+                            doc="auto: uvloop when installed, else asyncio's; uvloop or asyncio force one")
+    sched_batch: bool = _sitl(True, doc="esaf2c-sitl runs as a batch process (Linux SCHED_BATCH): its wake-ups "
+                              "do not preempt the app on a shared core (docs/speed.md)")
     home: HomeConfig = option(default_factory=HomeConfig)
     streams: StreamRates = option(default_factory=StreamRates)
     faults: LinkFaults = option(default_factory=LinkFaults, doc="the same in both directions")

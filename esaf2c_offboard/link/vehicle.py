@@ -71,7 +71,8 @@ class VehicleState:
     source_conflict: str | None = None
     #: called after each accepted position (a swarm batches the vehicles whose positions arrived together)
     on_position: Callable[[], None] | None = field(default=None, repr=False)
-    _position_event: asyncio.Event = field(default_factory=asyncio.Event, repr=False)
+    #: what :meth:`next_position` awaits (None while it does not wait): a bare future, woken in one loop pass
+    _position_waiter: asyncio.Future[None] | None = field(default=None, repr=False)
     _unstepped: deque[Position] = field(default_factory=lambda: deque(maxlen=POSITION_BACKLOG), repr=False)
 
     # -- fed by the backend ------------------------------------------------------------------
@@ -150,7 +151,7 @@ class VehicleState:
         self.clock.observe(pos.t_s, time.monotonic())
         self.position = pos
         self._unstepped.append(pos)
-        self._position_event.set()
+        _wake(self._position_waiter)
         if self.on_position is not None:
             self.on_position()
 
@@ -184,16 +185,30 @@ class VehicleState:
         step; only beyond :data:`POSITION_BACKLOG` unread ones are the oldest dropped.
         """
         if not self._unstepped:
-            self._position_event.clear()
+            loop = asyncio.get_running_loop()
+            waiter = self._position_waiter = loop.create_future()
+            timer = loop.call_later(timeout_s, _wake, waiter)
             try:
-                await asyncio.wait_for(self._position_event.wait(), timeout_s)
-            except TimeoutError:
+                await waiter
+            finally:
+                timer.cancel()
+                self._position_waiter = None
+            if not self._unstepped:
                 return None
         return self._unstepped.popleft()
 
     def pop_position(self) -> Position | None:
         """:meth:`next_position` without waiting: the oldest unread accepted position, or None."""
         return self._unstepped.popleft() if self._unstepped else None
+
+
+def _wake(waiter: asyncio.Future[None] | None) -> None:
+    """End the wait of :meth:`VehicleState.next_position` (a position came, or its timeout passed).
+
+    Decision: a bare future and a timer, not ``asyncio.wait_for`` on an event: that one wraps the wait in a task
+    of its own, three passes of the loop from the datagram to the step instead of one (docs/speed.md)."""
+    if waiter is not None and not waiter.done():
+        waiter.set_result(None)
 
 
 def _on_earth(lat_deg: float, lon_deg: float) -> bool:

@@ -8,8 +8,9 @@
 - ``study``: one task of ``esaf2c-study run`` (the disturbance case, four controllers, ``--seeds`` vehicles each,
   one batched path and plant) under cProfile: per lockstep step.
 
-Each part's figure is its cumulative time per step (us) and its share of the step (%), the step being the
-denominator's cumulative time (``tick`` of the flight, the loop of the closed loop). cProfile adds a
+Each part's figure is its cumulative CPU time per step (us; the profiler's clock is the process's CPU time, so
+the time a loaded machine keeps the process waiting is not counted) and its share of the step (%), the step
+being the first row's (``tick`` of the flight, the whole closed loop). cProfile adds a
 near-constant cost per Python call, so parts made of many small calls read high; the shares locate the cost,
 the bench's figures measure it.
 """
@@ -23,6 +24,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 
@@ -54,9 +56,22 @@ def table(stats: pstats.Stats, parts: list[tuple[str, tuple[str, int, str], int]
     return "\n".join(lines)
 
 
+def top(stats: pstats.Stats, n: int) -> str:
+    """The ``n`` functions of most own time (cProfile's ``tottime``), for what the table's parts leave out."""
+    raw: dict[tuple[str, int, str], Any] = stats.stats  # type: ignore[attr-defined]
+    rows = sorted(raw.items(), key=lambda kv: kv[1][2], reverse=True)[:n]
+    return "\n".join(f"  {1e3 * v[2]:9.1f} ms  {v[1]:8d} calls  {Path(f).name}:{line}({name})"
+                     for (f, line, name), v in rows)
+
+
+def _top(stats: pstats.Stats, n: int) -> str:
+    """:func:`top` under a heading, or "" for ``n`` 0."""
+    return f"\n\nthe {n} functions of most own CPU time:\n{top(stats, n)}" if n > 0 else ""
+
+
 def _profiled(fn: Callable[[], Any]) -> tuple[pstats.Stats, Any, float]:
     """Run ``fn`` under cProfile: its stats, its result and the process's CPU time it took (s)."""
-    prof = cProfile.Profile()
+    prof = cProfile.Profile(time.process_time_ns, 1e-9)   # CPU time: a shared machine's waits are not the step's
     cpu0 = time.process_time()
     prof.enable()
     try:
@@ -66,7 +81,7 @@ def _profiled(fn: Callable[[], Any]) -> tuple[pstats.Stats, Any, float]:
     return pstats.Stats(prof), result, time.process_time() - cpu0
 
 
-def profile_app(argv: list[str]) -> str:
+def profile_app(argv: list[str], top_n: int = 0) -> str:
     """``esaf2c-offboard --sitl`` (plus ``argv``) under cProfile; the per-step table of its control steps."""
     from esaf2c_offboard import cli, eventloop
     from esaf2c_offboard.control.esaf2c import FuzzySlidingModeController
@@ -109,7 +124,7 @@ def profile_app(argv: list[str]) -> str:
     ]
     head = (f"`python -m sim_bridge.bench.profile app {' '.join(argv)}`".replace(" `", "`") +
             f": {steps} control steps, process CPU {1e6 * cpu_s / steps:.0f} us per step (profiled)\n\n")
-    return head + table(stats, parts, steps, k(Flight.tick))
+    return head + table(stats, parts, steps, k(Flight.tick)) + _top(stats, top_n)
 
 
 def _scalar_case(seconds: float) -> tuple[Any, Any, Any, Any]:
@@ -126,7 +141,7 @@ def _scalar_case(seconds: float) -> tuple[Any, Any, Any, Any]:
     return cfg, cfg.case("disturbance"), load_vehicle_params(), load_environment()
 
 
-def profile_scalar(seconds: float) -> str:
+def profile_scalar(seconds: float, top_n: int = 0) -> str:
     """The study's scalar path (one vehicle, three ESAF2C axes, the disturbance case) under cProfile."""
     from esaf2c_offboard.control.esaf2c import FuzzySlidingModeController
     from esaf2c_offboard.control.path import ControlPath, shape_setpoint
@@ -151,10 +166,10 @@ def profile_scalar(seconds: float) -> str:
     ]
     head = (f"`python -m sim_bridge.bench.profile scalar --seconds {seconds:g}`: {steps} steps, "
             f"CPU {1e6 * cpu_s / steps:.0f} us per step (profiled)\n\n")
-    return head + table(stats, parts, steps, k(simulate_scalar))
+    return head + table(stats, parts, steps, k(simulate_scalar)) + _top(stats, top_n)
 
 
-def profile_study(seeds: int, seconds: float) -> str:
+def profile_study(seeds: int, seconds: float, top_n: int = 0) -> str:
     """One ``esaf2c-study run`` task (the disturbance case, the four controllers, ``seeds`` each) under cProfile."""
     from esaf2c_offboard.control.batch import BatchFuzzySlidingModeController
     from esaf2c_offboard.control.estimator import ResponseEstimator
@@ -187,7 +202,7 @@ def profile_study(seeds: int, seconds: float) -> str:
     ]
     head = (f"`python -m sim_bridge.bench.profile study --seeds {seeds} --seconds {seconds:g}`: {steps} steps of "
             f"{4 * seeds} vehicles, CPU {1e6 * cpu_s / steps:.0f} us per step (profiled)\n\n")
-    return head + table(stats, parts, steps, k(simulate))
+    return head + table(stats, parts, steps, k(simulate)) + _top(stats, top_n)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -201,14 +216,16 @@ def main(argv: list[str] | None = None) -> int:
     study = sub.add_parser("study", help="one esaf2c-study run task under cProfile")
     study.add_argument("--seeds", type=int, default=100, help="vehicles per controller (default 100)")
     study.add_argument("--seconds", type=float, default=30.0, help="simulated seconds (default 30)")
+    for p in (app, scalar, study):
+        p.add_argument("--top", type=int, default=0, metavar="N", help="also list the N functions of most own time")
     args = parser.parse_args(argv)
     if args.what == "app":
         extra = [a for a in args.app_args if a != "--"]
-        sys.stdout.write(profile_app(extra) + "\n")
+        sys.stdout.write(profile_app(extra, args.top) + "\n")
     elif args.what == "scalar":
-        sys.stdout.write(profile_scalar(args.seconds) + "\n")
+        sys.stdout.write(profile_scalar(args.seconds, args.top) + "\n")
     else:
-        sys.stdout.write(profile_study(args.seeds, args.seconds) + "\n")
+        sys.stdout.write(profile_study(args.seeds, args.seconds, args.top) + "\n")
     return 0
 
 

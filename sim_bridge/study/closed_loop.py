@@ -11,8 +11,9 @@ the origin, as the paper's take-off, or in hover at the figure-8's first point; 
 Every controller learns from zero in every run. The Monte-Carlo path (:func:`simulate`)
 flies every case, plant, controller and seed in lockstep in one
 :class:`~sim_bridge.autopilot.plant.QuadrotorBatch` on one
-:class:`~esaf2c_offboard.control.path.BatchControlPath` (each controller type one batched controller
-per axis); the scalar path (:func:`simulate_scalar`, the app's :class:`ControlPath`) agrees to 1e-9.
+:class:`~esaf2c_offboard.control.path.BatchControlPath` (a fuzzy controller type one stacked batch over its
+vehicles' three axes, as a swarm flies it: one update instead of three, the same numbers; PID one per axis);
+the scalar path (:func:`simulate_scalar`, the app's :class:`ControlPath`) agrees to 1e-9.
 """
 
 from __future__ import annotations
@@ -26,7 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from esaf2c_offboard.control import AXES, make_batch_controller, make_controller
+from esaf2c_offboard.control import AXES, batch_controller_from_config, controller_config, make_controller
+from esaf2c_offboard.control.batch import BatchFuzzySlidingModeController
+from esaf2c_offboard.control.esaf2c import FuzzyConfig
 from esaf2c_offboard.control.path import BatchControlPath, ControlPath
 from sim_bridge.autopilot.plant import Quadrotor, QuadrotorBatch
 from sim_bridge.study.config import CaseSpec, StudyConfig
@@ -141,18 +144,21 @@ def simulate(cfg: StudyConfig, segments: Sequence[VehicleBlock], env: Environmen
     starts = np.array([start_ned_m(cfg.reference, k) for k in kinds])[kind_of]
     quad = QuadrotorBatch(plist[0] if same else plist, penv, seeds, pos_ned_m=starts, noise_power=powers,
                           wind_on=None if all(windy) or not any(windy) else windy)
-    plans: list[list[tuple[slice | np.ndarray, Any]]] = []
-    for axis in AXES:
-        owners: dict[Any, list[int]] = {}
-        for i, s in enumerate(segments):
-            owners.setdefault(s.group.key(axis), []).append(i)
-        plan = []
-        for (name, ov), members in owners.items():
-            idx = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in members])
-            plan.append((_index(idx), make_batch_controller(name, axis, idx.size, **dict(ov))))
-        plans.append(plan)
+    plans: list[list[tuple[slice | np.ndarray, Any]]] = [[], [], []]
+    joint: list[tuple[slice | np.ndarray, Any]] = []
+    owners: dict[Any, list[int]] = {}
+    for i, s in enumerate(segments):
+        owners.setdefault(tuple(s.group.key(a) for a in AXES), []).append(i)
+    for keys, members in owners.items():
+        idx = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in members])
+        configs = [controller_config(name, a, **dict(ov)) for a, (name, ov) in zip(AXES, keys)]
+        if all(isinstance(c, FuzzyConfig) for c in configs) and len({(type(c), c.t_norm) for c in configs}) == 1:
+            joint.append((_index(idx), BatchFuzzySlidingModeController.stacked(configs, idx.size)))
+            continue
+        for plan, config, axis in zip(plans, configs, AXES):
+            plan.append((_index(idx), batch_controller_from_config(config, idx.size, axis)))
     dt = cfg.timing.dt_s
-    path = BatchControlPath(cfg.loop.path_settings(dt), plans, n)
+    path = BatchControlPath(cfg.loop.path_settings(dt), plans, n, joint=joint)
     steps = t.size
     lost = np.concatenate([_losses(seeds[int(offsets[i]):int(offsets[i + 1])], s.setpoint_loss, steps)
                            for i, s in enumerate(segments)])

@@ -100,7 +100,7 @@ def test_the_table_file_carries_date_machine_commit_median_and_spread(three_run_
     assert re.search(commit, text, re.MULTILINE)
     assert "- runs: 3 (quick" in text
     assert "| `test_table_us` | 2.000 | 4.000 |  |  |" in text
-    assert "| `study_full_s` | 600.000 | 0.000 | <= 60 | MISSED |" in text
+    assert "| `study_full_s` | 600.000 | 0.000 | <= 50 | MISSED |" in text
 
 
 def test_the_commit_is_none_outside_a_git_checkout(tmp_path):

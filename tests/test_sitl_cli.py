@@ -16,7 +16,7 @@ FLAGS = ["--config", "--autopilot", "--bind", "--port", "--local-port", "--remot
          "--vehicle", "--signing-key", "--home",
          "--rate", "--loss", "--delay", "--jitter", "--duplicate", "--reorder", "--prearm-delay",
          "--offboard-loss-timeout", "--offboard-loss-action", "--guided-timeout", "--system-id", "--vehicles",
-         "--duration", "--verbose"]
+         "--event-loop", "--duration", "--verbose"]
 
 
 def test_help_documents_every_flag(capsys) -> None:

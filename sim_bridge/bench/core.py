@@ -56,22 +56,24 @@ Suite = Callable[[bool], dict[str, float]]
 SUITES = ["sim_bridge.bench.study", "sim_bridge.bench.app", "sim_bridge.bench.memory", "sim_bridge.bench.swarm",
           "sim_bridge.bench.avoidance", "sim_bridge.bench.tune", "sim_bridge.bench.twins"]
 
-#: figure -> (comparison, bound) it should meet; printed next to the value.
+#: figure -> (comparison, bound) it should meet; printed next to the value. The app's, the study's and the swarm's
+#: are those of a 2-core machine of the kind the speed work measured on (docs/speed.md); the swarm's latency at
+#: N = 50.
 TARGETS: dict[str, tuple[str, float]] = {
     "esaf2c_axis_update_us": ("<=", 25.0),
     "batch_axis_update_ns_per_system": ("<=", 1000.0),
     "eiasc_speedup_vs_pyit2fls": (">=", 3.0),
     "eiasc_core_speedup_vs_pyit2fls": (">=", 3.0),
     "it2_eval_speedup_vs_pyit2fls": (">=", 5.0),
-    "study_full_s": ("<=", 60.0),
+    "study_full_s": ("<=", 50.0),
     "tune_robust_s": ("<=", 900.0),
-    "sim_realtime_factor": (">=", 50.0),
-    "app_latency_p50_us": ("<=", 500.0),
-    "app_latency_p99_us": ("<=", 3000.0),
+    "sim_realtime_factor": (">=", 40.0),
+    "app_latency_p50_us": ("<=", 300.0),
+    "app_latency_p99_us": ("<=", 1000.0),
     "app_max_rate_hz": (">=", 500.0),
     "first_flight_missed_pct": ("<=", 1.0),
-    "swarm_vehicles_100hz": (">=", 50.0),
-    "swarm_latency_p99_us": ("<=", 5000.0),
+    "swarm_vehicles_100hz": (">=", 100.0),
+    "swarm_latency_p99_us": ("<=", 3000.0),
 }
 
 #: ratio figure -> (numerator, denominator); used when a suite did not measure the ratio itself

@@ -91,6 +91,7 @@ def profile_app(argv: list[str], top_n: int = 0) -> str:
     from esaf2c_offboard.flight import Flight
     from esaf2c_offboard.link.mavlink import MavlinkLink
     from esaf2c_offboard.link.vehicle import VehicleState
+    from esaf2c_offboard.link.wire import DIALECT
     from esaf2c_offboard.log import FlightLog, FlightSummary, Recorder
     from esaf2c_offboard.step.pipeline import StepPipeline
     from esaf2c_offboard.stepper import SoloStepper
@@ -119,8 +120,8 @@ def profile_app(argv: list[str], top_n: int = 0) -> str:
         ("summary figures", k(FlightSummary.add), 2),
         ("controller states for the row", k(SoloStepper.controller_states), 2),
         ("online estimate (after the send)", k(ControlPath.estimate), 1),
-        ("telemetry: datagram to position (parse, checks)", k(MavlinkLink._on_datagram), 0),
-        ("position accepted (validator, wake-up)", k(VehicleState.accept_position), 1),
+        ("telemetry: pymavlink's parse of a datagram", k(DIALECT.MAVLink.parse_char), 0),
+        ("telemetry: a position accepted (validator, clock, wake-up)", k(VehicleState.accept_position), 0),
     ]
     head = (f"`python -m sim_bridge.bench.profile app {' '.join(argv)}`".replace(" `", "`") +
             f": {steps} control steps, process CPU {1e6 * cpu_s / steps:.0f} us per step (profiled)\n\n")
@@ -177,7 +178,7 @@ def profile_study(seeds: int, seconds: float, top_n: int = 0) -> str:
     from esaf2c_offboard.control.pid import BatchPIDController
     from esaf2c_offboard.control.predictor import BatchPredictor
     from sim_bridge.autopilot.plant import QuadrotorBatch
-    from sim_bridge.study.closed_loop import ControllerGroup, VehicleBlock, _BatchReference, simulate
+    from sim_bridge.study.closed_loop import ControllerGroup, VehicleBlock, simulate
     from sim_bridge.study.config import CONTROLLERS
 
     cfg, case, params, env = _scalar_case(seconds)
@@ -191,7 +192,6 @@ def profile_study(seeds: int, seconds: float, top_n: int = 0) -> str:
         ("one lockstep step (`simulate`)", k(simulate), 0),
         ("control path (`BatchControlPath.step`)", k(BatchControlPath.step), 1),
         ("prediction over the dead time", k(BatchPredictor.predict), 2),
-        ("reference (per look-ahead)", k(_BatchReference.__call__), 2),
         ("fuzzy controllers (ESAF2C, IT2-, T1-FSMC; x, y, z)", k(BatchFuzzySlidingModeController.update), 2),
         ("PID controllers (x, y, z)", k(BatchPIDController.update), 2),
         ("slew and velocity limits", k(shape_setpoints), 2),

@@ -6,9 +6,9 @@ N``, real time, LOCAL_POSITION_NED at 100 Hz), loop on each vehicle's clock at 1
 
 - ``swarm_vehicles_100hz``: the largest N of :data:`SIZES` at which every vehicle exits ok with under
   1 % missed deadlines and at least 99 control steps per wall second (so a SITL that fell behind real time
-  does not pass for a held loop); the search stops at the first N that fails (target >= 50).
+  does not pass for a held loop); the search stops at the first N that fails (target >= 100).
 - ``swarm_latency_p99_us``: the p99 over all vehicles of LOCAL_POSITION_NED received to setpoint sent, N = 50
-  (target <= 5000): the median of :data:`LATENCY_RUNS` flights' p99s. Decision: one 12 s flight's p99 rests on
+  (target <= 3000): the median of :data:`LATENCY_RUNS` flights' p99s. Decision: one 12 s flight's p99 rests on
   its worst 600 steps, and back-to-back flights of the same code here gave 3.5 to 5.6 ms (once 10 ms, a stall
   of the shared machine); the median of three is the figure of the code, not of one stall.
 - ``swarm_step_cpu_us``: CPU time of the app's process per control step of one vehicle while every vehicle
@@ -28,6 +28,8 @@ import subprocess
 import sys
 import time
 from typing import Any
+
+from esaf2c_offboard import eventloop
 
 FIGURES = ("swarm_vehicles_100hz", "swarm_latency_p99_us", "swarm_step_cpu_us", "swarm_batch_size")
 SIZES = (10, 25, 50, 100, 200)
@@ -71,7 +73,7 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
     cpu0, wall0 = time.process_time(), time.monotonic()
     child0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
-        result = asyncio.run(fly_swarm(cfg, swarm_urls(cfg, n), make_link, scenario=measure))
+        result = eventloop.run(fly_swarm(cfg, swarm_urls(cfg, n), make_link, scenario=measure), cfg.loop.event_loop)
     finally:
         child.terminate()
         try:

@@ -8,9 +8,11 @@
 - ``study``: one task of ``esaf2c-study run`` (the disturbance case, four controllers, ``--seeds`` vehicles each,
   one batched path and plant) under cProfile: per lockstep step.
 
-Each part's figure is its cumulative CPU time per step (us; the profiler's clock is the process's CPU time, so
-the time a loaded machine keeps the process waiting is not counted) and its share of the step (%), the step
-being the first row's (``tick`` of the flight, the whole closed loop). cProfile adds a
+Each part's figure is its cumulative time per step (us) and its share of the step (%), the step being the first
+row's (``tick`` of the flight, the whole closed loop). The profiler's clock is the wall clock (a CPU-time clock
+is a system call per reading and would triple every figure), so run it on a quiet machine; the process's CPU
+time per step is printed beside. With uvloop the ``sendto`` happens inside its transport, out of the profiler's
+sight: ``app -- --event-loop asyncio`` shows it. cProfile adds a
 near-constant cost per Python call, so parts made of many small calls read high; the shares locate the cost,
 the bench's figures measure it.
 """
@@ -51,8 +53,8 @@ def table(stats: pstats.Stats, parts: list[tuple[str, tuple[str, int, str], int]
             continue
         calls, cum = raw[key][1], raw[key][3]
         share = 100.0 * cum / total if total else 0.0
-        lines.append(f"| {'&nbsp;' * 4 * depth}{label} | {calls / steps:.2f} | {1e6 * cum / steps:.1f} | "
-                     f"{share:.1f} |")
+        per_step = f"{calls / steps:.2f}" if calls >= steps / 100 else "once"
+        lines.append(f"| {'&nbsp;' * 4 * depth}{label} | {per_step} | {1e6 * cum / steps:.1f} | {share:.1f} |")
     return "\n".join(lines)
 
 
@@ -71,7 +73,7 @@ def _top(stats: pstats.Stats, n: int) -> str:
 
 def _profiled(fn: Callable[[], Any]) -> tuple[pstats.Stats, Any, float]:
     """Run ``fn`` under cProfile: its stats, its result and the process's CPU time it took (s)."""
-    prof = cProfile.Profile(time.process_time_ns, 1e-9)   # CPU time: a shared machine's waits are not the step's
+    prof = cProfile.Profile()
     cpu0 = time.process_time()
     prof.enable()
     try:

@@ -31,7 +31,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -281,7 +281,8 @@ def run(quick: bool = False, only: str | None = None) -> dict[str, float]:
         if not only or name.startswith(only):
             figures.update(suite(quick))
         elif any(n.startswith(only) for n in names):
-            picked = suite(quick, only=only) if "only" in inspect.signature(suite).parameters else suite(quick)
+            takes_only: Any = suite   # a suite may take ``only`` beyond the ``Suite`` signature
+            picked = takes_only(quick, only=only) if "only" in inspect.signature(suite).parameters else suite(quick)
             figures.update({k: v for k, v in picked.items() if k.startswith(only)})
     for ratio, (num, den) in RATIOS.items():
         if ratio not in figures and num in figures and den in figures:

@@ -152,8 +152,9 @@ def simulate(cfg: StudyConfig, segments: Sequence[VehicleBlock], env: Environmen
     for keys, members in owners.items():
         idx = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in members])
         configs = [controller_config(name, a, **dict(ov)) for a, (name, ov) in zip(AXES, keys)]
-        if all(isinstance(c, FuzzyConfig) for c in configs) and len({(type(c), c.t_norm) for c in configs}) == 1:
-            joint.append((_index(idx), BatchFuzzySlidingModeController.stacked(configs, idx.size)))
+        fuzzy = [c for c in configs if isinstance(c, FuzzyConfig)]
+        if len(fuzzy) == len(AXES) and len({(type(c), c.t_norm) for c in fuzzy}) == 1:
+            joint.append((_index(idx), BatchFuzzySlidingModeController.stacked(fuzzy, idx.size)))
             continue
         for plan, config, axis in zip(plans, configs, AXES):
             plan.append((_index(idx), batch_controller_from_config(config, idx.size, axis)))

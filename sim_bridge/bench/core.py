@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import importlib
+import inspect
 import json
 import logging
 import math
@@ -30,7 +31,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -55,22 +56,24 @@ Suite = Callable[[bool], dict[str, float]]
 SUITES = ["sim_bridge.bench.study", "sim_bridge.bench.app", "sim_bridge.bench.memory", "sim_bridge.bench.swarm",
           "sim_bridge.bench.avoidance", "sim_bridge.bench.tune", "sim_bridge.bench.twins"]
 
-#: figure -> (comparison, bound) it should meet; printed next to the value.
+#: figure -> (comparison, bound) it should meet; printed next to the value. The app's, the study's and the swarm's
+#: are those of a 2-core machine of the kind the speed work measured on (docs/speed.md); the swarm's latency at
+#: N = 50.
 TARGETS: dict[str, tuple[str, float]] = {
     "esaf2c_axis_update_us": ("<=", 25.0),
     "batch_axis_update_ns_per_system": ("<=", 1000.0),
     "eiasc_speedup_vs_pyit2fls": (">=", 3.0),
     "eiasc_core_speedup_vs_pyit2fls": (">=", 3.0),
     "it2_eval_speedup_vs_pyit2fls": (">=", 5.0),
-    "study_full_s": ("<=", 60.0),
+    "study_full_s": ("<=", 50.0),
     "tune_robust_s": ("<=", 900.0),
-    "sim_realtime_factor": (">=", 50.0),
-    "app_latency_p50_us": ("<=", 500.0),
-    "app_latency_p99_us": ("<=", 3000.0),
+    "sim_realtime_factor": (">=", 40.0),
+    "app_latency_p50_us": ("<=", 300.0),
+    "app_latency_p99_us": ("<=", 1000.0),
     "app_max_rate_hz": (">=", 500.0),
     "first_flight_missed_pct": ("<=", 1.0),
-    "swarm_vehicles_100hz": (">=", 50.0),
-    "swarm_latency_p99_us": ("<=", 5000.0),
+    "swarm_vehicles_100hz": (">=", 100.0),
+    "swarm_latency_p99_us": ("<=", 3000.0),
 }
 
 #: ratio figure -> (numerator, denominator); used when a suite did not measure the ratio itself
@@ -267,7 +270,8 @@ def run(quick: bool = False, only: str | None = None) -> dict[str, float]:
 
     A suite whose name matches runs whole; otherwise it runs only when one of the figure
     names it declares (``register(..., figures)`` or a module's ``FIGURES``) matches, and
-    only its matching figures are kept. A suite that declares none is selected by name only.
+    only its matching figures are kept (a suite with an ``only`` keyword is handed the prefix, to skip the
+    work of the others). A suite that declares none is selected by name only.
     """
     suites = {name: (suite, _FIGURES.get(name, ())) for name, suite in _REGISTRY.items()}
     for name, (suite, names) in _external_suites().items():
@@ -277,7 +281,9 @@ def run(quick: bool = False, only: str | None = None) -> dict[str, float]:
         if not only or name.startswith(only):
             figures.update(suite(quick))
         elif any(n.startswith(only) for n in names):
-            figures.update({k: v for k, v in suite(quick).items() if k.startswith(only)})
+            takes_only: Any = suite   # a suite may take ``only`` beyond the ``Suite`` signature
+            picked = takes_only(quick, only=only) if "only" in inspect.signature(suite).parameters else suite(quick)
+            figures.update({k: v for k, v in picked.items() if k.startswith(only)})
     for ratio, (num, den) in RATIOS.items():
         if ratio not in figures and num in figures and den in figures:
             figures[ratio] = figures[num] / figures[den]

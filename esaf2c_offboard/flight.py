@@ -231,15 +231,15 @@ class Flight:
 
     # -- entry points for the stepper, the CLI and the swarm -------------------------------
     def request_stop(self, name: str) -> None:
-        """Ctrl-C / SIGTERM: before arming exit at once; in flight land (or hold), bounded; a second one exits at once
-        (exit 1), leaving the autopilot's own failsafe in charge."""
+        """Ctrl-C / SIGTERM: before arming exit at once; once armed land (or hold), bounded, tripped as a failsafe in
+        the take-off as in the mission (decision: one summary either way); a second one exits at once (exit 1)."""
         if self.waits.signal is not None:
             log.warning("%s again: exiting now", name)
             self.waits.abandon()
             return
         log.warning("%s: %s", name, "landing" if self.cfg.failsafe.signal_action == Action.LAND else "holding")
         self.waits.interrupt(name)
-        if self.phase == Phase.CONTROL:
+        if self.phase in (Phase.CONTROL, Phase.TAKEOFF):
             self.trip(Failsafe(FailsafeReason.SIGNAL, Action(self.cfg.failsafe.signal_action), self.vehicle.now_s(),
                                name))
 

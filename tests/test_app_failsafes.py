@@ -17,7 +17,9 @@ import pytest
 from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.control.path import PathSettings, shape_setpoint
 from esaf2c_offboard.flight import Flight
+from esaf2c_offboard.phases import Phase
 from esaf2c_offboard.step import outside_fence, runaway
+from esaf2c_offboard.takeoff import TakeoffState
 from test_app_flight import HOVER_6S, fly, pilot_sets_mode, until_mission_time
 
 #: SITL flights on the wall clock: run beside a busy core with --cpu-hog
@@ -147,6 +149,21 @@ def test_sigterm_lands_waits_until_landed_and_writes_log_and_summary(sitl_vehicl
     assert not sitl.state().armed and sitl.state().landed
     assert b"RMSE" in out
 
+
+
+def test_a_signal_during_the_take_off_lands_and_reads_as_one_in_the_mission(sitl_vehicle):
+    """SIGTERM while the controllers climb: the same failsafe as in the mission (``signal:SIGTERM`` -> land)."""
+    sitl = sitl_vehicle(autopilot="px4", speed=4.0)
+
+    async def scenario(flight: Flight) -> None:
+        while flight.phase != Phase.TAKEOFF:
+            await asyncio.sleep(0.005)
+        flight.request_stop("SIGTERM")
+
+    result, flight = fly(sitl, [HOVER_6S], scenario)
+    assert (result.exit_code, result.exit_reason, result.failsafe) == (1, "signal:SIGTERM", "signal:SIGTERM")
+    assert result.landed and flight.takeoff.state != TakeoffState.REACHED
+    assert not sitl.state().armed and sitl.state().landed
 
 def test_nonfinite_or_runaway_output_and_errors_are_recognised():
     assert runaway((math.nan, 0.0, 0.0), (0.0, 0.0, 0.0), 10.0, 5.0) == "nonfinite_output"

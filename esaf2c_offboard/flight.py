@@ -271,10 +271,12 @@ class Flight:
         """The mission from ``start_ned_m`` (NED m), its recorder and the step pipeline that will fly it."""
         self.mission = m = Mission(self.cfg.mission, start_ned_m, route=self.route)
         first_end = m.change_times_s[1] if len(m.change_times_s) > 1 else m.duration_s
+        loop = self.cfg.loop
+        lead_s = loop.predict_max_s if loop.predict_s == "auto" else float(loop.predict_s)
         self.recorder = Recorder(self.log, FlightSummary(
             change_times_s=m.change_times_s, first_target_ned_m=m.first_target_ned_m, first_segment_end_s=first_end,
-            settle_s=self.cfg.log.settle_s, takeoff_in_case=self.cfg.mission.takeoff_in_case),
-            self.stepper.controller_states, self.vehicle.counters.as_dict)
+            settle_s=self.cfg.log.settle_s, takeoff_in_case=self.cfg.mission.takeoff_in_case,
+            lead_s=lead_s), self.stepper.controller_states, self.vehicle.counters.as_dict)
         self.pipeline = StepPipeline(
             self.cfg.failsafe, period_s=self.period_s, vehicle_clock=self.cfg.loop.clock == "vehicle",
             vehicle=self.vehicle, path=self.path, track=m, send=self.link.send_velocity_ned,

@@ -162,19 +162,23 @@ class FlightSummary:
     per axis, loop rate, latency.
 
     ``rmse_m`` covers every controlled step; ``rmse_settled_m`` skips ``settle_s`` after each reference change
-    (``change_times_s``, mission s); t_r and t_s are measured on the first step (from the first controlled
-    position to ``first_target_ned_m``, on the steps before ``first_segment_end_s``). Latency percentiles come
+    (``change_times_s``, mission s) and the ``lead_s`` before it: the logged reference is the one the control path
+    tracks, read up to one dead time ahead (its delay compensation), so it changes up to that much earlier. t_r and
+    t_s are measured on the first step (from the first controlled position to ``first_target_ned_m``, on the steps
+    before ``first_segment_end_s``). Latency percentiles come
     from a :class:`~esaf2c_offboard.metrics.LogHistogram`: within 0.05 % of the exact ones; everything else
     equals the batch computation over the same steps.
     """
 
     def __init__(self, *, change_times_s: Sequence[float], first_target_ned_m: Sequence[float],
-                 first_segment_end_s: float, settle_s: float, takeoff_in_case: bool = False) -> None:
+                 first_segment_end_s: float, settle_s: float, takeoff_in_case: bool = False,
+                 lead_s: float = 0.0) -> None:
         self._phases = (Phase.CONTROL, Phase.TAKEOFF) if takeoff_in_case else (Phase.CONTROL,)
         self._changes = sorted(change_times_s)
         self._target = tuple(float(v) for v in first_target_ned_m)
         self._first_end = first_segment_end_s
         self._settle_s = settle_s
+        self._lead_s = lead_s
         self._rmse = [metrics.RunningRmse() for _ in AXES]
         self._rmse_settled = [metrics.RunningRmse() for _ in AXES]
         self._steps: list[metrics.StepResponse | None] = []   # per axis, from the first step on (None: no step)
@@ -201,7 +205,8 @@ class FlightSummary:
         self._t_last = t
         self._wall_last = sample.wall_s
         k = bisect.bisect_right(self._changes, t) - 1
-        settled = (t - self._changes[k] if k >= 0 else t) >= self._settle_s
+        settled = ((t - self._changes[k] if k >= 0 else t) >= self._settle_s
+                   and (k + 1 >= len(self._changes) or self._changes[k + 1] - t > self._lead_s))
         for i in range(3):
             self._rmse[i].add(ref[i], pos[i])
             if settled:

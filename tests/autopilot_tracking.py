@@ -1,6 +1,8 @@
-"""The figure-8 flown on a real autopilot by its own position controller and by the app, in one sitting (opt-in).
+"""The figure-8 (or the step) flown on a real autopilot by its own position controller and by the app, in one
+sitting (opt-in).
 
     python tests/autopilot_tracking.py --px4 PX4_BUILD_DIR --ardupilot ARDUPILOT_SRC_DIR [--wind-mps 2] [--out DIR]
+        [--mission figure8|step] [--controllers own,esaf2c,pid]
 
 For each autopilot given (PX4 SIH: ``.../build/px4_sitl_default``; ArduCopter SITL: the source folder that holds
 ``build/sitl/bin/arducopter``) one autopilot process flies, one after the other, the app's default figure-8
@@ -16,6 +18,12 @@ mission time, over the whole trajectory and its final hold. Decision: the app's 
 flight log against the mission's own reference, not read from its summary, whose reference runs one dead time
 ahead (the control path's prediction), so both controllers are held to the same reference. ArduCopter flies in
 wind (SIM_WIND_SPD ``--wind-mps`` from 45 deg, SIM_WIND_TURB 1, SIM_WIND_T 1); SIH has no wind model.
+
+``--mission step``: the default mission of the autopilot's shipped config instead (its hover points, the step),
+the own controller given the reference's position at 50 Hz from the moment NAV_TAKEOFF is within 0.15 m of the
+first point's altitude (the app's take-off ends there too); scored over the mission, and settled skipping
+``log.settle_s`` after each change as the app's summary does, with the settled z error split at 1 Hz into its slow
+wander and its fast noise (RMS of each part).
 Prints a Markdown table and writes ``OUT/tracking.json``.
 """
 
@@ -34,7 +42,9 @@ from typing import Any
 import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as dialect
+from scipy.signal import butter, sosfiltfilt
 
+from esaf2c_offboard.config import load_config
 from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.mission.config import MissionConfig
 from real_autopilots import (
@@ -51,6 +61,10 @@ HOVER_ALT_M = 1.0
 RATE_HZ = 50.0
 #: PX4 refuses to arm for its first seconds ("Resolve system health failures first")
 PX4_SETTLED_S = 12.0
+#: the step's take-off ends this close under the first point's altitude (the app's take-off tolerance)
+TAKEOFF_TOL_M = 0.15
+#: the settled z error is split here into its slow wander and its fast noise, Hz
+SPLIT_HZ = 1.0
 #: position, velocity and acceleration used (as acceleration, not force); yaw and yaw rate ignored
 TYPE_MASK = dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE | dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
@@ -60,6 +74,16 @@ def figure8(start_ned_m: tuple[float, float, float]) -> Mission:
     return Mission(MissionConfig(kind="figure8"), start_ned_m)
 
 
+def app_config(ap: AutopilotProcess) -> str:
+    """The app's shipped config for this autopilot."""
+    return "configs/px4-sitl.toml" if ap.flavour.name == "px4" else "configs/ardupilot-sitl.toml"
+
+
+def step_mission(ap: AutopilotProcess) -> Mission:
+    """The default mission of the app's shipped config for ``ap`` (hover points in the local frame)."""
+    return Mission(load_config(app_config(ap)).mission, (0.0, 0.0, 0.0))
+
+
 def rmse_per_axis(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray) -> list[float]:
     """RMSE (m) per NED axis of the positions against the mission's reference at their mission times."""
     keep = (t_s >= 0.0) & (t_s <= mission.duration_s)
@@ -67,12 +91,41 @@ def rmse_per_axis(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray) -> l
     return [float(v) for v in np.sqrt(np.mean((pos_ned_m[keep] - ref) ** 2, axis=0))]
 
 
+def step_scores(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray, settle_s: float) -> dict[str, Any]:
+    """The step's RMSE and settled RMSE per NED axis (m), and the settled z error's RMS below and above
+    ``SPLIT_HZ`` (m; each settled window resampled at 50 Hz, its mean kept in the slow part, split by a zero-phase
+    4th-order Butterworth filter, the windows pooled)."""
+    keep = (t_s >= 0.0) & (t_s <= mission.duration_s)
+    t, pos = t_s[keep], pos_ned_m[keep]
+    err = pos - np.array([mission.reference(float(x))[0] for x in t])
+    changes = np.array(mission.change_times_s)
+    since = t - changes[np.searchsorted(changes, t, side="right") - 1]
+    settled = since >= settle_s
+    bounds = [*changes[1:], mission.duration_s]
+    slow: list[np.ndarray] = []
+    fast: list[np.ndarray] = []
+    sos = butter(4, SPLIT_HZ, fs=RATE_HZ, output="sos")
+    for c0, c1 in zip(changes, bounds):
+        grid = np.arange(c0 + settle_s, c1, 1.0 / RATE_HZ)
+        if len(grid) < 50:
+            continue
+        z = np.interp(grid, t, err[:, 2])
+        low = sosfiltfilt(sos, z, padlen=min(len(z) - 1, 3 * 13))
+        slow.append(low)
+        fast.append(z - low)
+    rms = [float(np.sqrt(np.mean(np.concatenate(part) ** 2))) if part else math.nan for part in (slow, fast)]
+    return {"rmse_m": [float(v) for v in np.sqrt(np.mean(err ** 2, axis=0))],
+            "settled_m": [float(v) for v in np.sqrt(np.mean(err[settled] ** 2, axis=0))],
+            "settled_z_slow_fast_m": rms, "samples": int(len(t))}
+
+
 class OwnController:
     """A pymavlink client that flies the figure-8 with the autopilot's own position controller."""
 
-    def __init__(self, ap: AutopilotProcess, url: str, csv_path: Path | None = None) -> None:
+    def __init__(self, ap: AutopilotProcess, url: str, csv_path: Path | None = None, step: bool = False) -> None:
         self.ap = ap
         self.csv_path = csv_path
+        self.step = step
         self.conn = mavutil.mavlink_connection(url, source_system=250, source_component=191, dialect="ardupilotmega")
         self.pos: tuple[float, float, float] | None = None
         self.vehicle_s = 0.0
@@ -131,7 +184,7 @@ class OwnController:
             *map(float, acc), 0.0, 0.0)
 
     def fly(self) -> dict[str, Any]:
-        """Take off to the hover, fly the figure-8, land; the per-axis RMSE."""
+        """Take off to the hover, fly the figure-8 (or the step), land; the per-axis RMSE."""
         fl = self.ap.flavour
         self.until(lambda: self.mode != "", 60.0, "a HEARTBEAT")
         self.command(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / RATE_HZ)
@@ -150,6 +203,8 @@ class OwnController:
                 self.command(dialect.MAV_CMD_DO_SET_MODE, *fl.mode_params(fl.offboard_mode)),
                 self.command(dialect.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)))
             self.command(dialect.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, HOVER_ALT_M)
+        if self.step:
+            return self.fly_step(hover)
         self.until(lambda: self.pos is not None and -self.pos[2] >= HOVER_ALT_M - 0.1, 60.0, "the hover altitude",
                    send=lambda: self.target(hover) if fl.name == "px4" else None)
         settle_end = self.vehicle_s + 5.0
@@ -167,6 +222,31 @@ class OwnController:
 
         self.until(lambda: self.vehicle_s - t0 >= mission.duration_s, mission.duration_s * 3.0 + 30.0,
                    "the trajectory's end", send=send)
+        t, pos = self.land(t0, start)
+        return {"rmse_m": rmse_per_axis(mission, t, pos), "samples": len(t)}
+
+    def fly_step(self, hover: tuple[float, float, float]) -> dict[str, Any]:
+        """The shipped config's default mission after the take-off (module docstring); its step scores."""
+        mission = step_mission(self.ap)
+        alt0 = -mission.first_target_ned_m[2]
+        self.until(lambda: self.pos is not None and -self.pos[2] >= alt0 - TAKEOFF_TOL_M, 60.0,
+                   "the first point's altitude",
+                   send=lambda: self.target(hover) if self.ap.flavour.name == "px4" else None)
+        t0 = self.vehicle_s
+        start = len(self.track)
+
+        def send() -> None:
+            pos, vel = mission.reference(self.vehicle_s - t0)
+            self.target(pos, vel)
+
+        self.until(lambda: self.vehicle_s - t0 >= mission.duration_s, mission.duration_s * 3.0 + 30.0,
+                   "the mission's end", send=send)
+        t, pos = self.land(t0, start)
+        return step_scores(mission, t, pos, load_config(app_config(self.ap)).log.settle_s)
+
+    def land(self, t0: float, start: int) -> tuple[np.ndarray, np.ndarray]:
+        """LAND and wait for the disarm; the track since ``start`` (mission time s, NED m), saved as CSV."""
+        fl = self.ap.flavour
         track = np.array(self.track[start:])
         if self.csv_path is not None:
             np.savetxt(self.csv_path, np.column_stack((track[:, 0] - t0, track[:, 1:])), delimiter=",",
@@ -175,14 +255,17 @@ class OwnController:
         self.until(lambda: not self.armed, 90.0, "disarmed after LAND",
                    ask=lambda: self.command(dialect.MAV_CMD_DO_SET_MODE, *fl.mode_params(fl.land_mode)))
         self.conn.close()
-        return {"rmse_m": rmse_per_axis(mission, track[:, 0] - t0, track[:, 1:]), "samples": len(track)}
+        return track[:, 0] - t0, track[:, 1:]
 
 
-def app_flight(ap: AutopilotProcess, app_port: int, controller: str, work_dir: Path) -> dict[str, Any]:
-    """The app flies the figure-8 with ``controller``; its RMSE recomputed from its log (module docstring)."""
-    config = "configs/px4-sitl.toml" if ap.flavour.name == "px4" else "configs/ardupilot-sitl.toml"
-    run = AppRun(["-c", config, "--url", f"udpin://127.0.0.1:{app_port}", "--controller", controller,
-                  "--set", 'mission.kind="figure8"', "--set", f"mission.shape_alt_m={HOVER_ALT_M}"], work_dir)
+def app_flight(ap: AutopilotProcess, app_port: int, controller: str, work_dir: Path, step: bool = False,
+               extra: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The app flies the figure-8 (or the step) with ``controller`` and the ``--set`` overrides ``extra``; its scores
+    recomputed from its log (module docstring)."""
+    shape = () if step else ("--set", 'mission.kind="figure8"', "--set", f"mission.shape_alt_m={HOVER_ALT_M}")
+    sets = tuple(a for kv in extra for a in ("--set", kv))
+    run = AppRun(["-c", app_config(ap), "--url", f"udpin://127.0.0.1:{app_port}", "--controller", controller,
+                  *shape, *sets], work_dir)
     run.start()
     try:
         summary = run.finish(timeout_s=300.0)
@@ -193,6 +276,10 @@ def app_flight(ap: AutopilotProcess, app_port: int, controller: str, work_dir: P
         rows = [r for r in csv.DictReader(fh) if r["phase"] == "control"]
     t = np.array([float(r["t_s"]) for r in rows])
     pos = np.array([[float(r["x_m"]), float(r["y_m"]), float(r["z_m"])] for r in rows])
+    if step:
+        scores = step_scores(step_mission(ap), t, pos, load_config(app_config(ap)).log.settle_s)
+        return {**scores, "summary_settled_m": summary.get("rmse_settled_m"), "exit": summary.get("exit"),
+                "exit_code": run.exit_code}
     first_ref = (float(rows[0]["x_ref_m"]), float(rows[0]["y_ref_m"]), float(rows[0]["z_ref_m"]))
     mission = figure8((first_ref[0], first_ref[1], -HOVER_ALT_M))   # the reference starts at rest at its start
     return {"rmse_m": rmse_per_axis(mission, t, pos), "summary_rmse_m": summary.get("rmse_m"),
@@ -206,8 +293,10 @@ def set_wind(observer: Observer, wind_mps: float) -> None:
         observer.set_param(name, value)
 
 
-def fly_autopilot(ap: AutopilotProcess, out: Path, wind_mps: float, controllers: list[str]) -> dict[str, Any]:
-    """``controllers`` (own, esaf2c, pid, ...), one after the other, on one autopilot process."""
+def fly_autopilot(ap: AutopilotProcess, out: Path, wind_mps: float, controllers: list[str], step: bool = False,
+                  extra: tuple[str, ...] = ()) -> dict[str, Any]:
+    """``controllers`` (own, esaf2c, pid, ...), one after the other, on one autopilot process; a name repeated
+    flies again (its results as ``name#2`` ...)."""
     app_port = free_udp_port()
     relay = Relay(ap.offboard_port, app_port)
     ap.start()
@@ -219,11 +308,14 @@ def fly_autopilot(ap: AutopilotProcess, out: Path, wind_mps: float, controllers:
             set_wind(observer, wind_mps)
         for controller in controllers:
             observer.wait(lambda s: not s.armed, 60.0, "disarmed")
+            runs = sum(k.split("#")[0] == controller for k in results)
+            name = f"{controller}#{runs + 1}" if runs else controller
+            tag = f"{ap.flavour.name}-{name.replace('#', '-')}"
             if controller == "own":
-                own = OwnController(ap, f"udpin:127.0.0.1:{app_port}", out / f"{ap.flavour.name}-own.csv")
-                results["own"] = own.fly()
+                own = OwnController(ap, f"udpin:127.0.0.1:{app_port}", out / f"{tag}.csv", step)
+                results[name] = own.fly()
                 continue
-            results[controller] = app_flight(ap, app_port, controller, out / f"{ap.flavour.name}-{controller}")
+            results[name] = app_flight(ap, app_port, controller, out / tag, step, extra)
     finally:
         observer.close()
         relay.close()
@@ -240,6 +332,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="what flies, in turn: own (the autopilot's) and the app's controllers (default "
                              "own,esaf2c,pid)")
     parser.add_argument("--out", type=Path, default=None, help="folder for the logs and tracking.json")
+    parser.add_argument("--mission", choices=("figure8", "step"), default="figure8",
+                        help="the figure-8 (default) or the shipped config's default mission, the step")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a config override for the app's flights (repeatable)")
     args = parser.parse_args(argv)
     if args.px4 is None and args.ardupilot is None:
         parser.error("give --px4 and/or --ardupilot")
@@ -247,17 +343,24 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     table: dict[str, Any] = {}
     controllers = args.controllers.split(",")
+    step, extra = args.mission == "step", tuple(args.set)
     if args.px4 is not None:
-        table["px4"] = fly_autopilot(px4_process(args.px4, out / "px4-run", 1.0), out, args.wind_mps, controllers)
+        table["px4"] = fly_autopilot(px4_process(args.px4, out / "px4-run", 1.0), out, args.wind_mps, controllers,
+                                     step, extra)
     if args.ardupilot is not None:
         table["ardupilot"] = fly_autopilot(ardupilot_process(args.ardupilot, out / "apm-run", 1.0), out,
-                                           args.wind_mps, controllers)
+                                           args.wind_mps, controllers, step, extra)
     (out / "tracking.json").write_text(json.dumps(table, indent=2))
-    print("| autopilot | controller | RMSE x / y / z (m) |\n|---|---|---|")
+    if step:
+        print("| autopilot | controller | RMSE x / y / z (m) | settled x / y / z (m) | settled z slow / fast (m) |\n"
+              "|---|---|---|---|---|")
+    else:
+        print("| autopilot | controller | RMSE x / y / z (m) |\n|---|---|---|")
     for name, flights in table.items():
         for controller, r in flights.items():
-            x, y, z = r["rmse_m"]
-            print(f"| {name} | {controller} | {x:.3f} / {y:.3f} / {z:.3f} |")
+            cells = [" / ".join(f"{v:.3f}" for v in r[k])
+                     for k in ("rmse_m", "settled_m", "settled_z_slow_fast_m") if k in r]
+            print(f"| {name} | {controller} | " + " | ".join(cells) + " |")
     print(f"(logs in {out})", file=sys.stderr)
     return 0 if all(math.isfinite(v) for f in table.values() for r in f.values() for v in r["rmse_m"]) else 1
 

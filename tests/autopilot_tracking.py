@@ -12,11 +12,14 @@ For each autopilot given (PX4 SIH: ``.../build/px4_sitl_default``; ArduCopter SI
   at 50 Hz in SET_POSITION_TARGET_LOCAL_NED (PX4 OFFBOARD, ArduCopter GUIDED), from a pymavlink client;
 - ``esaf2c`` and ``pid``: the app (``esaf2c-offboard``, its shipped SITL config for that autopilot).
 
-Every flight starts from a hover at 1 m, its trajectory placed at the hover's north and east, and is scored the
-same way: the RMSE per NED axis (eq. 35) of each LOCAL_POSITION_NED against the trajectory at that sample's
-mission time, over the whole trajectory and its final hold. Decision: the app's score is recomputed from its
-flight log against the mission's own reference, not read from its summary, whose reference runs one dead time
-ahead (the control path's prediction), so both controllers are held to the same reference. ArduCopter flies in
+Every flight starts where its take-off hands over, as the app's does: when NAV_TAKEOFF (PX4: the own controller's
+hover target) is within ``TAKEOFF_TOL_M`` of 1 m, the trajectory placed at that north and east; each is scored
+the same way: the RMSE per NED axis (eq. 35) of each LOCAL_POSITION_NED against the trajectory at that sample's
+mission time, over the whole trajectory and its final hold. Decision: the own controller starts from the same
+hand-over as the app, not from a settled hover, since the climb's last 0.15 m is otherwise most of the app's z
+score and none of the own controller's. Decision: the app's score is recomputed from its flight log against the
+mission's own reference, not read from its summary, whose reference runs one dead time ahead (the control
+path's prediction), so both controllers are held to the same reference. ArduCopter flies in
 wind (SIM_WIND_SPD ``--wind-mps`` from 45 deg, SIM_WIND_TURB 1, SIM_WIND_T 1); SIH has no wind model.
 
 ``--mission step``: the default mission of the autopilot's shipped config instead (its hover points, the step),
@@ -61,7 +64,7 @@ HOVER_ALT_M = 1.0
 RATE_HZ = 50.0
 #: PX4 refuses to arm for its first seconds ("Resolve system health failures first")
 PX4_SETTLED_S = 12.0
-#: the step's take-off ends this close under the first point's altitude (the app's take-off tolerance)
+#: every flight's take-off ends this close under its first altitude (the app's ``vehicle.takeoff_tolerance_m``)
 TAKEOFF_TOL_M = 0.15
 #: the settled z error is split here into its slow wander and its fast noise, Hz
 SPLIT_HZ = 1.0
@@ -184,7 +187,7 @@ class OwnController:
             *map(float, acc), 0.0, 0.0)
 
     def fly(self) -> dict[str, Any]:
-        """Take off to the hover, fly the figure-8 (or the step), land; the per-axis RMSE."""
+        """Take off towards the hover, fly the figure-8 (or the step) from the hand-over, land; the scores."""
         fl = self.ap.flavour
         self.until(lambda: self.mode != "", 60.0, "a HEARTBEAT")
         self.command(dialect.MAV_CMD_SET_MESSAGE_INTERVAL, dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / RATE_HZ)
@@ -205,10 +208,8 @@ class OwnController:
             self.command(dialect.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, HOVER_ALT_M)
         if self.step:
             return self.fly_step(hover)
-        self.until(lambda: self.pos is not None and -self.pos[2] >= HOVER_ALT_M - 0.1, 60.0, "the hover altitude",
-                   send=lambda: self.target(hover) if fl.name == "px4" else None)
-        settle_end = self.vehicle_s + 5.0
-        self.until(lambda: self.vehicle_s >= settle_end, 30.0, "5 s of hover", send=lambda: self.target(hover))
+        self.until(lambda: self.pos is not None and -self.pos[2] >= HOVER_ALT_M - TAKEOFF_TOL_M, 60.0,
+                   "the hover altitude", send=lambda: self.target(hover) if fl.name == "px4" else None)
         assert self.pos is not None
         mission = figure8((self.pos[0], self.pos[1], -HOVER_ALT_M))
         traj = mission.trajectory

@@ -2,7 +2,7 @@
 sitting (opt-in).
 
     python tests/autopilot_tracking.py --px4 PX4_BUILD_DIR --ardupilot ARDUPILOT_SRC_DIR [--wind-mps 2] [--out DIR]
-        [--mission figure8|step] [--controllers own,esaf2c,pid]
+        [--mission figure8|step] [--controllers own,esaf2c,pid] [--set KEY=VALUE ...]
 
 For each autopilot given (PX4 SIH: ``.../build/px4_sitl_default``; ArduCopter SITL: the source folder that holds
 ``build/sitl/bin/arducopter``) one autopilot process flies, one after the other, the app's default figure-8

@@ -113,7 +113,7 @@ def step_scores(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray, settle
         if len(grid) < 50:
             continue
         z = np.interp(grid, t, err[:, 2])
-        low = sosfiltfilt(sos, z, padlen=min(len(z) - 1, 3 * 13))
+        low = sosfiltfilt(sos, z)
         slow.append(low)
         fast.append(z - low)
     rms = [float(np.sqrt(np.mean(np.concatenate(part) ** 2))) if part else math.nan for part in (slow, fast)]

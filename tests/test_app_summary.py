@@ -20,15 +20,17 @@ from esaf2c_offboard.log import FlightLog, Sample
 
 
 def batch_summary(samples: Sequence[Sample], change_times_s: Sequence[float], first_target_ned_m: Sequence[float],
-                  first_segment_end_s: float, settle_s: float) -> dict[str, Any]:
-    """The summary's figures as the app computed them before it streamed them: from every step kept in memory."""
+                  first_segment_end_s: float, settle_s: float, lead_s: float) -> dict[str, Any]:
+    """The summary's figures as the app computed them before it streamed them: from every step kept in memory
+    (settled: ``settle_s`` after a change and more than ``lead_s`` before the next)."""
     ctl = [s for s in samples if s.phase == "control"]
     out: dict[str, Any] = {k: {a: None for a in AXES} for k in ("rmse_m", "rmse_settled_m", "t_r_s", "t_s_s")}
     t = np.array([s.t_s for s in ctl])
     pos = np.array([s.pos for s in ctl])
     ref = np.array([s.ref for s in ctl])
     since_change = np.array([min((ti - c for c in change_times_s if c <= ti), default=ti) for ti in t])
-    settled = since_change >= settle_s
+    to_change = np.array([min((c - ti for c in change_times_s if c > ti), default=np.inf) for ti in t])
+    settled = (since_change >= settle_s) & (to_change > lead_s)
     first = t < first_segment_end_s
     for i, a in enumerate(AXES):
         out["rmse_m"][a] = metrics.rmse(ref[:, i], pos[:, i])
@@ -69,7 +71,8 @@ def test_streaming_summary_equals_the_batch_computation_on_a_recorded_flight(sit
     assert result.exit_code == 0, result.exit_reason
     m = flight.mission
     assert m is not None and len(m.change_times_s) == 2
-    want = batch_summary(result.samples, m.change_times_s, m.first_target_ned_m, m.change_times_s[1], 1.0)
+    want = batch_summary(result.samples, m.change_times_s, m.first_target_ned_m, m.change_times_s[1], 1.0,
+                         cfg.loop.predict_max_s)
     got = result.summary
     assert got["steps"] == want["steps"] > 500
     for key in ("rmse_m", "rmse_settled_m", "t_r_s", "t_s_s"):

@@ -107,6 +107,12 @@ class LoopConfig:
     event_loop: str = _opt("auto", choices=EVENT_LOOPS,
                            doc="auto: uvloop when installed, else asyncio's; uvloop or asyncio force one")
 
+    @property
+    def reference_lead_s(self) -> float:
+        """How far ahead of the vehicle's time the path's (logged) reference runs at most, s: the fixed
+        ``predict_s``, or with ``"auto"`` the longest dead time it may estimate."""
+        return self.predict_max_s if self.predict_s == "auto" else float(self.predict_s)
+
     def path_settings(self, limits: VelocityLimits, max_accel_mps2: float) -> PathSettings:
         """What the control path flies with: these fields and the vehicle's setpoint limits."""
         return PathSettings(

@@ -282,7 +282,7 @@ class Flight:
                      "/".join(f"{g:.2f}" for g in m.gain))
 
     def _summary(self, mission: Mission | None) -> FlightSummary:
-        return FlightSummary.of_mission(mission, settle_s=self.cfg.log.settle_s,
+        return FlightSummary.of_mission(mission, settle_s=self.cfg.log.settle_s, lead_s=self.cfg.loop.reference_lead_s,
                                         takeoff_in_case=self.cfg.mission.takeoff_in_case)
 
     def result(self) -> FlightResult:

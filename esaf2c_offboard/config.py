@@ -224,6 +224,10 @@ class SwarmConfig:
                                        "turned this far to its right, deg (breaks symmetric conflicts)")
     avoid_vertical_weight: float = _opt(3.0, 1.0, 100.0, doc="avoidance: a vertical change of velocity costs this many "
                                         "times a horizontal one (1 = isotropic)")
+    transit_min_m: float = _opt(1.0, 0.0, 1000.0, doc="a mission's first reference farther than this from the vehicle "
+                                "is flown to by a transit first (docs/swarm.md), m")
+    transit_lag_m: float = _opt(1.0, 0.05, 100.0, doc="a transit's reference waits while its vehicle is farther than "
+                                "this from it, m")
     transit_speed_mps: float = _opt(0.8, 0.05, 20.0, doc="cruise speed of the transit to a slot, m/s")
     transit_accel_mps2: float = _opt(0.5, 0.05, 20.0, doc="acceleration of the transit's reference, m/s^2")
     transit_layers: int = _opt(2, 1, 10, doc="transit: vehicle i flies (1 + i % layers) x transit_layer_m above its "
@@ -273,6 +277,9 @@ def _check(cfg: AppConfig) -> None:
     for name, (lo, hi) in (("fence_north_m", cfg.failsafe.fence_north_m), ("fence_east_m", cfg.failsafe.fence_east_m)):
         if not lo < hi:
             raise ConfigError(f"failsafe.{name}: expected [min, max] with min < max, got [{lo:g}, {hi:g}]")
+    if cfg.swarm.transit_min_m >= cfg.failsafe.max_error_m:
+        raise ConfigError(f"swarm.transit_min_m: expected under failsafe.max_error_m = {cfg.failsafe.max_error_m:g} m "
+                          f"(a step that long trips the runaway check), got {cfg.swarm.transit_min_m:g}")
     for i, p in enumerate(cfg.mission.points):
         f = cfg.failsafe
         inside = (f.fence_north_m[0] < p.x_m < f.fence_north_m[1] and f.fence_east_m[0] < p.y_m < f.fence_east_m[1]

@@ -53,11 +53,18 @@ from esaf2c_offboard.swarm.formation import (
     home_conflicts,
     home_offsets_ned,
     separations,
+    transit_duration_s,
+    transit_layers_m,
+    transit_reference,
 )
 
 log = logging.getLogger(__name__)
 #: a braking vehicle resumes only once the predicted distance clears ``min_separation_m`` by this factor
 RELEASE_MARGIN = 1.25
+#: a transit's top stays this far under the geofence's ceiling (its layer lowered if need be), m
+TRANSIT_CEILING_M = 0.5
+#: the flight phases whose ticks are control steps of the batch
+_STEPPED = (Phase.CONTROL, Phase.TAKEOFF)
 #: one tick of a vehicle: its flight, its position (None before one), fresh, the tick's time (s, the loop's clock)
 Tick = tuple["SwarmVehicle", Position | None, bool, float]
 
@@ -101,6 +108,16 @@ class Swarm:
         #: per vehicle, its slot (where its mission ends, common frame, NED m; NaN until its mission starts)
         self.slot_ned_m = np.full((n, 3), np.nan)
         self.tracker = SlotTracker(n, cfg.swarm.slot_tolerance_m, cfg.swarm.max_hold_s)
+        #: per vehicle, its transit (:meth:`begin_transit`): local NED m from ``transit_from`` to ``transit_to``
+        #: (the mission's first reference), ``transit_up_m`` above, ``transit_s`` long (0: none, or not begun)
+        self.transit_s = np.zeros(n)
+        self.transit_from = np.zeros((n, 3))
+        self.transit_to = np.zeros((n, 3))
+        self.transit_up_m = np.zeros(n)
+        self.transit_wait_s = np.zeros(n)   # how long each transit waited for its vehicle (s)
+        self._transit_decided = np.zeros(n, dtype=bool)
+        limits = cfg.vehicle.velocity_limits()
+        self._climb_mps = min(cfg.swarm.transit_speed_mps, limits.up_mps, limits.down_mps)
         self.flights: list[SwarmVehicle] = []
         self.landing_all: str | None = None
         #: the batch controllers across the vehicles (one for the three axes of a fuzzy controller, else one per
@@ -166,6 +183,83 @@ class Swarm:
                         fence_east_m=(f.fence_east_m[0] - oe, f.fence_east_m[1] - oe),
                         fence_alt_max_m=f.fence_alt_max_m + od)
         return replace(self.cfg, mission=mission, failsafe=fence)
+
+    def begin_transit(self, i: int, flight: Flight, st: StepRecord) -> None:
+        """Vehicle ``i``'s first mission step ``st``: when the mission's first reference is farther than
+        ``swarm.transit_min_m`` from where the vehicle is, it first flies there along
+        :func:`~.formation.transit_reference` (its transit layer up, straight across at ``swarm.transit_speed_mps``,
+        down; the reference's velocity is the path's feed-forward), and the mission's clock starts once the transit
+        is over: the transit's steps have negative mission times, so the mission and its summary's windows are the
+        mission's own. Local NED m, s.
+
+        Decisions: the layer is lowered where it would put the transit's top within ``TRANSIT_CEILING_M`` of the
+        geofence's ceiling; a take-off in the case (the paper's Case 1 from the ground) has no transit."""
+        self._transit_decided[i] = True
+        pipeline, mission, s = flight.pipeline, flight.mission, self.scfg
+        if pipeline is None or mission is None or flight.cfg.mission.takeoff_in_case:
+            return
+        start = np.asarray(st.pos.pos_ned_m) - np.asarray(pipeline.reference_shift())
+        end = np.asarray(mission.reference(0.0)[0])
+        if not np.isfinite(start).all() or float(np.linalg.norm(end - start)) <= s.transit_min_m:
+            return
+        room = flight.cfg.failsafe.fence_alt_max_m - TRANSIT_CEILING_M - max(-start[2], -end[2])
+        up = min(max(float(transit_layers_m(self.n, s.transit_layers, s.transit_layer_m)[i]), 0.0), max(room, 0.0))
+        duration = float(transit_duration_s(start[None], end[None], s.transit_speed_mps, s.transit_accel_mps2, up,
+                                            self._climb_mps)[0])
+        self.transit_from[i], self.transit_to[i], self.transit_up_m[i], self.transit_s[i] = start, end, up, duration
+        pipeline.restart_clock(st.tick_s + duration)
+        pipeline.last_s = st.tick_s
+        st.t_m = -duration
+        log.info("vehicle %d: transit of %.1f m to its slot, %.1f m up, %.1f s", i, np.linalg.norm(end - start), up,
+                 duration)
+
+    def _wait_for_laggards(self, steps: list[tuple[SwarmVehicle, StepRecord]], table: MissionTable, pos: np.ndarray,
+                           t_m: np.ndarray, dt: np.ndarray) -> None:
+        """The transits wait for the vehicles that lag them: a vehicle in transit farther than ``swarm.transit_lag_m``
+        from its transit's reference now has its mission clock held for this step (``t_m`` (N,) and its step's
+        mission time set back by its dt; ``pos`` (N, 3) local NED m).
+
+        Decision: the reference waits, rather than running on to the slot: an avoidance that turned a vehicle
+        aside (a crowd it had to go round) otherwise saw its reference come down to the slot before it was over
+        it, so it came down among vehicles already at their slots and was boxed in there, short of its own (four
+        of a 50-vehicle crossing); and its error stays bounded, so no runaway check trips."""
+        rows = np.flatnonzero((self.transit_s > 0.0) & (t_m < 0.0) & (dt > 0.0))
+        if not len(rows):
+            return
+        s = self.scfg
+        ref, _ = transit_reference(self.transit_from[rows], self.transit_to[rows], s.transit_speed_mps,
+                                   s.transit_accel_mps2, t_m[rows] + self.transit_s[rows], self.transit_up_m[rows],
+                                   self._climb_mps)
+        lag = np.linalg.norm(ref + table.shift[rows] - pos[rows], axis=1)
+        late = rows[lag > s.transit_lag_m]
+        if not len(late):
+            return
+        by_index = {f.index: (f, st) for f, st in steps}
+        for i in late.tolist():
+            f, st = by_index[i]
+            pipeline = f.flight.pipeline
+            assert pipeline is not None and pipeline.t0_s is not None
+            pipeline.t0_s += st.dt
+            st.t_m -= st.dt
+            t_m[i] = st.t_m
+            self.transit_wait_s[i] += st.dt
+
+    def _transit_reference(self, table: MissionTable, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The batch step's reference (N, 3; each axis at its own mission time ``t_s`` (N, 3), s): the mission's,
+        but the transit's (:meth:`begin_transit`) at negative times. NED m and m/s, local frames."""
+        ref, vel = table.reference(t_s)
+        rows = np.flatnonzero((self.transit_s > 0.0) & (t_s < 0.0).any(axis=1))
+        if not len(rows):
+            return ref, vel
+        s, t = self.scfg, t_s[rows]
+        for a in range(3):
+            p, v = transit_reference(self.transit_from[rows], self.transit_to[rows], s.transit_speed_mps,
+                                     s.transit_accel_mps2, t[:, a] + self.transit_s[rows], self.transit_up_m[rows],
+                                     self._climb_mps)
+            now = t[:, a] < 0.0
+            ref[rows[now], a] = p[now, a] + table.shift[rows[now], a]
+            vel[rows[now], a] = v[now, a]
+        return ref, vel
 
     def vehicle_failsafe(self, i: int, fs: Failsafe) -> None:
         """Vehicle ``i`` failed (``fs``): with ``on_vehicle_failsafe = "land_all"`` every other vehicle lands (not for
@@ -283,6 +377,8 @@ class Swarm:
         now = time.monotonic()
         for f, pos, fresh, tick_s in ticks:
             f.tick_wall_s = now
+            if fresh and pos is not None and self.flying[f.index] and f.flight.phase not in _STEPPED:
+                self._neighbour_moved(f.index, pos)
             f.flight.tick(pos, fresh, tick_s)   # a control step that passed its checks waits in :attr:`_pending`
         if self._pending:
             self._step_batch(self._pending)
@@ -295,6 +391,15 @@ class Swarm:
             assert recorder is not None
             recorder(st, sent, latency, phase)
         self._unlogged = []
+
+    def _neighbour_moved(self, i: int, pos: Position) -> None:
+        """Vehicle ``i`` flew and no longer steps (landing, holding for a failsafe): the avoidance and the guard
+        still see it where it is, its position's age that of its newest (an age that grew from its last control
+        step inflated its radius and pushed its neighbours off their slots)."""
+        assert self.offsets is not None
+        self.pos[i] = np.add(pos.pos_ned_m, self.offsets[i])
+        self.vel[i] = pos.vel_ned_mps
+        self._rx_ns[i] = pos.rx_ns
 
     def _mission_table(self) -> MissionTable:
         """Every vehicle's reference as one table (what each flight's ``_reference`` gives), made again when a
@@ -353,7 +458,7 @@ class Swarm:
                 end = np.add(mission.reference(mission.duration_s)[0], pipeline.reference_shift())
                 self.slot_ned_m[i] = end + np.asarray(self.offsets[i])
             flying[i] = True
-            t_m[i] = st.t_m
+            t_m[i] = st.t_m + self.transit_s[i] + self.transit_wait_s[i]
         if flying.any():
             dt = np.array([st.dt for _, st in steps])
             dts = np.zeros(self.n)
@@ -375,9 +480,10 @@ class Swarm:
         dt[idx] = [st.dt for _, st in steps]
 
         table = self._mission_table()
+        self._wait_for_laggards(steps, table, pos, t_m, dt)
 
         def reference(t_s: float | np.ndarray, ahead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            return table.reference(np.asarray(t_s)[:, None] + ahead_s)
+            return self._transit_reference(table, np.asarray(t_s)[:, None] + ahead_s)
 
         self._rx_ns[idx] = [st.pos.rx_ns for _, st in steps]
         self._speed[idx] = [f.flight.vehicle.clock.speed for f, _ in steps]
@@ -407,9 +513,9 @@ class Swarm:
                               & (np.abs(out.e) <= fs_cfg.max_error_m).all(axis=1))
         # the common step (not suspect, no conflict, not braking) passes the checks: the send only
         suspect, guarded = self._suspect[idx].tolist(), (self._conflict | self._braking)[idx].tolist()
-        rows = [map(tuple, a[idx].tolist()) for a in (out.ref, out.e, out.edot, out.u_raw, u_safe)]
-        for (f, st), sus, grd, ref, e, edot, u_raw, u in zip(steps, suspect, guarded, *rows):
-            st.ref, st.e, st.edot, st.u_raw, st.u = ref, e, edot, u_raw, u
+        rows = [map(tuple, a[idx].tolist()) for a in (out.ref, out.e, out.edot, out.u_raw, out.u_ff, u_safe)]
+        for (f, st), sus, grd, ref, e, edot, u_raw, u_ff, u in zip(steps, suspect, guarded, *rows):
+            st.ref, st.e, st.edot, st.u_raw, st.u_ff, st.u = ref, e, edot, u_raw, u_ff, u
             pipeline = f.flight.pipeline
             assert pipeline is not None
             pipeline.after(st, f.check_separation if grd else None, check_runaway=sus)
@@ -452,8 +558,13 @@ class SwarmVehicle:
             self.swarm.ticking -= 1
 
     def step(self, flight: Flying, st: StepRecord) -> None:
-        """A step that passed its checks waits for the swarm's batch step."""
-        self.swarm._pending.append((self, st))
+        """A step that passed its checks waits for the swarm's batch step; the mission's first one may begin a
+        transit (:meth:`Swarm.begin_transit`)."""
+        sw, f = self.swarm, self.flight
+        if (not sw._transit_decided[self.index] and f.phase == Phase.CONTROL and f.pipeline is not None
+                and f.pipeline.track is f.mission):
+            sw.begin_transit(self.index, f, st)
+        sw._pending.append((self, st))
 
     def record(self, flight: Flying, st: StepRecord, sent: Vec3, latency_us: float | None, phase: Phase) -> None:
         """Logged once every vehicle of the batch step has its setpoint sent (the log is not in the latency)."""

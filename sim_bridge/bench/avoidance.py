@@ -51,6 +51,7 @@ LIMITS = VelocityLimits(2.0, 1.0, 0.7)
 TRANSIT_MPS, TRANSIT_MPS2, LAYER_M = 1.5, 0.5, 1.8
 SETTINGS = AvoidanceSettings(radius_m=MIN_SEP_M, limits=LIMITS, period_s=DT_S)
 TOLERANCE_M, MAX_HOLD_S = 0.3, 10.0
+LAG_M = 1.0                             # a transit waits while its vehicle is farther than this (swarm.transit_lag_m)
 HOLD_S, SETTLE_MAX_S = 2.0, 25.0        # the flight ends once every vehicle held its slot this long, or this late
 
 
@@ -86,8 +87,8 @@ def grid(n: int, spacing_m: float = 4.0) -> np.ndarray:
 
 
 def fly(scenarios: list[Scenario]) -> list[Result]:
-    """Fly every scenario in one lockstep batch, from the end of the last transit until every vehicle not held has
-    been at its slot for ``HOLD_S`` (at most ``SETTLE_MAX_S``)."""
+    """Fly every scenario in one lockstep batch, until every vehicle not held has ended its transit and been at its
+    slot for ``HOLD_S`` (at most ``SETTLE_MAX_S`` after the longest transit would end unhindered)."""
     sizes = [len(s.spawn) for s in scenarios]
     owner = np.repeat(np.arange(len(scenarios)), sizes)
     shift = np.zeros((len(owner), 3))
@@ -110,14 +111,15 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
     path.predictor.set_model(np.ones((n, 3)), np.full((n, 3), 0.3), dead)
 
     def reference(t_s: float | np.ndarray, lead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ref, vel = transit_reference(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, t_s + lead_s[:, 0], up, LIMITS.up_mps)
+        ref, vel = transit_reference(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, np.asarray(t_s) + lead_s[:, 0], up,
+                                     LIMITS.up_mps)
         beyond = ref[:, 0] > fence
         ref[:, 0] = np.minimum(ref[:, 0], fence)
         vel[beyond] = 0.0
         return ref, vel
 
-    transit_s = float(transit_duration_s(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, up, LIMITS.up_mps).max())
-    steps = int((transit_s + SETTLE_MAX_S) / DT_S)
+    durations = transit_duration_s(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, up, LIMITS.up_mps)
+    steps = int((float(durations.max()) + SETTLE_MAX_S) / DT_S)
     lag = int(age.max()) + 1
     pos_hist = np.repeat(quad.pos_ned_m[None], lag, axis=0)
     vel_hist = np.zeros((lag, n, 3))
@@ -126,13 +128,15 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
     least = np.full(len(scenarios), np.inf)
     max_err = np.zeros(len(scenarios))
     flying = np.ones(n, dtype=bool)
+    tau = np.zeros(n)   # each vehicle's transit time (s): it waits while its vehicle lags, as the fleet's
     for k in range(steps):
         t = k * DT_S
         pos_hist[k % lag], vel_hist[k % lag] = quad.pos_ned_m, quad.vel_ned_mps
         seen = (k - np.minimum(age, k)) % lag
         pos, vel = pos_hist[seen, rows], vel_hist[seen, rows]
+        late = np.linalg.norm(reference(tau, np.zeros((n, 3)))[0] - pos, axis=1) > LAG_M
         sent = path.last.copy()
-        out = path.step(pos, vel, t, reference)
+        out = path.step(pos, vel, tau, reference)
         step = avoid(pos, vel, out.u_raw, sent, flying, SETTINGS, latency_s, age * DT_S)
         u = np.where(held[:, None], 0.0, step.u_safe)
         path.last[:] = u
@@ -143,7 +147,8 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
         np.minimum.at(least, owner, near)
         np.maximum.at(max_err, owner, np.linalg.norm(out.e, axis=1))
         tracker.update(flying, t, true, slots, DT_S, held, step.adjusted)
-        if t > transit_s and np.all(held | (tracker.since_s <= t - HOLD_S)):
+        tau = np.where(late & (tau < durations), tau, tau + DT_S)
+        if np.all(held | ((tau >= durations) & (tracker.since_s <= t - HOLD_S))):
             break
     outcomes = tracker.outcomes()
     results = []

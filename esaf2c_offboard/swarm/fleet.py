@@ -115,6 +115,8 @@ class Swarm:
         self.transit_to = np.zeros((n, 3))
         self.transit_up_m = np.zeros(n)
         self.transit_wait_s = np.zeros(n)   # how long each transit waited for its vehicle (s)
+        self._waiting = np.zeros(n, dtype=bool)   # the transits waiting in this batch step, at these mission times
+        self._wait_t_m = np.zeros(n)
         self._transit_decided = np.zeros(n, dtype=bool)
         limits = cfg.vehicle.velocity_limits()
         self._climb_mps = min(cfg.swarm.transit_speed_mps, limits.up_mps, limits.down_mps)
@@ -223,6 +225,7 @@ class Swarm:
         aside (a crowd it had to go round) otherwise saw its reference come down to the slot before it was over
         it, so it came down among vehicles already at their slots and was boxed in there, short of its own (four
         of a 50-vehicle crossing); and its error stays bounded, so no runaway check trips."""
+        self._waiting[:] = False
         rows = np.flatnonzero((self.transit_s > 0.0) & (t_m < 0.0) & (dt > 0.0))
         if not len(rows):
             return
@@ -243,22 +246,28 @@ class Swarm:
             st.t_m -= st.dt
             t_m[i] = st.t_m
             self.transit_wait_s[i] += st.dt
+        self._waiting[late] = True
+        self._wait_t_m[late] = t_m[late]
 
     def _transit_reference(self, table: MissionTable, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The batch step's reference (N, 3; each axis at its own mission time ``t_s`` (N, 3), s): the mission's,
-        but the transit's (:meth:`begin_transit`) at negative times. NED m and m/s, local frames."""
+        but the transit's (:meth:`begin_transit`) at negative times; a transit that waits for its vehicle stands
+        still (its point now, no velocity: a feed-forward of the cruise ran a held-back vehicle away from it).
+        NED m and m/s, local frames."""
         ref, vel = table.reference(t_s)
         rows = np.flatnonzero((self.transit_s > 0.0) & (t_s < 0.0).any(axis=1))
         if not len(rows):
             return ref, vel
         s, t = self.scfg, t_s[rows]
+        waiting = self._waiting[rows]
+        t[waiting] = self._wait_t_m[rows[waiting], None]
         for a in range(3):
             p, v = transit_reference(self.transit_from[rows], self.transit_to[rows], s.transit_speed_mps,
                                      s.transit_accel_mps2, t[:, a] + self.transit_s[rows], self.transit_up_m[rows],
                                      self._climb_mps)
             now = t[:, a] < 0.0
             ref[rows[now], a] = p[now, a] + table.shift[rows[now], a]
-            vel[rows[now], a] = v[now, a]
+            vel[rows[now], a] = np.where(waiting[now], 0.0, v[now, a])
         return ref, vel
 
     def vehicle_failsafe(self, i: int, fs: Failsafe) -> None:

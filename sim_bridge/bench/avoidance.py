@@ -111,8 +111,10 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
     path.predictor.set_model(np.ones((n, 3)), np.full((n, 3), 0.3), dead)
 
     def reference(t_s: float | np.ndarray, lead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ref, vel = transit_reference(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, np.asarray(t_s) + lead_s[:, 0], up,
+        lead = np.where(late, 0.0, lead_s[:, 0])   # a waiting transit stands still, as the fleet's
+        ref, vel = transit_reference(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, np.asarray(t_s) + lead, up,
                                      LIMITS.up_mps)
+        vel[late] = 0.0
         beyond = ref[:, 0] > fence
         ref[:, 0] = np.minimum(ref[:, 0], fence)
         vel[beyond] = 0.0
@@ -129,12 +131,14 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
     max_err = np.zeros(len(scenarios))
     flying = np.ones(n, dtype=bool)
     tau = np.zeros(n)   # each vehicle's transit time (s): it waits while its vehicle lags, as the fleet's
+    late = np.zeros(n, dtype=bool)
     for k in range(steps):
         t = k * DT_S
         pos_hist[k % lag], vel_hist[k % lag] = quad.pos_ned_m, quad.vel_ned_mps
         seen = (k - np.minimum(age, k)) % lag
         pos, vel = pos_hist[seen, rows], vel_hist[seen, rows]
-        late = np.linalg.norm(reference(tau, np.zeros((n, 3)))[0] - pos, axis=1) > LAG_M
+        late[:] = False
+        late[:] = (np.linalg.norm(reference(tau, np.zeros((n, 3)))[0] - pos, axis=1) > LAG_M) & (tau < durations)
         sent = path.last.copy()
         out = path.step(pos, vel, tau, reference)
         step = avoid(pos, vel, out.u_raw, sent, flying, SETTINGS, latency_s, age * DT_S)
@@ -147,7 +151,7 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
         np.minimum.at(least, owner, near)
         np.maximum.at(max_err, owner, np.linalg.norm(out.e, axis=1))
         tracker.update(flying, t, true, slots, DT_S, held, step.adjusted)
-        tau = np.where(late & (tau < durations), tau, tau + DT_S)
+        tau = np.where(late, tau, tau + DT_S)
         if np.all(held | ((tau >= durations) & (tracker.since_s <= t - HOLD_S))):
             break
     outcomes = tracker.outcomes()

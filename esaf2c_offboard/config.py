@@ -215,8 +215,8 @@ class SwarmConfig:
     offsets: tuple[SlotOffset, ...] = _opt((), doc="offsets: one slot per vehicle")
     min_separation_m: float = _opt(1.5, 0.1, 100.0, doc="predicted distance below which both brake and hold, m")
     horizon_s: float = _opt(1.0, 0.0, 10.0, doc="separation guard: prediction horizon, s")
-    avoidance: bool = _opt(False, doc="reciprocal collision avoidance (ORCA) of the setpoints, the guard under it "
-                            "(off by default: see docs/swarm.md, Avoidance)")
+    avoidance: bool = _opt(True, doc="reciprocal collision avoidance (ORCA) of the setpoints, the guard under it "
+                            "(docs/swarm.md, Avoidance)")
     avoid_horizon_s: float = _opt(2.0, 0.1, 30.0, doc="avoidance: the time ahead a velocity must keep clear, s")
     avoid_margin_m: float = _opt(0.2, 0.0, 10.0, doc="avoidance: kept on top of min_separation_m (slew lag), m")
     avoid_neighbours: int = _opt(6, 1, 12, doc="avoidance: the nearest vehicles each one avoids")
@@ -226,8 +226,8 @@ class SwarmConfig:
                                         "times a horizontal one (1 = isotropic)")
     transit_min_m: float = _opt(1.0, 0.0, 1000.0, doc="a mission's first reference farther than this from the vehicle "
                                 "is flown to by a transit first (docs/swarm.md), m")
-    transit_lag_m: float = _opt(1.0, 0.05, 100.0, doc="a transit's reference waits while its vehicle is farther than "
-                                "this from it, m")
+    transit_lag_m: float = _opt(1.0, 0.05, 100.0, doc="a transit's descent waits while its vehicle is farther "
+                                "than this from its slot horizontally, m")
     transit_speed_mps: float = _opt(0.8, 0.05, 20.0, doc="cruise speed of the transit to a slot, m/s")
     transit_accel_mps2: float = _opt(0.5, 0.05, 20.0, doc="acceleration of the transit's reference, m/s^2")
     transit_layers: int = _opt(2, 1, 10, doc="transit: vehicle i flies (1 + i % layers) x transit_layer_m above its "

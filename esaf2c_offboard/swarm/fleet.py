@@ -114,6 +114,7 @@ class Swarm:
         self.transit_from = np.zeros((n, 3))
         self.transit_to = np.zeros((n, 3))
         self.transit_up_m = np.zeros(n)
+        self.transit_drop_s = np.zeros(n)   # the length of each transit's descent (s)
         self.transit_wait_s = np.zeros(n)   # how long each transit waited for its vehicle (s)
         self._waiting = np.zeros(n, dtype=bool)   # the transits waiting in this batch step, at these mission times
         self._wait_t_m = np.zeros(n)
@@ -209,6 +210,8 @@ class Swarm:
         duration = float(transit_duration_s(start[None], end[None], s.transit_speed_mps, s.transit_accel_mps2, up,
                                             self._climb_mps)[0])
         self.transit_from[i], self.transit_to[i], self.transit_up_m[i], self.transit_s[i] = start, end, up, duration
+        self.transit_drop_s[i] = float(transit_duration_s(end[None], end[None], s.transit_speed_mps,
+                                                          s.transit_accel_mps2, up, self._climb_mps)[0]) / 2.0
         pipeline.restart_clock(st.tick_s + duration)
         pipeline.last_s = st.tick_s
         st.t_m = -duration
@@ -217,24 +220,20 @@ class Swarm:
 
     def _wait_for_laggards(self, steps: list[tuple[SwarmVehicle, StepRecord]], table: MissionTable, pos: np.ndarray,
                            t_m: np.ndarray, dt: np.ndarray) -> None:
-        """The transits wait for the vehicles that lag them: a vehicle in transit farther than ``swarm.transit_lag_m``
-        from its transit's reference now has its mission clock held for this step (``t_m`` (N,) and its step's
-        mission time set back by its dt; ``pos`` (N, 3) local NED m).
+        """A transit comes down only over its vehicle: at the top of its descent, while the vehicle is farther than
+        ``swarm.transit_lag_m`` horizontally from its slot, its mission clock is held for this step (``t_m`` (N,)
+        and its step's mission time set back by its dt; ``pos`` (N, 3) local NED m).
 
-        Decision: the reference waits, rather than running on to the slot: an avoidance that turned a vehicle
-        aside (a crowd it had to go round) otherwise saw its reference come down to the slot before it was over
-        it, so it came down among vehicles already at their slots and was boxed in there, short of its own (four
-        of a 50-vehicle crossing); and its error stays bounded, so no runaway check trips."""
+        Decision: an avoidance that turned a vehicle aside (a crowd it had to go round) otherwise saw its
+        reference come down to the slot before it was over it, so it came down among vehicles already at their
+        slots and was boxed in there, short of its own (four of a 50-vehicle crossing). Only the descent waits:
+        a reference held anywhere on the way deadlocked a four-way crossing (four references held at the middle)."""
         self._waiting[:] = False
-        rows = np.flatnonzero((self.transit_s > 0.0) & (t_m < 0.0) & (dt > 0.0))
+        rows = np.flatnonzero((self.transit_s > 0.0) & (t_m < 0.0) & (t_m >= -self.transit_drop_s) & (dt > 0.0))
         if not len(rows):
             return
-        s = self.scfg
-        ref, _ = transit_reference(self.transit_from[rows], self.transit_to[rows], s.transit_speed_mps,
-                                   s.transit_accel_mps2, t_m[rows] + self.transit_s[rows], self.transit_up_m[rows],
-                                   self._climb_mps)
-        lag = np.linalg.norm(ref + table.shift[rows] - pos[rows], axis=1)
-        late = rows[lag > s.transit_lag_m]
+        gap = self.transit_to[rows, :2] + table.shift[rows, :2] - pos[rows, :2]
+        late = rows[np.hypot(gap[:, 0], gap[:, 1]) > self.scfg.transit_lag_m]
         if not len(late):
             return
         by_index = {f.index: (f, st) for f, st in steps}
@@ -252,7 +251,7 @@ class Swarm:
     def _transit_reference(self, table: MissionTable, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The batch step's reference (N, 3; each axis at its own mission time ``t_s`` (N, 3), s): the mission's,
         but the transit's (:meth:`begin_transit`) at negative times; a transit that waits for its vehicle stands
-        still (its point now, no velocity: a feed-forward of the cruise ran a held-back vehicle away from it).
+        still (its point now, no velocity).
         NED m and m/s, local frames."""
         ref, vel = table.reference(t_s)
         rows = np.flatnonzero((self.transit_s > 0.0) & (t_s < 0.0).any(axis=1))

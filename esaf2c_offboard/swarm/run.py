@@ -88,7 +88,8 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
         raise ConfigError("link.backend: a swarm flies over the pymavlink backend (HOME_POSITION gives its frame)")
     swarm = Swarm(cfg, n)
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
-    links = [make_link(replace(cfg, link=replace(cfg.link, url=u))) for u in urls]
+    # one link.vehicle_address would pin every vehicle's link to one vehicle: each link locks onto its own
+    links = [make_link(replace(cfg, link=replace(cfg.link, url=u, vehicle_address=""))) for u in urls]
     for i, link in enumerate(links):
         path = Path(log_dir) / f"flight-{stamp}-{cfg.controller.name}-v{i}.csv" if log_dir else None
         SwarmVehicle(cfg, link, FlightLog(path, cfg.log.flush_s, keep_samples=keep_samples), swarm, i)

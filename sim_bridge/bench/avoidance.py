@@ -51,7 +51,7 @@ LIMITS = VelocityLimits(2.0, 1.0, 0.7)
 TRANSIT_MPS, TRANSIT_MPS2, LAYER_M = 1.5, 0.5, 1.8
 SETTINGS = AvoidanceSettings(radius_m=MIN_SEP_M, limits=LIMITS, period_s=DT_S)
 TOLERANCE_M, MAX_HOLD_S = 0.3, 10.0
-LAG_M = 1.0                             # a transit waits while its vehicle is farther than this (swarm.transit_lag_m)
+LAG_M = 1.0                             # a descent waits while its vehicle is farther than this (swarm.transit_lag_m)
 HOLD_S, SETTLE_MAX_S = 2.0, 25.0        # the flight ends once every vehicle held its slot this long, or this late
 
 
@@ -111,16 +111,15 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
     path.predictor.set_model(np.ones((n, 3)), np.full((n, 3), 0.3), dead)
 
     def reference(t_s: float | np.ndarray, lead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        lead = np.where(late, 0.0, lead_s[:, 0])   # a waiting transit stands still, as the fleet's
-        ref, vel = transit_reference(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, np.asarray(t_s) + lead, up,
+        ref, vel = transit_reference(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, np.asarray(t_s) + lead_s[:, 0], up,
                                      LIMITS.up_mps)
-        vel[late] = 0.0
         beyond = ref[:, 0] > fence
         ref[:, 0] = np.minimum(ref[:, 0], fence)
         vel[beyond] = 0.0
         return ref, vel
 
     durations = transit_duration_s(spawn, slots, TRANSIT_MPS, TRANSIT_MPS2, up, LIMITS.up_mps)
+    drop_at = durations - transit_duration_s(slots, slots, TRANSIT_MPS, TRANSIT_MPS2, up, LIMITS.up_mps) / 2.0
     steps = int((float(durations.max()) + SETTLE_MAX_S) / DT_S)
     lag = int(age.max()) + 1
     pos_hist = np.repeat(quad.pos_ned_m[None], lag, axis=0)
@@ -130,15 +129,14 @@ def fly(scenarios: list[Scenario]) -> list[Result]:
     least = np.full(len(scenarios), np.inf)
     max_err = np.zeros(len(scenarios))
     flying = np.ones(n, dtype=bool)
-    tau = np.zeros(n)   # each vehicle's transit time (s): it waits while its vehicle lags, as the fleet's
-    late = np.zeros(n, dtype=bool)
+    tau = np.zeros(n)   # each vehicle's transit time (s): its descent waits until it is over its slot, as the fleet's
     for k in range(steps):
         t = k * DT_S
         pos_hist[k % lag], vel_hist[k % lag] = quad.pos_ned_m, quad.vel_ned_mps
         seen = (k - np.minimum(age, k)) % lag
         pos, vel = pos_hist[seen, rows], vel_hist[seen, rows]
-        late[:] = False
-        late[:] = (np.linalg.norm(reference(tau, np.zeros((n, 3)))[0] - pos, axis=1) > LAG_M) & (tau < durations)
+        away = np.hypot(*(pos[:, :2] - slots[:, :2]).T)
+        late = (tau >= drop_at) & (tau < durations) & (away > LAG_M) & (slots[:, 0] <= fence)
         sent = path.last.copy()
         out = path.step(pos, vel, tau, reference)
         step = avoid(pos, vel, out.u_raw, sent, flying, SETTINGS, latency_s, age * DT_S)

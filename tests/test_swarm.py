@@ -248,18 +248,23 @@ def test_four_vehicles_given_each_others_slots_cross_and_all_reach_them(sitl_swa
 
 @pytest.mark.timing
 def test_sixteen_vehicles_given_a_shuffled_grid_transit_and_all_reach_their_slots(sitl_swarm) -> None:
-    # a seeded shuffle of the 4 x 4 spawn grid's slots (4 m apart): slots up to 17 m away, flown to by transits
-    swarm = sitl_swarm(16, speed=4.0, **ROBUST)
+    # a seeded shuffle of the 4 x 4 spawn grid's slots (4 m apart): slots up to 14 m away, flown to by transits.
+    # Its wall time is its sim time (the app's 16 steps and the SITL's 16 plants each 10 ms of it): the ground
+    # phases are cut short (arming 0.5 s after boot, a short pre-stream, a quick landing and disarm) and the
+    # transits fly near the vehicle's limits (2 m/s across, 1.5 m/s up and down, 2 m/s^2), about 25 sim s in all
+    rules = {**ROBUST["rules"], "prearm_delay_s": 0.5, "disarm_land_s": 0.5, "land_speed_mps": 1.0}
+    swarm = sitl_swarm(16, speed=4.0, rules=rules)
     slots = formation_slots(SwarmConfig(), 16)
     order = np.random.default_rng(7).permutation(16)
     offsets = ", ".join(f"{{north_m={slots[k][0]}, east_m={slots[k][1]}}}" for k in order)
     result = fly(swarm, ["swarm.avoidance=true", 'swarm.formation="offsets"', f"swarm.offsets=[{offsets}]",
-                         "swarm.min_separation_m=1.5", "vehicle.max_vel_xy_mps=2.0", "swarm.transit_speed_mps=1.5",
-                         "swarm.transit_accel_mps2=1.0", "vehicle.max_vel_down_mps=1.0",
+                         "swarm.min_separation_m=1.5", "vehicle.max_vel_xy_mps=2.5", "swarm.transit_speed_mps=2.0",
+                         "swarm.transit_accel_mps2=2.0", "vehicle.max_vel_up_mps=1.5", "vehicle.max_vel_down_mps=1.5",
+                         "vehicle.prestream_s=0.3",
                          "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=2.0}]", "log.settle_s=1.0"],
-                 timeout_s=120.0)
+                 timeout_s=300.0)   # a hang guard only: the flight ends on sim time
     assert_all_reached(result)
-    assert max(v["time_to_slot_s"] for v in result.summary["vehicles"]) > 10.0   # the far ones flew transits
+    assert max(v["time_to_slot_s"] for v in result.summary["vehicles"]) > 8.0   # the far ones flew transits
 
 
 def test_a_slot_outside_the_geofence_fails_that_vehicle_and_the_others_land(sitl_swarm) -> None:

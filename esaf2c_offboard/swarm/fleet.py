@@ -260,13 +260,16 @@ class Swarm:
         s, t = self.scfg, t_s[rows]
         waiting = self._waiting[rows]
         t[waiting] = self._wait_t_m[rows[waiting], None]
-        for a in range(3):
-            p, v = transit_reference(self.transit_from[rows], self.transit_to[rows], s.transit_speed_mps,
-                                     s.transit_accel_mps2, t[:, a] + self.transit_s[rows], self.transit_up_m[rows],
-                                     self._climb_mps)
-            now = t[:, a] < 0.0
-            ref[rows[now], a] = p[now, a] + table.shift[rows[now], a]
-            vel[rows[now], a] = np.where(waiting[now], 0.0, v[now, a])
+        each = np.repeat(rows, 3)   # one transit row per vehicle and axis, each at that axis's time
+        p, v = transit_reference(self.transit_from[each], self.transit_to[each], s.transit_speed_mps,
+                                 s.transit_accel_mps2, t.reshape(-1) + self.transit_s[each], self.transit_up_m[each],
+                                 self._climb_mps)
+        axis = np.tile(np.arange(3), len(rows))
+        p, v = p[np.arange(len(each)), axis].reshape(t.shape), v[np.arange(len(each)), axis].reshape(t.shape)
+        now = t < 0.0
+        r, a = np.nonzero(now)
+        ref[rows[r], a] = p[now] + table.shift[rows[r], a]
+        vel[rows[r], a] = np.where(waiting[r], 0.0, v[now])
         return ref, vel
 
     def vehicle_failsafe(self, i: int, fs: Failsafe) -> None:

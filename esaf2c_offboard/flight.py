@@ -546,7 +546,8 @@ class Flight:
             rate_hz=self.cfg.loop.rate_hz, counters=self.vehicle.counters.as_dict(), failsafe=fs, landed=landed,
             exit_reason=reason, missed_deadlines=self.pipeline.missed_deadlines if self.pipeline else 0,
             controller=self.cfg.controller.name,
-            autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot else "none", takeoff=self.takeoff.report())
+            autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot else "none", takeoff=self.takeoff.report(),
+            held_s=self.pipeline.held_s if self.pipeline else 0.0)
         m = self.path.model
         report = FlightReport(**summary, failsafes=list(self.failsafe_history), response={
             "gain": list(m.gain), "tau_s": list(m.tau_s), "delay_s": list(m.delay_s), "estimates": self.path.estimates})

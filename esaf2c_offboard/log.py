@@ -216,9 +216,11 @@ class FlightSummary:
 
     def result(self, *, rate_hz: float, counters: dict[str, int], missed_deadlines: int, failsafe: str | None,
                landed: bool, exit_reason: str, controller: str, autopilot: str,
-               takeoff: dict[str, Any] | None = None) -> dict[str, Any]:
+               takeoff: dict[str, Any] | None = None, held_s: float = 0.0) -> dict[str, Any]:
         """The summary's dict; ``missed_deadlines`` (control periods with no control step) is the flight's count;
-        ``takeoff`` (the flight's report of it: altitude, in the case, reached, duration) is reported as given."""
+        ``takeoff`` (the flight's report of it: altitude, in the case, reached, duration) is reported as given;
+        ``held_s``: the loop-clock s the mission clock stood still over counted steps (a swarm's transit waiting
+        for its vehicle), which the loop's rate counts as time stepped."""
         steps = self._steps if self._first_n > 2 else [None, None, None]
         span = self._t_last - self._t_first if self._t_first is not None else 0.0
         wall = self._wall_last - self._wall_first
@@ -229,7 +231,8 @@ class FlightSummary:
             "rmse_settled_m": {a: r.value() for a, r in zip(AXES, self._rmse_settled)},
             "t_r_s": {a: s.rise_time() if s else None for a, s in zip(AXES, steps)},
             "t_s_s": {a: s.settling_time() if s else None for a, s in zip(AXES, steps)},
-            "loop_rate_hz": (self.n - 1) / span if span > 0.0 else None, "loop_rate_target_hz": rate_hz,
+            "loop_rate_hz": (self.n - 1) / (span + held_s) if span + held_s > 0.0 else None,
+            "loop_rate_target_hz": rate_hz,
             "wall_rate_hz": (self.n - 1) / wall if wall > 0.0 else None,
             "missed_deadlines": missed_deadlines, "steps": self.n,
             "latency_us": {"p50": lat.percentile(50), "p99": lat.percentile(99),

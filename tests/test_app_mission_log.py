@@ -109,6 +109,20 @@ def test_summary_has_rmse_rise_settling_rate_and_latency():
     assert s["failsafe"] is None and s["landed"] and s["exit"] == "ok"
 
 
+def test_the_loop_rate_counts_the_time_the_mission_clock_was_held():
+    # 301 steps at 100 Hz, the mission clock held over 100 of them (a transit waiting for its vehicle)
+    times = [0.01 * k for k in range(100)] + [0.99] * 100 + [0.99 + 0.01 * k for k in range(1, 102)]
+    summary = FlightSummary(change_times_s=[0.0], first_target_ned_m=(1.0, 0.0, -1.0), first_segment_end_s=5.0,
+                            settle_s=2.0)
+    for t in times:
+        summary.add(_sample(t, 1.0))
+    args = dict(rate_hz=100.0, counters={}, missed_deadlines=0, failsafe=None, landed=True, exit_reason="ok",
+                controller="esaf2c", autopilot="px4")
+    assert summary.result(**args)["loop_rate_hz"] == pytest.approx(150.0)   # over mission time alone: inflated
+    held = summary.result(**args, held_s=1.0)
+    assert held["loop_rate_hz"] == pytest.approx(100.0) and held["mission_time_s"] == pytest.approx(2.0)
+
+
 def test_flight_log_is_flushed_while_it_is_written(tmp_path: Path):
     path = tmp_path / "f.csv"
     flog = FlightLog(path, flush_s=1e-6)

@@ -110,6 +110,17 @@ def test_the_mission_ends_at_its_duration_and_counts_missed_deadlines_up_to_it()
     assert rig.pipeline.mission_done and rig.pipeline.missed_deadlines == 3
 
 
+def test_a_held_mission_clock_stands_still_over_its_steps_and_counts_the_time_held():
+    rig = Rig()
+    for k in range(15):
+        st = rig.step(10.0 + 0.01 * k)
+        if 5 <= k < 10:
+            rig.pipeline.hold_clock(st)
+            assert st.t_m == pytest.approx(0.04)
+    assert st.t_m == pytest.approx(0.09) and rig.pipeline.mission_time_s() == pytest.approx(0.09)
+    assert rig.pipeline.held_s == pytest.approx(0.05)
+
+
 def test_a_vehicle_restart_trips_before_anything_else():
     rig = Rig()
     rig.step(10.0)

@@ -75,6 +75,8 @@ class StepPipeline:
         self.mission_done = False
         self.t0_s: float | None = None        # the loop's clock at mission time 0
         self.last_s: float | None = None      # the loop's clock at the last step
+        #: loop-clock s the mission clock stood still over its steps (:meth:`hold_clock`)
+        self.held_s = 0.0
         self._resume_t_s = 0.0                # mission time the next first step starts at (after a reboot)
         self._mode_lost_since: float | None = None
         self._restarts0 = vehicle.restarts
@@ -92,6 +94,15 @@ class StepPipeline:
     def restart_clock(self, t0_s: float | None = None) -> None:
         """The mission clock restarts: at ``t0_s`` (loop clock, s), or at the next step when None."""
         self.t0_s, self.last_s = t0_s, None
+
+    def hold_clock(self, st: StepRecord) -> None:
+        """The mission clock stands still over step ``st`` (a reference that waits): its start moves on by the
+        step's dt and the step's mission time goes back by it, s; :attr:`held_s` sums it, so the loop's rate is the
+        steps over the time they were taken, not over the mission time they covered."""
+        assert self.t0_s is not None
+        self.t0_s += st.dt
+        st.t_m -= st.dt
+        self.held_s += st.dt
 
     def mission_time_s(self) -> float:
         """Mission time of the last step (s; 0 before one)."""

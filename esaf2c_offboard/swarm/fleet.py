@@ -221,8 +221,8 @@ class Swarm:
     def _wait_for_laggards(self, steps: list[tuple[SwarmVehicle, StepRecord]], table: MissionTable, pos: np.ndarray,
                            t_m: np.ndarray, dt: np.ndarray) -> None:
         """A transit comes down only over its vehicle: at the top of its descent, while the vehicle is farther than
-        ``swarm.transit_lag_m`` horizontally from its slot, its mission clock is held for this step (``t_m`` (N,)
-        and its step's mission time set back by its dt; ``pos`` (N, 3) local NED m).
+        ``swarm.transit_lag_m`` horizontally from its slot, its mission clock is held for this step
+        (``StepPipeline.hold_clock``; ``t_m`` (N,) set back by its dt; ``pos`` (N, 3) local NED m).
 
         Decision: an avoidance that turned a vehicle aside (a crowd it had to go round) otherwise saw its
         reference come down to the slot before it was over it, so it came down among vehicles already at their
@@ -240,9 +240,8 @@ class Swarm:
         for i in late.tolist():
             f, st = by_index[i]
             pipeline = f.flight.pipeline
-            assert pipeline is not None and pipeline.t0_s is not None
-            pipeline.t0_s += st.dt
-            st.t_m -= st.dt
+            assert pipeline is not None
+            pipeline.hold_clock(st)
             t_m[i] = st.t_m
             self.transit_wait_s[i] += st.dt
         self._waiting[late] = True

@@ -28,8 +28,10 @@ from sim_bridge.sitl.swarm import SwarmSitl, home_at, instance_config, spawn_poi
 from sim_bridge.world.environment import EnvironmentConfig
 from sim_bridge.world.wind import WindConfig
 
-#: a loaded test machine may stall a sped-up SITL's peer for a moment: PX4's offboard loss waits 3 sim s here
-ROBUST = {"rules": {"offboard_loss_timeout_s": 3.0}}
+#: a loaded test machine may stall a sped-up SITL's peer for a moment: PX4's offboard loss waits 3 sim s here;
+#: the ground phases are short (arming 0.5 s after boot, disarming 0.5 s after touch-down), so a flight's
+#: wall time is mostly its mission
+ROBUST = {"rules": {"offboard_loss_timeout_s": 3.0, "prearm_delay_s": 0.5, "disarm_land_s": 0.5}}
 HOVER_5S = "mission.points=[{x_m=0.5, y_m=0.0, alt_m=1.0, hold_s=5.0}]"
 #: vehicles 0 and 1 spawn 4 m apart east; their slots are swapped, so they fly head on
 HEAD_ON = ['swarm.formation="offsets"', "swarm.offsets=[{east_m=2.0}, {east_m=-2.0}]", "swarm.min_separation_m=1.5",
@@ -156,7 +158,7 @@ def test_swarm_vehicles_speak_with_their_own_ids_and_homes(sitl_swarm) -> None:
 def fly(swarm, overrides: list[str], scenario=None, timeout_s: float = 60.0):
     """Fly the app's swarm against ``swarm`` (a 3-vehicle swarm SITL in this process)."""
     cfg = load_config(None, ['log.dir=""', "link.connect_timeout_s=5.0", "failsafe.position_max_age_s=1.0",
-                             HOVER_5S, "log.settle_s=2.5", *overrides])
+                             "vehicle.prestream_s=0.3", HOVER_5S, "log.settle_s=2.5", *overrides])
     return asyncio.run(asyncio.wait_for(fly_swarm(cfg, swarm.urls, make_link, scenario=scenario, keep_samples=True),
                                         timeout_s))
 
@@ -173,6 +175,7 @@ async def until_all_flying(sw, alt_m: float = 0.5, timeout_s: float = 30.0) -> N
     raise TimeoutError("not every vehicle flew")
 
 
+@pytest.mark.timing
 def test_three_vehicles_fly_their_slots_and_land(sitl_swarm) -> None:
     # 2x, not 4x: the swarm SITL and the three flights share this process (one GIL), and at 4x their queues
     # added about a second of loop latency (a setpoint acted ~1.5 s late), a loop no controller is tuned for
@@ -208,9 +211,11 @@ def test_three_vehicles_fly_their_slots_and_land(sitl_swarm) -> None:
         assert last.ref[1] + o[1] == pytest.approx(slot[1], abs=1e-6)
 
 
+@pytest.mark.timing
 def test_separation_guard_alone_brakes_a_head_on_pair_with_the_avoidance_off(sitl_swarm) -> None:
     swarm = sitl_swarm(2, speed=2.0, **ROBUST)
-    result = fly(swarm, ["swarm.avoidance=false", *HEAD_ON])
+    # no transit (its layers would pass the pair one over the other): the mission pushes them head on
+    result = fly(swarm, ["swarm.avoidance=false", "swarm.transit_min_m=5.0", *HEAD_ON])
     s = result.summary
     assert s["separation_holds"] >= 2 and s["guard_steps"] > 0 and s["avoid_steps"] == 0, s
     assert all(v["separation_holds"] >= 1 for v in s["vehicles"])
@@ -230,11 +235,13 @@ def assert_all_reached(result, least_m: float = 1.2) -> None:
         assert v["home_source"] == "HOME_POSITION"
 
 
+@pytest.mark.timing
 def test_the_avoidance_lets_a_head_on_pair_pass_and_reach_its_slots(sitl_swarm) -> None:
     swarm = sitl_swarm(2, speed=2.0, **ROBUST)
     assert_all_reached(fly(swarm, ["swarm.avoidance=true", *HEAD_ON], timeout_s=90.0))
 
 
+@pytest.mark.timing
 def test_four_vehicles_given_each_others_slots_cross_and_all_reach_them(sitl_swarm) -> None:
     swarm = sitl_swarm(4, speed=2.0, **ROBUST)
     # spawn grid (2 x 2, 4 m): each vehicle's slot is the diagonally opposite one, so every path crosses the middle
@@ -249,24 +256,23 @@ def test_four_vehicles_given_each_others_slots_cross_and_all_reach_them(sitl_swa
 @pytest.mark.timing
 def test_sixteen_vehicles_given_a_shuffled_grid_transit_and_all_reach_their_slots(sitl_swarm) -> None:
     # a seeded shuffle of the 4 x 4 spawn grid's slots (4 m apart): slots up to 14 m away, flown to by transits.
-    # Its wall time is its sim time (the app's 16 steps and the SITL's 16 plants each 10 ms of it): the ground
-    # phases are cut short (arming 0.5 s after boot, a short pre-stream, a quick landing and disarm) and the
-    # transits fly near the vehicle's limits (2 m/s across, 1.5 m/s up and down, 2 m/s^2), about 25 sim s in all
-    rules = {**ROBUST["rules"], "prearm_delay_s": 0.5, "disarm_land_s": 0.5, "land_speed_mps": 1.0}
-    swarm = sitl_swarm(16, speed=4.0, rules=rules)
+    # Its wall time is its sim time (the app's 16 steps and the SITL's 16 plants each 10 ms of it): short ground
+    # phases, a quick landing, and transits near the vehicle's limits (2 m/s across, 1.5 m/s up and down,
+    # 2 m/s^2), about 25 sim s in all
+    swarm = sitl_swarm(16, speed=4.0, rules={**ROBUST["rules"], "land_speed_mps": 1.0})
     slots = formation_slots(SwarmConfig(), 16)
     order = np.random.default_rng(7).permutation(16)
     offsets = ", ".join(f"{{north_m={slots[k][0]}, east_m={slots[k][1]}}}" for k in order)
     result = fly(swarm, ["swarm.avoidance=true", 'swarm.formation="offsets"', f"swarm.offsets=[{offsets}]",
                          "swarm.min_separation_m=1.5", "vehicle.max_vel_xy_mps=2.5", "swarm.transit_speed_mps=2.0",
                          "swarm.transit_accel_mps2=2.0", "vehicle.max_vel_up_mps=1.5", "vehicle.max_vel_down_mps=1.5",
-                         "vehicle.prestream_s=0.3",
                          "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=2.0}]", "log.settle_s=1.0"],
                  timeout_s=300.0)   # a hang guard only: the flight ends on sim time
     assert_all_reached(result)
     assert max(v["time_to_slot_s"] for v in result.summary["vehicles"]) > 8.0   # the far ones flew transits
 
 
+@pytest.mark.timing
 def test_a_slot_outside_the_geofence_fails_that_vehicle_and_the_others_land(sitl_swarm) -> None:
     swarm = sitl_swarm(3, speed=2.0, **ROBUST)
     result = fly(swarm, ["swarm.avoidance=true", 'swarm.formation="offsets"', "failsafe.fence_east_m=[-12.0, 12.0]",
@@ -278,6 +284,7 @@ def test_a_slot_outside_the_geofence_fails_that_vehicle_and_the_others_land(sitl
     assert s["vehicles"][0]["exit"] == "ok" and s["vehicles"][1]["exit"] == "ok"
 
 
+@pytest.mark.timing
 def test_vehicles_at_one_home_are_refused_at_once_naming_them(sitl_swarm) -> None:
     swarm = sitl_swarm(2, spacing_m=0.5, speed=2.0, **ROBUST)
     result = fly(swarm, ["swarm.min_separation_m=1.5"], timeout_s=30.0)
@@ -288,6 +295,7 @@ def test_vehicles_at_one_home_are_refused_at_once_naming_them(sitl_swarm) -> Non
     assert all(not swarm.state(i).armed and swarm.state(i).landed for i in range(2))
 
 
+@pytest.mark.timing
 @pytest.mark.parametrize("policy", ["own", "land_all"])
 def test_one_vehicles_failsafe_handles_that_vehicle_unless_land_all(sitl_swarm, policy: str) -> None:
     swarm = sitl_swarm(3, speed=4.0, **ROBUST)
@@ -311,6 +319,7 @@ def test_one_vehicles_failsafe_handles_that_vehicle_unless_land_all(sitl_swarm, 
     assert all(st.landed for st in states)
 
 
+@pytest.mark.timing
 def test_ctrl_c_lands_every_vehicle(sitl_swarm) -> None:
     swarm = sitl_swarm(3, speed=4.0, **ROBUST)
 
@@ -325,8 +334,11 @@ def test_ctrl_c_lands_every_vehicle(sitl_swarm) -> None:
     assert all(swarm.state(i).landed and not swarm.state(i).armed for i in range(3))
 
 
+@pytest.mark.timing
 def test_three_single_vehicle_processes_in_the_px4_convention_fly_from_one_app(tmp_path) -> None:
-    """Three ``esaf2c-sitl`` processes as PX4 instances 0-2 (system id 1+i, streaming to base+i), homes 4 m apart."""
+    """Three ``esaf2c-sitl`` processes as PX4 instances 0-2 (system id 1+i, streaming to base+i), homes 4 m apart;
+    app-paced, as the fixtures' SITL: wall-paced, a loaded machine made the app's setpoints late in sim time and
+    the flight failed (a geofence, a slot not reached)."""
     import subprocess
     import sys
 
@@ -338,7 +350,8 @@ def test_three_single_vehicle_processes_in_the_px4_convention_fly_from_one_app(t
     for i in range(3):
         h = home_at(HomeConfig(), 0.0, 4.0 * i)
         procs.append(subprocess.Popen(
-            [sys.executable, "-m", "sim_bridge.sitl", "--speed", "2", "--port", str(base + i), "--local-port", "0",
+            [sys.executable, "-m", "sim_bridge.sitl", "--speed", "2", "--pace", "app", "--offboard-loss-timeout", "3",
+             "--prearm-delay", "0.5", "--port", str(base + i), "--local-port", "0",
              "--system-id", str(1 + i), "--home", f"{h.lat_deg},{h.lon_deg},{h.alt_amsl_m}"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     try:

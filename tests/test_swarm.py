@@ -36,6 +36,11 @@ HOVER_5S = "mission.points=[{x_m=0.5, y_m=0.0, alt_m=1.0, hold_s=5.0}]"
 #: vehicles 0 and 1 spawn 4 m apart east; their slots are swapped, so they fly head on
 HEAD_ON = ['swarm.formation="offsets"', "swarm.offsets=[{east_m=2.0}, {east_m=-2.0}]", "swarm.min_separation_m=1.5",
            "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=10.0}]", "failsafe.max_error_m=10.0"]
+#: transits near the vehicle's limits (2 m/s across, 1.5 m/s up and down, 2 m/s^2) and a short hold at the slot:
+#: the flights that cross are mostly their transits
+QUICK_TRANSIT = ["vehicle.max_vel_xy_mps=2.5", "swarm.transit_speed_mps=2.0", "swarm.transit_accel_mps2=2.0",
+                 "vehicle.max_vel_up_mps=1.5", "vehicle.max_vel_down_mps=1.5",
+                 "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=3.0}]"]
 
 
 # ------------------------------------------------------------------ geometry
@@ -238,7 +243,7 @@ def assert_all_reached(result, least_m: float = 1.2) -> None:
 @pytest.mark.timing
 def test_the_avoidance_lets_a_head_on_pair_pass_and_reach_its_slots(sitl_swarm) -> None:
     swarm = sitl_swarm(2, speed=2.0, **ROBUST)
-    assert_all_reached(fly(swarm, ["swarm.avoidance=true", *HEAD_ON], timeout_s=90.0))
+    assert_all_reached(fly(swarm, ["swarm.avoidance=true", *HEAD_ON, *QUICK_TRANSIT], timeout_s=90.0))
 
 
 @pytest.mark.timing
@@ -248,8 +253,8 @@ def test_four_vehicles_given_each_others_slots_cross_and_all_reach_them(sitl_swa
     result = fly(swarm, ["swarm.avoidance=true", 'swarm.formation="offsets"', "swarm.min_separation_m=1.5",
                          "failsafe.max_error_m=10.0",
                          "swarm.offsets=[{north_m=2.0, east_m=2.0}, {north_m=2.0, east_m=-2.0}, "
-                         "{north_m=-2.0, east_m=2.0}, {north_m=-2.0, east_m=-2.0}]",
-                         "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=14.0}]"], timeout_s=120.0)
+                         "{north_m=-2.0, east_m=2.0}, {north_m=-2.0, east_m=-2.0}]", *QUICK_TRANSIT],
+                 timeout_s=120.0)
     assert_all_reached(result)
 
 
@@ -257,15 +262,13 @@ def test_four_vehicles_given_each_others_slots_cross_and_all_reach_them(sitl_swa
 def test_sixteen_vehicles_given_a_shuffled_grid_transit_and_all_reach_their_slots(sitl_swarm) -> None:
     # a seeded shuffle of the 4 x 4 spawn grid's slots (4 m apart): slots up to 14 m away, flown to by transits.
     # Its wall time is its sim time (the app's 16 steps and the SITL's 16 plants each 10 ms of it): short ground
-    # phases, a quick landing, and transits near the vehicle's limits (2 m/s across, 1.5 m/s up and down,
-    # 2 m/s^2), about 25 sim s in all
+    # phases, a quick landing, and quick transits, about 25 sim s in all
     swarm = sitl_swarm(16, speed=4.0, rules={**ROBUST["rules"], "land_speed_mps": 1.0})
     slots = formation_slots(SwarmConfig(), 16)
     order = np.random.default_rng(7).permutation(16)
     offsets = ", ".join(f"{{north_m={slots[k][0]}, east_m={slots[k][1]}}}" for k in order)
     result = fly(swarm, ["swarm.avoidance=true", 'swarm.formation="offsets"', f"swarm.offsets=[{offsets}]",
-                         "swarm.min_separation_m=1.5", "vehicle.max_vel_xy_mps=2.5", "swarm.transit_speed_mps=2.0",
-                         "swarm.transit_accel_mps2=2.0", "vehicle.max_vel_up_mps=1.5", "vehicle.max_vel_down_mps=1.5",
+                         "swarm.min_separation_m=1.5", *QUICK_TRANSIT,
                          "mission.points=[{x_m=0.0, y_m=0.0, alt_m=1.0, hold_s=2.0}]", "log.settle_s=1.0"],
                  timeout_s=300.0)   # a hang guard only: the flight ends on sim time
     assert_all_reached(result)
@@ -276,7 +279,8 @@ def test_sixteen_vehicles_given_a_shuffled_grid_transit_and_all_reach_their_slot
 def test_a_slot_outside_the_geofence_fails_that_vehicle_and_the_others_land(sitl_swarm) -> None:
     swarm = sitl_swarm(3, speed=2.0, **ROBUST)
     result = fly(swarm, ["swarm.avoidance=true", 'swarm.formation="offsets"', "failsafe.fence_east_m=[-12.0, 12.0]",
-                         "swarm.offsets=[{east_m=-4.0}, {east_m=0.0}, {east_m=14.0}]", "failsafe.max_error_m=20.0"])
+                         "swarm.offsets=[{east_m=-4.0}, {east_m=0.0}, {east_m=14.0}]", "failsafe.max_error_m=20.0",
+                         *QUICK_TRANSIT])
     s = result.summary
     assert result.exit_code == 1 and "vehicle 2:" in s["exit"] and "vehicle 0" not in s["exit"], s["exit"]
     assert not s["vehicles"][2]["reached"]

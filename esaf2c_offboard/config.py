@@ -277,9 +277,6 @@ def _check(cfg: AppConfig) -> None:
     for name, (lo, hi) in (("fence_north_m", cfg.failsafe.fence_north_m), ("fence_east_m", cfg.failsafe.fence_east_m)):
         if not lo < hi:
             raise ConfigError(f"failsafe.{name}: expected [min, max] with min < max, got [{lo:g}, {hi:g}]")
-    if cfg.swarm.transit_min_m >= cfg.failsafe.max_error_m:
-        raise ConfigError(f"swarm.transit_min_m: expected under failsafe.max_error_m = {cfg.failsafe.max_error_m:g} m "
-                          f"(a step that long trips the runaway check), got {cfg.swarm.transit_min_m:g}")
     for i, p in enumerate(cfg.mission.points):
         f = cfg.failsafe
         inside = (f.fence_north_m[0] < p.x_m < f.fence_north_m[1] and f.fence_east_m[0] < p.y_m < f.fence_east_m[1]

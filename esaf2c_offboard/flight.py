@@ -294,7 +294,7 @@ class Flight:
             rate_hz=self.cfg.loop.rate_hz, counters=self.vehicle.counters.as_dict(), failsafe=fs, landed=self.landed,
             exit_reason=reason, missed_deadlines=self.pipeline.missed_deadlines if self.pipeline else 0,
             controller=self.cfg.controller.name, autopilot=self.vehicle.autopilot.name if self.vehicle.autopilot
-            else "none", takeoff=self.takeoff.report()), failsafes=list(self.failsafe_history),
-            response=response_report(self.path.model, self.path.estimates))
+            else "none", takeoff=self.takeoff.report(), held_s=self.pipeline.held_s if self.pipeline else 0.0),
+            failsafes=list(self.failsafe_history), response=response_report(self.path.model, self.path.estimates))
         return FlightResult(0 if reason == "ok" else 1, reason, fs, self.landed, report, self.log.samples,
                             summary.latency, self.stop or self.failsafe)

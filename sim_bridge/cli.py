@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (add_arguments, main, help_text) in subcommands().items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         add_arguments(p)
-        p.set_defaults(_main=main)
+        p.set_defaults(command_main=main)
     return parser
 
 
@@ -62,4 +62,4 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
-    return int(args._main(args) or 0)
+    return int(args.command_main(args) or 0)

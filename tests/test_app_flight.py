@@ -183,9 +183,9 @@ def test_signed_link_flies_against_a_sitl_that_refuses_unsigned(sitl_vehicle):
 
 
 def test_wall_clock_loop_runs_on_absolute_deadlines_at_250_hz(tmp_path):
-    from sim_bridge.bench.app import _fly
+    from sim_bridge.bench.app import fly_app
 
-    summary = _fly(250.0, "wall", 1.5, str(tmp_path))
+    summary = fly_app(250.0, "wall", 1.5, str(tmp_path))
     assert summary["exit"] == "ok" and summary["landed"]
     # the logged span loses the deadlines a stall swallowed at either end (a loaded machine: up to 0.25 s);
     # they are counted as missed, so steps + missed is the whole 1.5 s at 250 Hz: no drift

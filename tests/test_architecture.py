@@ -169,30 +169,14 @@ def private_reaches(path: Path) -> list[str]:
     return out
 
 
-#: the simulator's reaches known today (module: names), to be removed by their owners; the list may only shrink
-SIM_KNOWN_REACHES = {
-    "sim_bridge/autopilot/plant.py": {"_a", "_h", "_vx", "_vy", "_vz", "_phi", "_th", "_psi", "_p", "_q", "_r",
-                                      "_weight", "_s", "_sub"},
-    "sim_bridge/bench/memory.py": {"_fly"},
-    "sim_bridge/cli.py": {"_main"},
-    "sim_bridge/world/body.py": {"_check_seed"},
-    "sim_bridge/world/body_batch.py": {"_check_seed"},
-    "sim_bridge/world/wind.py": {"_check_nonneg"},
-}
-
-
 def test_no_app_module_but_flight_touches_another_modules_private_names():
     files = [p for p in sorted((ROOT / "esaf2c_offboard").rglob("*.py")) if p != ROOT / "esaf2c_offboard" / "flight.py"]
     assert [r for p in files for r in private_reaches(p)] == []
 
 
-def test_the_simulator_reaches_no_private_name_beyond_those_known():
-    new = {}
-    for p in sorted((ROOT / "sim_bridge").rglob("*.py")):
-        names = {r.rpartition(" ")[2].lstrip(".") for r in private_reaches(p)}
-        if extra := names - SIM_KNOWN_REACHES.get(p.relative_to(ROOT).as_posix(), set()):
-            new[p.relative_to(ROOT).as_posix()] = extra
-    assert new == {}
+def test_no_simulator_module_touches_another_modules_private_names():
+    files = sorted((ROOT / "sim_bridge").rglob("*.py"))
+    assert [r for p in files for r in private_reaches(p)] == []
 
 
 def test_the_private_name_check_catches_a_planted_reach(tmp_path: Path):

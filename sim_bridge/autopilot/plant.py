@@ -54,7 +54,7 @@ class Quadrotor(QuadrotorBody):
         (disarmed) and resets the loop integrators.
         """
         cmd = check_vec("vel_sp_ned_mps", vel_sp_ned_mps)
-        n_sub = substeps(dt_s, self._h)
+        n_sub = substeps(dt_s, self.substep_s)
         if yaw_sp_rad is not None:
             check_number("yaw_sp_rad", yaw_sp_rad)
             self.loops.yaw_sp_rad = float(yaw_sp_rad)
@@ -70,8 +70,9 @@ class Quadrotor(QuadrotorBody):
             if fifo is not None:
                 fifo.append(cmd)
                 cx, cy, cz = fifo.popleft()
-            t1, t2, t3, t4 = loops.rotor_commands(cx, cy, cz, on, self.on_ground, self._vx, self._vy, self._vz,
-                                                  self._phi, self._th, self._psi, self._p, self._q, self._r)
+            t1, t2, t3, t4 = loops.rotor_commands(cx, cy, cz, on, self.on_ground, self.vx_mps, self.vy_mps,
+                                                  self.vz_mps, self.phi_rad, self.theta_rad, self.psi_rad,
+                                                  self.p_radps, self.q_radps, self.r_radps)
             self.substep(t1, t2, t3, t4, on)
         self.check_finite()
 
@@ -86,7 +87,7 @@ class QuadrotorBatch(QuadrotorBodyBatch):
                  pos_ned_m: np.ndarray | Sequence[float] | None = None, noise_power: Sequence[float] | None = None,
                  yaw_rad: float | Sequence[float] = 0.0, wind_on: Sequence[bool] | None = None) -> None:
         super().__init__(params, env, seeds, pos_ned_m, noise_power, yaw_rad, wind_on)
-        n, h, a = self.n, self._h, self._a
+        n, h, a = self.n, self.substep_s, self.arrays
         self.loops = OnboardLoopsBatch(a, n, h, np.broadcast_to(np.asarray(yaw_rad, dtype=float), (n,)))
         self._lat = np.broadcast_to(np.rint(np.asarray(a["cmd_latency_s"]) / h).astype(int), (n,)).copy()
         self._lat_len = int(self._lat.max()) + 1
@@ -95,7 +96,7 @@ class QuadrotorBatch(QuadrotorBodyBatch):
         shaped = np.any(np.asarray(a["sp_accel_xy_mps2"]) > 0.0) or np.any(np.asarray(a["sp_accel_z_mps2"]) > 0.0)
         self.shaper = SetpointShaperBatch(n, a["sp_accel_xy_mps2"], a["sp_jerk_xy_mps3"], a["sp_accel_z_mps2"],
                                           a["sp_jerk_z_mps3"]) if shaped else None
-        self.set_rotor_thrusts(self.loops.trim(self._weight, self.ground_effect_ratio(), ~self.on_ground))
+        self.set_rotor_thrusts(self.loops.trim(self.weight_n, self.ground_effect_ratio(), ~self.on_ground))
 
     def step(self, vel_sp_ned_mps: np.ndarray, dt_s: float, yaw_sp_rad: np.ndarray | float | None = None,
              motors_on: np.ndarray | bool = True) -> None:
@@ -108,14 +109,14 @@ class QuadrotorBatch(QuadrotorBodyBatch):
             raise ValueError(f"vel_sp_ned_mps must have shape ({n}, 3), got {cmd.shape}")
         if not np.all(np.isfinite(cmd)):
             raise ValueError("vel_sp_ned_mps must be finite")
-        n_sub = substeps(dt_s, self._h)
+        n_sub = substeps(dt_s, self.substep_s)
         if yaw_sp_rad is not None:
             ysp = np.broadcast_to(np.asarray(yaw_sp_rad, dtype=float), (n,))
             if not np.all(np.isfinite(ysp)):
                 raise ValueError("yaw_sp_rad must be finite")
             self.loops.yaw_sp_rad = ysp.copy()
         on = np.broadcast_to(np.asarray(motors_on, dtype=bool), (n,)).copy()
-        a = self._a
+        a = self.arrays
         cmd = clamp_rows(cmd, a["vel_xy_max_mps"], a["climb_max_mps"], a["descent_max_mps"])
         if self.shaper is not None:
             self.shaper.reset(~on)
@@ -124,8 +125,8 @@ class QuadrotorBatch(QuadrotorBodyBatch):
         for _ in range(n_sub):
             c = cmd
             if self._lat_buf is not None:
-                self._lat_buf[self._sub % self._lat_len] = cmd
-                c = self._lat_buf[(self._sub - self._lat) % self._lat_len, :, self._cols].T
-            trig = sincos(self._s[6:9])
-            self.substep(self.loops.rotor_commands(c, on, self.on_ground, self._s, trig), on, trig)
+                self._lat_buf[self.substep_count % self._lat_len] = cmd
+                c = self._lat_buf[(self.substep_count - self._lat) % self._lat_len, :, self._cols].T
+            trig = sincos(self.state_rows[6:9])
+            self.substep(self.loops.rotor_commands(c, on, self.on_ground, self.state_rows, trig), on, trig)
         self.check_finite()

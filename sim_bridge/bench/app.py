@@ -155,7 +155,7 @@ def _rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
 
 
-def _fly(rate_hz: float, clock: str, duration_s: float, log_dir: str, *, lockstep: bool = False,
+def fly_app(rate_hz: float, clock: str, duration_s: float, log_dir: str, *, lockstep: bool = False,
          rss_every_s: float = 0.0, event_loop: str = "auto") -> dict[str, Any]:
     """One hover flight of the app against the peer: its summary, with ``cpu_s`` (the app's CPU time) and
     ``rss_mb``: with ``rss_every_s``, the app's RSS (MB) at the first controlled step, every that many wall
@@ -279,7 +279,7 @@ def _latency(quick: bool, tmp: str) -> dict[str, float]:
     out: dict[str, float] = {}
     default = eventloop.resolved("auto")
     for loop in ("asyncio", "uvloop") if default == "uvloop" else ("asyncio",):
-        s = _fly(100.0, "vehicle", 3.0 if quick else 10.0, tmp, event_loop=loop)
+        s = fly_app(100.0, "vehicle", 3.0 if quick else 10.0, tmp, event_loop=loop)
         out[f"app_latency_p50_us_{loop}"] = float(s["latency_us"]["p50"])
         out[f"app_latency_p99_us_{loop}"] = float(s["latency_us"]["p99"])
         if loop == default:
@@ -307,7 +307,7 @@ def suite(quick: bool, only: str | None = None) -> dict[str, float]:
         hold_s = 2.0 if quick else 10.0
         best = 0.0
         for rate in RATES_HZ:
-            s = _fly(rate, "wall", hold_s, tmp)
+            s = fly_app(rate, "wall", hold_s, tmp)
             steps = max(int(s["steps"]), 1)
             missed = int(s["missed_deadlines"])
             log.info("wall loop at %g Hz: %d steps, %d missed (%.2f %%)", rate, steps, missed, 100 * missed / steps)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 
-from sim_bridge.bench.app import _fly
+from sim_bridge.bench.app import fly_app
 
 FIGURES = ("rss_start_mb", "rss_end_mb", "rss_growth_mb_2h_250hz", "rss_growth_mb_10min_250hz")
 RATE_HZ = 250.0
@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 def suite(quick: bool) -> dict[str, float]:
     """The memory figures (see the module docstring)."""
     mission_s, name = (600.0, "rss_growth_mb_10min_250hz") if quick else (7200.0, "rss_growth_mb_2h_250hz")
-    s = _fly(RATE_HZ, "vehicle", mission_s, "", lockstep=True, rss_every_s=10.0)
+    s = fly_app(RATE_HZ, "vehicle", mission_s, "", lockstep=True, rss_every_s=10.0)
     if s["exit"] != "ok" or len(s["rss_mb"]) < 2:
         log.warning("the %g s memory flight ended early (exit %s): no memory figures", mission_s, s["exit"])
         return {}

@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from sim_bridge.world.environment import EnvironmentConfig
-from sim_bridge.world.noise import NormalStream, _check_seed
+from sim_bridge.world.noise import NormalStream, check_seed
 from sim_bridge.world.params import VehicleParams
 from sim_bridge.world.wind import DrydenDiscrete, Gusts, GustTrain
 
@@ -102,7 +102,7 @@ class QuadrotorBody:
             raise ValueError(f"params must be a VehicleParams, got {type(params).__name__}")
         if not isinstance(env, EnvironmentConfig):
             raise ValueError(f"env must be an EnvironmentConfig, got {type(env).__name__}")
-        _check_seed("seed", seed)
+        check_seed("seed", seed)
         pos = check_vec("pos_ned_m", pos_ned_m)
         check_number("yaw_rad", yaw_rad)
         self.params = params
@@ -110,10 +110,10 @@ class QuadrotorBody:
         self.seed = int(seed)
         pr = params
         h = pr.substep_s
-        self._h = h
+        self.substep_s = h
         self._wind_every = period_in_substeps("wind.sample_time_s", env.wind.sample_time_s, h)
         self._noise_every = period_in_substeps("noise.sample_time_s", env.noise.sample_time_s, h)
-        self._sub = 0
+        self.substep_count = 0
         self._m = pr.mass_kg
         self._g = pr.g_mps2
         self._k_base = [1.0 / pr.mass_kg, pr.g_mps2, 0.0, 0.0, 0.0, *(d / pr.mass_kg for d in pr.drag_lin_nspm),
@@ -129,10 +129,10 @@ class QuadrotorBody:
         self._ge_hmin = env.ground_effect.min_height_over_radius * pr.rotor_radius_m
         # state (NED, FRD body), rotor lag states (N, before rotor scale and ground effect)
         self._x, self._y, self._z = pos
-        self._vx = self._vy = self._vz = 0.0
-        self._phi = self._th = 0.0
-        self._psi = wrap_pi(float(yaw_rad))
-        self._p = self._q = self._r = 0.0
+        self.vx_mps = self.vy_mps = self.vz_mps = 0.0
+        self.phi_rad = self.theta_rad = 0.0
+        self.psi_rad = wrap_pi(float(yaw_rad))
+        self.p_radps = self.q_radps = self.r_radps = 0.0
         self._t_motor = 0.0
         self.on_ground = self._z >= 0.0
         if self.on_ground:
@@ -155,7 +155,7 @@ class QuadrotorBody:
     @property
     def t_s(self) -> float:
         """Simulated time since construction (s)."""
-        return self._sub * self._h
+        return self.substep_count * self.substep_s
 
     @property
     def pos_ned_m(self) -> tuple[float, float, float]:
@@ -165,17 +165,17 @@ class QuadrotorBody:
     @property
     def vel_ned_mps(self) -> tuple[float, float, float]:
         """True velocity NED (m/s)."""
-        return (self._vx, self._vy, self._vz)
+        return (self.vx_mps, self.vy_mps, self.vz_mps)
 
     @property
     def euler_rad(self) -> tuple[float, float, float]:
         """(roll, pitch, yaw) ZYX Euler angles (rad), yaw wrapped to [-pi, pi)."""
-        return (self._phi, self._th, wrap_pi(self._psi))
+        return (self.phi_rad, self.theta_rad, wrap_pi(self.psi_rad))
 
     @property
     def rates_body_radps(self) -> tuple[float, float, float]:
         """Body rates (p, q, r), FRD (rad/s)."""
-        return (self._p, self._q, self._r)
+        return (self.p_radps, self.q_radps, self.r_radps)
 
     @property
     def rotor_thrust_n(self) -> tuple[float, float, float, float]:
@@ -193,8 +193,8 @@ class QuadrotorBody:
     @property
     def state(self) -> tuple[float, ...]:
         """The 12 states of eq. (12) as (x, y, z, vx, vy, vz, roll, pitch, yaw, p, q, r); NED, FRD, SI."""
-        return (self._x, self._y, self._z, self._vx, self._vy, self._vz,
-                self._phi, self._th, self._psi, self._p, self._q, self._r)
+        return (self._x, self._y, self._z, self.vx_mps, self.vy_mps, self.vz_mps,
+                self.phi_rad, self.theta_rad, self.psi_rad, self.p_radps, self.q_radps, self.r_radps)
 
     def measured_pos_ned_m(self) -> tuple[float, float, float]:
         """True position plus the current band-limited noise sample, NED (m)."""
@@ -207,15 +207,15 @@ class QuadrotorBody:
         if pos_ned_m is not None:
             self._x, self._y, self._z = check_vec("pos_ned_m", pos_ned_m)
         if vel_ned_mps is not None:
-            self._vx, self._vy, self._vz = check_vec("vel_ned_mps", vel_ned_mps)
+            self.vx_mps, self.vy_mps, self.vz_mps = check_vec("vel_ned_mps", vel_ned_mps)
         if euler_rad is not None:
             phi, th, psi = check_vec("euler_rad", euler_rad)
             if abs(th) >= 0.5 * math.pi:
                 raise ValueError(f"euler_rad pitch must be inside (-pi/2, pi/2), got {th}")
-            self._phi, self._th, self._psi = phi, th, wrap_pi(psi)
+            self.phi_rad, self.theta_rad, self.psi_rad = phi, th, wrap_pi(psi)
         if rates_body_radps is not None:
-            self._p, self._q, self._r = check_vec("rates_body_radps", rates_body_radps)
-        self.on_ground = self._z >= 0.0 and self._vz >= 0.0
+            self.p_radps, self.q_radps, self.r_radps = check_vec("rates_body_radps", rates_body_radps)
+        self.on_ground = self._z >= 0.0 and self.vz_mps >= 0.0
         if self.on_ground:
             self._land()
 
@@ -229,8 +229,8 @@ class QuadrotorBody:
 
     def check_finite(self) -> None:
         """RuntimeError when the state is no longer finite (pitch through +-90 deg: eq. (15)'s singularity)."""
-        if not math.isfinite(self._x + self._y + self._z + self._vx + self._vy + self._vz + self._phi + self._th
-                             + self._psi + self._p + self._q + self._r):
+        if not math.isfinite(self._x + self._y + self._z + self.vx_mps + self.vy_mps + self.vz_mps + self.phi_rad
+                             + self.theta_rad + self.psi_rad + self.p_radps + self.q_radps + self.r_radps):
             raise RuntimeError(f"plant state became non-finite at t = {self.t_s:.3f} s (pitch through +-90 deg, "
                                "the Euler-angle singularity of eq. (15)?)")
 
@@ -253,9 +253,9 @@ class QuadrotorBody:
     def _land(self) -> None:
         """Ground contact: no penetration, velocities killed, attitude levelled (yaw kept)."""
         self._z = 0.0
-        self._vx = self._vy = self._vz = 0.0
-        self._phi = self._th = 0.0
-        self._p = self._q = self._r = 0.0
+        self.vx_mps = self.vy_mps = self.vz_mps = 0.0
+        self.phi_rad = self.theta_rad = 0.0
+        self.p_radps = self.q_radps = self.r_radps = 0.0
         self.on_ground = True
 
     def substep(self, t1: float, t2: float, t3: float, t4: float, motors_on: bool) -> None:
@@ -264,10 +264,10 @@ class QuadrotorBody:
         The rotors lag towards the commands; the body lifts off when the thrust exceeds its weight.
         """
         pr = self.params
-        h = self._h
-        vx, vy, vz = self._vx, self._vy, self._vz
-        phi, th, psi = self._phi, self._th, self._psi
-        p, q, r = self._p, self._q, self._r
+        h = self.substep_s
+        vx, vy, vz = self.vx_mps, self.vy_mps, self.vz_mps
+        phi, th, psi = self.phi_rad, self.theta_rad, self.psi_rad
+        p, q, r = self.p_radps, self.q_radps, self.r_radps
         sc = pr.rotor_thrust_scale
         ge = self._ge_ratio(self._z)
         if self._sag_on:
@@ -310,15 +310,15 @@ class QuadrotorBody:
             self._x = x0 + h6 * (vx + 2.0 * (s1[0] + s2[0]) + s3[0])
             self._y = y0 + h6 * (vy + 2.0 * (s1[1] + s2[1]) + s3[1])
             self._z = z0 + h6 * (vz + 2.0 * (s1[2] + s2[2]) + s3[2])
-            self._vx = vx + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
-            self._vy = vy + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
-            self._vz = vz + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
-            self._phi = phi + h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
-            self._th = th + h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
-            self._psi = wrap_pi(psi + h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5]))
-            self._p = p + h6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6])
-            self._q = q + h6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7])
-            self._r = r + h6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8])
+            self.vx_mps = vx + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+            self.vy_mps = vy + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+            self.vz_mps = vz + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+            self.phi_rad = phi + h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+            self.theta_rad = th + h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
+            self.psi_rad = wrap_pi(psi + h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5]))
+            self.p_radps = p + h6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6])
+            self.q_radps = q + h6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7])
+            self.r_radps = r + h6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8])
             if self._z > 0.0:
                 self._land()
         ef = self._e_full
@@ -328,10 +328,10 @@ class QuadrotorBody:
         m[3] = t4 + (m[3] - t4) * ef
         if motors_on:
             self._t_motor += h
-        self._sub += 1
-        if self._sub % self._wind_every == 0:
+        self.substep_count += 1
+        if self.substep_count % self._wind_every == 0:
             self._update_wind()
-        if self._sub % self._noise_every == 0:
+        if self.substep_count % self._noise_every == 0:
             self._update_noise()
 
     def set_gusts(self, gusts: Gusts) -> None:
@@ -342,12 +342,12 @@ class QuadrotorBody:
         """Draw the wind sample held until the next wind sample time."""
         wx, wy, wz = self.env.wind.mean_ned_mps
         if self._dry is not None:
-            if self._sub > 0:
+            if self.substep_count > 0:
                 self._dry_state = self._dry.step(self._dry_state, self._dry_stream.next_row())
             u, v, w = self._dry.output(self._dry_state)
             wx, wy, wz = wx + u, wy + v, wz + w
         if self._gusts is not None:
-            gx, gy, gz = self._gusts.at(self._sub * self._h)
+            gx, gy, gz = self._gusts.at(self.substep_count * self.substep_s)
             wx, wy, wz = wx + gx, wy + gy, wz + gz
         self._wind = (wx, wy, wz)
         k = self._k_base

@@ -14,7 +14,7 @@ import numpy as np
 from sim_bridge.world.body import period_in_substeps
 from sim_bridge.world.environment import EnvironmentConfig
 from sim_bridge.world.ground import ground_effect_ratio_array
-from sim_bridge.world.noise import BLOCK_ROWS, NormalStream, _check_seed
+from sim_bridge.world.noise import BLOCK_ROWS, NormalStream, check_seed
 from sim_bridge.world.params import VehicleParams, param_arrays, stack_rows
 from sim_bridge.world.wind import DrydenDiscrete, Gusts, GustTrain
 
@@ -96,7 +96,7 @@ class QuadrotorBodyBatch:
         if n < 1:
             raise ValueError("seeds must hold at least one seed")
         for s in seeds:
-            _check_seed("seeds[i]", s)
+            check_seed("seeds[i]", s)
         if not isinstance(env, EnvironmentConfig):
             raise ValueError(f"env must be an EnvironmentConfig, got {type(env).__name__}")
         plist = [params] * n if isinstance(params, VehicleParams) else list(params)
@@ -109,12 +109,12 @@ class QuadrotorBodyBatch:
         self.env = env
         self.params = plist
         h = plist[0].substep_s
-        self._h = h
+        self.substep_s = h
         self._wind_every = period_in_substeps("wind.sample_time_s", env.wind.sample_time_s, h)
         self._noise_every = period_in_substeps("noise.sample_time_s", env.noise.sample_time_s, h)
-        self._sub = 0
+        self.substep_count = 0
         a = param_arrays(plist)
-        self._a = a
+        self.arrays = a
         arm, kq = a["arm_m"], a["kq_over_kt_m"]
         self._e14 = (np.array([[1.0, 1.0, 1.0, 1.0], [0.0, arm, 0.0, -arm], [arm, 0.0, -arm, 0.0], [kq, -kq, kq, -kq]])
                      if np.ndim(arm) == 0 and np.ndim(kq) == 0 else None)
@@ -127,7 +127,7 @@ class QuadrotorBodyBatch:
                                     (a["izz_kgm2"] - a["ixx_kgm2"]) / a["iyy_kgm2"],
                                     (a["ixx_kgm2"] - a["iyy_kgm2"]) / a["izz_kgm2"]),
                    "ii3": stack_rows(n, 1.0 / a["ixx_kgm2"], 1.0 / a["iyy_kgm2"], 1.0 / a["izz_kgm2"])}
-        self._weight = a["mass_kg"] * a["g_mps2"]
+        self.weight_n = a["mass_kg"] * a["g_mps2"]
         self._ge_on = env.ground_effect.enabled
         self._ge_min = env.ground_effect.min_height_over_radius
         # state
@@ -139,12 +139,12 @@ class QuadrotorBodyBatch:
         yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=float), (n,)).copy()
         if not np.all(np.isfinite(yaw)):
             raise ValueError("yaw_rad must be finite")
-        self._s = np.zeros((12, n))
-        self._s[0:3] = pos.T
-        self._s[8] = yaw - _TWO_PI * np.floor(yaw * (1.0 / _TWO_PI) + 0.5)
+        self.state_rows = np.zeros((12, n))
+        self.state_rows[0:3] = pos.T
+        self.state_rows[8] = yaw - _TWO_PI * np.floor(yaw * (1.0 / _TWO_PI) + 0.5)
         self._t_motor = np.zeros(n)
-        self.on_ground = self._s[2] >= 0.0
-        self._s[2][self.on_ground] = 0.0
+        self.on_ground = self.state_rows[2] >= 0.0
+        self.state_rows[2][self.on_ground] = 0.0
         self._mot = np.zeros((4, n))
         self._k1 = np.empty((9, n))
         self._k2 = np.empty((9, n))
@@ -190,34 +190,35 @@ class QuadrotorBodyBatch:
     @property
     def t_s(self) -> float:
         """Simulated time since construction (s)."""
-        return self._sub * self._h
+        return self.substep_count * self.substep_s
 
     @property
     def pos_ned_m(self) -> np.ndarray:
         """True positions NED (m), (N, 3)."""
-        return self._s[0:3].T.copy()
+        return self.state_rows[0:3].T.copy()
 
     @property
     def vel_ned_mps(self) -> np.ndarray:
         """True velocities NED (m/s), (N, 3)."""
-        return self._s[3:6].T.copy()
+        return self.state_rows[3:6].T.copy()
 
     @property
     def euler_rad(self) -> np.ndarray:
         """(roll, pitch, yaw) ZYX Euler angles (rad), yaw wrapped to [-pi, pi); (N, 3)."""
-        e = self._s[6:9].T.copy()
+        e = self.state_rows[6:9].T.copy()
         e[:, 2] = e[:, 2] - _TWO_PI * np.floor(e[:, 2] / _TWO_PI + 0.5)
         return e
 
     @property
     def rates_body_radps(self) -> np.ndarray:
         """Body rates (p, q, r), FRD (rad/s); (N, 3)."""
-        return self._s[9:12].T.copy()
+        return self.state_rows[9:12].T.copy()
 
     @property
     def rotor_thrust_n(self) -> np.ndarray:
         """Actual rotor thrusts T1..T4 (N) after lag, rotor scale and ground effect; (N, 4)."""
-        return (self._a["rotor_thrust_scale"] * (self._ge_ratio(self._s[2]) * self._sag()) * self._mot).T.copy()
+        scale = self.arrays["rotor_thrust_scale"]
+        return (scale * (self._ge_ratio(self.state_rows[2]) * self._sag()) * self._mot).T.copy()
 
     @property
     def wind_ned_mps(self) -> np.ndarray:
@@ -227,11 +228,11 @@ class QuadrotorBodyBatch:
     @property
     def state(self) -> np.ndarray:
         """The 12 states of eq. (12) per vehicle, (N, 12), ordered as ``QuadrotorBody.state``."""
-        return self._s.T.copy()
+        return self.state_rows.T.copy()
 
     def measured_pos_ned_m(self) -> np.ndarray:
         """True positions plus the current noise samples, NED (m); (N, 3)."""
-        return (self._s[0:3] + self._noise).T.copy()
+        return (self.state_rows[0:3] + self._noise).T.copy()
 
     def set_rotor_thrusts(self, thrust_n: np.ndarray) -> None:
         """Set the rotors' lagged thrusts (4, N) in newtons (before rotor scale and ground effect), e.g. to hover."""
@@ -239,18 +240,18 @@ class QuadrotorBodyBatch:
 
     def ground_effect_ratio(self) -> np.ndarray | float:
         """Thrust in ground effect over thrust out of it at each vehicle's height (1 when ground effect is off)."""
-        return self._ge_ratio(self._s[2])
+        return self._ge_ratio(self.state_rows[2])
 
     def check_finite(self) -> None:
         """RuntimeError naming the vehicles whose state is no longer finite."""
-        if not np.isfinite(self._s).all():
-            bad = np.nonzero(~np.isfinite(self._s).all(axis=0))[0].tolist()
+        if not np.isfinite(self.state_rows).all():
+            bad = np.nonzero(~np.isfinite(self.state_rows).all(axis=0))[0].tolist()
             raise RuntimeError(f"plant state of vehicles {bad} became non-finite at t = {self.t_s:.3f} s "
                                "(pitch through +-90 deg, the Euler-angle singularity of eq. (15)?)")
 
     def _sag(self) -> np.ndarray | float:
         """Battery sag factor per vehicle, as ``QuadrotorBody._sag``."""
-        a = self._a
+        a = self.arrays
         if not np.any(a["battery_sag_per_s"]):
             return 1.0
         return np.maximum(a["battery_sag_floor"], 1.0 - a["battery_sag_per_s"] * self._t_motor)
@@ -258,16 +259,17 @@ class QuadrotorBodyBatch:
     def _ge_ratio(self, z: np.ndarray) -> np.ndarray | float:
         if not self._ge_on:
             return 1.0
-        return ground_effect_ratio_array(-z + self._a["rotor_height_m"], self._a["rotor_radius_m"], self._ge_min)
+        a = self.arrays
+        return ground_effect_ratio_array(-z + a["rotor_height_m"], a["rotor_radius_m"], self._ge_min)
 
     def substep(self, tc: np.ndarray, on: np.ndarray, trig: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Advance one substep with rotor thrust commands ``tc`` (4, N) in newtons; ``on`` (N,) counts battery time.
 
         ``trig`` is (sin, cos) of the Euler angles now (:func:`sincos` of ``state[6:9]``) when the caller has it.
         """
-        a = self._a
-        h = self._h
-        s = self._s
+        a = self.arrays
+        h = self.substep_s
+        s = self.state_rows
         if trig is None:
             trig = sincos(s[6:9])
         ground = self.on_ground
@@ -283,7 +285,7 @@ class QuadrotorBodyBatch:
         else:
             uc, du = _wrench_rows(com, a["arm_m"], a["kq_over_kt_m"]), _wrench_rows(act, a["arm_m"], a["kq_over_kt_m"])
             du -= uc
-        pinned = ground & ~(du[0] + uc[0] > self._weight) if any_ground else None
+        pinned = ground & ~(du[0] + uc[0] > self.weight_n) if any_ground else None
         c = self._c
         wind = self._wind
         v0 = s[3:12]
@@ -310,17 +312,17 @@ class QuadrotorBodyBatch:
         if touch.any():
             new[2:8, touch] = 0.0
             new[9:12, touch] = 0.0
-        self._s = new
+        self.state_rows = new
         self.on_ground = touch if pinned is None else pinned | touch
         self._mot = tc + (self._mot - tc) * self._e_full
         if all_on:
             self._t_motor += h
         else:
             self._t_motor = self._t_motor + np.where(on, h, 0.0)
-        self._sub += 1
-        if self._sub % self._wind_every == 0:
+        self.substep_count += 1
+        if self.substep_count % self._wind_every == 0:
             self._update_wind()
-        if self._sub % self._noise_every == 0:
+        if self.substep_count % self._noise_every == 0:
             self._update_noise()
 
     def _hold_gusts(self, gusts: list[Gusts]) -> None:
@@ -341,7 +343,7 @@ class QuadrotorBodyBatch:
         w = self.env.wind
         wind = np.tile(np.array(w.mean_ned_mps)[:, None], (1, self.n))
         if self._dry is not None:
-            if self._sub > 0:
+            if self.substep_count > 0:
                 if self._dry_row >= BLOCK_ROWS:
                     self._dry_block = np.stack([st.next_block() for st in self._dry_streams], axis=-1)
                     self._dry_row = 0
@@ -353,7 +355,7 @@ class QuadrotorBodyBatch:
             wind[1] += v if mask is None else mask * v
             wind[2] += ww if mask is None else mask * ww
         if self._gusts is not None:
-            t = self._sub * self._h
+            t = self.substep_count * self.substep_s
             for i in np.nonzero(t >= self._g_end)[0]:
                 g = self._gusts[i]
                 while t >= g.end_s:

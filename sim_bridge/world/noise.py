@@ -42,7 +42,7 @@ class NoiseConfig:
 
 def noise_std_m(power_m2s: float, sample_time_s: float) -> float:
     """Standard deviation of band-limited white noise, sqrt(power / Ts) (m)."""
-    _check_nonneg("power_m2s", power_m2s)
+    check_nonneg("power_m2s", power_m2s)
     _check_pos("sample_time_s", sample_time_s)
     return math.sqrt(power_m2s / sample_time_s)
 
@@ -56,8 +56,8 @@ class NormalStream:
     """
 
     def __init__(self, seed: int, source_seed: int, width: int) -> None:
-        _check_seed("seed", seed)
-        _check_seed("source seed", source_seed)
+        check_seed("seed", seed)
+        check_seed("source seed", source_seed)
         if width < 1:
             raise ValueError(f"NormalStream width must be >= 1, got {width}")
         self._rng = np.random.default_rng([int(seed), int(source_seed)])
@@ -83,8 +83,8 @@ class UniformStream:
     """Uniform [0, 1) numbers for one (run seed, source seed) pair, one at a time (rare events)."""
 
     def __init__(self, seed: int, source_seed: int) -> None:
-        _check_seed("seed", seed)
-        _check_seed("source seed", source_seed)
+        check_seed("seed", seed)
+        check_seed("source seed", source_seed)
         self._rng = np.random.default_rng([int(seed), int(source_seed)])
         self._buf: list[float] = []
         self._next = 0
@@ -104,11 +104,11 @@ def _check_pos(name: str, value: float) -> None:
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
 
 
-def _check_nonneg(name: str, value: float) -> None:
+def check_nonneg(name: str, value: float) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value >= 0.0 and math.isfinite(value)):
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
-def _check_seed(name: str, value: int) -> None:
+def check_seed(name: str, value: int) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
         raise ValueError(f"{name} must be an integer >= 0, got {value!r}")

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.linalg import cholesky, expm, solve_continuous_lyapunov
 
 from esaf2c_offboard.tomlconfig import option, validate
-from sim_bridge.world.noise import STREAM_DRYDEN, STREAM_GUSTS, UniformStream, _check_nonneg
+from sim_bridge.world.noise import STREAM_DRYDEN, STREAM_GUSTS, UniformStream, check_nonneg
 
 FT_M = 0.3048
 """One foot in metres (MIL-F-8785C is written in feet)."""
@@ -70,8 +70,8 @@ def dryden_scales(height_m: float, w20_mps: float) -> DrydenScales:
     sigma_w = 0.1 W20 and sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)^0.4. The height is
     clamped to >= 10 ft as Simulink's Dryden block does; inputs and outputs are SI.
     """
-    _check_nonneg("height_m", height_m)
-    _check_nonneg("w20_mps", w20_mps)
+    check_nonneg("height_m", height_m)
+    check_nonneg("w20_mps", w20_mps)
     h_ft = max(height_m / FT_M, 10.0)
     base = 0.177 + 0.000823 * h_ft
     length_uv_m = h_ft / base ** 1.2 * FT_M

@@ -370,29 +370,32 @@ SHORT_HOVER = f"mission.points=[{{x_m=0.0, y_m=0.0, alt_m={FIRST_ALT_M}, hold_s=
 LAND_TIMEOUT_S = 0.5
 
 
-def check_land_not_confirmed(rig: Rig, run: AppRun, summary: dict[str, Any]) -> None:
+def check_land_not_confirmed(rig: Rig, run: AppRun, summary: dict[str, Any], start_wall_s: float) -> None:
     """The app's side (exit 1, the bound and what it last saw named, not landed) and the vehicle's: it goes on
-    landing in its land mode by itself and disarms, and the app sent no setpoint after asking for it."""
+    landing in its land mode by itself and disarms, and the app sent no setpoint after asking for it. The bound
+    ends either wait: the mode seen in a HEARTBEAT (1 Hz), or the touch-down."""
+    land = rig.ap.flavour.land_mode
     assert run.exit_code == 1, run.output[-3000:]
     assert summary["landed"] is False and summary["failsafes"] == [], summary
-    assert summary["exit"].startswith(f"not landed within vehicle.land_timeout_s = {LAND_TIMEOUT_S:g} s"), summary
+    bound = f"within vehicle.land_timeout_s = {LAND_TIMEOUT_S:g} s"
+    assert summary["exit"].startswith((f"not landed {bound}", f"vehicle did not accept {land} {bound}")), summary
     assert "last seen:" in summary["exit"] and "the autopilot's own failsafe in charge" in run.output
-    land = rig.ap.flavour.land_mode
     obs = rig.observer
     obs.wait(lambda s: not s.armed, 60.0 * rig.wall_per_vehicle_s() + 30.0, f"landed and disarmed in {land}")
-    landing = next(c.wall_s for c in obs.seen.changes if c.armed and c.mode == land)
+    landing = next(c.wall_s for c in obs.seen.changes if c.wall_s > start_wall_s and c.armed and c.mode == land)
     assert rig.relay.setpoints_after(landing + 0.5) == []
 
 
 @pytest.mark.timeout(180)
 def test_px4_landing_not_confirmed_in_its_bound_exits_1_and_px4_lands_by_itself(px4_rig: Rig, tmp_path: Path) -> None:
+    start = time.monotonic()
     run = px4_rig.app(tmp_path / "app", "pymavlink", "--set", SHORT_HOVER,
                       "--set", f"vehicle.land_timeout_s={LAND_TIMEOUT_S}")
     try:
         summary = run.finish(timeout_s=120.0)
     finally:
         run.kill()
-    check_land_not_confirmed(px4_rig, run, summary)
+    check_land_not_confirmed(px4_rig, run, summary, start)
 
 
 def fly_beside_a_forger(rig: Rig, tmp_path: Path, backend: str, *extra: str,
@@ -507,11 +510,12 @@ def test_ardupilot_landing_not_confirmed_in_its_bound_exits_1_and_it_lands_by_it
                                                                                       tmp_path: Path) -> None:
     rig = apm_rig
     rig.observer.wait(lambda s: not s.armed, 60.0, "disarmed before the flight")
+    start = time.monotonic()
     run = rig.app(tmp_path / "app", "pymavlink", "--set", SHORT_HOVER,
                   "--set", f"vehicle.land_timeout_s={LAND_TIMEOUT_S}")
     try:
         summary = run.finish(timeout_s=150.0)
-        check_land_not_confirmed(rig, run, summary)
+        check_land_not_confirmed(rig, run, summary, start)
     finally:
         run.kill()
         land_and_wait(rig)

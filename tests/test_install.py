@@ -58,7 +58,7 @@ def without_study(tmp_path: Path) -> dict[str, str]:
 def test_the_base_requirements_hold_none_of_the_study_packages():
     requires = importlib.metadata.requires("esaf2c-offboard") or []
     base = {project_name(r) for r in requires if "extra ==" not in r}
-    assert base == {"numpy", "scipy", "pymavlink", "mavsdk", "tomli-w"}
+    assert base == {"numpy", "scipy", "pymavlink", "mavsdk", "tomli-w", "fastcrc", "uvloop"}
     assert not base & set(STUDY_ONLY)
 
 

@@ -35,7 +35,9 @@ HOVER_6S = "mission.points=[{x_m=0.7, y_m=0.8, alt_m=1.0, hold_s=6.0}]"
 def fly(sitl, overrides: list[str], scenario: Callable[[Flight], Awaitable[None]] | None = None,
         timeout_s: float = 40.0) -> tuple[FlightResult, Flight]:
     """Fly one flight of the app against ``sitl`` (in this process), with an optional scenario alongside."""
-    robust = ["failsafe.position_max_age_s=1.0"]  # a loaded test machine may stall a sped-up SITL for a moment
+    # a loaded test machine may stall this process (the app and the SITL's thread) for a moment; the vehicle's
+    # clock counts that stall ``speed`` times over, so the age allowed is 0.5 s of wall time (at least 1 s)
+    robust = [f"failsafe.position_max_age_s={min(max(1.0, 0.5 * sitl.config.speed), 10.0):g}"]
     cfg = load_config(None, [f'link.url="{sitl.url}"', 'log.dir=""', "link.connect_timeout_s=5.0", *robust,
                              *overrides])
 

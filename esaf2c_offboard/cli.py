@@ -282,10 +282,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         n = vehicle_count(cfg, args.vehicles)
         if not 1 <= n <= 500:
             raise ConfigError(f"--vehicles / swarm.vehicles: expected 1 to 500, got {n}")
-        log.debug("event loop: %s", eventloop.resolved(cfg.loop.event_loop))
+        choice = eventloop.for_vehicles(cfg.loop.event_loop, n)
+        log.debug("event loop: %s", eventloop.resolved(choice))
         if n > 1:
-            return _report_swarm(eventloop.run(fly_many(cfg, args, n), cfg.loop.event_loop), args)
-        result = eventloop.run(fly(cfg, args), cfg.loop.event_loop)
+            return _report_swarm(eventloop.run(fly_many(cfg, args, n), choice), args)
+        result = eventloop.run(fly(cfg, args), choice)
     except ConfigError as exc:
         print(f"esaf2c-offboard: config error: {exc}", file=sys.stderr)
         return 2

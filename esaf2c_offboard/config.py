@@ -105,7 +105,8 @@ class LoopConfig:
     feedforward_accel: float = _opt(1.0, 0.0, 5.0, doc="the acceleration term: that velocity read this many "
                                     "velocity-response time constants further ahead (v_ref + k tau a_ref), 0 = off")
     event_loop: str = _opt("auto", choices=EVENT_LOOPS,
-                           doc="auto: uvloop when installed, else asyncio's; uvloop or asyncio force one")
+                           doc="auto: uvloop when installed, else asyncio's (a swarm: asyncio's); uvloop or "
+                           "asyncio force one")
 
     @property
     def reference_lead_s(self) -> float:

@@ -1,7 +1,8 @@
 """The event loop the app (and the SITL) runs on: uvloop where it is installed, else asyncio's own.
 
 ``loop.event_loop`` (``--event-loop``): ``"auto"`` takes uvloop when it imports and the standard loop
-otherwise; ``"uvloop"`` insists on it (a clear error when it is missing); ``"asyncio"`` forces the standard loop.
+otherwise (a swarm: the standard loop, :func:`for_vehicles`); ``"uvloop"`` insists on it (a clear error when it
+is missing); ``"asyncio"`` forces the standard loop.
 Decision: uvloop is a dependency of the app on the platforms it supports (``sys_platform != "win32"`` in
 ``pyproject.toml``), not an extra: it is one compiled wheel with no dependencies of its own, drop-in for asyncio,
 and the app's latency is what it buys (docs/speed.md), so a plain install should fly with it; Windows, where it
@@ -44,6 +45,14 @@ def loop_factory(choice: str) -> LoopFactory | None:
     if factory is None and choice == "uvloop":
         raise ConfigError("loop.event_loop: uvloop is not installed (pip install uvloop; it has no Windows build)")
     return factory
+
+
+def for_vehicles(choice: str, vehicles: int) -> str:
+    """The loop ``choice`` means for a flight of ``vehicles``: ``"auto"`` is asyncio's own loop for a swarm (more
+    than one vehicle); a forced choice stays. Decision: measured at N = 50 against one swarm SITL, the swarm's p99
+    latency on uvloop was three to four times that on asyncio's loop at the same CPU per vehicle step, with missed
+    deadlines where asyncio's loop had none (docs/speed.md); one vehicle's latency is the same on both."""
+    return "asyncio" if choice == "auto" and vehicles > 1 else choice
 
 
 def resolved(choice: str) -> str:

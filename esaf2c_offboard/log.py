@@ -98,6 +98,11 @@ class FlightLog:
         self._row_fmt = "%.4f,%.4f,%s," + "%.9g," * n_float + "%s,%s" + ",%d" * len(LINK_COLUMNS) + "\n"
         self._last_flush = time.monotonic()
 
+    @property
+    def keeps_rows(self) -> bool:
+        """True when a step's whole row is used: written to ``path`` or kept in ``samples``."""
+        return self.keep_samples or self.path is not None
+
     def add(self, sample: Sample) -> None:
         """Record one step; writes it and flushes when ``flush_s`` of wall time has passed."""
         if self.keep_samples:
@@ -128,10 +133,17 @@ class FlightLog:
             self._fh = None
 
 
+#: the states and link columns of a step nobody keeps the row of (see :class:`Recorder`)
+_NO_STATES = [ControllerState(s=math.nan)] * 3
+_NO_LINK = (0, 0, 0, 0, 0)
+
+
 class Recorder:
     """The step pipeline's recorder: a step as a :class:`Sample` into the CSV log and the summary.
 
     ``states`` gives the axis controllers' states after the step (x, y, z), ``counters`` the link's counters.
+    Decision: with no CSV and no kept samples only the summary reads the step, and it reads no controller state,
+    so the states (54 consequents per axis; a tenth of a swarm's CPU per vehicle step) are then not read.
     """
 
     def __init__(self, flight_log: FlightLog, summary: FlightSummary, states: Callable[[], list[ControllerState]],
@@ -144,13 +156,15 @@ class Recorder:
     def __call__(self, st: StepRecord, sent: Vec3, latency_us: float | None, phase: Phase) -> None:
         """Record ``st`` logged as ``phase`` (CONTROL, TAKEOFF, STALE or SEPARATION; a stale one says so in its
         failsafe column) with the setpoint ``sent`` (NED m/s) and its latency (us)."""
-        s = self.states()
+        rows = self.log.keeps_rows
+        s = self.states() if rows else _NO_STATES
         sample = Sample(
             t_s=st.t_m, wall_s=st.wall_s, phase=phase, pos=st.pos.pos_ned_m, vel=st.pos.vel_ned_mps,
             ref=st.ref, e=st.e, edot=st.edot, s=(s[0].s, s[1].s, s[2].s), u_raw=st.u_raw, u=sent,
             params=(s[0].params, s[1].params, s[2].params), failsafe="stale" if phase == Phase.STALE else "",
-            latency_us=latency_us, link=link_columns(self.counters()), u_ff=st.u_ff)
-        self.log.add(sample)
+            latency_us=latency_us, link=link_columns(self.counters()) if rows else _NO_LINK, u_ff=st.u_ff)
+        if rows:
+            self.log.add(sample)
         self.summary.add(sample)
 
 

@@ -30,6 +30,11 @@ def test_uvloop_and_auto_run_uvloop_where_it_is_installed() -> None:
     assert eventloop.run(_running_loop_name(), "auto") == "uvloop"
 
 
+def test_a_swarm_under_auto_runs_the_standard_loop_and_a_forced_choice_stays() -> None:
+    assert [eventloop.for_vehicles(c, 1) for c in eventloop.EVENT_LOOPS] == ["auto", "uvloop", "asyncio"]
+    assert [eventloop.for_vehicles(c, 50) for c in eventloop.EVENT_LOOPS] == ["asyncio", "uvloop", "asyncio"]
+
+
 def test_auto_falls_back_to_asyncio_and_a_forced_uvloop_names_what_is_missing(
         monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "uvloop", None)   # import uvloop now raises ImportError

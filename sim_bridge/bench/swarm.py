@@ -73,7 +73,8 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
     cpu0, wall0 = time.process_time(), time.monotonic()
     child0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
-        result = eventloop.run(fly_swarm(cfg, swarm_urls(cfg, n), make_link, scenario=measure), cfg.loop.event_loop)
+        result = eventloop.run(fly_swarm(cfg, swarm_urls(cfg, n), make_link, scenario=measure),
+                               eventloop.for_vehicles(cfg.loop.event_loop, n))
     finally:
         child.terminate()
         try:

@@ -11,6 +11,9 @@ N``, real time, LOCAL_POSITION_NED at 100 Hz), loop on each vehicle's clock at 1
   (target <= 3000): the median of :data:`LATENCY_RUNS` flights' p99s. Decision: one 12 s flight's p99 rests on
   its worst 600 steps, and back-to-back flights of the same code here gave 3.5 to 5.6 ms (once 10 ms, a stall
   of the shared machine); the median of three is the figure of the code, not of one stall.
+- ``swarm_echo_p50_us`` / ``_p99_us`` and ``swarm_burst_p50_us`` / ``_p99_us``: the floor under the latency at
+  N = 50 (:func:`echo_floor_us`): the same links and SITL, each position answered with a zero setpoint at once,
+  or once the whole burst of positions has come, with nothing computed.
 - ``swarm_step_cpu_us``: CPU time of the app's process per control step of one vehicle while every vehicle
   flies the mission (receive and parse everything the vehicles stream, the checks, the batch step, the guard,
   send, log), at N = 50: 1e4 / this bounds the vehicles one free core holds at 100 Hz, whatever the load of
@@ -20,18 +23,27 @@ N``, real time, LOCAL_POSITION_NED at 100 Hz), loop on each vehicle's clock at 1
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
+import math
 import os
 import resource
 import statistics
 import subprocess
 import sys
 import time
-from typing import Any
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
 
 from esaf2c_offboard import eventloop
 
-FIGURES = ("swarm_vehicles_100hz", "swarm_latency_p99_us", "swarm_step_cpu_us", "swarm_batch_size")
+if TYPE_CHECKING:
+    from esaf2c_offboard.config import AppConfig
+
+FIGURES = ("swarm_vehicles_100hz", "swarm_latency_p99_us", "swarm_step_cpu_us", "swarm_batch_size",
+           "swarm_echo_p50_us", "swarm_echo_p99_us", "swarm_burst_p50_us", "swarm_burst_p99_us")
 SIZES = (10, 25, 50, 100, 200)
 LATENCY_N = 50
 #: flights at N = LATENCY_N whose p99 latencies' median is ``swarm_latency_p99_us``
@@ -39,11 +51,12 @@ LATENCY_RUNS = 3
 log = logging.getLogger(__name__)
 
 
-def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
-    """Fly ``n`` vehicles against a swarm SITL child for ``hold_s`` of hover; the swarm summary plus wall rates."""
-    from esaf2c_offboard.cli import free_udp_ports, make_link
+@contextmanager
+def swarm_sitl(n: int, hold_s: float) -> Iterator[AppConfig]:
+    """A swarm SITL of ``n`` vehicles in a child process (real time, LOCAL_POSITION_NED at 100 Hz) while the block
+    runs; yields the app config that flies it (``hold_s`` of hover, vehicle clock at 100 Hz, no log)."""
+    from esaf2c_offboard.cli import free_udp_ports
     from esaf2c_offboard.config import load_config
-    from esaf2c_offboard.swarm.run import fly_swarm, swarm_urls
 
     base = free_udp_ports(n)
     cfg = load_config(None, [
@@ -55,6 +68,64 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
            "--local-port", "0", "--rate", "local_position_ned=100"]
     child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        yield cfg
+    finally:
+        child.terminate()
+        try:
+            child.wait(10.0)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
+def echo_floor_us(n: int, hold_s: float) -> dict[str, float]:
+    """The floor under ``swarm_latency_p99_us``: the app's links to ``n`` vehicles of a swarm SITL child, each
+    position answered with a zero setpoint and nothing computed, for ``hold_s`` wall s; p50 / p99 of position
+    received to setpoint sent (us), answering each at once (``echo_*``) and answering a burst once every vehicle's
+    position of it has come (``burst_*``: what a batch step waits for before it computes anything)."""
+    from esaf2c_offboard.cli import make_link
+    from esaf2c_offboard.metrics import LogHistogram
+    from esaf2c_offboard.swarm.run import swarm_urls
+
+    async def measure(cfg: AppConfig, batched: bool) -> LogHistogram:
+        links = [make_link(replace(cfg, link=replace(cfg.link, url=u))) for u in swarm_urls(cfg, n)]
+        hist, pending = LogHistogram(), dict[int, int]()
+        try:
+            await asyncio.gather(*(link.connect(cfg.link.connect_timeout_s) for link in links))
+
+            def arrived(i: int) -> None:
+                while (pos := links[i].state.pop_position()) is not None:   # the newest (those of the connect
+                    pending[i] = pos.rx_ns                                    # were never read)
+                if batched and len(pending) < n:
+                    return
+                for k, rx_ns in pending.items():
+                    links[k].send_velocity_ned((0.0, 0.0, 0.0))
+                    hist.add((time.perf_counter_ns() - rx_ns) / 1e3)
+                pending.clear()
+
+            for i, link in enumerate(links):
+                link.state.on_position = functools.partial(arrived, i)
+            await asyncio.sleep(hold_s)
+        finally:
+            await asyncio.gather(*(link.close() for link in links))
+        return hist
+
+    out: dict[str, float] = {}
+    for name, batched in (("echo", False), ("burst", True)):
+        with swarm_sitl(n, hold_s) as cfg:
+            hist = eventloop.run(measure(cfg, batched), eventloop.for_vehicles(cfg.loop.event_loop, n))
+        for q in (50, 99):
+            value = hist.percentile(q)
+            out[f"{name}_p{q}_us"] = math.nan if value is None else value
+    return out
+
+
+def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
+    """Fly ``n`` vehicles against a swarm SITL child for ``hold_s`` of hover; the swarm summary plus wall rates."""
+    from esaf2c_offboard.cli import make_link
+    from esaf2c_offboard.swarm.run import fly_swarm, swarm_urls
+
     steady: dict[str, float] = {}
 
     async def measure(sw: Any) -> None:
@@ -72,16 +143,9 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
 
     cpu0, wall0 = time.process_time(), time.monotonic()
     child0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    try:
+    with swarm_sitl(n, hold_s) as cfg:
         result = eventloop.run(fly_swarm(cfg, swarm_urls(cfg, n), make_link, scenario=measure),
                                eventloop.for_vehicles(cfg.loop.event_loop, n))
-    finally:
-        child.terminate()
-        try:
-            child.wait(10.0)
-        except subprocess.TimeoutExpired:
-            child.kill()
-            child.wait()
     s = result.summary
     s["cpu_s"] = time.process_time() - cpu0
     used = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -120,6 +184,7 @@ def suite(quick: bool) -> dict[str, float]:
     while len(at_latency_n) < LATENCY_RUNS:
         at_latency_n.append(fly_swarm_once(LATENCY_N, hold_s))
     _at_latency_n(at_latency_n, out)
+    out.update({f"swarm_{k}": v for k, v in echo_floor_us(LATENCY_N, hold_s).items()})
     return out
 
 

@@ -133,7 +133,8 @@ def test_sigterm_lands_waits_until_landed_and_writes_log_and_summary(sitl_vehicl
     try:
         sitl.wait_until(lambda st: st.armed and st.alt_m > 0.5, 60.0)   # the app starts in wall time: slow when loaded
         csv = next(tmp_path.glob("flight-*.csv"))
-        time.sleep(0.3)
+        # the mission's first rows flushed (it flies then, not only climbs), bounded on the sim's clock
+        sitl.wait_until(lambda st: ",control," in csv.read_text(), 30.0)
         rows_before = csv.read_text().count("\n")
         assert rows_before > 10  # flushed while flying, not only at the end
         proc.send_signal(signal.SIGTERM)

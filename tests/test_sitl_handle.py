@@ -33,12 +33,15 @@ def test_lockstep_advances_only_when_stepped(sitl_vehicle) -> None:
 
 @pytest.mark.timing
 def test_speed_scales_sim_time_against_wall_time(sitl_vehicle) -> None:
+    w_start = time.monotonic()
     sitl = sitl_vehicle(speed=20.0)
     s0, w0 = sitl.state().t_s, time.monotonic()
     st = sitl.wait_until(lambda s: s.t_s >= s0 + 4.0, 10.0)
-    wall = time.monotonic() - w0
-    assert st.t_s - s0 <= 20.0 * wall + 0.05          # never ahead of K x wall time
-    assert st.t_s - s0 >= 0.3 * 20.0 * wall           # and not far behind it (loose: the machine is shared)
+    w1 = time.monotonic()
+    # never ahead of K x the wall time since it started (a sim behind its pace after a stall catches up, so from
+    # a later reading it may gain faster than K x wall), and not far behind it (loose: the machine is shared)
+    assert st.t_s <= 20.0 * (w1 - w_start) + 0.05
+    assert st.t_s - s0 >= 0.3 * 20.0 * (w1 - w0)
 
 
 def test_a_control_step_is_taken_when_its_end_has_come_not_half_a_step_early() -> None:

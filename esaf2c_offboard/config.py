@@ -237,6 +237,9 @@ class SwarmConfig:
                                 "is flown to by a transit first (docs/swarm.md), m")
     transit_lag_m: float = _opt(1.0, 0.05, 100.0, doc="a transit's descent waits while its vehicle is farther "
                                 "than this from its slot horizontally, m")
+    transit_leash_m: float = _opt(1.0, 0.05, 100.0, doc="a transit's reference stands still while it leads its "
+                                  "vehicle by more than this, so the error stays near it (under "
+                                  "failsafe.max_error_m), m")
     transit_speed_mps: float = _opt(0.8, 0.05, 20.0, doc="cruise speed of the transit to a slot, m/s")
     transit_accel_mps2: float = _opt(0.5, 0.05, 20.0, doc="acceleration of the transit's reference, m/s^2")
     transit_layers: int = _opt(2, 1, 10, doc="transit: vehicle i flies (1 + i % layers) x transit_layer_m above its "

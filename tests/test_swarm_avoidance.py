@@ -6,6 +6,7 @@ and positions aged; no SITL, no clock).
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from esaf2c_offboard.swarm.formation import (
     swarm_exit,
     transit_duration_s,
     transit_layers_m,
+    transit_leashed,
     transit_reference,
 )
 from sim_bridge.bench.avoidance import MIN_SEP_M, Result, Scenario, fly, grid
@@ -177,3 +179,38 @@ def test_a_layered_transit_climbs_crosses_and_comes_down_to_the_slot() -> None:
     end, still = transit_reference(start, slot, 1.0, 0.5, total, up, 0.5)
     np.testing.assert_allclose(end, slot, atol=1e-12)
     np.testing.assert_array_equal(still, 0.0)
+
+
+def fly_leashed(leash_m: float | None, braked_s: tuple[float, float]) -> tuple[float, np.ndarray, float]:
+    """A point vehicle (velocity = the reference's plus 2/s x the error, 2 m/s at most) on a 12 m layered transit,
+    braked to rest over ``braked_s`` (s), its transit clock held by :func:`transit_leashed` (None: never held).
+    Its reference's largest lead (m), where it ends (NED m) and when the transit's clock ended (s)."""
+    start, slot = np.array([[0.0, 0.0, -1.0]]), np.array([[12.0, 0.0, -1.0]])
+    pos, tau, lead, dt = start.copy(), 0.0, 0.0, 0.02
+    duration = float(transit_duration_s(start, slot, 1.5, 0.5, 1.8, 1.0)[0])
+    for k in range(3000):
+        t = k * dt
+        if leash_m is not None and transit_leashed(start, slot, 1.5, 0.5, np.array([tau]), pos, leash_m, 1.8, 1.0)[0]:
+            tau -= dt   # the clock stands still over this step
+        ref, ref_vel = transit_reference(start, slot, 1.5, 0.5, tau, 1.8, 1.0)
+        lead = max(lead, float(np.linalg.norm(ref - pos)))
+        u = ref_vel + 2.0 * (ref - pos)
+        u *= min(1.0, 2.0 / max(float(np.linalg.norm(u)), 1e-9))
+        if braked_s[0] <= t < braked_s[1]:
+            u[:] = 0.0
+        pos = pos + u * dt
+        tau += dt
+        if tau >= duration and np.linalg.norm(pos - slot) < 0.02:
+            return lead, pos[0], t
+    return lead, pos[0], math.inf
+
+
+def test_a_transit_on_its_leash_never_leads_a_braked_vehicle_by_more_than_the_leash_and_it_reaches_its_slot() -> None:
+    free_lead, _, free_s = fly_leashed(1.0, (0.0, 0.0))
+    lead, end, done_s = fly_leashed(1.0, (6.0, 10.0))      # braked 4 s at cruise, as the guard did in the crossing
+    assert free_lead < 0.5                                 # unhindered, the leash never acts
+    assert lead <= 1.0 + 1.5 * 0.02 + 1e-9                 # held: never more than the leash (and one step) ahead
+    np.testing.assert_allclose(end, [12.0, 0.0, -1.0], atol=0.02)
+    assert 1.0 < done_s - free_s < 4.0                    # later, by less than it was braked: no deadlock
+    runaway, _, _ = fly_leashed(None, (6.0, 10.0))
+    assert runaway > 5.0                                   # the clock running on: past failsafe.max_error_m

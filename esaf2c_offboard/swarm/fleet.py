@@ -55,6 +55,7 @@ from esaf2c_offboard.swarm.formation import (
     separations,
     transit_duration_s,
     transit_layers_m,
+    transit_leashed,
     transit_reference,
 )
 from esaf2c_offboard.waits import FlightError
@@ -219,34 +220,44 @@ class Swarm:
         log.info("vehicle %d: transit of %.1f m to its slot, %.1f m up, %.1f s", i, np.linalg.norm(end - start), up,
                  duration)
 
-    def _wait_for_laggards(self, steps: list[tuple[SwarmVehicle, StepRecord]], table: MissionTable, pos: np.ndarray,
-                           t_m: np.ndarray, dt: np.ndarray) -> None:
-        """A transit comes down only over its vehicle: at the top of its descent, while the vehicle is farther than
-        ``swarm.transit_lag_m`` horizontally from its slot, its mission clock is held for this step
-        (``StepPipeline.hold_clock``; ``t_m`` (N,) set back by its dt; ``pos`` (N, 3) local NED m).
+    def _hold_transits(self, steps: list[tuple[SwarmVehicle, StepRecord]], table: MissionTable, pos: np.ndarray,
+                       t_m: np.ndarray, dt: np.ndarray) -> None:
+        """The transits' clocks: a transit's mission clock is held for this step (``StepPipeline.hold_clock``;
+        ``t_m`` (N,) set back by its dt; ``pos`` (N, 3) local NED m) while its reference leads its vehicle by more
+        than ``swarm.transit_leash_m`` (:func:`~.formation.transit_leashed`), and at the top of its descent while
+        the vehicle is farther than ``swarm.transit_lag_m`` horizontally from its slot (its reference then stands
+        still with no velocity).
 
-        Decision: an avoidance that turned a vehicle aside (a crowd it had to go round) otherwise saw its
-        reference come down to the slot before it was over it, so it came down among vehicles already at their
-        slots and was boxed in there, short of its own (four of a 50-vehicle crossing). Only the descent waits:
-        a reference held anywhere on the way deadlocked a four-way crossing (four references held at the middle)."""
+        Decisions: the leash, because a vehicle the guard braked (up to 4 s in a 50-vehicle crossing) saw its
+        reference fly on past ``failsafe.max_error_m`` (runaway), while a reference held at a braked vehicle asked
+        it for nothing and eleven vehicles stayed there. The descent waits because an avoidance that turned a
+        vehicle aside otherwise saw its reference come down to the slot before it was over it, among vehicles
+        already at theirs, and it was boxed in there (four of a 50-vehicle crossing)."""
         self._waiting[:] = False
-        rows = np.flatnonzero((self.transit_s > 0.0) & (t_m < 0.0) & (t_m >= -self.transit_drop_s) & (dt > 0.0))
+        rows = np.flatnonzero((self.transit_s > 0.0) & (t_m < 0.0) & (dt > 0.0))
         if not len(rows):
             return
-        gap = self.transit_to[rows, :2] + table.shift[rows, :2] - pos[rows, :2]
-        late = rows[np.hypot(gap[:, 0], gap[:, 1]) > self.scfg.transit_lag_m]
-        if not len(late):
+        s = self.scfg
+        local = pos[rows] - table.shift[rows]
+        hold = transit_leashed(self.transit_from[rows], self.transit_to[rows], s.transit_speed_mps,
+                               s.transit_accel_mps2, t_m[rows] + self.transit_s[rows], local, s.transit_leash_m,
+                               self.transit_up_m[rows], self._climb_mps)
+        gap = self.transit_to[rows, :2] - local[:, :2]
+        wait = (t_m[rows] >= -self.transit_drop_s[rows]) & (np.hypot(gap[:, 0], gap[:, 1]) > s.transit_lag_m)
+        held = rows[hold | wait]
+        if not len(held):
             return
         by_index = {f.index: (f, st) for f, st in steps}
-        for i in late.tolist():
+        for i in held.tolist():
             f, st = by_index[i]
             pipeline = f.flight.pipeline
             assert pipeline is not None
             pipeline.hold_clock(st)
             t_m[i] = st.t_m
             self.transit_wait_s[i] += st.dt
-        self._waiting[late] = True
-        self._wait_t_m[late] = t_m[late]
+        waiting = rows[wait]
+        self._waiting[waiting] = True
+        self._wait_t_m[waiting] = t_m[waiting]
 
     def _transit_reference(self, table: MissionTable, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The batch step's reference (N, 3; each axis at its own mission time ``t_s`` (N, 3), s): the mission's,
@@ -491,7 +502,7 @@ class Swarm:
         dt[idx] = [st.dt for _, st in steps]
 
         table = self._mission_table()
-        self._wait_for_laggards(steps, table, pos, t_m, dt)
+        self._hold_transits(steps, table, pos, t_m, dt)
 
         def reference(t_s: float | np.ndarray, ahead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return self._transit_reference(table, np.asarray(t_s)[:, None] + ahead_s)

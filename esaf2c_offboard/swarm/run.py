@@ -88,6 +88,9 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
     if cfg.swarm.transit_min_m >= cfg.failsafe.max_error_m:   # a swarm's only: a single flight has no transit
         raise ConfigError(f"swarm.transit_min_m: expected under failsafe.max_error_m = {cfg.failsafe.max_error_m:g} m "
                           f"(a step that long trips the runaway check), got {cfg.swarm.transit_min_m:g}")
+    if cfg.swarm.transit_leash_m >= cfg.failsafe.max_error_m:
+        raise ConfigError(f"swarm.transit_leash_m: expected under failsafe.max_error_m = {cfg.failsafe.max_error_m:g} "
+                          f"m (a reference that far ahead trips the runaway check), got {cfg.swarm.transit_leash_m:g}")
     swarm = Swarm(cfg, n)
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
     # one link.vehicle_address would pin every vehicle's link to one vehicle: each link locks onto its own

@@ -384,3 +384,6 @@ def test_bad_swarm_settings_are_named(capsys) -> None:
         swarm_urls(cfg, 2)
     with pytest.raises(ConfigError, match="serial link has no next ports"):
         swarm_urls(load_config(None, ['link.url="serial:///dev/ttyUSB0:57600"']), 2)
+    leash = load_config(None, ["swarm.transit_leash_m=2.0", "failsafe.max_error_m=1.5"])
+    with pytest.raises(ConfigError, match="swarm.transit_leash_m: expected under failsafe.max_error_m = 1.5 m"):
+        asyncio.run(fly_swarm(leash, ["udpin://127.0.0.1:14540"], make_link))

@@ -181,36 +181,48 @@ def test_a_layered_transit_climbs_crosses_and_comes_down_to_the_slot() -> None:
     np.testing.assert_array_equal(still, 0.0)
 
 
-def fly_leashed(leash_m: float | None, braked_s: tuple[float, float]) -> tuple[float, np.ndarray, float]:
-    """A point vehicle (velocity = the reference's plus 2/s x the error, 2 m/s at most) on a 12 m layered transit,
-    braked to rest over ``braked_s`` (s), its transit clock held by :func:`transit_leashed` (None: never held).
-    Its reference's largest lead (m), where it ends (NED m) and when the transit's clock ended (s)."""
+def fly_leashed(leash_m: float | None, braked_s: tuple[float, float] = (0.0, 0.0),
+                pushed_s: tuple[float, float] = (0.0, 0.0)) -> tuple[float, np.ndarray, float]:
+    """A point vehicle on a 12 m layered transit north, as the path flies it: velocity = the reference's
+    (feed-forward) plus 2/s x the error, the controller's share saturated at 1 m/s and the whole at 2 m/s; braked to
+    rest over ``braked_s`` or pushed on north by 2 m/s more over ``pushed_s`` (s; the guard, the avoidance), its
+    transit clock held by :func:`transit_leashed` (None: never held). Its largest error (m), where it ends (NED m)
+    and when the transit's clock ended with it at its slot (s)."""
     start, slot = np.array([[0.0, 0.0, -1.0]]), np.array([[12.0, 0.0, -1.0]])
-    pos, tau, lead, dt = start.copy(), 0.0, 0.0, 0.02
+    pos, tau, worst, dt = start.copy(), 0.0, 0.0, 0.02
     duration = float(transit_duration_s(start, slot, 1.5, 0.5, 1.8, 1.0)[0])
     for k in range(3000):
         t = k * dt
         if leash_m is not None and transit_leashed(start, slot, 1.5, 0.5, np.array([tau]), pos, leash_m, 1.8, 1.0)[0]:
             tau -= dt   # the clock stands still over this step
         ref, ref_vel = transit_reference(start, slot, 1.5, 0.5, tau, 1.8, 1.0)
-        lead = max(lead, float(np.linalg.norm(ref - pos)))
-        u = ref_vel + 2.0 * (ref - pos)
+        worst = max(worst, float(np.linalg.norm(ref - pos)))
+        pull = 2.0 * (ref - pos)
+        u = ref_vel + pull * min(1.0, 1.0 / max(float(np.linalg.norm(pull)), 1e-9))
         u *= min(1.0, 2.0 / max(float(np.linalg.norm(u)), 1e-9))
         if braked_s[0] <= t < braked_s[1]:
             u[:] = 0.0
+        if pushed_s[0] <= t < pushed_s[1]:
+            u[0, 0] += 2.0
         pos = pos + u * dt
         tau += dt
         if tau >= duration and np.linalg.norm(pos - slot) < 0.02:
-            return lead, pos[0], t
-    return lead, pos[0], math.inf
+            return worst, pos[0], t
+    return worst, pos[0], math.inf
 
 
 def test_a_transit_on_its_leash_never_leads_a_braked_vehicle_by_more_than_the_leash_and_it_reaches_its_slot() -> None:
-    free_lead, _, free_s = fly_leashed(1.0, (0.0, 0.0))
-    lead, end, done_s = fly_leashed(1.0, (6.0, 10.0))      # braked 4 s at cruise, as the guard did in the crossing
-    assert free_lead < 0.5                                 # unhindered, the leash never acts
-    assert lead <= 1.0 + 1.5 * 0.02 + 1e-9                 # held: never more than the leash (and one step) ahead
+    free_error, _, free_s = fly_leashed(1.0)
+    lead, end, done_s = fly_leashed(1.0, braked_s=(6.0, 10.0))   # braked 4 s at cruise, as the guard did
+    assert free_error < 0.5                                       # unhindered, the leash never acts
+    assert lead <= 1.0 + 1.5 * 0.02 + 1e-9                        # held: never more than the leash (one step) ahead
     np.testing.assert_allclose(end, [12.0, 0.0, -1.0], atol=0.02)
-    assert 1.0 < done_s - free_s < 4.0                    # later, by less than it was braked: no deadlock
-    runaway, _, _ = fly_leashed(None, (6.0, 10.0))
-    assert runaway > 5.0                                   # the clock running on: past failsafe.max_error_m
+    assert 1.0 < done_s - free_s < 4.0                           # later, by less than it was braked: no deadlock
+    assert fly_leashed(None, braked_s=(6.0, 10.0))[0] > 5.0       # the clock running on: past failsafe.max_error_m
+
+
+def test_a_vehicle_pushed_past_its_transits_reference_lets_its_clock_run_and_reaches_its_slot() -> None:
+    error, end, done_s = fly_leashed(1.0, pushed_s=(6.0, 8.0))   # pushed 4 m on, as the avoidance did
+    assert error < 3.0                # the reference catches up (held there, it ran away: 30 m, past its slot)
+    np.testing.assert_allclose(end, [12.0, 0.0, -1.0], atol=0.02)
+    assert done_s < fly_leashed(1.0)[2] + 1.0

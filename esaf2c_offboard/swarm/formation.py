@@ -153,17 +153,20 @@ def transit_leashed(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps: 
                     t_s: np.ndarray, pos_ned_m: np.ndarray, leash_m: float, up_m: np.ndarray | float = 0.0,
                     climb_mps: float | None = None) -> np.ndarray:
     """Which transits' clocks stand still over this step (N,): those whose :func:`transit_reference` at ``t_s`` (N,)
-    s leads its vehicle at ``pos_ned_m`` (N, 3) by more than ``leash_m`` (3-D distance, m; NED).
+    s is farther than ``leash_m`` from its vehicle at ``pos_ned_m`` (N, 3) and ahead of it along the transit
+    (the reference's velocity points away from the vehicle, or it is at rest). m, s, NED.
 
-    The transit's clock runs again once the vehicle is back within the leash, so its reference never runs away
-    from a vehicle that the guard braked or the avoidance turned aside (the tracking error stays within the leash
-    plus what the reference looks ahead over the dead time), and never stops pulling it: held, it stays about the
-    leash ahead, where the controller's pull is whole. Decision: the distance, not the lead along the path, so the
-    bound holds whichever way the vehicle was turned; the held reference keeps its velocity as the feed-forward
-    (a reference velocity that dropped to zero and back at every step of the leash made the ask jump by the
-    cruise speed)."""
-    ref, _ = transit_reference(start_ned_m, slot_ned_m, speed_mps, accel_mps2, t_s, up_m, climb_mps)
-    leashed: np.ndarray = np.linalg.norm(ref - np.asarray(pos_ned_m, dtype=float), axis=1) > leash_m
+    The clock runs again once the vehicle is back within the leash or past the reference, so the reference never
+    runs away from a vehicle that the guard braked or the avoidance turned aside (the tracking error stays about
+    the leash, plus what the reference looks ahead over the dead time), and never stops pulling it: held, it stays
+    about the leash ahead, where the controller's pull is whole. Decisions: the 3-D distance, so the bound holds
+    whichever way the vehicle was turned; a held reference keeps its velocity as the feed-forward (it points on
+    along the transit, and one that dropped to zero and back at every step of the leash made the ask jump by the
+    cruise speed); a vehicle past its reference never holds it (that feed-forward carried a vehicle pushed ahead of
+    a held reference on, away from it, into the runaway check)."""
+    ref, vel = transit_reference(start_ned_m, slot_ned_m, speed_mps, accel_mps2, t_s, up_m, climb_mps)
+    gap = ref - np.asarray(pos_ned_m, dtype=float)
+    leashed: np.ndarray = (np.linalg.norm(gap, axis=1) > leash_m) & (np.einsum("ij,ij->i", gap, vel) >= 0.0)
     return leashed
 
 

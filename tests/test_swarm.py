@@ -104,7 +104,7 @@ def test_separation_equals_the_pair_by_pair_closest_approach() -> None:
         for j in others:
             dp, dv = pos[j] - pos[i], vel[j] - vel[i]
             t = min(max(-(dp @ dv) / (dv @ dv), 0.0), horizon_s)
-            closest.append(float(np.linalg.norm(dp + t * dv)))
+            closest.append(float(np.linalg.norm(dp + t * dv)) if dp @ dv < 0.0 else math.inf)   # closing only
         assert least[i] == pytest.approx(min(float(np.linalg.norm(pos[j] - pos[i])) for j in others), abs=1e-9)
         assert conflict[i] == (min(closest) < limit[i])
     assert 0 < conflict.sum() < flying.sum()   # the draw holds both outcomes

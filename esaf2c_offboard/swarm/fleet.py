@@ -61,8 +61,6 @@ from esaf2c_offboard.swarm.formation import (
 from esaf2c_offboard.waits import FlightError
 
 log = logging.getLogger(__name__)
-#: a braking vehicle resumes only once the predicted distance clears ``min_separation_m`` by this factor
-RELEASE_MARGIN = 1.25
 #: a transit's top stays this far under the geofence's ceiling (its layer lowered if need be), m
 TRANSIT_CEILING_M = 0.5
 #: the flight phases whose ticks are control steps of the batch
@@ -522,9 +520,13 @@ class Swarm:
         u_safe = self.avoid(self.pos, self.vel, out.u, out.u_raw + out.u_ff, last, which, age_s, dead_s)
         if u_safe is not out.u:   # what is sent is what the path's predictor holds as in flight
             self.path.replace_sent(u_safe, which)
-        limit = np.where(self._braking, RELEASE_MARGIN, 1.0) * self.scfg.min_separation_m
-        self._conflict, self._least = separations(self.pos, self.vel, self.flying, limit, self.scfg.horizon_s,
-                                                  lead_s=age_s + dead_s)
+        # a braking vehicle is predicted on the velocity it would be sent, so it resumes onto a velocity that keeps
+        # its neighbours clear (on its measured one, at rest, two vehicles braked under the old release margin of
+        # 1.25 x min_separation_m held each other for good: eleven of a 50-vehicle crossing)
+        resuming = self._braking & which
+        guard_vel = np.where(resuming[:, None], u_safe, self.vel)
+        self._conflict, self._least = separations(self.pos, guard_vel, self.flying, self.scfg.min_separation_m,
+                                                  self.scfg.horizon_s, lead_s=age_s + dead_s)
         self.min_separation_m = min(self.min_separation_m, float(self._least[idx].min()))
         guarded_now = self._conflict & which
         self.guard_steps += int(guarded_now.sum())
@@ -642,8 +644,8 @@ class SwarmVehicle:
     def check_separation(self, st: StepRecord) -> bool:
         """Separation guard: a predicted distance to another vehicle under ``swarm.min_separation_m`` within
         ``swarm.horizon_s`` (every pair checked once per batch step, :func:`separations`): zero velocity (brake,
-        then hold) until it clears by ``RELEASE_MARGIN``; each hold is logged and counted. Both vehicles of a
-        conflict see it, so both brake."""
+        then hold) until the velocity it would be sent is predicted to keep it clear; each hold is logged and
+        counted. Both vehicles of a conflict see it, so both brake."""
         sw, i, flight = self.swarm, self.index, self.flight
         if not sw._conflict[i]:
             if sw._braking[i]:

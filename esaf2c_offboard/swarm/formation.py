@@ -52,7 +52,9 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
                 horizon_s: float, lead_s: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Every flying vehicle against every other (rows of (N, 3) common-frame arrays), in one pass: whether a
     closest approach within ``horizon_s`` (both moving straight at their velocities) comes under its ``min_m``
-    (one, or (N,)), and the least distance now (m; inf with no other vehicle flying). Both (N,).
+    (one, or (N,)), and the least distance now (m; inf with no other vehicle flying). Both (N,). Decision: a pair
+    that is not closing (dp.dv >= 0) is never a conflict, however near: braking it only keeps it there, and two
+    vehicles braked inside the limit never cleared it and held each other for good.
 
     ``lead_s`` (one, or (N,)): each position's age plus the dead time before a brake acts, s; a pair's closest
     approach is sought over the horizon plus the larger of its two leads, from the measured positions, so a late
@@ -79,7 +81,7 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     vv = sv[:, None] + sv[None, :] - 2.0 * gv
     pv = sx[:, None] + sx[None, :] - gx - gx.T
     t = np.clip(-pv / np.where(vv > 0.0, vv, 1.0), 0.0, window)
-    ahead = pp + t * (2.0 * pv + t * vv)
+    ahead = np.where(pv < 0.0, pp + t * (2.0 * pv + t * vv), np.inf)
     np.fill_diagonal(ahead, np.inf)
     np.fill_diagonal(pp, np.inf)
     limit = np.broadcast_to(min_m, (n,))[idx]

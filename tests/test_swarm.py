@@ -86,6 +86,15 @@ def test_separation_sees_a_head_on_pair_but_not_a_parallel_one() -> None:
     assert separations(pos, wide, flying, np.array([3.0, 1.5, 1.5]), 1.0)[0].tolist() == [True, False, False]
 
 
+def test_a_pair_inside_the_limit_is_a_conflict_only_while_it_closes() -> None:
+    pos = np.array([[0.0, 0.0, -1.0], [0.0, 1.2, -1.0]])
+    flying = np.ones(2, dtype=bool)
+    parting = np.array([[0.0, -0.1, 0.0], [0.0, 0.1, 0.0]])
+    assert separations(pos, parting, flying, 1.5, 1.0)[0].tolist() == [False, False]
+    assert separations(pos, np.zeros((2, 3)), flying, 1.5, 1.0)[0].tolist() == [False, False]   # at rest
+    assert separations(pos, -parting, flying, 1.5, 1.0)[0].tolist() == [True, True]
+
+
 def test_separation_equals_the_pair_by_pair_closest_approach() -> None:
     """The Gram-matrix form against each pair's own closest approach, on a swarm 1 km from the common origin."""
     rng = np.random.default_rng(3)

@@ -17,6 +17,7 @@ from esaf2c_offboard.swarm.formation import (
     SlotFailure,
     SlotTracker,
     home_conflicts,
+    on_leash,
     separations,
     swarm_exit,
     transit_duration_s,
@@ -182,12 +183,13 @@ def test_a_layered_transit_climbs_crosses_and_comes_down_to_the_slot() -> None:
 
 
 def fly_leashed(leash_m: float | None, braked_s: tuple[float, float] = (0.0, 0.0),
-                pushed_s: tuple[float, float] = (0.0, 0.0)) -> tuple[float, np.ndarray, float]:
+                pushed_s: tuple[float, float] = (0.0, 0.0), push_mps: tuple[float, float, float] = (2.0, 0.0, 0.0),
+                ) -> tuple[float, np.ndarray, float]:
     """A point vehicle on a 12 m layered transit north, as the path flies it: velocity = the reference's
     (feed-forward) plus 2/s x the error, the controller's share saturated at 1 m/s and the whole at 2 m/s; braked to
-    rest over ``braked_s`` or pushed on north by 2 m/s more over ``pushed_s`` (s; the guard, the avoidance), its
-    transit clock held by :func:`transit_leashed` (None: never held). Its largest error (m), where it ends (NED m)
-    and when the transit's clock ended with it at its slot (s)."""
+    rest over ``braked_s`` or pushed by ``push_mps`` (NED) more over ``pushed_s`` (s; the guard, the avoidance), its
+    transit clock held by :func:`transit_leashed` and its reference drawn in by :func:`on_leash` (None: neither).
+    Its largest error (m), where it ends (NED m) and when the transit's clock ended with it at its slot (s)."""
     start, slot = np.array([[0.0, 0.0, -1.0]]), np.array([[12.0, 0.0, -1.0]])
     pos, tau, worst, dt = start.copy(), 0.0, 0.0, 0.02
     duration = float(transit_duration_s(start, slot, 1.5, 0.5, 1.8, 1.0)[0])
@@ -196,6 +198,8 @@ def fly_leashed(leash_m: float | None, braked_s: tuple[float, float] = (0.0, 0.0
         if leash_m is not None and transit_leashed(start, slot, 1.5, 0.5, np.array([tau]), pos, leash_m, 1.8, 1.0)[0]:
             tau -= dt   # the clock stands still over this step
         ref, ref_vel = transit_reference(start, slot, 1.5, 0.5, tau, 1.8, 1.0)
+        if leash_m is not None:
+            ref = on_leash(ref, pos, leash_m)
         worst = max(worst, float(np.linalg.norm(ref - pos)))
         pull = 2.0 * (ref - pos)
         u = ref_vel + pull * min(1.0, 1.0 / max(float(np.linalg.norm(pull)), 1e-9))
@@ -203,7 +207,7 @@ def fly_leashed(leash_m: float | None, braked_s: tuple[float, float] = (0.0, 0.0
         if braked_s[0] <= t < braked_s[1]:
             u[:] = 0.0
         if pushed_s[0] <= t < pushed_s[1]:
-            u[0, 0] += 2.0
+            u += push_mps
         pos = pos + u * dt
         tau += dt
         if tau >= duration and np.linalg.norm(pos - slot) < 0.02:
@@ -226,3 +230,10 @@ def test_a_vehicle_pushed_past_its_transits_reference_lets_its_clock_run_and_rea
     assert error < 3.0                # the reference catches up (held there, it ran away: 30 m, past its slot)
     np.testing.assert_allclose(end, [12.0, 0.0, -1.0], atol=0.02)
     assert done_s < fly_leashed(1.0)[2] + 1.0
+
+
+def test_a_vehicle_pushed_aside_stays_within_the_leash_of_its_reference_and_reaches_its_slot() -> None:
+    error, end, _ = fly_leashed(1.0, pushed_s=(6.0, 10.0), push_mps=(0.0, 1.5, 0.0))   # pushed 6 m east over 4 s
+    assert error <= 1.0 + 1e-9
+    np.testing.assert_allclose(end, [12.0, 0.0, -1.0], atol=0.02)
+    assert fly_leashed(None, pushed_s=(6.0, 10.0), push_mps=(0.0, 1.5, 0.0))[0] > 1.5

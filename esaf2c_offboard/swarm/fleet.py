@@ -52,6 +52,7 @@ from esaf2c_offboard.swarm.formation import (
     formation_slots,
     home_conflicts,
     home_offsets_ned,
+    on_leash,
     separations,
     transit_duration_s,
     transit_layers_m,
@@ -118,6 +119,7 @@ class Swarm:
         self.transit_wait_s = np.zeros(n)   # how long each transit waited for its vehicle (s)
         self._waiting = np.zeros(n, dtype=bool)   # the transits waiting in this batch step, at these mission times
         self._wait_t_m = np.zeros(n)
+        self._here = np.zeros((n, 3))   # the batch step's positions (local NED m), the transits' leash
         self._transit_decided = np.zeros(n, dtype=bool)
         limits = cfg.vehicle.velocity_limits()
         self._climb_mps = min(cfg.swarm.transit_speed_mps, limits.up_mps, limits.down_mps)
@@ -260,8 +262,8 @@ class Swarm:
     def _transit_reference(self, table: MissionTable, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The batch step's reference (N, 3; each axis at its own mission time ``t_s`` (N, 3), s): the mission's,
         but the transit's (:meth:`begin_transit`) at negative times; a transit that waits for its vehicle stands
-        still (its point now, no velocity).
-        NED m and m/s, local frames."""
+        still (its point now, no velocity); a transit's point is drawn in to within ``swarm.transit_leash_m`` of its
+        vehicle (:func:`~.formation.on_leash`). NED m and m/s, local frames."""
         ref, vel = table.reference(t_s)
         rows = np.flatnonzero((self.transit_s > 0.0) & (t_s < 0.0).any(axis=1))
         if not len(rows):
@@ -279,6 +281,7 @@ class Swarm:
         r, a = np.nonzero(now)
         ref[rows[r], a] = p[now] + table.shift[rows[r], a]
         vel[rows[r], a] = np.where(waiting[r], 0.0, v[now])
+        ref[rows] = on_leash(ref[rows], self._here[rows], s.transit_leash_m)
         return ref, vel
 
     def vehicle_failsafe(self, i: int, fs: Failsafe) -> None:
@@ -501,6 +504,7 @@ class Swarm:
 
         table = self._mission_table()
         self._hold_transits(steps, table, pos, t_m, dt)
+        self._here = pos
 
         def reference(t_s: float | np.ndarray, ahead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return self._transit_reference(table, np.asarray(t_s)[:, None] + ahead_s)

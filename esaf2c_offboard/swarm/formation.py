@@ -172,6 +172,18 @@ def transit_leashed(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps: 
     return leashed
 
 
+def on_leash(ref_ned_m: np.ndarray, pos_ned_m: np.ndarray, leash_m: float) -> np.ndarray:
+    """Each reference point (N, 3) drawn in to within ``leash_m`` of its vehicle at ``pos_ned_m`` (N, 3), along the
+    line between them (m, NED): the transit's reference as the path flies it. Decision: the clock's hold
+    (:func:`transit_leashed`) keeps the reference from running on, this keeps a vehicle that the avoidance pushed
+    away from its held reference within the leash of it (one was pushed 5 m off over 4 s, into the runaway check),
+    and its pull, toward the reference, stays whole."""
+    gap = ref_ned_m - pos_ned_m
+    dist = np.linalg.norm(gap, axis=1)
+    drawn: np.ndarray = pos_ned_m + gap * np.minimum(1.0, leash_m / np.maximum(dist, 1e-12))[:, None]
+    return drawn
+
+
 def transit_duration_s(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps: float, accel_mps2: float,
                        up_m: np.ndarray | float = 0.0, climb_mps: float | None = None) -> np.ndarray:
     """How long each vehicle's :func:`transit_reference` takes (N,), s."""

@@ -86,6 +86,15 @@ def test_separation_sees_a_head_on_pair_but_not_a_parallel_one() -> None:
     assert separations(pos, wide, flying, np.array([3.0, 1.5, 1.5]), 1.0)[0].tolist() == [True, False, False]
 
 
+def test_a_pair_inside_the_limit_is_a_conflict_only_while_it_closes() -> None:
+    pos = np.array([[0.0, 0.0, -1.0], [0.0, 1.2, -1.0]])
+    flying = np.ones(2, dtype=bool)
+    parting = np.array([[0.0, -0.1, 0.0], [0.0, 0.1, 0.0]])
+    assert separations(pos, parting, flying, 1.5, 1.0)[0].tolist() == [False, False]
+    assert separations(pos, np.zeros((2, 3)), flying, 1.5, 1.0)[0].tolist() == [False, False]   # at rest
+    assert separations(pos, -parting, flying, 1.5, 1.0)[0].tolist() == [True, True]
+
+
 def test_separation_equals_the_pair_by_pair_closest_approach() -> None:
     """The Gram-matrix form against each pair's own closest approach, on a swarm 1 km from the common origin."""
     rng = np.random.default_rng(3)
@@ -104,7 +113,7 @@ def test_separation_equals_the_pair_by_pair_closest_approach() -> None:
         for j in others:
             dp, dv = pos[j] - pos[i], vel[j] - vel[i]
             t = min(max(-(dp @ dv) / (dv @ dv), 0.0), horizon_s)
-            closest.append(float(np.linalg.norm(dp + t * dv)))
+            closest.append(float(np.linalg.norm(dp + t * dv)) if dp @ dv < 0.0 else math.inf)   # closing only
         assert least[i] == pytest.approx(min(float(np.linalg.norm(pos[j] - pos[i])) for j in others), abs=1e-9)
         assert conflict[i] == (min(closest) < limit[i])
     assert 0 < conflict.sum() < flying.sum()   # the draw holds both outcomes
@@ -384,3 +393,6 @@ def test_bad_swarm_settings_are_named(capsys) -> None:
         swarm_urls(cfg, 2)
     with pytest.raises(ConfigError, match="serial link has no next ports"):
         swarm_urls(load_config(None, ['link.url="serial:///dev/ttyUSB0:57600"']), 2)
+    leash = load_config(None, ["swarm.transit_leash_m=2.0", "failsafe.max_error_m=1.5"])
+    with pytest.raises(ConfigError, match="swarm.transit_leash_m: expected under failsafe.max_error_m = 1.5 m"):
+        asyncio.run(fly_swarm(leash, ["udpin://127.0.0.1:14540"], make_link))

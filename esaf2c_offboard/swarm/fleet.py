@@ -52,16 +52,16 @@ from esaf2c_offboard.swarm.formation import (
     formation_slots,
     home_conflicts,
     home_offsets_ned,
+    on_leash,
     separations,
     transit_duration_s,
     transit_layers_m,
+    transit_leashed,
     transit_reference,
 )
 from esaf2c_offboard.waits import FlightError
 
 log = logging.getLogger(__name__)
-#: a braking vehicle resumes only once the predicted distance clears ``min_separation_m`` by this factor
-RELEASE_MARGIN = 1.25
 #: a transit's top stays this far under the geofence's ceiling (its layer lowered if need be), m
 TRANSIT_CEILING_M = 0.5
 #: the flight phases whose ticks are control steps of the batch
@@ -119,6 +119,7 @@ class Swarm:
         self.transit_wait_s = np.zeros(n)   # how long each transit waited for its vehicle (s)
         self._waiting = np.zeros(n, dtype=bool)   # the transits waiting in this batch step, at these mission times
         self._wait_t_m = np.zeros(n)
+        self._here = np.zeros((n, 3))   # the batch step's positions (local NED m), the transits' leash
         self._transit_decided = np.zeros(n, dtype=bool)
         limits = cfg.vehicle.velocity_limits()
         self._climb_mps = min(cfg.swarm.transit_speed_mps, limits.up_mps, limits.down_mps)
@@ -219,40 +220,50 @@ class Swarm:
         log.info("vehicle %d: transit of %.1f m to its slot, %.1f m up, %.1f s", i, np.linalg.norm(end - start), up,
                  duration)
 
-    def _wait_for_laggards(self, steps: list[tuple[SwarmVehicle, StepRecord]], table: MissionTable, pos: np.ndarray,
-                           t_m: np.ndarray, dt: np.ndarray) -> None:
-        """A transit comes down only over its vehicle: at the top of its descent, while the vehicle is farther than
-        ``swarm.transit_lag_m`` horizontally from its slot, its mission clock is held for this step
-        (``StepPipeline.hold_clock``; ``t_m`` (N,) set back by its dt; ``pos`` (N, 3) local NED m).
+    def _hold_transits(self, steps: list[tuple[SwarmVehicle, StepRecord]], table: MissionTable, pos: np.ndarray,
+                       t_m: np.ndarray, dt: np.ndarray) -> None:
+        """The transits' clocks: a transit's mission clock is held for this step (``StepPipeline.hold_clock``;
+        ``t_m`` (N,) set back by its dt; ``pos`` (N, 3) local NED m) while its reference leads its vehicle by more
+        than ``swarm.transit_leash_m`` (:func:`~.formation.transit_leashed`), and at the top of its descent while
+        the vehicle is farther than ``swarm.transit_lag_m`` horizontally from its slot (its reference then stands
+        still with no velocity).
 
-        Decision: an avoidance that turned a vehicle aside (a crowd it had to go round) otherwise saw its
-        reference come down to the slot before it was over it, so it came down among vehicles already at their
-        slots and was boxed in there, short of its own (four of a 50-vehicle crossing). Only the descent waits:
-        a reference held anywhere on the way deadlocked a four-way crossing (four references held at the middle)."""
+        Decisions: the leash, because a vehicle the guard braked (up to 4 s in a 50-vehicle crossing) saw its
+        reference fly on past ``failsafe.max_error_m`` (runaway), while a reference held at a braked vehicle asked
+        it for nothing and eleven vehicles stayed there. The descent waits because an avoidance that turned a
+        vehicle aside otherwise saw its reference come down to the slot before it was over it, among vehicles
+        already at theirs, and it was boxed in there (four of a 50-vehicle crossing)."""
         self._waiting[:] = False
-        rows = np.flatnonzero((self.transit_s > 0.0) & (t_m < 0.0) & (t_m >= -self.transit_drop_s) & (dt > 0.0))
+        rows = np.flatnonzero((self.transit_s > 0.0) & (t_m < 0.0) & (dt > 0.0))
         if not len(rows):
             return
-        gap = self.transit_to[rows, :2] + table.shift[rows, :2] - pos[rows, :2]
-        late = rows[np.hypot(gap[:, 0], gap[:, 1]) > self.scfg.transit_lag_m]
-        if not len(late):
+        s = self.scfg
+        local = pos[rows] - table.shift[rows]
+        hold = transit_leashed(self.transit_from[rows], self.transit_to[rows], s.transit_speed_mps,
+                               s.transit_accel_mps2, t_m[rows] + self.transit_s[rows], local, s.transit_leash_m,
+                               self.transit_up_m[rows], self._climb_mps)
+        gap = self.transit_to[rows, :2] - local[:, :2]
+        wait = (t_m[rows] >= -self.transit_drop_s[rows]) & (np.hypot(gap[:, 0], gap[:, 1]) > s.transit_lag_m)
+        held = rows[hold | wait]
+        if not len(held):
             return
         by_index = {f.index: (f, st) for f, st in steps}
-        for i in late.tolist():
+        for i in held.tolist():
             f, st = by_index[i]
             pipeline = f.flight.pipeline
             assert pipeline is not None
             pipeline.hold_clock(st)
             t_m[i] = st.t_m
             self.transit_wait_s[i] += st.dt
-        self._waiting[late] = True
-        self._wait_t_m[late] = t_m[late]
+        waiting = rows[wait]
+        self._waiting[waiting] = True
+        self._wait_t_m[waiting] = t_m[waiting]
 
     def _transit_reference(self, table: MissionTable, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The batch step's reference (N, 3; each axis at its own mission time ``t_s`` (N, 3), s): the mission's,
         but the transit's (:meth:`begin_transit`) at negative times; a transit that waits for its vehicle stands
-        still (its point now, no velocity).
-        NED m and m/s, local frames."""
+        still (its point now, no velocity); a transit's point is drawn in to within ``swarm.transit_leash_m`` of its
+        vehicle (:func:`~.formation.on_leash`). NED m and m/s, local frames."""
         ref, vel = table.reference(t_s)
         rows = np.flatnonzero((self.transit_s > 0.0) & (t_s < 0.0).any(axis=1))
         if not len(rows):
@@ -270,6 +281,7 @@ class Swarm:
         r, a = np.nonzero(now)
         ref[rows[r], a] = p[now] + table.shift[rows[r], a]
         vel[rows[r], a] = np.where(waiting[r], 0.0, v[now])
+        ref[rows] = on_leash(ref[rows], self._here[rows], s.transit_leash_m)
         return ref, vel
 
     def vehicle_failsafe(self, i: int, fs: Failsafe) -> None:
@@ -491,7 +503,8 @@ class Swarm:
         dt[idx] = [st.dt for _, st in steps]
 
         table = self._mission_table()
-        self._wait_for_laggards(steps, table, pos, t_m, dt)
+        self._hold_transits(steps, table, pos, t_m, dt)
+        self._here = pos
 
         def reference(t_s: float | np.ndarray, ahead_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             return self._transit_reference(table, np.asarray(t_s)[:, None] + ahead_s)
@@ -511,9 +524,13 @@ class Swarm:
         u_safe = self.avoid(self.pos, self.vel, out.u, out.u_raw + out.u_ff, last, which, age_s, dead_s)
         if u_safe is not out.u:   # what is sent is what the path's predictor holds as in flight
             self.path.replace_sent(u_safe, which)
-        limit = np.where(self._braking, RELEASE_MARGIN, 1.0) * self.scfg.min_separation_m
-        self._conflict, self._least = separations(self.pos, self.vel, self.flying, limit, self.scfg.horizon_s,
-                                                  lead_s=age_s + dead_s)
+        # a braking vehicle is predicted on the velocity it would be sent, so it resumes onto a velocity that keeps
+        # its neighbours clear (on its measured one, at rest, two vehicles braked under the old release margin of
+        # 1.25 x min_separation_m held each other for good: eleven of a 50-vehicle crossing)
+        resuming = self._braking & which
+        guard_vel = np.where(resuming[:, None], u_safe, self.vel)
+        self._conflict, self._least = separations(self.pos, guard_vel, self.flying, self.scfg.min_separation_m,
+                                                  self.scfg.horizon_s, lead_s=age_s + dead_s)
         self.min_separation_m = min(self.min_separation_m, float(self._least[idx].min()))
         guarded_now = self._conflict & which
         self.guard_steps += int(guarded_now.sum())
@@ -631,8 +648,8 @@ class SwarmVehicle:
     def check_separation(self, st: StepRecord) -> bool:
         """Separation guard: a predicted distance to another vehicle under ``swarm.min_separation_m`` within
         ``swarm.horizon_s`` (every pair checked once per batch step, :func:`separations`): zero velocity (brake,
-        then hold) until it clears by ``RELEASE_MARGIN``; each hold is logged and counted. Both vehicles of a
-        conflict see it, so both brake."""
+        then hold) until the velocity it would be sent is predicted to keep it clear; each hold is logged and
+        counted. Both vehicles of a conflict see it, so both brake."""
         sw, i, flight = self.swarm, self.index, self.flight
         if not sw._conflict[i]:
             if sw._braking[i]:

@@ -52,7 +52,9 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
                 horizon_s: float, lead_s: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Every flying vehicle against every other (rows of (N, 3) common-frame arrays), in one pass: whether a
     closest approach within ``horizon_s`` (both moving straight at their velocities) comes under its ``min_m``
-    (one, or (N,)), and the least distance now (m; inf with no other vehicle flying). Both (N,).
+    (one, or (N,)), and the least distance now (m; inf with no other vehicle flying). Both (N,). Decision: a pair
+    that is not closing (dp.dv >= 0) is never a conflict, however near: braking it only keeps it there, and two
+    vehicles braked inside the limit never cleared it and held each other for good.
 
     ``lead_s`` (one, or (N,)): each position's age plus the dead time before a brake acts, s; a pair's closest
     approach is sought over the horizon plus the larger of its two leads, from the measured positions, so a late
@@ -79,7 +81,7 @@ def separations(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, flying: np.ndarr
     vv = sv[:, None] + sv[None, :] - 2.0 * gv
     pv = sx[:, None] + sx[None, :] - gx - gx.T
     t = np.clip(-pv / np.where(vv > 0.0, vv, 1.0), 0.0, window)
-    ahead = pp + t * (2.0 * pv + t * vv)
+    ahead = np.where(pv < 0.0, pp + t * (2.0 * pv + t * vv), np.inf)
     np.fill_diagonal(ahead, np.inf)
     np.fill_diagonal(pp, np.inf)
     limit = np.broadcast_to(min_m, (n,))[idx]
@@ -147,6 +149,39 @@ def transit_reference(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps
     vel = speed[:, None] * unit
     vel[:, 2] += np.where(t < t1, -climb_v, drop_v)
     return pos, vel
+
+
+def transit_leashed(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps: float, accel_mps2: float,
+                    t_s: np.ndarray, pos_ned_m: np.ndarray, leash_m: float, up_m: np.ndarray | float = 0.0,
+                    climb_mps: float | None = None) -> np.ndarray:
+    """Which transits' clocks stand still over this step (N,): those whose :func:`transit_reference` at ``t_s`` (N,)
+    s is farther than ``leash_m`` from its vehicle at ``pos_ned_m`` (N, 3) and ahead of it along the transit
+    (the reference's velocity points away from the vehicle, or it is at rest). m, s, NED.
+
+    The clock runs again once the vehicle is back within the leash or past the reference, so the reference never
+    runs away from a vehicle that the guard braked or the avoidance turned aside (the tracking error stays about
+    the leash, plus what the reference looks ahead over the dead time), and never stops pulling it: held, it stays
+    about the leash ahead, where the controller's pull is whole. Decisions: the 3-D distance, so the bound holds
+    whichever way the vehicle was turned; a held reference keeps its velocity as the feed-forward (it points on
+    along the transit, and one that dropped to zero and back at every step of the leash made the ask jump by the
+    cruise speed); a vehicle past its reference never holds it (that feed-forward carried a vehicle pushed ahead of
+    a held reference on, away from it, into the runaway check)."""
+    ref, vel = transit_reference(start_ned_m, slot_ned_m, speed_mps, accel_mps2, t_s, up_m, climb_mps)
+    gap = ref - np.asarray(pos_ned_m, dtype=float)
+    leashed: np.ndarray = (np.linalg.norm(gap, axis=1) > leash_m) & (np.einsum("ij,ij->i", gap, vel) >= 0.0)
+    return leashed
+
+
+def on_leash(ref_ned_m: np.ndarray, pos_ned_m: np.ndarray, leash_m: float) -> np.ndarray:
+    """Each reference point (N, 3) drawn in to within ``leash_m`` of its vehicle at ``pos_ned_m`` (N, 3), along the
+    line between them (m, NED): the transit's reference as the path flies it. Decision: the clock's hold
+    (:func:`transit_leashed`) keeps the reference from running on, this keeps a vehicle that the avoidance pushed
+    away from its held reference within the leash of it (one was pushed 5 m off over 4 s, into the runaway check),
+    and its pull, toward the reference, stays whole."""
+    gap = ref_ned_m - pos_ned_m
+    dist = np.linalg.norm(gap, axis=1)
+    drawn: np.ndarray = pos_ned_m + gap * np.minimum(1.0, leash_m / np.maximum(dist, 1e-12))[:, None]
+    return drawn
 
 
 def transit_duration_s(start_ned_m: np.ndarray, slot_ned_m: np.ndarray, speed_mps: float, accel_mps2: float,

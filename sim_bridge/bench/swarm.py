@@ -22,8 +22,10 @@ N``, real time, LOCAL_POSITION_NED at 100 Hz), loop on each vehicle's clock at 1
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import functools
+import json
 import logging
 import math
 import os
@@ -32,7 +34,7 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
@@ -52,9 +54,10 @@ log = logging.getLogger(__name__)
 
 
 @contextmanager
-def swarm_sitl(n: int, hold_s: float) -> Iterator[AppConfig]:
+def swarm_sitl(n: int, hold_s: float, overrides: Sequence[str] = ()) -> Iterator[AppConfig]:
     """A swarm SITL of ``n`` vehicles in a child process (real time, LOCAL_POSITION_NED at 100 Hz) while the block
-    runs; yields the app config that flies it (``hold_s`` of hover, vehicle clock at 100 Hz, no log)."""
+    runs; yields the app config that flies it (``hold_s`` of hover, vehicle clock at 100 Hz, no log; then
+    ``overrides``, ``KEY=VALUE`` as ``--set``)."""
     from esaf2c_offboard.cli import free_udp_ports
     from esaf2c_offboard.config import load_config
 
@@ -63,7 +66,7 @@ def swarm_sitl(n: int, hold_s: float) -> Iterator[AppConfig]:
         f'link.url="udpin://127.0.0.1:{base}"', "loop.rate_hz=100.0", 'loop.clock="vehicle"', 'log.dir=""',
         f"mission.points=[{{x_m=0.3, y_m=0.2, alt_m=1.0, hold_s={hold_s}}}]", "link.connect_timeout_s=30.0",
         "failsafe.position_max_age_s=1.0", "swarm.home_timeout_s=30.0", "failsafe.fence_north_m=[-100.0, 100.0]",
-        "failsafe.fence_east_m=[-100.0, 100.0]"])
+        "failsafe.fence_east_m=[-100.0, 100.0]", *overrides])
     cmd = [sys.executable, "-m", "sim_bridge.sitl", "--vehicles", str(n), "--speed", "1", "--port", str(base),
            "--local-port", "0", "--rate", "local_position_ned=100"]
     child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -121,8 +124,9 @@ def echo_floor_us(n: int, hold_s: float) -> dict[str, float]:
     return out
 
 
-def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
-    """Fly ``n`` vehicles against a swarm SITL child for ``hold_s`` of hover; the swarm summary plus wall rates."""
+def fly_swarm_once(n: int, hold_s: float, overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """Fly ``n`` vehicles against a swarm SITL child for ``hold_s`` of hover (config ``overrides`` as
+    :func:`swarm_sitl`); the swarm summary plus wall rates."""
     from esaf2c_offboard.cli import make_link
     from esaf2c_offboard.swarm.run import fly_swarm, swarm_urls
 
@@ -143,7 +147,7 @@ def fly_swarm_once(n: int, hold_s: float) -> dict[str, Any]:
 
     cpu0, wall0 = time.process_time(), time.monotonic()
     child0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    with swarm_sitl(n, hold_s) as cfg:
+    with swarm_sitl(n, hold_s, overrides) as cfg:
         result = eventloop.run(fly_swarm(cfg, swarm_urls(cfg, n), make_link, scenario=measure),
                                eventloop.for_vehicles(cfg.loop.event_loop, n))
     s = result.summary
@@ -199,6 +203,22 @@ def _at_latency_n(runs: list[dict[str, Any]], out: dict[str, float]) -> None:
         out["swarm_batch_size"] = runs[0]["steady"]["batch"]
 
 
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m sim_bridge.bench.swarm [--vehicles N] [--hold S] [--set KEY=VALUE ...]``: one flight of the
+    bench's hover (an A / B of one setting, e.g. ``--set loop.event_loop='"uvloop"'``); prints its figures."""
+    parser = argparse.ArgumentParser(prog="python -m sim_bridge.bench.swarm", description=main.__doc__)
+    parser.add_argument("--vehicles", type=int, default=LATENCY_N)
+    parser.add_argument("--hold", type=float, default=8.0, help="hover, s")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an app config override")
+    args = parser.parse_args(argv)
+    s = fly_swarm_once(args.vehicles, args.hold, args.set)
+    vehicles = s["vehicles"]
+    print(json.dumps({"exit": s["exit"], "latency_us": s["latency_us"], "step_cpu_us": s["steady"].get("cpu_us"),
+                      "missed_deadlines_max": max(v["missed_deadlines"] for v in vehicles),
+                      "least_wall_rate_hz": min(s["wall_rate_hz"]), "sitl_cpu_share": s["sitl_cpu_share"]}))
+    return 0
+
+
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO)
-    print(suite(quick=True))
+    logging.basicConfig(level=logging.WARNING)
+    sys.exit(main())

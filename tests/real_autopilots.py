@@ -34,6 +34,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
 from esaf2c_offboard.link.autopilot import ARDUPILOT, PX4, Autopilot
+from sim_bridge.sitl.pytest_plugin import free_udp_port
 
 REPO = Path(__file__).resolve().parent.parent
 #: PX4's ports for instance N (px4-rc.mavlink): offboard link binds 14580+N and sends to 14540+N, GCS binds 18570+N.
@@ -53,11 +54,6 @@ def _bindable(port: int, kind: int) -> bool:
     return True
 
 
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that nobody holds now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def free_instance(ports: Callable[[int], list[int]], first: int = 1, last: int = 9) -> int:

@@ -21,6 +21,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from esaf2c_offboard.link.autopilot import PX4
 from esaf2c_offboard.link.wire import parse_datagram
+from sim_bridge.sitl.pytest_plugin import free_udp_port
 
 #: wall s any one app run may take before the test gives up on it (the process is then killed and the test fails)
 RUN_BOUND_S = 60.0
@@ -98,10 +99,6 @@ class FakeVehicle:
                     self.sock.sendto(ack.pack(out), self.target)
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def start_app(port: int, tmp_path: Path, *sets: str) -> subprocess.Popen[bytes]:

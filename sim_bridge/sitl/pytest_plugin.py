@@ -11,6 +11,8 @@ vehicles (system ids 1..3, homes on the spawn grid), each streaming to its own f
 
 from __future__ import annotations
 
+import itertools
+import os
 import socket
 import time
 from collections import deque
@@ -31,11 +33,31 @@ if TYPE_CHECKING:
 # when pytest loads the plugin, so test sessions that never fly pay nothing.
 
 
+#: the ports :func:`free_udp_port` hands out: a band of ``PORT_BAND`` per pytest-xdist worker from ``PORT_BASE``,
+#: below Linux's ephemeral range (32768-60999), so no port the OS picks for a ``bind(0)`` falls in one
+PORT_BASE, PORT_BAND = 20000, 1000
+_turn = itertools.count()
+
+
 def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port on ``host`` that nothing is bound to right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
+    """A UDP port on ``host`` that nothing is bound to right now, from this test process's own band.
+
+    Decision: not the OS's ``bind(0)`` port: two xdist workers asking at once could both be given a port the OS
+    had just taken back, and a test's client then heard another test's SITL (two datagrams too many, once in a
+    busy run). Each worker (``PYTEST_XDIST_WORKER`` ``gwN``; none: band 0) takes its ports in turn from a band
+    of its own, skipping any that is bound."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    band = int(worker[2:]) % 12 if worker[2:].isdigit() else 0
+    first = PORT_BASE + band * PORT_BAND
+    for _ in range(PORT_BAND):
+        port = first + next(_turn) % PORT_BAND
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+        return port
+    raise OSError(f"no free UDP port in {first}-{first + PORT_BAND - 1} on {host}")
 
 
 def make_sitl_config(autopilot: str = "px4", speed: float = 10.0, lockstep: bool = False, seed: int = 0,

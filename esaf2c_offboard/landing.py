@@ -71,12 +71,15 @@ async def land_flight(flight: Ending) -> bool:
 
 async def land(link: VehicleLink, waits: VehicleWaits, timeout_s: float) -> str | None:
     """Land within ``timeout_s`` of vehicle time (``vehicle.land_timeout_s``): None once on the ground (disarmed,
-    or said to be still armed), else why not, with what was last seen (logged as an error)."""
+    or said to be still armed), else why not, with what was last seen (logged as an error). Decision: an armed
+    vehicle is put in its LAND mode first wherever it is, so one left armed ends in the autopilot's own landing."""
     vehicle = link.state
     autopilot = vehicle.autopilot
     assert autopilot is not None
     deadline = waits.deadline(timeout_s)
-    while vehicle.mode != autopilot.land_mode and not vehicle.on_ground:
+    # armed, LAND is asked for even on the ground: a signal just after arming found the vehicle "on the ground"
+    # while it had lifted off, its disarm was refused ("not landed") and it was left armed in HOLD
+    while vehicle.mode != autopilot.land_mode and (vehicle.armed or not vehicle.on_ground):
         await link.commands.set_mode(autopilot.land_mode)
         if await waits.wait_until(lambda: vehicle.mode == autopilot.land_mode or vehicle.on_ground, 1.0,
                                   interruptible=False):

@@ -294,6 +294,12 @@ def set_wind(observer: Observer, wind_mps: float) -> None:
         observer.set_param(name, value)
 
 
+#: PX4 SIH adds accelerometer and gyro noise far above what EKF2's defaults assume (0.35 m/s^2, 0.015 rad/s);
+#: its local position is then not self-consistent and drifts, whoever flies. EKF2 is told the noise SIH adds
+#: before any flight, the same for the autopilot's own controller and the app's.
+PX4_SIH_EKF2 = (("EKF2_ACC_NOISE", 1.0), ("EKF2_GYR_NOISE", 0.09))
+
+
 def fly_autopilot(ap: AutopilotProcess, out: Path, wind_mps: float, controllers: list[str], step: bool = False,
                   extra: tuple[str, ...] = ()) -> dict[str, Any]:
     """``controllers`` (own, esaf2c, pid, ...), one after the other, on one autopilot process; a name repeated
@@ -307,6 +313,9 @@ def fly_autopilot(ap: AutopilotProcess, out: Path, wind_mps: float, controllers:
         observer.wait(lambda s: s.mode != "", 60.0, "the autopilot's HEARTBEAT")
         if ap.flavour.name == "ardupilot":
             set_wind(observer, wind_mps)
+        else:
+            for name, value in PX4_SIH_EKF2:
+                observer.set_param(name, value)
         for controller in controllers:
             observer.wait(lambda s: not s.armed, 60.0, "disarmed")
             runs = sum(k.split("#")[0] == controller for k in results)

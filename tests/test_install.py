@@ -123,3 +123,15 @@ def test_plotting_functions_without_matplotlib_raise_missing_extra_naming_study(
                           timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.count("it comes with the [study] extra") == 2
+
+
+def test_the_app_imports_no_spline_until_a_mission_needs_one():
+    """scipy (45 MB of the app's resident size, half a second of its start) loads with a trajectory, not before."""
+    code = ("import sys\nimport esaf2c_offboard.cli\nprint('scipy' in sys.modules)\n"
+            "from esaf2c_offboard.mission import shape_samples\nfrom esaf2c_offboard.mission.trajectory import Trajectory\n"
+            "t, p, v, a = shape_samples('circle', (2.0, 1.0), 10.0, 1.0, 2.0, 1.0, 0.0)\n"
+            "Trajectory.from_samples(t, p, v, a)\n"
+            "print('scipy' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["False", "True"]

@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
-from scipy.interpolate import CubicHermiteSpline
 
 from .items import MissionItem
 from .trajectory import Trajectory, TrajectoryError
@@ -251,6 +250,8 @@ def route_trajectory(route: Route, start_ned_m: tuple[float, float, float], acce
             knot_vel.append(vel[i])
     if len(t) < 2:
         raise TrajectoryError("the route does not move")
+    from scipy.interpolate import CubicHermiteSpline  # lazily, as Trajectory.from_samples
+
     spline = CubicHermiteSpline(np.array(t), np.array(knots), np.array(knot_vel), axis=0)
     vel_pp = spline.derivative()
     return Trajectory(spline, vel_pp, vel_pp.derivative(), t[-1])

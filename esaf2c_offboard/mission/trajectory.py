@@ -20,9 +20,12 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.interpolate import CubicHermiteSpline, CubicSpline, PPoly
+
+if TYPE_CHECKING:
+    from scipy.interpolate import PPoly
 
 REQUIRED = ("t_s", "x_m", "y_m", "alt_m")
 VELOCITY = ("vx_mps", "vy_mps", "vz_mps")
@@ -50,7 +53,11 @@ class Trajectory:
     @classmethod
     def from_samples(cls, t_s: np.ndarray, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray | None = None,
                      acc_ned_mps2: np.ndarray | None = None) -> Trajectory:
-        """The splines through samples (T,) and (T, 3): see the module docstring; ``t_s`` from 0, increasing."""
+        """The splines through samples (T,) and (T, 3): see the module docstring; ``t_s`` from 0, increasing.
+        scipy is imported here, not with the module: a hover or waypoint mission never loads it (45 MB of the
+        app's resident size, half a second of its start on a companion computer)."""
+        from scipy.interpolate import CubicHermiteSpline, CubicSpline
+
         pos: PPoly = (CubicSpline(t_s, pos_ned_m, axis=0) if vel_ned_mps is None
                       else CubicHermiteSpline(t_s, pos_ned_m, vel_ned_mps, axis=0))
         vel = pos.derivative()

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import all as mavlink  # the dialect the link loads: one copy in memory
 
 from .items import MissionItem
 from .trajectory import Trajectory, TrajectoryError

@@ -21,6 +21,8 @@ score and none of the own controller's. Decision: the app's score is recomputed 
 mission's own reference, not read from its summary, whose reference runs one dead time ahead (the control
 path's prediction), so both controllers are held to the same reference. ArduCopter flies in
 wind (SIM_WIND_SPD ``--wind-mps`` from 45 deg, SIM_WIND_TURB 1, SIM_WIND_T 1); SIH has no wind model.
+On PX4 SIH, EKF2 is first told the sensor noise SIH adds (:data:`PX4_SIH_EKF2`). Decision: every score is against
+LOCAL_POSITION_NED, the estimate each controller flies on, not SIH's truth, which none of them can see.
 
 ``--mission step``: the default mission of the autopilot's shipped config instead (its hover points, the step),
 the own controller given the reference's position at 50 Hz from the moment NAV_TAKEOFF is within 0.15 m of the

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from esaf2c_offboard.control import AXES, ESAF2CConfig, make_controller
+from esaf2c_offboard.control import AXES, CONFIGS, ESAF2CConfig, make_controller
 from sim_bridge.study import cli, distribute, tune
 from sim_bridge.study.config import TuneRange, load_controller_params, load_study_config
 from sim_bridge.world.environment import load_environment
@@ -50,6 +50,19 @@ def test_unit_cube_round_trip_stays_inside_the_ranges(point):
     for name, r in ranges.items():
         assert r.low - 1e-12 <= values[name] <= r.high + 1e-12
     np.testing.assert_allclose(tune.to_unit(ranges, values), point, atol=1e-9)
+
+
+def test_a_start_outside_its_range_counts_as_its_nearest_bound():
+    ranges = {"tau_d": TuneRange(0.001, 0.5, True), "kd": TuneRange(0.01, 1.0, False)}
+    np.testing.assert_array_equal(tune.to_unit(ranges, {"tau_d": 0.0, "kd": 3.0}), [0.0, 1.0])
+
+
+def test_every_controller_starts_inside_the_shipped_ranges_from_its_built_in_values():
+    """``esaf2c-study tune`` without ``--params`` starts at the built-in values (PID's tau_d = 0 failed: log 0)."""
+    cfg = load_study_config()
+    for name, ranges in cfg.tune.ranges.items():
+        point = tune.to_unit(ranges, dataclasses.asdict(CONFIGS[name]()))
+        assert point.shape == (len(ranges),) and ((point >= 0.0) & (point <= 1.0)).all(), name
 
 
 def test_log_range_midpoint_is_the_geometric_mean():

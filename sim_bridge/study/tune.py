@@ -67,10 +67,12 @@ log = logging.getLogger(__name__)
 
 
 def to_unit(ranges: Mapping[str, TuneRange], values: Mapping[str, float]) -> np.ndarray:
-    """Parameter values as a point of the unit cube (log scale where the range says so)."""
+    """Parameter values as a point of the unit cube (log scale where the range says so). Decision: a value outside
+    its range counts as its nearest bound (the search's start from the built-in values has PID's ``tau_d`` = 0,
+    unfiltered, below its log range's 1 ms, whose logarithm does not exist)."""
     out = []
     for name, r in ranges.items():
-        v = float(values[name])
+        v = min(max(float(values[name]), r.low), r.high)
         if r.log:
             out.append((math.log(v) - math.log(r.low)) / (math.log(r.high) - math.log(r.low)))
         else:

@@ -195,9 +195,11 @@ def tuning_plants(cfg: StudyConfig, params: Any, names: Sequence[str] | None = N
 def _evaluate_all(cfg: StudyConfig, case_name: str, name: str, candidates: Sequence[Mapping[str, Any]],
                   seeds: Sequence[int], plants: Mapping[str, Any], env: Any, client: Any,
                   progress: bool, desc: str) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`evaluate` of ``candidates`` cut into Dask tasks (a few per worker), in order."""
+    """:func:`evaluate` of ``candidates`` cut into Dask tasks, one per worker, in order. Decision: one, not a few:
+    each task flies its candidates as one batched block whose cost per step hardly depends on its rows, and a
+    CMA-ES generation of 8 cut into 4 tasks of 2 made a budget-16 PID tune over three plants 52 s against 30 s."""
     workers = len(client.scheduler_info()["workers"]) if client is not None else 1
-    parts = chunks(len(candidates), 2 * workers if client is not None else 1)
+    parts = chunks(len(candidates), workers if client is not None else 1)
     tasks = [(cfg, case_name, name, [candidates[i] for i in part], seeds, plants, env) for part in parts]
     out = map_tasks(client, evaluate, tasks, progress, desc)
     return np.concatenate([c for c, _ in out]), np.concatenate([r for _, r in out])

@@ -17,7 +17,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from esaf2c_offboard import eventloop
 from esaf2c_offboard.config import AppConfig, ConfigError, dump_config, load_config
@@ -33,14 +33,9 @@ from esaf2c_offboard.log import (
     write_summary_json,
 )
 from esaf2c_offboard.report import FlightResult
-from esaf2c_offboard.swarm.run import (
-    SwarmResult,
-    fly_swarm,
-    format_swarm_summary,
-    plot_top_view,
-    swarm_urls,
-    vehicle_count,
-)
+
+if TYPE_CHECKING:   # the swarm is imported by --vehicles alone: a single vehicle's app never loads it (1.5 MB)
+    from esaf2c_offboard.swarm.run import SwarmResult
 
 log = logging.getLogger("esaf2c_offboard")
 
@@ -204,8 +199,17 @@ def swarm_sitl_speed(n: int) -> float:
     return max(1.0, min(5.0, 10.0 / n))
 
 
+def vehicle_count(cfg: AppConfig, vehicles: int | None) -> int:
+    """Vehicles to fly: ``--vehicles``, else ``swarm.vehicles``, else as many as ``swarm.urls``."""
+    if vehicles is not None:
+        return vehicles
+    return len(cfg.swarm.urls) if cfg.swarm.urls and cfg.swarm.vehicles == 1 else cfg.swarm.vehicles
+
+
 async def fly_many(cfg: AppConfig, args: argparse.Namespace, n: int) -> SwarmResult:
     """``--vehicles N``: the swarm (and with ``--sitl`` the swarm SITL child streaming to N consecutive ports)."""
+    from esaf2c_offboard.swarm.run import fly_swarm, swarm_urls
+
     child: asyncio.subprocess.Process | None = None
     if args.sitl:
         base = free_udp_ports(n)
@@ -302,6 +306,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _report_swarm(result: SwarmResult, args: argparse.Namespace) -> int:
+    from esaf2c_offboard.swarm.run import format_swarm_summary, plot_top_view
+
     print(format_swarm_summary(result.summary))
     if args.summary_json:
         write_summary_json(result.summary, args.summary_json)

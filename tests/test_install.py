@@ -125,13 +125,15 @@ def test_plotting_functions_without_matplotlib_raise_missing_extra_naming_study(
     assert done.stdout.count("it comes with the [study] extra") == 2
 
 
-def test_the_app_imports_no_spline_until_a_mission_needs_one():
-    """scipy (45 MB of the app's resident size, half a second of its start) loads with a trajectory, not before."""
-    code = ("import sys\nimport esaf2c_offboard.cli\nprint('scipy' in sys.modules)\n"
-            "from esaf2c_offboard.mission import shape_samples\nfrom esaf2c_offboard.mission.trajectory import Trajectory\n"
+def test_a_single_vehicle_app_loads_neither_a_spline_nor_the_swarm_until_it_needs_one():
+    """scipy (45 MB of the app's resident size, half a second of its start) loads with a trajectory, the swarm
+    (1.5 MB) with ``--vehicles``, not with the app."""
+    code = ("import sys\nimport esaf2c_offboard.cli\n"
+            "loaded = lambda: ('scipy' in sys.modules, 'esaf2c_offboard.swarm.run' in sys.modules)\nprint(*loaded())\n"
+            "from esaf2c_offboard.mission import shape_samples\n"
+            "from esaf2c_offboard.mission.trajectory import Trajectory\n"
             "t, p, v, a = shape_samples('circle', (2.0, 1.0), 10.0, 1.0, 2.0, 1.0, 0.0)\n"
-            "Trajectory.from_samples(t, p, v, a)\n"
-            "print('scipy' in sys.modules)\n")
+            "Trajectory.from_samples(t, p, v, a)\nprint(*loaded())\n")
     done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.split() == ["False", "True"]
+    assert done.stdout.split() == ["False", "False", "True", "False"]

@@ -64,13 +64,6 @@ def swarm_urls(cfg: AppConfig, n: int) -> list[str]:
     return [str(replace(first, port=first.port + i * cfg.swarm.port_step)) for i in range(n)]
 
 
-def vehicle_count(cfg: AppConfig, vehicles: int | None) -> int:
-    """Vehicles to fly: ``--vehicles``, else ``swarm.vehicles``, else as many as ``swarm.urls``."""
-    if vehicles is not None:
-        return vehicles
-    return len(cfg.swarm.urls) if cfg.swarm.urls and cfg.swarm.vehicles == 1 else cfg.swarm.vehicles
-
-
 async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[AppConfig], VehicleLink],
                     log_dir: str | None = None,
                     scenario: Callable[[Swarm], Coroutine[Any, Any, None]] | None = None,

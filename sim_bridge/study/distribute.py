@@ -76,6 +76,11 @@ def map_tasks(client: Any, fn: Callable[..., Any], tasks: Sequence[tuple[Any, ..
             bar.close()
 
 
+def worker_count(client: Any) -> int:
+    """The workers ``client`` has (1 for None: everything runs here)."""
+    return len(client.scheduler_info()["workers"]) if client is not None else 1
+
+
 def chunks(n: int, parts: int) -> list[range]:
     """``range(n)`` cut into at most ``parts`` contiguous, nearly equal pieces."""
     parts = max(1, min(parts, n))

@@ -17,7 +17,7 @@ from esaf2c_offboard import metrics
 from esaf2c_offboard.control import AXES
 from sim_bridge.study.closed_loop import ControllerGroup, Trace, VehicleBlock, replay_compute_us, simulate
 from sim_bridge.study.config import CONTROLLERS, CaseSpec, StudyConfig
-from sim_bridge.study.distribute import map_tasks
+from sim_bridge.study.distribute import chunks, map_tasks, worker_count
 from sim_bridge.study.references import rate_limited_floor
 from sim_bridge.study.statistics import aggregate, authority, axis_metrics, command_limits, pick_winners
 from sim_bridge.world.environment import EnvironmentConfig
@@ -37,7 +37,7 @@ def run_study(cfg: StudyConfig, case_names: Sequence[str], controllers: Sequence
               plants: Mapping[str, Any], env: EnvironmentConfig,
               overrides: Mapping[str, Mapping[str, Mapping[str, Any]]] | None = None, progress: bool = False,
               timing: bool = True, adaptation: bool = False, client: Any = None) -> list[CaseResult]:
-    """Fly every case x plant x controller on ``n_seeds`` evaluation seeds, a Dask task per (case, plant).
+    """Fly every case x plant x controller on ``n_seeds`` evaluation seeds, one lockstep batch per Dask worker.
 
     ``plants`` maps a plant name to its ``VehicleParams``. One :class:`CaseResult` per (case, plant),
     in that order; each report has per controller, axis and metric the seed statistics
@@ -62,15 +62,16 @@ def run_study(cfg: StudyConfig, case_names: Sequence[str], controllers: Sequence
                 segments.append(VehicleBlock(case, ControllerGroup(c, n_seeds, overrides.get(c, {})), seeds, params,
                                         pname, powers, _setpoint_loss(cfg, pname)))
     nc = len(controllers)
-    blocks = [(cfg, segments[j:j + nc], env, timing or adaptation) for j in range(0, len(segments), nc)]
-    traces = [tr for block in map_tasks(client, simulate, blocks, progress,
-                                        f"{'+'.join(case_names)} x {len(plants)} plant(s)") for tr in block]
+    per_case = len(segments) // nc   # (case, plant) pairs, each nc segments
+    tasks = [(cfg, segments[p.start * nc:p.stop * nc], nc, env, timing or adaptation, overrides)
+             for p in chunks(per_case, worker_count(client))]
+    flown = [pair for block in map_tasks(client, fly_and_report, tasks, progress,
+                                         f"{'+'.join(case_names)} x {len(plants)} plant(s)") for pair in block]
     compute: dict[str, Any] = {}
     results = []
-    for j in range(0, len(segments), nc):
-        segs, trs = segments[j:j + nc], traces[j:j + nc]
+    for j, (trs, report) in zip(range(0, len(segments), nc), flown):
+        segs = segments[j:j + nc]
         case, pname = segs[0].case, segs[0].plant
-        report = _case_report(cfg, case, pname, segs, trs, overrides)
         adapt: dict[str, np.ndarray] = {}
         want_adapt = adaptation and pname == next(iter(plants))
         if (timing and not compute) or want_adapt:
@@ -92,6 +93,23 @@ def run_study(cfg: StudyConfig, case_names: Sequence[str], controllers: Sequence
         for r in results:
             r.report["compute"] = compute
     return results
+
+
+def fly_and_report(cfg: StudyConfig, segments: Sequence[VehicleBlock], per_case: int, env: EnvironmentConfig,
+                   record_first: bool, overrides: Mapping[str, Mapping[str, Mapping[str, Any]]]
+                   ) -> list[tuple[list[Trace], dict[str, Any]]]:
+    """One task of :func:`run_study`: ``segments`` (whole (case, plant) pairs of ``per_case`` segments each) flown
+    as one lockstep batch, then each pair's traces and report.
+
+    Decisions: one task per worker, not one per (case, plant): a batch step's numpy cost hardly grows with its rows
+    (one batch of 1600 vehicles took 26 s serially where four of 400 took 43 s, the same numbers bit for bit), and
+    the reports are made on the workers, beside each other, not one after another here."""
+    traces = simulate(cfg, segments, env, record_first)
+    out = []
+    for j in range(0, len(segments), per_case):
+        segs, trs = segments[j:j + per_case], traces[j:j + per_case]
+        out.append((trs, _case_report(cfg, segs[0].case, segs[0].plant, segs, trs, overrides)))
+    return out
 
 
 def _setpoint_loss(cfg: StudyConfig, plant: str) -> float:

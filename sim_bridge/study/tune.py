@@ -61,7 +61,7 @@ import tomli_w
 from esaf2c_offboard.control import AXES, CONFIGS, PIDConfig, controller_config
 from sim_bridge.study.closed_loop import ControllerGroup, VehicleBlock, simulate
 from sim_bridge.study.config import CONTROLLERS, StudyConfig, TuneRange
-from sim_bridge.study.distribute import chunks, map_tasks
+from sim_bridge.study.distribute import chunks, map_tasks, worker_count
 
 log = logging.getLogger(__name__)
 
@@ -198,8 +198,7 @@ def _evaluate_all(cfg: StudyConfig, case_name: str, name: str, candidates: Seque
     """:func:`evaluate` of ``candidates`` cut into Dask tasks, one per worker, in order. Decision: one, not a few:
     each task flies its candidates as one batched block whose cost per step hardly depends on its rows, and a
     CMA-ES generation of 8 cut into 4 tasks of 2 made a budget-16 PID tune over three plants 52 s against 30 s."""
-    workers = len(client.scheduler_info()["workers"]) if client is not None else 1
-    parts = chunks(len(candidates), workers if client is not None else 1)
+    parts = chunks(len(candidates), worker_count(client))
     tasks = [(cfg, case_name, name, [candidates[i] for i in part], seeds, plants, env) for part in parts]
     out = map_tasks(client, evaluate, tasks, progress, desc)
     return np.concatenate([c for c, _ in out]), np.concatenate([r for _, r in out])

@@ -32,6 +32,7 @@ from esaf2c_offboard.log import FlightLog, FlightSummary, Recorder
 from esaf2c_offboard.mission import Mission, Route
 from esaf2c_offboard.mission.config import MissionConfig
 from esaf2c_offboard.mission.download import download_route
+from esaf2c_offboard.mission.trajectory import load_splines
 from esaf2c_offboard.phases import Action, Phase
 from esaf2c_offboard.recovery import fly_mission, last_seen
 from esaf2c_offboard.report import FlightReport, FlightResult, exit_reason, response_report
@@ -50,6 +51,8 @@ class Flight:
     def __init__(self, cfg: AppConfig, link: VehicleLink, flight_log: FlightLog | None = None,
                  stepper: Stepper | None = None) -> None:
         self.cfg = cfg
+        if cfg.mission.flown_kind() not in ("hover", "waypoints", "identify", "sine"):
+            load_splines()   # now: the mission's spline is built after the take-off, with the loop running
         self.link = link
         self.vehicle = link.state
         self.log = flight_log if flight_log is not None else FlightLog()

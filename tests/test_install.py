@@ -137,3 +137,19 @@ def test_a_single_vehicle_app_loads_neither_a_spline_nor_the_swarm_until_it_need
     done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["False", "False", "True", "False"]
+
+
+def test_a_flight_that_will_build_a_spline_loads_scipy_before_it_flies_not_after_the_take_off(tmp_path):
+    """A trajectory or plan mission builds its spline after the take-off; scipy imported then held the loop for
+    0.6 s or more (no setpoint: offboard loss). The flight and ``read_plan`` load it before; a hover does not."""
+    code = ("import sys\nfrom esaf2c_offboard.config import load_config\nfrom esaf2c_offboard.flight import Flight\n"
+            "from esaf2c_offboard.link.mavlink import MavlinkLink\n"
+            "Flight(load_config(None, []), MavlinkLink('udpin://127.0.0.1:0'))\nprint('scipy' in sys.modules)\n"
+            "Flight(load_config(None, ['mission.kind=\"circle\"']), MavlinkLink('udpin://127.0.0.1:0'))\n"
+            "print('scipy' in sys.modules)\n")
+    plan = ("import sys\nfrom esaf2c_offboard.mission.plan import read_plan\nprint('scipy' in sys.modules)\n"
+            f"read_plan({str(ROOT / 'configs' / 'square.plan')!r})\nprint('scipy' in sys.modules)\n")
+    for source, expected in ((code, ["False", "True"]), (plan, ["False", "True"])):
+        done = subprocess.run([sys.executable, "-c", source], check=False, capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.split() == expected

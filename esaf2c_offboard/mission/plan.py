@@ -23,7 +23,7 @@ import numpy as np
 from pymavlink.dialects.v20 import all as mavlink  # the dialect the link loads: one copy in memory
 
 from .items import MissionItem
-from .trajectory import Trajectory, TrajectoryError
+from .trajectory import Trajectory, TrajectoryError, load_splines
 
 EARTH_RADIUS_M = 6378137.0
 CMD = mavlink
@@ -81,7 +81,9 @@ def _describe(item: MissionItem) -> str:
 def read_plan(path: str | Path) -> Plan:
     """The ``.plan`` file's simple items, planned home and speed; PlanError naming the field or item otherwise.
 
-    A complex item (survey, corridor scan, structure scan) is refused naming its index and type.
+    A complex item (survey, corridor scan, structure scan) is refused naming its index and type. scipy's splines
+    are loaded here (:func:`~.trajectory.load_splines`): a plan read is a route to fly, whose trajectory a
+    program may build after the take-off.
     """
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
@@ -98,8 +100,10 @@ def read_plan(path: str | Path) -> Plan:
     raw = mission.get("items")
     if not isinstance(raw, list):
         raise PlanError(f"{path}: mission.items: expected a list")
-    return Plan(tuple(_item(path, i, it) for i, it in enumerate(raw)), (float(home[0]), float(home[1]),
+    plan = Plan(tuple(_item(path, i, it) for i, it in enumerate(raw)), (float(home[0]), float(home[1]),
                                                                           float(home[2])), speed)
+    load_splines()
+    return plan
 
 
 def _finite(value: Any) -> bool:
@@ -250,7 +254,7 @@ def route_trajectory(route: Route, start_ned_m: tuple[float, float, float], acce
             knot_vel.append(vel[i])
     if len(t) < 2:
         raise TrajectoryError("the route does not move")
-    from scipy.interpolate import CubicHermiteSpline  # lazily, as Trajectory.from_samples
+    from scipy.interpolate import CubicHermiteSpline  # lazily (load_splines)
 
     spline = CubicHermiteSpline(np.array(t), np.array(knots), np.array(knot_vel), axis=0)
     vel_pp = spline.derivative()

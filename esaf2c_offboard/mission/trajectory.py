@@ -37,6 +37,15 @@ CHECK_STEP_S = 0.01
 CHECK_TOLERANCE = 1e-6
 
 
+def load_splines() -> None:
+    """Import scipy's splines now (once per process). Decision: scipy is not imported with this module (a hover or
+    waypoint flight never needs it: 45 MB of the app's resident size and half a second of its start), but a flight
+    that will build a spline loads it before it flies, here: imported mid-flight, when a mission or a user's
+    program builds its trajectory after the take-off, it held the event loop for 0.6 s or more (no setpoint sent:
+    a SITL at 3x took the vehicle back on offboard loss)."""
+    import scipy.interpolate  # noqa: F401
+
+
 class TrajectoryError(ValueError):
     """A trajectory that cannot be flown: a malformed file (its line named) or one beyond the limits."""
 
@@ -54,8 +63,7 @@ class Trajectory:
     def from_samples(cls, t_s: np.ndarray, pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray | None = None,
                      acc_ned_mps2: np.ndarray | None = None) -> Trajectory:
         """The splines through samples (T,) and (T, 3): see the module docstring; ``t_s`` from 0, increasing.
-        scipy is imported here, not with the module: a hover or waypoint mission never loads it (45 MB of the
-        app's resident size, half a second of its start on a companion computer)."""
+        scipy is imported here, not with the module (:func:`load_splines`)."""
         from scipy.interpolate import CubicHermiteSpline, CubicSpline
 
         pos: PPoly = (CubicSpline(t_s, pos_ned_m, axis=0) if vel_ned_mps is None

@@ -114,7 +114,7 @@ def make_link(cfg: AppConfig) -> VehicleLink:
     return MavlinkLink(cfg.link.url, source_component=cfg.link.source_component, signing_key=key,
                        accept_unsigned=cfg.link.accept_unsigned, heartbeat_hz=cfg.link.heartbeat_hz,
                        command_timeout_s=cfg.link.command_timeout_s, command_retries=cfg.link.command_retries,
-                       **common)
+                       kernel_stamps=cfg.link.kernel_stamps, **common)
 
 
 def flight_log_path(cfg: AppConfig) -> Path | None:

@@ -68,6 +68,8 @@ class LinkConfig:
                                 doc='"HOST:PORT" (IP): only the vehicle there is heard; "" = the first autopilot heard')
     identity_window_s: float = _opt(1.5, 0.0, 60.0,
                                     doc="wall s at most that connect listens for a second source claiming the vehicle")
+    kernel_stamps: bool = _opt(True, doc="UDP: each datagram stamped with its arrival by the kernel where it can "
+                               "(Linux), so the latency includes its wait in the socket's queue; false = when read")
 
 
 def _dead_time(value: Any) -> float | str:

@@ -1,7 +1,9 @@
-"""The default link: pymavlink's MAVLink 2 codec on asyncio transports, no threads.
+"""The default link: pymavlink's MAVLink 2 codec on the asyncio loop, no threads.
 
-UDP (``udpin``/``udpout``): every datagram is parsed on its own with fresh parser state,
-so a garbage datagram never swallows the next valid one. TCP and serial are byte
+UDP (``udpin``/``udpout``): a socket read from the loop's reader (:mod:`.udp`: each datagram stamped with its
+arrival by the kernel where it can, a burst read in one wake; asyncio's datagram transport where the loop has no
+readers); every datagram is parsed on its own with fresh parser state, so a garbage datagram never swallows the
+next valid one. TCP and serial are byte
 streams and keep one parser across reads. Only the locked vehicle (system and
 component of the first autopilot HEARTBEAT, or ``target_system``, and on UDP the address,
 host and port, that HEARTBEAT came from) is listened to; everything else is dropped and
@@ -38,6 +40,7 @@ from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.link.autopilot import Autopilot, autopilot_from_heartbeat, forced_flavour
 from esaf2c_offboard.link.mission_protocol import MissionDownload, MissionDownloadError
 from esaf2c_offboard.link.telemetry import Position, PositionValidator, SequenceTracker
+from esaf2c_offboard.link.udp import UdpEndpoint
 from esaf2c_offboard.link.url import LinkUrl, format_address, parse_address, parse_url
 from esaf2c_offboard.link.vehicle import VehicleCommands, VehicleState
 from esaf2c_offboard.link.wire import DIALECT, parse_bytes, reset_parser, setup_signing, unknown_header
@@ -74,7 +77,7 @@ class _Datagrams(asyncio.DatagramProtocol):
         self.closed.set()
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self._link._on_datagram(data, addr)
+        self._link._on_datagram(data, addr, time.perf_counter_ns())
 
     def error_received(self, exc: Exception) -> None:
         log.debug("UDP error: %s", exc)
@@ -99,6 +102,7 @@ class MavlinkLink:
     every velocity setpoint. ``autopilot`` is ``"auto"`` (from the HEARTBEAT), ``"px4"`` or
     ``"ardupilot"``. ``vehicle_address`` (``"HOST:PORT"``, ``link.vehicle_address``) is the only UDP source
     heard; ``identity_window_s`` bounds the identity window (wall s, see the module docstring).
+    ``kernel_stamps``: UDP datagrams stamped by the kernel where it can (:mod:`.udp`), else when read.
     """
 
     def __init__(self, url: str | LinkUrl, *, source_system: int = 1,
@@ -106,11 +110,13 @@ class MavlinkLink:
                  target_system: int = 0, signing_key: bytes | None = None, accept_unsigned: bool = False,
                  limits: VelocityLimits | None = None, max_jump_m: float = 1.0, confirm_samples: int = 3,
                  heartbeat_hz: float = 1.0, command_timeout_s: float = 0.5, command_retries: int = 3,
-                 autopilot: str = "auto", vehicle_address: str = "", identity_window_s: float = 1.5) -> None:
+                 autopilot: str = "auto", vehicle_address: str = "", identity_window_s: float = 1.5,
+                 kernel_stamps: bool = True) -> None:
         self.url = parse_url(url) if isinstance(url, str) else url
         self._pinned = parse_address(vehicle_address) if vehicle_address else None
         self._identity_certain = self._pinned is not None or (signing_key is not None and not accept_unsigned)
         self.identity_window_s = identity_window_s
+        self._want_kernel_stamps = kernel_stamps
         self._forced_autopilot = forced_flavour(autopilot)
         self.mav = DIALECT.MAVLink(_Writer(self), srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
@@ -128,6 +134,7 @@ class MavlinkLink:
         self.target_component = 0
         self._seq = SequenceTracker()
         self._handlers: dict[str, Callable[[Any, int], None] | None] = {}   # message type -> its _on_ handler
+        self._udp: UdpEndpoint | None = None   # UDP on the loop's reader; else a transport:
         self._transport: asyncio.BaseTransport | None = None
         self._protocol: asyncio.BaseProtocol | None = None
         self._peer: tuple[str, int] | None = None
@@ -144,14 +151,9 @@ class MavlinkLink:
         """Open the transport and start sending our HEARTBEAT."""
         loop = asyncio.get_running_loop()
         u = self.url
-        if u.kind == "udpin":
-            self._transport, self._protocol = await loop.create_datagram_endpoint(
-                lambda: _Datagrams(self), local_addr=(u.host, u.port))
-            self._peer = self._pinned
-        elif u.kind == "udpout":
-            self._peer = (u.host, u.port)
-            self._transport, self._protocol = await loop.create_datagram_endpoint(
-                lambda: _Datagrams(self), remote_addr=(u.host, u.port))
+        if u.kind in ("udpin", "udpout"):
+            self._peer = self._pinned if u.kind == "udpin" else (u.host, u.port)
+            await self._open_udp(loop)
         elif u.kind == "tcp":
             self._transport, _ = await loop.create_connection(lambda: _Stream(self), u.host, u.port)
         else:
@@ -163,9 +165,37 @@ class MavlinkLink:
                 loop, lambda: _Stream(self), u.device, baudrate=u.baud)
         self._heartbeat_task = asyncio.create_task(self._heartbeat_loop())
 
+    async def _open_udp(self, loop: asyncio.AbstractEventLoop) -> None:
+        """The UDP socket on the loop's reader (:mod:`.udp`), or asyncio's datagram transport where the loop has
+        no readers (Windows' proactor loop)."""
+        u = self.url
+        where = {"local": (u.host, u.port)} if u.kind == "udpin" else {"remote": (u.host, u.port)}
+        udp = UdpEndpoint(self._on_datagram, on_dropped=self._dropped_send, kernel_stamps=self._want_kernel_stamps,
+                          **where)
+        try:
+            udp.start(loop)
+        except NotImplementedError:
+            udp.close()
+            here, there = ((u.host, u.port), None) if u.kind == "udpin" else (None, (u.host, u.port))
+            self._transport, self._protocol = await loop.create_datagram_endpoint(
+                lambda: _Datagrams(self), local_addr=here, remote_addr=there)
+            return
+        self._udp = udp
+
+    def _dropped_send(self) -> None:
+        self.state.counters.sends_dropped += 1
+
+    @property
+    def kernel_stamps(self) -> bool:
+        """True when the kernel stamps each datagram's arrival (UDP on Linux, :mod:`.udp`), so a position's
+        ``rx_ns`` and the latency from it include the time it waited in the socket's queue."""
+        return self._udp is not None and self._udp.kernel_stamps
+
     @property
     def local_port(self) -> int:
         """Our local port (the one we listen on with ``udpin://127.0.0.1:0``); 0 before ``open`` and on serial."""
+        if self._udp is not None:
+            return self._udp.sockname[1]
         if self._transport is None:
             return 0
         sock = self._transport.get_extra_info("sockname")
@@ -179,7 +209,7 @@ class MavlinkLink:
     async def connect(self, timeout_s: float) -> Autopilot:
         """Open if needed, wait for the vehicle's HEARTBEAT and then the identity window (module docstring);
         returns its flavour. A second source heard meanwhile is in ``state.source_conflict``, not raised."""
-        if self._transport is None:
+        if self._transport is None and self._udp is None:
             await self.open()
         try:
             await asyncio.wait_for(self._locked.wait(), timeout_s)
@@ -203,6 +233,9 @@ class MavlinkLink:
             except asyncio.CancelledError:
                 pass
             self._heartbeat_task = None
+        if self._udp is not None:
+            self._udp.close()
+            self._udp = None
         if self._transport is not None:
             self._transport.close()
             self._transport = None
@@ -211,6 +244,13 @@ class MavlinkLink:
 
     # -- sending -----------------------------------------------------------------------
     def _write(self, buf: bytes) -> None:
+        udp = self._udp
+        if udp is not None:
+            if self.url.kind == "udpout":
+                udp.sendto(buf)
+            elif self._peer is not None:
+                udp.sendto(buf, self._peer)
+            return
         t: Any = self._transport
         if t is None or t.is_closing():
             return
@@ -274,20 +314,20 @@ class MavlinkLink:
             self._mission = None
 
     # -- receiving ---------------------------------------------------------------------
-    def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
-        """One UDP datagram, parsed on its own; one that ends mid-frame is a truncated frame, counted as bad data."""
+    def _on_datagram(self, data: bytes, addr: tuple[str, int], rx_ns: int | None = None) -> None:
+        """One UDP datagram that arrived at ``rx_ns`` (``perf_counter_ns``; None: now), parsed on its own; one that
+        ends mid-frame is a truncated frame, counted as bad data."""
         self.state.counters.datagrams += 1
         reset_parser(self.mav)
-        self._parse(data, addr)
+        self._parse(data, addr, time.perf_counter_ns() if rx_ns is None else rx_ns)
         if self.mav.buf_len() > 0:
             self.state.counters.bad_data += 1
 
     def _on_bytes(self, data: bytes) -> None:
         self.state.counters.datagrams += 1
-        self._parse(data, None)
+        self._parse(data, None, time.perf_counter_ns())
 
-    def _parse(self, data: bytes, addr: tuple[str, int] | None) -> None:
-        rx_ns = time.perf_counter_ns()
+    def _parse(self, data: bytes, addr: tuple[str, int] | None, rx_ns: int) -> None:
         try:
             msgs = parse_bytes(self.mav, data)
         except DIALECT.MAVError as exc:

@@ -31,7 +31,8 @@ class LinkCounters:
 
     ``foreign_address``: everything from another address than the locked vehicle's, dropped; ``foreign_source``:
     those of them that claim the vehicle (its system id, and its component id or an autopilot's HEARTBEAT);
-    ``foreign_system``: other system ids from the vehicle's address.
+    ``foreign_system``: other system ids from the vehicle's address. ``sends_dropped``: datagrams not sent
+    because the socket's send buffer was full (UDP, :mod:`~esaf2c_offboard.link.udp`).
     """
 
     datagrams: int = 0
@@ -53,6 +54,7 @@ class LinkCounters:
     position_resets: int = 0
     setpoints_sent: int = 0
     setpoints_guarded: int = 0
+    sends_dropped: int = 0
 
     def as_dict(self) -> dict[str, int]:
         """The counters by name."""

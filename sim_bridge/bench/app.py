@@ -10,7 +10,10 @@ work, the plant does not matter here), ACKs commands and disarms on LAND.
   received to its setpoint sent, vehicle clock, 100 Hz, on the app's default event loop (``loop.event_loop =
   "auto"``: uvloop when installed; targets 300 us and 1000 us); ``app_latency_p50_us_asyncio`` /
   ``_p99_us_asyncio`` and ``_uvloop`` the same flight on each loop forced (the uvloop pair only where it is
-  installed). The peer runs as a batch process (:func:`~sim_bridge.sitl.cli.yield_to_app`), as ``esaf2c-sitl``
+  installed). Each datagram's arrival is the kernel's stamp where it gives one (``link.kernel_stamps``, Linux:
+  the figure includes the wait in the socket's queue); ``app_latency_p50_us_read`` / ``_p99_us_read`` the same
+  flight stamped when the app reads the datagram, as before kernel stamps (and as v0.1 measured).
+  The peer runs as a batch process (:func:`~sim_bridge.sitl.cli.yield_to_app`), as ``esaf2c-sitl``
   does, so its wake-ups do not preempt the app on a shared core.
 - ``app_max_rate_hz``: the highest wall-clock loop rate (:data:`RATES_HZ`: 100, 250, 500, 750 Hz, then
   the highest ``loop.rate_hz`` the config accepts) held for 10 s (2 s with ``quick``) with under 1 %
@@ -52,7 +55,8 @@ from esaf2c_offboard import eventloop
 from esaf2c_offboard.config import LoopConfig
 
 FIGURES = ("app_latency_p50_us", "app_latency_p99_us", "app_latency_p50_us_asyncio", "app_latency_p99_us_asyncio",
-           "app_latency_p50_us_uvloop", "app_latency_p99_us_uvloop", "app_max_rate_hz", "app_missed_pct_100hz",
+           "app_latency_p50_us_uvloop", "app_latency_p99_us_uvloop", "app_latency_p50_us_read",
+           "app_latency_p99_us_read", "app_max_rate_hz", "app_missed_pct_100hz",
            "app_baseline_max_rate_hz", "app_baseline_missed_pct_100hz", "app_step_cpu_us",
            "first_flight_missed_pct", "first_flight_loop_rate_hz", "first_flight_position_rate_hz",
            "first_flight_position_gap_p99_ms", "first_flight_position_burst_pct")
@@ -156,11 +160,11 @@ def _rss_mb() -> float:
 
 
 def fly_app(rate_hz: float, clock: str, duration_s: float, log_dir: str, *, lockstep: bool = False,
-         rss_every_s: float = 0.0, event_loop: str = "auto") -> dict[str, Any]:
+         rss_every_s: float = 0.0, event_loop: str = "auto", kernel_stamps: bool = True) -> dict[str, Any]:
     """One hover flight of the app against the peer: its summary, with ``cpu_s`` (the app's CPU time) and
     ``rss_mb``: with ``rss_every_s``, the app's RSS (MB) at the first controlled step, every that many wall
     seconds after, and at the end of the flight. ``log_dir`` "": the CSV rows go to the null device.
-    ``event_loop``: the app's ``loop.event_loop``.
+    ``event_loop``: the app's ``loop.event_loop``; ``kernel_stamps``: its ``link.kernel_stamps``.
 
     In ``lockstep`` the app extrapolates the vehicle clock over a stall of its own process at the pair's mean
     speed-up, so a 100 ms stall on a loaded machine reads as a position a second old: that flight allows
@@ -181,7 +185,7 @@ def fly_app(rate_hz: float, clock: str, duration_s: float, log_dir: str, *, lock
     peer_hz = min(rate_hz, PEER_MAX_HZ) if clock == "wall" else rate_hz
 
     async def main() -> dict[str, Any]:
-        link = MavlinkLink(cfg.link.url)
+        link = MavlinkLink(cfg.link.url, kernel_stamps=kernel_stamps)
         await link.open()
         ctx = mp.get_context("spawn")
         peer = ctx.Process(target=_peer_main, args=(link.local_port, peer_hz, duration_s + 15.0, lockstep),
@@ -286,6 +290,9 @@ def _latency(quick: bool, tmp: str) -> dict[str, float]:
             out["app_latency_p50_us"] = out[f"app_latency_p50_us_{loop}"]
             out["app_latency_p99_us"] = out[f"app_latency_p99_us_{loop}"]
             out["app_step_cpu_us"] = 1e6 * float(s["cpu_s"]) / max(int(s["steps"]), 1)
+    s = fly_app(100.0, "vehicle", 3.0 if quick else 10.0, tmp, kernel_stamps=False)
+    out["app_latency_p50_us_read"] = float(s["latency_us"]["p50"])
+    out["app_latency_p99_us_read"] = float(s["latency_us"]["p99"])
     return out
 
 

@@ -24,7 +24,7 @@ import logging
 import math
 import time
 from dataclasses import replace
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
@@ -61,6 +61,9 @@ from esaf2c_offboard.swarm.formation import (
 )
 from esaf2c_offboard.waits import FlightError
 
+if TYPE_CHECKING:   # a swarm of one process never loads the board
+    from esaf2c_offboard.swarm.board import BoardPicture, SwarmBoard
+
 log = logging.getLogger(__name__)
 #: a transit's top stays this far under the geofence's ceiling (its layer lowered if need be), m
 TRANSIT_CEILING_M = 0.5
@@ -85,13 +88,25 @@ def fit_phases(n: int, refit_s: float, period_s: float) -> np.ndarray:
 
 
 class Swarm:
-    """What the vehicles share: the common frame, the batched control path and its clock, the guard's counts."""
+    """What the vehicles share: the common frame, the batched control path and its clock, the guard's counts.
 
-    def __init__(self, cfg: AppConfig, n: int) -> None:
+    ``n`` vehicles, rows 0 .. n - 1 of its arrays; in a swarm flown by several processes (``swarm.processes``,
+    :mod:`~esaf2c_offboard.swarm.processes`) they are vehicles ``first`` .. ``first + n - 1`` of ``total``, and the
+    ``board`` holds the others: the frame is fixed from every home on it, and the avoidance and the guard see every
+    vehicle of it (:meth:`_widen`). Everything a user sees or that depends on a vehicle's index (slots, transit
+    layers, stagger, refit phases, logs, the summary) uses the vehicle's index in the whole swarm
+    (:meth:`vehicle`)."""
+
+    def __init__(self, cfg: AppConfig, n: int, first: int = 0, total: int | None = None,
+                 board: SwarmBoard | None = None) -> None:
         self.cfg = cfg
         self.scfg: SwarmConfig = cfg.swarm
         self.n = n
-        self.slots = formation_slots(cfg.swarm, n)
+        self.first = first
+        self.total = n if total is None else total
+        self.board = board
+        self._own = slice(first, first + n)   # this process's rows of the whole swarm's
+        self.slots = formation_slots(cfg.swarm, self.total)[self._own]
         self.homes: list[tuple[float, float, float] | None] = [None] * n
         self.gone = [False] * n                 # flights that ended before the frame was fixed
         self.offsets: list[Vec3] | None = None  # home i in the common frame, NED m
@@ -129,7 +144,7 @@ class Swarm:
         #: axis), and the batch form of the control path
         configs = [controller_params(cfg, a) for a in AXES]
         settings = cfg.loop.path_settings(cfg.vehicle.velocity_limits(), cfg.vehicle.max_accel_mps2)
-        phases = fit_phases(n, settings.estimator.refit_s, settings.period_s)
+        phases = fit_phases(self.total, settings.estimator.refit_s, settings.period_s)[self._own]
         self.axis_controllers: list[BatchAxisController]
         if all(isinstance(c, FuzzyConfig) for c in configs) and len({(type(c), c.t_norm) for c in configs}) == 1:
             self.axis_controllers = [BatchFuzzySlidingModeController.stacked(configs, n)]
@@ -158,20 +173,50 @@ class Swarm:
         self._arrived: set[int] = set()   # vehicles with a position not stepped yet (vehicle clock)
         self._first_arrival_s = self._last_arrival_s = 0.0   # monotonic s, of the gather under way
         self.ticking = 0                  # vehicles the clock ticks now
+        self._signals = 0                 # stop signals this process got, and stops acted on (with the board's)
+        self._stops_acted = 0
+        self._dead_s = np.zeros(n)        # each vehicle's path's dead time at its last batch step, s
+        self._picture: BoardPicture | None = None   # the board as read for this batch step, and the others'
+        self._foreign_age_s = np.zeros(self.total)   # positions' ages then (s of their clocks)
+
+    def vehicle(self, i: int) -> int:
+        """Row ``i``'s index in the whole swarm."""
+        return self.first + i
 
     # -- the frame and the policy ----------------------------------------------------------
+    def set_home(self, i: int, home: tuple[float, float, float] | None, gone: bool = False) -> None:
+        """Vehicle ``i``'s home (lat, lon deg, alt AMSL m), or its flight ended (``gone``): here and on the board."""
+        if home is not None:
+            self.homes[i] = home
+        self.gone[i] = self.gone[i] or gone
+        if self.board is not None:
+            self.board.write_home(self.vehicle(i), home, gone)
+
     def frame_ready(self) -> bool:
-        """Fix the common frame once every vehicle still flying has reported its home; True once fixed."""
-        if self.offsets is None and all(h is not None or g for h, g in zip(self.homes, self.gone)):
-            known = [h for h in self.homes if h is not None]
+        """Fix the common frame once every vehicle still flying has reported its home; True once fixed. With a
+        board, from every vehicle of the whole swarm: each process fixes the same frame from the same homes (a
+        home, once known, stays; a vehicle gone before its home never reports one) and refuses the same conflicts."""
+        if self.offsets is not None:
+            return True
+        homes, gone = self.homes, self.gone
+        if self.board is not None:
+            picture = self.board.read()
+            homes = [(float(h[0]), float(h[1]), float(h[2])) if k else None
+                     for h, k in zip(picture.home, picture.home_known)]
+            homes[self._own] = self.homes
+            gone = picture.gone.tolist()
+            gone[self._own] = self.gone
+        if all(h is not None or g for h, g in zip(homes, gone)):
+            known = [h for h in homes if h is not None]
             if known:
                 mean = home_offsets_ned(known)
                 it = iter(mean)
-                self.offsets = [next(it) if h is not None else (0.0, 0.0, 0.0) for h in self.homes]
+                offsets = [next(it) if h is not None else (0.0, 0.0, 0.0) for h in homes]
+                self.offsets = offsets[self._own]
                 log.info("swarm frame fixed: homes at %s m", ", ".join(
                     f"({o[0]:.1f}, {o[1]:.1f}, {o[2]:.1f})" for o in self.offsets))
                 self.refused = home_conflicts(known, self.scfg.min_separation_m,
-                                              [i for i, h in enumerate(self.homes) if h is not None])
+                                              [i for i, h in enumerate(homes) if h is not None])
                 for line in self.refused:
                     log.error("swarm refused: %s", line)
         return self.offsets is not None
@@ -208,7 +253,8 @@ class Swarm:
         if not np.isfinite(start).all() or float(np.linalg.norm(end - start)) <= s.transit_min_m:
             return
         room = flight.cfg.failsafe.fence_alt_max_m - TRANSIT_CEILING_M - max(-start[2], -end[2])
-        up = min(max(float(transit_layers_m(self.n, s.transit_layers, s.transit_layer_m)[i]), 0.0), max(room, 0.0))
+        layer = float(transit_layers_m(self.total, s.transit_layers, s.transit_layer_m)[self.vehicle(i)])
+        up = min(max(layer, 0.0), max(room, 0.0))
         duration = float(transit_duration_s(start[None], end[None], s.transit_speed_mps, s.transit_accel_mps2, up,
                                             self._climb_mps)[0])
         self.transit_from[i], self.transit_to[i], self.transit_up_m[i], self.transit_s[i] = start, end, up, duration
@@ -217,8 +263,8 @@ class Swarm:
         pipeline.restart_clock(st.tick_s + duration)
         pipeline.last_s = st.tick_s
         st.t_m = -duration
-        log.info("vehicle %d: transit of %.1f m to its slot, %.1f m up, %.1f s", i, np.linalg.norm(end - start), up,
-                 duration)
+        log.info("vehicle %d: transit of %.1f m to its slot, %.1f m up, %.1f s", self.vehicle(i),
+                 np.linalg.norm(end - start), up, duration)
 
     def _hold_transits(self, steps: list[tuple[SwarmVehicle, StepRecord]], table: MissionTable, pos: np.ndarray,
                        t_m: np.ndarray, dt: np.ndarray) -> None:
@@ -290,16 +336,55 @@ class Swarm:
         if (self.scfg.on_vehicle_failsafe != "land_all" or self.landing_all
                 or fs.reason in (FailsafeReason.SIGNAL, FailsafeReason.SWARM)):
             return
-        self.landing_all = f"vehicle {i}: {fs.label}"
-        log.warning("vehicle %d failsafe %s: landing all (swarm.on_vehicle_failsafe = land_all)", i, fs.label)
+        g = self.vehicle(i)
+        if self.board is not None and not self.board.claim_land_all(g, fs.label):
+            self.poll_board()   # another process's vehicle asked first: its land-all is the swarm's
+            return
+        self.land_all(g, fs.label)
+
+    def land_all(self, vehicle: int, label: str) -> None:
+        """Vehicle ``vehicle`` (index in the whole swarm) failed (``label``): every other vehicle lands."""
+        self.landing_all = f"vehicle {vehicle}: {label}"
+        log.warning("vehicle %d failsafe %s: landing all (swarm.on_vehicle_failsafe = land_all)", vehicle, label)
         for f in self.flights:
-            if f.index != i:
-                f.land_for_swarm(f"{fs.label}@{i}")
+            if f.vehicle != vehicle:
+                f.land_for_swarm(f"{label}@{vehicle}")
 
     def request_stop(self, name: str) -> None:
-        """Ctrl-C / SIGTERM: every vehicle lands (or holds, as ``failsafe.signal_action`` says)."""
-        for f in self.flights:
-            f.flight.request_stop(name)
+        """Ctrl-C / SIGTERM: every vehicle lands (or holds, as ``failsafe.signal_action`` says); a second one exits
+        at once. Decision: with a board a stop counts once whether it comes as the parent's forwarded signal or
+        as its stop request on the board (each process acts on the larger count of the two)."""
+        self._signals += 1
+        self._sync_stops(name)
+
+    def _sync_stops(self, name: str) -> None:
+        want = self._signals
+        if self.board is not None:
+            count, board_name = self.board.stops()
+            if count > want:
+                want, name = count, board_name
+        while self._stops_acted < want:
+            self._stops_acted += 1
+            for f in self.flights:
+                f.flight.request_stop(name)
+
+    def poll_board(self) -> None:
+        """The swarm-wide flags of the other processes (each clock period): their land-all lands ours, the
+        parent's stop request stops ours."""
+        board = self.board
+        if board is None:
+            return
+        if self.landing_all is None and (land := board.land_all()) is not None:
+            self.land_all(*land)
+        if board.stops()[0] > self._stops_acted:
+            self._sync_stops("")
+
+    def publish(self) -> None:
+        """This process's vehicles' rows on the board (after each tick): positions and velocities in the common
+        frame, flying, arrivals, clock speeds and dead times."""
+        if self.board is not None:
+            self.board.write_state(self.first, self.pos, self.vel, self.flying, self._rx_ns, self._speed,
+                                   self._dead_s)
 
     def controller_states(self) -> list[list[ControllerState]]:
         """Per axis, every vehicle's controller state after its last step (read once per batch step, for the logs)."""
@@ -320,6 +405,7 @@ class Swarm:
         if self.cfg.loop.clock == "wall":
             last: dict[int, Position | None] = {}
             async for deadline in wall_deadlines(period):
+                self.poll_board()
                 ticks: list[Tick] = []
                 for f in self.flights:
                     if f.ticking:
@@ -331,6 +417,7 @@ class Swarm:
         while True:
             speed = max((f.flight.vehicle.clock.speed for f in self.flights), default=1.0)
             await asyncio.sleep(period / speed)
+            self.poll_board()
             now = time.monotonic()
             quiet: list[Tick] = []
             for f in self.flights:
@@ -409,6 +496,7 @@ class Swarm:
                 for f, _ in self._pending:
                     f.flight.log_model()
             self._pending = []
+        self.publish()
         for f, st, sent, latency, phase in self._unlogged:
             recorder = f.flight.recorder
             assert recorder is not None
@@ -449,16 +537,40 @@ class Swarm:
         the last safe one, and a 4 x 4 swap jammed on it); off: ``u``."""
         if not self.scfg.avoidance:
             return u
-        step = avoid(pos, vel, ask, last, self.flying, self.avoidance, dead_time_s, age_s)
-        changed = step.adjusted & active
+        pic = self._picture
+        if pic is None:
+            step = avoid(pos, vel, ask, last, self.flying, self.avoidance, dead_time_s, age_s)
+            adjusted, unresolved, u_safe = step.adjusted, step.unresolved, step.u_safe
+        else:   # every vehicle of the swarm, the others' from the board (never active: flying neighbours)
+            w = self._widen
+            step = avoid(w(pos, pic.pos_ned_m), w(vel, pic.vel_ned_mps), w(ask), w(last), w(self.flying, pic.flying),
+                         self.avoidance, w(dead_time_s, pic.dead_time_s), w(age_s, self._foreign_age_s))
+            own = self._own
+            adjusted, unresolved, u_safe = step.adjusted[own], step.unresolved[own], step.u_safe[own]
+        changed = adjusted & active
         self._adjusted = changed
         if not changed.any():
             return u
         self.avoid_steps += int(changed.sum())
-        self.avoid_unresolved += int((step.unresolved & active).sum())
+        self.avoid_unresolved += int((unresolved & active).sum())
         out = u.copy()
-        out[changed] = step.u_safe[changed]
+        out[changed] = u_safe[changed]
         return out
+
+    def _widen(self, own: np.ndarray, others: np.ndarray | None = None) -> np.ndarray:
+        """This process's rows ``own`` (n, ...) in the whole swarm's array (total, ...), the other rows from
+        ``others`` (the board's; zeros when None)."""
+        full = np.zeros((self.total, *own.shape[1:]), own.dtype) if others is None else others.astype(own.dtype)
+        full[self._own] = own
+        return full
+
+    def _read_board(self) -> None:
+        """The board's picture for this batch step and the others' positions' ages now (s of their clocks; a
+        vehicle of another process counts as one of ours that does not step now, carried over its age)."""
+        if self.board is None:
+            return
+        pic = self._picture = self.board.read()
+        self._foreign_age_s = np.maximum(time.perf_counter_ns() - pic.rx_ns, 0) * 1e-9 * pic.speed
 
     def _ages_s(self) -> np.ndarray:
         """Each vehicle's newest position's age now (N,), s of its vehicle clock (wall age x the clock's speed)."""
@@ -521,6 +633,8 @@ class Swarm:
         self.vel[which] = vel[which]
         self.flying[which] = True
         age_s, dead_s = self._ages_s(), self.path.predictor.delay_s.max(axis=1)
+        self._dead_s = dead_s
+        self._read_board()
         u_safe = self.avoid(self.pos, self.vel, out.u, out.u_raw + out.u_ff, last, which, age_s, dead_s)
         if u_safe is not out.u:   # what is sent is what the path's predictor holds as in flight
             self.path.replace_sent(u_safe, which)
@@ -529,8 +643,15 @@ class Swarm:
         # 1.25 x min_separation_m held each other for good: eleven of a 50-vehicle crossing)
         resuming = self._braking & which
         guard_vel = np.where(resuming[:, None], u_safe, self.vel)
-        self._conflict, self._least = separations(self.pos, guard_vel, self.flying, self.scfg.min_separation_m,
-                                                  self.scfg.horizon_s, lead_s=age_s + dead_s)
+        if self._picture is None:
+            self._conflict, self._least = separations(self.pos, guard_vel, self.flying, self.scfg.min_separation_m,
+                                                      self.scfg.horizon_s, lead_s=age_s + dead_s)
+        else:
+            pic, w = self._picture, self._widen
+            conflict, least = separations(w(self.pos, pic.pos_ned_m), w(guard_vel, pic.vel_ned_mps),
+                                          w(self.flying, pic.flying), self.scfg.min_separation_m, self.scfg.horizon_s,
+                                          lead_s=w(age_s + dead_s, self._foreign_age_s + pic.dead_time_s))
+            self._conflict, self._least = conflict[self._own], least[self._own]
         self.min_separation_m = min(self.min_separation_m, float(self._least[idx].min()))
         guarded_now = self._conflict & which
         self.guard_steps += int(guarded_now.sum())
@@ -556,7 +677,9 @@ class SwarmVehicle:
     def __init__(self, cfg: AppConfig, link: VehicleLink, flight_log: FlightLog, swarm: Swarm, index: int) -> None:
         self.swarm = swarm
         self.index = index
-        self.arm_delay_s = self.land_delay_s = index * swarm.scfg.stagger_s
+        #: its index in the whole swarm (what the user sees; ``index`` is its row in this process's arrays)
+        self.vehicle = swarm.vehicle(index)
+        self.arm_delay_s = self.land_delay_s = self.vehicle * swarm.scfg.stagger_s
         self.stop_streams = swarm.scfg.stop_streams
         self.separation_holds = 0
         #: True while the swarm's clock ticks this vehicle (its flight's ticker runs)
@@ -610,7 +733,7 @@ class SwarmVehicle:
             home = await wait_for_home(self.flight.link, timeout / flight.vehicle.clock.speed)
         except TimeoutError as exc:
             raise FlightError(f"{exc} (swarm.home_timeout_s = {timeout:g} s)") from None
-        sw.homes[self.index] = home
+        sw.set_home(self.index, home)
         if not await flight.waits.wait_until(sw.frame_ready, timeout):
             raise FlightError(f"not every vehicle reported its home within swarm.home_timeout_s = {timeout:g} s")
         if sw.refused:
@@ -626,11 +749,12 @@ class SwarmVehicle:
         try:
             result = await self.flight.run()
         finally:
-            self.swarm.gone[self.index] = True
             self.swarm.flying[self.index] = False
+            self.swarm.set_home(self.index, None, gone=True)
+            self.swarm.publish()
         if result.exit_code != 0 and result.stop is not None:
             self.swarm.vehicle_failsafe(self.index, result.stop)
-        result.report = replace(result.report, swarm=SwarmPlace(self.index, self.flight.link.target_system,
+        result.report = replace(result.report, swarm=SwarmPlace(self.vehicle, self.flight.link.target_system,
                                                                 self.separation_holds,
                                                                 home_source=self.flight.vehicle.home_source))
         return result
@@ -653,7 +777,7 @@ class SwarmVehicle:
         sw, i, flight = self.swarm, self.index, self.flight
         if not sw._conflict[i]:
             if sw._braking[i]:
-                log.info("vehicle %d: separation clear, resuming", i)
+                log.info("vehicle %d: separation clear, resuming", self.vehicle)
                 sw._braking[i] = False
             return False
         if not sw._braking[i]:
@@ -661,7 +785,7 @@ class SwarmVehicle:
             self.separation_holds += 1
             sw.separation_holds += 1
             log.warning("vehicle %d: predicted separation under %.2f m (now %.2f m): braking and holding",
-                        i, sw.scfg.min_separation_m, sw._least[i])
+                        self.vehicle, sw.scfg.min_separation_m, sw._least[i])
         flight.path.hold(ZERO)
         sent, _ = flight.link.send_velocity_ned(ZERO)
         sw._unlogged.append((self, st, sent, None, Phase.SEPARATION))

@@ -14,12 +14,12 @@ import signal
 from collections.abc import Callable, Coroutine, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from esaf2c_offboard import metrics
-from esaf2c_offboard.config import AppConfig, ConfigError
+from esaf2c_offboard.config import AppConfig, ConfigError, SwarmConfig
 from esaf2c_offboard.extras import require
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.link.url import parse_url
@@ -27,7 +27,10 @@ from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.phases import Phase
 from esaf2c_offboard.report import FlightResult, SwarmReport
 from esaf2c_offboard.swarm.fleet import Swarm, SwarmVehicle
-from esaf2c_offboard.swarm.formation import swarm_exit
+from esaf2c_offboard.swarm.formation import SlotOutcome, swarm_exit
+
+if TYPE_CHECKING:
+    from esaf2c_offboard.swarm.board import SwarmBoard
 
 
 @dataclass
@@ -38,11 +41,49 @@ class SwarmResult:
     report: SwarmReport
     results: list[FlightResult]
     offsets_ned_m: list[tuple[float, float, float]]
+    #: this process's swarm's tally (None: merged from several processes')
+    tally: SwarmTally | None = None
 
     @property
     def summary(self) -> dict[str, Any]:
         """The swarm summary JSON's dict (:meth:`SwarmReport.as_dict`)."""
         return self.report.as_dict()
+
+
+@dataclass(frozen=True)
+class SwarmTally:
+    """What one process's swarm tells at its end, as plain data (a child process sends it to the parent): the
+    homes' conflicts it refused, each vehicle's slot outcome (``vehicle``: its index in the whole swarm), the least
+    separation (m; inf: never two flying), the holds, the guard's and the avoidance's vehicle steps, and the
+    land-all it flew (None: none)."""
+
+    refused: list[str]
+    outcomes: list[SlotOutcome]
+    min_separation_m: float
+    separation_holds: int
+    guard_steps: int
+    avoid_steps: int
+    avoid_unresolved: int
+    landing_all: str | None
+
+    @classmethod
+    def of(cls, swarm: Swarm) -> SwarmTally:
+        """The tally of ``swarm`` now (call it at the end)."""
+        outcomes = [replace(o, vehicle=swarm.vehicle(o.vehicle)) for o in swarm.tracker.outcomes()]
+        return cls(list(swarm.refused), outcomes, swarm.min_separation_m, swarm.separation_holds,
+                   swarm.guard_steps, swarm.avoid_steps, swarm.avoid_unresolved, swarm.landing_all)
+
+
+def check_swarm_config(cfg: AppConfig) -> None:
+    """What a swarm needs of the config beyond its own ranges; ConfigError naming the key."""
+    if cfg.link.backend == "mavsdk":
+        raise ConfigError("link.backend: a swarm flies over the pymavlink backend (HOME_POSITION gives its frame)")
+    if cfg.swarm.transit_min_m >= cfg.failsafe.max_error_m:   # a swarm's only: a single flight has no transit
+        raise ConfigError(f"swarm.transit_min_m: expected under failsafe.max_error_m = {cfg.failsafe.max_error_m:g} m "
+                          f"(a step that long trips the runaway check), got {cfg.swarm.transit_min_m:g}")
+    if cfg.swarm.transit_leash_m >= cfg.failsafe.max_error_m:
+        raise ConfigError(f"swarm.transit_leash_m: expected under failsafe.max_error_m = {cfg.failsafe.max_error_m:g} "
+                          f"m (a reference that far ahead trips the runaway check), got {cfg.swarm.transit_leash_m:g}")
 
 
 def swarm_urls(cfg: AppConfig, n: int) -> list[str]:
@@ -67,29 +108,26 @@ def swarm_urls(cfg: AppConfig, n: int) -> list[str]:
 async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[AppConfig], VehicleLink],
                     log_dir: str | None = None,
                     scenario: Callable[[Swarm], Coroutine[Any, Any, None]] | None = None,
-                    keep_samples: bool = False) -> SwarmResult:
+                    keep_samples: bool = False, first: int = 0, total: int | None = None,
+                    board: SwarmBoard | None = None, stamp: str | None = None) -> SwarmResult:
     """Fly every vehicle at once (links already reachable at ``urls``); Ctrl-C / SIGTERM land all.
 
     ``scenario(swarm)`` runs alongside once the links are open (tests, scripts); it is cancelled at the end.
     ``keep_samples``: each result keeps its steps (for the top view, :func:`plot_top_view`). Decision: off by
     default, as a single flight without ``--plot``: 50 vehicles at 100 Hz keep 5000 objects a second, which
     grow memory and Python's full garbage collections (28 ms pauses, in the swarm's latency) with the flight.
+    ``first``, ``total``, ``board``: these are vehicles ``first`` .. of a swarm of ``total`` flown by several
+    processes, sharing the ``board`` (:mod:`~esaf2c_offboard.swarm.processes`); ``stamp``: the CSVs' time stamp
+    (default now, UTC).
     """
     n = len(urls)
-    if cfg.link.backend == "mavsdk":
-        raise ConfigError("link.backend: a swarm flies over the pymavlink backend (HOME_POSITION gives its frame)")
-    if cfg.swarm.transit_min_m >= cfg.failsafe.max_error_m:   # a swarm's only: a single flight has no transit
-        raise ConfigError(f"swarm.transit_min_m: expected under failsafe.max_error_m = {cfg.failsafe.max_error_m:g} m "
-                          f"(a step that long trips the runaway check), got {cfg.swarm.transit_min_m:g}")
-    if cfg.swarm.transit_leash_m >= cfg.failsafe.max_error_m:
-        raise ConfigError(f"swarm.transit_leash_m: expected under failsafe.max_error_m = {cfg.failsafe.max_error_m:g} "
-                          f"m (a reference that far ahead trips the runaway check), got {cfg.swarm.transit_leash_m:g}")
-    swarm = Swarm(cfg, n)
-    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+    check_swarm_config(cfg)
+    swarm = Swarm(cfg, n, first, total, board)
+    stamp = stamp or dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
     # one link.vehicle_address would pin every vehicle's link to one vehicle: each link locks onto its own
     links = [make_link(replace(cfg, link=replace(cfg.link, url=u, vehicle_address=""))) for u in urls]
     for i, link in enumerate(links):
-        path = Path(log_dir) / f"flight-{stamp}-{cfg.controller.name}-v{i}.csv" if log_dir else None
+        path = Path(log_dir) / f"flight-{stamp}-{cfg.controller.name}-v{first + i}.csv" if log_dir else None
         SwarmVehicle(cfg, link, FlightLog(path, cfg.log.flush_s, keep_samples=keep_samples), swarm, i)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -126,40 +164,52 @@ async def fly_swarm(cfg: AppConfig, urls: Sequence[str], make_link: Callable[[Ap
             reached=o.reached, time_to_slot_s=o.time_to_slot_s,
             slot_distance_m=o.distance_m if math.isfinite(o.distance_m) else None, held_s=o.held_s,
             avoiding_s=o.avoiding_s, guard_steps=o.guard_steps, avoid_steps=o.avoid_steps))
-    report = swarm_report(swarm, results)
-    return SwarmResult(0 if report.exit == "ok" else 1, report, results, offsets)
+    tally = SwarmTally.of(swarm)
+    report = swarm_report([tally], results, cfg.swarm)
+    return SwarmResult(0 if report.exit == "ok" else 1, report, results, offsets, tally)
 
 
-def swarm_exit_reason(swarm: Swarm, results: Sequence[FlightResult]) -> str:
+def swarm_exit_reason(tallies: Sequence[SwarmTally], results: Sequence[FlightResult], max_hold_s: float) -> str:
     """Why the swarm failed, or "ok": the homes' conflicts when it refused to fly, else each failed flight's
     reason, then each vehicle that flew to the end but failed its slot (:func:`swarm_exit`: not reached, or braked
-    over ``swarm.max_hold_s``). Decision: a vehicle is named once, by its flight's failure when it has one."""
-    if swarm.refused:
-        return "refused: " + "; ".join(swarm.refused)
+    over ``swarm.max_hold_s``). ``results``: every vehicle's, in the swarm's order; ``tallies``: each process's
+    (one for a swarm of one process). Decision: a vehicle is named once, by its flight's failure when it has one;
+    the processes refuse the same conflicts (the same homes), so the first that refused says them."""
+    for t in tallies:
+        if t.refused:
+            return "refused: " + "; ".join(t.refused)
     bad = [f"vehicle {i}: {r.exit_reason}" for i, r in enumerate(results) if r.exit_code != 0]
     failed = {i for i, r in enumerate(results) if r.exit_code != 0}
-    code, slots = swarm_exit([o for o in swarm.tracker.outcomes() if o.vehicle not in failed], swarm.scfg.max_hold_s)
+    outcomes = sorted((o for t in tallies for o in t.outcomes if o.vehicle not in failed), key=lambda o: o.vehicle)
+    code, slots = swarm_exit(outcomes, max_hold_s)
     if code != 0:
         bad.append(slots)
     return "; ".join(bad) if bad else "ok"
 
 
-def swarm_report(swarm: Swarm, results: Sequence[FlightResult]) -> SwarmReport:
-    """The swarm's report: each vehicle's, the least separation seen, the pooled loop rate and latency, the guard's
-    and the avoidance's activity, how it ended (:func:`swarm_exit_reason`)."""
+def swarm_report(tallies: Sequence[SwarmTally], results: Sequence[FlightResult], scfg: SwarmConfig,
+                 landing_all: str | None = None) -> SwarmReport:
+    """The swarm's report: each vehicle's (``results``, in the swarm's order), the least separation seen (the least
+    of the processes' ``tallies``), the pooled loop rate (the mean per vehicle) and latency (every vehicle's steps),
+    the guard's and the avoidance's activity (summed), how it ended (:func:`swarm_exit_reason`); ``landing_all``:
+    the swarm's land-all (default the first process's that flew one)."""
     lat = metrics.LogHistogram()   # pooled over the vehicles' steps
     for r in results:
         lat.merge(r.latency_us)
     rates = [r.report.loop_rate_hz for r in results if r.report.loop_rate_hz]
+    least = min((t.min_separation_m for t in tallies), default=math.inf)
+    if landing_all is None:
+        landing_all = next((t.landing_all for t in tallies if t.landing_all), None)
     return SwarmReport(
         vehicles=[r.report for r in results],
-        min_separation_m=swarm.min_separation_m if math.isfinite(swarm.min_separation_m) else None,
-        min_separation_limit_m=swarm.scfg.min_separation_m, separation_holds=swarm.separation_holds,
-        landed=all(r.landed for r in results), exit=swarm_exit_reason(swarm, results),
-        landing_all=swarm.landing_all, loop_rate_hz=float(np.mean(rates)) if rates else None,
+        min_separation_m=least if math.isfinite(least) else None,
+        min_separation_limit_m=scfg.min_separation_m, separation_holds=sum(t.separation_holds for t in tallies),
+        landed=all(r.landed for r in results), exit=swarm_exit_reason(tallies, results, scfg.max_hold_s),
+        landing_all=landing_all, loop_rate_hz=float(np.mean(rates)) if rates else None,
         missed_deadlines=sum(r.report.missed_deadlines for r in results),
-        latency_us={"p50": lat.percentile(50), "p99": lat.percentile(99)}, guard_steps=swarm.guard_steps,
-        avoid_steps=swarm.avoid_steps, avoid_unresolved=swarm.avoid_unresolved)
+        latency_us={"p50": lat.percentile(50), "p99": lat.percentile(99)},
+        guard_steps=sum(t.guard_steps for t in tallies), avoid_steps=sum(t.avoid_steps for t in tallies),
+        avoid_unresolved=sum(t.avoid_unresolved for t in tallies))
 
 
 def format_swarm_summary(summary: dict[str, Any]) -> str:

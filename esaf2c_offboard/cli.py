@@ -84,6 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicles", type=int, metavar="N",
                    help="fly N vehicles from this process (swarm.vehicles): --url names vehicle 0, the others are on "
                         "the next ports (swarm.port_step); with --sitl a swarm SITL of N (docs/swarm.md)")
+    p.add_argument("--processes", type=int, metavar="K",
+                   help="fly the N vehicles from K app processes (swarm.processes; 0 = one per core; default 1 = "
+                        "this one); with --sitl the SITL stays one process (docs/swarm.md, Processes)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 
@@ -221,6 +224,12 @@ async def fly_many(cfg: AppConfig, args: argparse.Namespace, n: int) -> SwarmRes
         log.info("starting the swarm simulator: %s", " ".join(cmd[1:]))
         child = await asyncio.create_subprocess_exec(*cmd, stdin=asyncio.subprocess.DEVNULL, start_new_session=True)
     try:
+        if cfg.swarm.processes != 1:   # only then the processes' module: one process's swarm never loads it
+            from esaf2c_offboard.swarm.processes import fly_processes, process_count
+
+            if process_count(cfg.swarm.processes, n) > 1:
+                return await fly_processes(cfg, swarm_urls(cfg, n), make_link, cfg.log.dir or None,
+                                           cfg.swarm.processes, keep_samples=bool(args.plot))
         return await fly_swarm(cfg, swarm_urls(cfg, n), make_link, cfg.log.dir or None,
                                keep_samples=bool(args.plot))
     finally:
@@ -249,6 +258,8 @@ def resolve_config(args: argparse.Namespace) -> AppConfig:
         overrides.append(f'link.backend="{args.backend}"')
     if args.event_loop:
         overrides.append(f'loop.event_loop="{args.event_loop}"')
+    if args.processes is not None:
+        overrides.append(f"swarm.processes={args.processes}")
     if args.sitl:
         overrides.append('link.url="udpin://127.0.0.1:0"' if args.backend != "mavsdk"
                          else f'link.url="udpin://127.0.0.1:{_free_udp_port()}"')

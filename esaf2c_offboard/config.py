@@ -259,6 +259,13 @@ class SwarmConfig:
                            "first new position for the others'")
     gather_quiet_s: float = _opt(0.0005, 0.0, 0.1, doc="and no longer than this after the last one (wall s at real "
                                  "time): a burst is one step, positions at their own times barely wait")
+    processes: int = _opt(1, 0, 256, doc="app processes flying the swarm (docs/swarm.md, Processes): 1 = this one; "
+                          "K = K contiguous groups of vehicles, one process each, sharing one picture of all; "
+                          "0 = one per core (os.cpu_count()); never more than the vehicles")
+    process_start_s: float = _opt(30.0, 1.0, 600.0, doc="processes > 1: a child process's start (spawn, imports, "
+                                  "links open) is waited for this long, wall s")
+    process_margin_s: float = _opt(60.0, 1.0, 3600.0, doc="processes > 1: the children's results are waited for the "
+                                   "flight's own bounds plus this, wall s")
 
 
 @dataclass(frozen=True)

@@ -211,3 +211,20 @@ def test_ctrl_c_to_the_parent_lands_the_vehicles_of_every_process(sitl_swarm) ->
     assert result.exit_code == 1
     assert all(v["exit"] == "signal:SIGINT" and v["landed"] for v in s["vehicles"]), [v["exit"] for v in s["vehicles"]]
     assert all(swarm.state(i).landed and not swarm.state(i).armed for i in range(2))
+
+
+def test_processes_is_a_flag_and_a_checked_key_and_one_process_never_loads_the_board() -> None:
+    import subprocess
+    import sys
+
+    from esaf2c_offboard.cli import build_parser, resolve_config
+    from esaf2c_offboard.config import ConfigError
+
+    assert resolve_config(build_parser().parse_args(["--processes", "0"])).swarm.processes == 0
+    assert load_config(None).swarm.processes == 1
+    with pytest.raises(ConfigError, match="swarm.processes"):
+        load_config(None, ["swarm.processes=-1"])
+    code = ("import sys, esaf2c_offboard.cli, esaf2c_offboard.swarm.run\n"
+            "assert not {'esaf2c_offboard.swarm.processes', 'esaf2c_offboard.swarm.board', 'multiprocessing'}"
+            " & set(sys.modules), sorted(m for m in sys.modules if 'multiprocessing' in m or 'board' in m)\n")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

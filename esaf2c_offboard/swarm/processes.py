@@ -44,6 +44,7 @@ from esaf2c_offboard.mission import Mission
 from esaf2c_offboard.report import FlightReport, FlightResult, SwarmPlace
 from esaf2c_offboard.swarm.board import SwarmBoard
 from esaf2c_offboard.swarm.fleet import Swarm
+from esaf2c_offboard.swarm.formation import formation_slots
 from esaf2c_offboard.swarm.run import SwarmResult, SwarmTally, check_swarm_config, fly_swarm, swarm_report
 
 log = logging.getLogger(__name__)
@@ -164,6 +165,7 @@ async def fly_processes(cfg: AppConfig, urls: Sequence[str], make_link: Callable
     ``scenario(shards)`` runs alongside once every child has opened its links (tests); cancelled at the end."""
     check_swarm_config(cfg)
     n = len(urls)
+    formation_slots(cfg.swarm, n)   # a ValueError here, as one process's swarm raises it, not in every child
     groups = process_groups(n, process_count(processes, n))
     ctx = multiprocessing.get_context("spawn")
     lock = ctx.Lock()

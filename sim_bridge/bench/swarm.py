@@ -7,6 +7,8 @@ N``, real time, LOCAL_POSITION_NED at 100 Hz), loop on each vehicle's clock at 1
 - ``swarm_vehicles_100hz``: the largest N of :data:`SIZES` at which every vehicle exits ok with under
   1 % missed deadlines and at least 99 control steps per wall second (so a SITL that fell behind real time
   does not pass for a held loop); the search stops at the first N that fails (target >= 100).
+- ``swarm_vehicles_100hz_processes``: the same ladder with ``swarm.processes = 0`` (the app in one process per
+  core, :mod:`esaf2c_offboard.swarm.processes`; the SITL child stays one process on the same cores).
 - ``swarm_latency_p99_us``: the p99 over all vehicles of LOCAL_POSITION_NED received to setpoint sent, N = 50
   (target <= 3000): the median of :data:`LATENCY_RUNS` flights' p99s. Decision: one 12 s flight's p99 rests on
   its worst 600 steps, and back-to-back flights of the same code here gave 3.5 to 5.6 ms (once 10 ms, a stall
@@ -44,8 +46,8 @@ from esaf2c_offboard import eventloop
 if TYPE_CHECKING:
     from esaf2c_offboard.config import AppConfig
 
-FIGURES = ("swarm_vehicles_100hz", "swarm_latency_p99_us", "swarm_step_cpu_us", "swarm_batch_size",
-           "swarm_echo_p50_us", "swarm_echo_p99_us", "swarm_burst_p50_us", "swarm_burst_p99_us")
+FIGURES = ("swarm_vehicles_100hz", "swarm_vehicles_100hz_processes", "swarm_latency_p99_us", "swarm_step_cpu_us",
+           "swarm_batch_size", "swarm_echo_p50_us", "swarm_echo_p99_us", "swarm_burst_p50_us", "swarm_burst_p99_us")
 SIZES = (10, 25, 50, 100, 200)
 LATENCY_N = 50
 #: flights at N = LATENCY_N whose p99 latencies' median is ``swarm_latency_p99_us``
@@ -126,7 +128,9 @@ def echo_floor_us(n: int, hold_s: float) -> dict[str, float]:
 
 def fly_swarm_once(n: int, hold_s: float, overrides: Sequence[str] = ()) -> dict[str, Any]:
     """Fly ``n`` vehicles against a swarm SITL child for ``hold_s`` of hover (config ``overrides`` as
-    :func:`swarm_sitl`); the swarm summary plus wall rates."""
+    :func:`swarm_sitl`); the swarm summary plus wall rates. With ``swarm.processes`` other than 1 among the
+    overrides, the app's processes fly it (:func:`~esaf2c_offboard.swarm.processes.fly_processes`): no steady CPU
+    figures then, and ``sitl_cpu_share`` counts the app's child processes too."""
     from esaf2c_offboard.cli import make_link
     from esaf2c_offboard.swarm.run import fly_swarm, swarm_urls
 
@@ -148,8 +152,13 @@ def fly_swarm_once(n: int, hold_s: float, overrides: Sequence[str] = ()) -> dict
     cpu0, wall0 = time.process_time(), time.monotonic()
     child0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     with swarm_sitl(n, hold_s, overrides) as cfg:
-        result = eventloop.run(fly_swarm(cfg, swarm_urls(cfg, n), make_link, scenario=measure),
-                               eventloop.for_vehicles(cfg.loop.event_loop, n))
+        if cfg.swarm.processes != 1:
+            from esaf2c_offboard.swarm.processes import fly_processes
+
+            flight = fly_processes(cfg, swarm_urls(cfg, n), make_link, processes=cfg.swarm.processes)
+        else:
+            flight = fly_swarm(cfg, swarm_urls(cfg, n), make_link, scenario=measure)
+        result = eventloop.run(flight, eventloop.for_vehicles(cfg.loop.event_loop, n))
     s = result.summary
     s["cpu_s"] = time.process_time() - cpu0
     used = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -166,25 +175,33 @@ def held(s: dict[str, Any]) -> bool:
                for v, w in zip(s["vehicles"], s["wall_rate_hz"]))
 
 
-def suite(quick: bool) -> dict[str, float]:
-    """The swarm figures (see the module docstring)."""
-    hold_s = 4.0 if quick else 10.0
-    out: dict[str, float] = {}
+def vehicles_held(hold_s: float, overrides: Sequence[str] = (),
+                  at_latency_n: list[dict[str, Any]] | None = None) -> int:
+    """The largest N of :data:`SIZES` whose flight :func:`held` (the ladder stops at the first that fails; 0: none);
+    the flight at N = LATENCY_N is appended to ``at_latency_n``."""
     best = 0
-    at_latency_n: list[dict[str, Any]] = []
     for n in SIZES:
         t0 = time.monotonic()
-        s = fly_swarm_once(n, hold_s)
+        s = fly_swarm_once(n, hold_s, overrides)
         worst = max((v["missed_deadlines"] / max(v["steps"], 1) for v in s["vehicles"]), default=1.0)
-        log.info("swarm of %d: exit %s, worst missed %.2f %%, least wall rate %.1f Hz, p99 %s us (%.0f s)", n,
-                 s["exit"], 100 * worst, min(s["wall_rate_hz"], default=0.0), s["latency_us"]["p99"],
-                 time.monotonic() - t0)
-        if n == LATENCY_N:
+        log.info("swarm of %d (%s): exit %s, worst missed %.2f %%, least wall rate %.1f Hz, p99 %s us (%.0f s)", n,
+                 " ".join(overrides) or "one process", s["exit"], 100 * worst, min(s["wall_rate_hz"], default=0.0),
+                 s["latency_us"]["p99"], time.monotonic() - t0)
+        if n == LATENCY_N and at_latency_n is not None:
             at_latency_n.append(s)
         if not held(s):
             break
         best = n
-    out["swarm_vehicles_100hz"] = float(best)
+    return best
+
+
+def suite(quick: bool) -> dict[str, float]:
+    """The swarm figures (see the module docstring)."""
+    hold_s = 4.0 if quick else 10.0
+    out: dict[str, float] = {}
+    at_latency_n: list[dict[str, Any]] = []
+    out["swarm_vehicles_100hz"] = float(vehicles_held(hold_s, at_latency_n=at_latency_n))
+    out["swarm_vehicles_100hz_processes"] = float(vehicles_held(hold_s, ["swarm.processes=0"]))
     while len(at_latency_n) < LATENCY_RUNS:
         at_latency_n.append(fly_swarm_once(LATENCY_N, hold_s))
     _at_latency_n(at_latency_n, out)
@@ -210,7 +227,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--vehicles", type=int, default=LATENCY_N)
     parser.add_argument("--hold", type=float, default=8.0, help="hover, s")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an app config override")
+    parser.add_argument("--ladder", action="store_true",
+                        help="the ladder of swarm_vehicles_100hz instead (with the --set overrides, e.g. "
+                             "swarm.processes=0): prints the largest N held")
     args = parser.parse_args(argv)
+    if args.ladder:
+        print(json.dumps({"vehicles_100hz": vehicles_held(args.hold, args.set), "overrides": args.set}))
+        return 0
     s = fly_swarm_once(args.vehicles, args.hold, args.set)
     vehicles = s["vehicles"]
     print(json.dumps({"exit": s["exit"], "latency_us": s["latency_us"], "step_cpu_us": s["steady"].get("cpu_us"),

@@ -237,3 +237,20 @@ def test_a_vehicle_pushed_aside_stays_within_the_leash_of_its_reference_and_reac
     assert error <= 1.0 + 1e-9
     np.testing.assert_allclose(end, [12.0, 0.0, -1.0], atol=0.02)
     assert fly_leashed(None, pushed_s=(6.0, 10.0), push_mps=(0.0, 1.5, 0.0))[0] > 1.5
+
+
+def test_solving_some_vehicles_among_all_gives_their_setpoints_of_all_solved() -> None:
+    # what one process of a swarm flown by several solves: its own vehicles, the others' only as neighbours
+    rng = np.random.default_rng(3)
+    n = 24
+    pos = np.column_stack((rng.uniform(-6.0, 6.0, (n, 2)), np.full(n, -1.0)))
+    vel = rng.uniform(-1.0, 1.0, (n, 3)) * np.array([1.0, 1.0, 0.0])
+    ask = -pos * np.array([0.5, 0.5, 0.0])
+    active = np.ones(n, dtype=bool)
+    every = avoid(pos, vel, ask, vel, active, SETTINGS, 0.02, 0.01)
+    mine = np.zeros(n, dtype=bool)
+    mine[:10] = True
+    some = avoid(pos, vel, ask, vel, active, SETTINGS, 0.02, 0.01, solve=mine)
+    assert every.adjusted[:10].any()
+    np.testing.assert_allclose(some.u_safe[mine], every.u_safe[mine], atol=1e-9)
+    assert (some.adjusted[mine] == every.adjusted[mine]).all() and not some.adjusted[~mine].any()

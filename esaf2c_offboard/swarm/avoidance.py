@@ -94,7 +94,7 @@ class AvoidanceStep:
 
 def avoid(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, u_raw_ned_mps: np.ndarray, last_ned_mps: np.ndarray,
           active: np.ndarray, settings: AvoidanceSettings, dead_time_s: np.ndarray | float = 0.0,
-          age_s: np.ndarray | float = 0.0) -> AvoidanceStep:
+          age_s: np.ndarray | float = 0.0, solve: np.ndarray | None = None) -> AvoidanceStep:
     """The setpoints (N, 3) of one batch step: each ``active`` (N,) vehicle's velocity closest to what its controller
     asked for (``u_raw_ned_mps``, within the limits) that keeps clear of its neighbours, slewed from the setpoints
     sent last (``last_ned_mps``) and within the limits; a vehicle not adjusted gets exactly the control path's
@@ -103,7 +103,12 @@ def avoid(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, u_raw_ned_mps: np.ndar
     ``pos_ned_m``/``vel_ned_mps`` (N, 3): measured, ``age_s`` (one, or (N,)) old; ``dead_time_s`` (one, or (N,)):
     from a setpoint computed to its effect (the path's estimate). The preferred velocity is the controller's
     ask, not the path's slewed setpoint: a slewed one stays near the last safe velocity, and a swap of a 4 x 4
-    grid jammed on it."""
+    grid jammed on it.
+
+    ``solve`` (N,): the active vehicles whose setpoints are solved (default all); the other active ones are their
+    neighbours only, and are never adjusted. Decision: a process of a swarm flown by several solves its own
+    vehicles among all (each vehicle's result is the one of all solved, to rounding: its planes depend on the
+    positions and velocities alone), so the swarm's work is not done once per process."""
     s = settings
     raw = np.asarray(u_raw_ned_mps, dtype=float)
     ask = np.where(np.isfinite(raw), raw, last_ned_mps)
@@ -116,16 +121,21 @@ def avoid(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, u_raw_ned_mps: np.ndar
     idx = np.flatnonzero(active)
     if len(idx) < 2:
         return AvoidanceStep(u, adjusted, unresolved)
+    some = None if solve is None else np.flatnonzero(np.asarray(solve)[idx])   # rows of idx solved (None: all)
+    if some is not None and not len(some):
+        return AvoidanceStep(u, adjusted, unresolved)
+    sel: slice | np.ndarray = slice(None) if some is None else some
     tau = (np.broadcast_to(np.asarray(dead_time_s, dtype=float), (n,))
            + np.broadcast_to(np.asarray(age_s, dtype=float), (n,)))[idx]
     v = vel_ned_mps[idx]
     p = pos_ned_m[idx] + v * tau[:, None]
-    nb, d2 = _neighbours(p, min(s.neighbours, len(idx) - 1))
+    nb, d2 = _neighbours(p, min(s.neighbours, len(idx) - 1), some)
     grow = 0.5 * s.max_accel_mps2 * tau * tau
-    radius = s.radius_m + s.margin_m + grow[:, None] + grow[nb]
+    radius = s.radius_m + s.margin_m + grow[sel, None] + grow[nb]
     valid = d2 < (radius + 2.0 * s.horizon_s * s.top_speed_mps) ** 2   # the others cannot meet it within the horizon
-    normal, point = _orca_planes(p, v, nb, radius, s, idx)
+    normal, point = _orca_planes(p, v, sel, nb, radius, s, idx)
     bound = np.where(valid, np.einsum("mkc,mkc->mk", normal, point), -np.inf)
+    idx = idx[sel]
     pref = pref[idx]
     hit = (np.einsum("mkc,mc->mk", normal, pref) < bound - _EPS).any(axis=1)
     if not hit.any():
@@ -150,26 +160,33 @@ def avoid(pos_ned_m: np.ndarray, vel_ned_mps: np.ndarray, u_raw_ned_mps: np.ndar
     return AvoidanceStep(u, adjusted, unresolved)
 
 
-def _neighbours(p: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def _neighbours(p: np.ndarray, k: int, sel: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Each row's k nearest other rows (M, k) and their squared distances (M, k; m^2), from the Gram matrix
-    about the mean (as :func:`~.formation.separations`)."""
+    about the mean (as :func:`~.formation.separations`); with ``sel`` (S,) those of the rows ``sel`` only (S, k)."""
     q = p - p.mean(axis=0)
-    g = q @ q.T
-    sq = g.diagonal()
-    d2 = sq[:, None] + sq[None, :] - 2.0 * g
-    np.fill_diagonal(d2, np.inf)
+    if sel is None:
+        g = q @ q.T
+        sq = g.diagonal()
+        d2 = sq[:, None] + sq[None, :] - 2.0 * g
+        np.fill_diagonal(d2, np.inf)
+    else:
+        g = q[sel] @ q.T
+        sq = np.einsum("ij,ij->i", q, q)
+        d2 = sq[sel, None] + sq[None, :] - 2.0 * g
+        d2[np.arange(len(sel)), sel] = np.inf
     nb = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < len(p) - 1 else np.argsort(d2, axis=1)[:, :k]
     return nb, np.take_along_axis(d2, nb, axis=1)
 
 
-def _orca_planes(p: np.ndarray, v: np.ndarray, nb: np.ndarray, radius: np.ndarray, s: AvoidanceSettings,
-                 ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _orca_planes(p: np.ndarray, v: np.ndarray, sel: slice | np.ndarray, nb: np.ndarray, radius: np.ndarray,
+                 s: AvoidanceSettings, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The ORCA half-space of each vehicle and neighbour, {x: (x - point) . normal >= 0}: unit normals and points
     (M, K, 3). RVO2-3D's three cases (inside the cut-off sphere's cap, on the cone, already closer than the
     radius: resolve within one period), each vehicle taking half the change (the module docstring's normals
-    where the geometry leaves them undefined). ``ids``: the vehicles' indices, for the coincident rule."""
-    rel_p = p[nb] - p[:, None, :]
-    rel_v = v[:, None, :] - v[nb]
+    where the geometry leaves them undefined). Of the rows ``sel`` of ``p``, ``v`` (M, 3), against their neighbours
+    ``nb`` (rows of ``p``). ``ids``: the vehicles' indices (M,), for the coincident rule."""
+    rel_p = p[nb] - p[sel][:, None, :]
+    rel_v = v[sel][:, None, :] - v[nb]
     r2 = radius * radius
     d2 = np.einsum("mkc,mkc->mk", rel_p, rel_p)
     inv_h = 1.0 / s.horizon_s
@@ -191,10 +208,10 @@ def _orca_planes(p: np.ndarray, v: np.ndarray, nb: np.ndarray, radius: np.ndarra
     normal = w / np.maximum(w_len, _EPS)[..., None]
     undefined = w_len < 1e-6
     if undefined.any():
-        normal[undefined] = _fallback_normal(rel_p, ids[:, None] < ids[nb])[undefined]
+        normal[undefined] = _fallback_normal(rel_p, ids[sel][:, None] < ids[nb])[undefined]
         w_len = np.where(undefined, 0.0, w_len)
     change = (radius * scale - w_len)[..., None] * normal
-    return normal, v[:, None, :] + 0.5 * change
+    return normal, v[sel][:, None, :] + 0.5 * change
 
 
 def _fallback_normal(rel_p: np.ndarray, lower: np.ndarray) -> np.ndarray:

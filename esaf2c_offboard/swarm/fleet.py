@@ -544,7 +544,8 @@ class Swarm:
         else:   # every vehicle of the swarm, the others' from the board (never active: flying neighbours)
             w = self._widen
             step = avoid(w(pos, pic.pos_ned_m), w(vel, pic.vel_ned_mps), w(ask), w(last), w(self.flying, pic.flying),
-                         self.avoidance, w(dead_time_s, pic.dead_time_s), w(age_s, self._foreign_age_s))
+                         self.avoidance, w(dead_time_s, pic.dead_time_s), w(age_s, self._foreign_age_s),
+                         solve=w(active & self.flying))
             own = self._own
             adjusted, unresolved, u_safe = step.adjusted[own], step.unresolved[own], step.u_safe[own]
         changed = adjusted & active

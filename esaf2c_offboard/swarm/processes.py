@@ -9,8 +9,10 @@ avoidance and the separation guard see every vehicle of the swarm. The parent on
 
 - a vehicle's failsafe under ``swarm.on_vehicle_failsafe = "land_all"`` lands the vehicles of every process (the
   board's flag, polled by each process's swarm clock);
-- Ctrl-C / SIGTERM to the parent is forwarded to every child (each lands its vehicles, as one process does);
-  the children run in their own sessions, so a terminal's Ctrl-C reaches them once, through the parent;
+- Ctrl-C / SIGTERM to the parent is forwarded to every child and written on the board (each lands its vehicles,
+  as one process does; the two count once). Decisions: the signal forwarded is the one received, so each
+  vehicle's exit names it (``signal:SIGINT``) as in one process; the children run in their own sessions, so a
+  terminal's Ctrl-C reaches them once, through the parent;
 - a child that ends without a result loses its vehicles: the parent marks them gone on the board and lands the
   others (land-all, ``process_lost``), and the swarm exits 1 naming those vehicles and the process;
 - every wait is bounded: a child's start by ``swarm.process_start_s``, the results by the flight's own bounds
@@ -127,6 +129,8 @@ def _shard_main(conn: Connection, cfg: AppConfig, urls: list[str], make_link: Ca
     """A child process: fly vehicles ``first`` .. of ``urls`` as the swarm of one process on the board
     ``board_name``; send ("started",) once its links are open, then ("outcome", :class:`ShardOutcome`)."""
     os.setsid()   # a terminal's Ctrl-C reaches the parent alone, which forwards it once
+    for sig in (signal.SIGINT, signal.SIGTERM):   # until the swarm's own handlers: its clock reads the board's stop
+        signal.signal(sig, signal.SIG_IGN)
     logging.basicConfig(level=level, format=f"%(asctime)s %(levelname)s %(name)s[{first}]: %(message)s",
                         datefmt="%H:%M:%S")
     board = SwarmBoard.attach(board_name, total, lock)
@@ -257,15 +261,16 @@ def _read(s: Shard, board: SwarmBoard) -> None:
 
 
 def _lose(s: Shard, board: SwarmBoard, why: str) -> None:
-    """Child ``s`` is lost: its vehicles are gone on the board (the frame no longer waits for them), the others
-    land."""
+    """Child ``s`` is lost: the others land and, once it is no longer running (its rows have no other writer), its
+    vehicles are gone on the board (the frame no longer waits for them)."""
     s.lost = f"process {s.number} (vehicles {s.vehicles.start}-{s.vehicles.stop - 1}) lost: {why}"
     log.error("%s: landing the others", s.lost)
+    board.claim_land_all(s.vehicles.start, LOST)
     if s.process.is_alive():   # one that missed its bound: it lands its own vehicles, if it still can
         s.process.terminate()
+        return
     for i in s.vehicles:
         board.write_home(i, None, gone=True)
-    board.claim_land_all(s.vehicles.start, LOST)
 
 
 async def _stop_all(shards: list[Shard], land_wait_s: float) -> None:

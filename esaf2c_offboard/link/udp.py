@@ -9,12 +9,12 @@ reads the socket itself (``loop.add_reader``: asyncio's selector loops and uvloo
   into ``time.perf_counter_ns()``'s clock (the one the send is stamped on) with the offset of the two clocks
   read as it is read. So the app's latency runs from the datagram's arrival at this host to its setpoint's
   ``sendto``, its queueing included. Elsewhere (no such option) the stamp is the time it is read, as before.
-- A wake reads on while the datagram it read had waited in the queue (a backlog: the loop was busy, a fast
-  SITL's stream) and stops at one that had not, without the ``recvmsg`` that finds the queue empty: uvloop's
-  transport reads until that one on every wake, asyncio's reads one datagram a wake (a backlog then drains at
-  one datagram a pass of the loop). A swarm's burst is one datagram on each of its sockets, which one
-  ``epoll_wait`` reports together: reading each until empty made 2.7 ``recvmsg`` per vehicle step of a swarm of
-  10 instead of 1.4. Without kernel stamps a wake reads until the queue is empty.
+- A wake reads on while the datagram it read had waited in the queue over :data:`WAITED_NS` (a backlog: the
+  loop was held, a fast SITL's stream) and stops at one that had not, without the ``recvmsg`` that finds the
+  queue empty: uvloop's transport reads until that one on every wake, asyncio's reads one datagram a wake (a
+  backlog then drains at one datagram a pass of the loop). A swarm's burst is one datagram on each of its
+  sockets, which one ``epoll_wait`` reports together: reading each until empty made 2.7 ``recvmsg`` per vehicle
+  step of a swarm of 10 instead of 1.4. Without kernel stamps a wake reads until the queue is empty.
 
 Decisions: a kernel stamp later than its read, or older than :data:`MAX_STAMP_AGE_NS` (the realtime clock was
 stepped between the two reads), is replaced by the time it was read. A send that finds the socket's buffer full is
@@ -45,8 +45,9 @@ _GENERIC_ABI = ("x86_64", "i686", "i386", "aarch64", "armv7l", "armv6l", "armv8l
 _TIMESPEC = struct.Struct("@qq")
 #: the most datagrams one wake reads before the loop runs anything else
 MAX_PER_WAKE = 64
-#: a datagram read this soon after it arrived (ns) leaves no backlog behind it: the wake stops there
-WAITED_NS = 200_000
+#: a datagram read this soon after it arrived (ns) leaves no backlog behind it: the wake stops there (over a
+#: swarm's burst, whose last datagrams wait for the loop to read the others': 50 x 25 us at N = 50)
+WAITED_NS = 2_000_000
 #: a kernel stamp older than this when read (ns) is taken as a clock step, not as queueing
 MAX_STAMP_AGE_NS = 1_000_000_000
 #: the largest datagram read (MAVLink 2's largest frame is 280 bytes; more is never a single frame)

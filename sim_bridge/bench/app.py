@@ -13,6 +13,9 @@ work, the plant does not matter here), ACKs commands and disarms on LAND.
   installed). Each datagram's arrival is the kernel's stamp where it gives one (``link.kernel_stamps``, Linux:
   the figure includes the wait in the socket's queue); ``app_latency_p50_us_read`` / ``_p99_us_read`` the same
   flight stamped when the app reads the datagram, as before kernel stamps (and as v0.1 measured).
+  ``app_echo_p50_us`` / ``_p99_us``: the floor under them, one vehicle of a swarm SITL child whose every position
+  the app's link answers at once with a zero setpoint, nothing computed (``sim_bridge.bench.swarm.echo_floor_us``):
+  at real time the machine's wake-up from idle for each datagram is most of it.
   The peer runs as a batch process (:func:`~sim_bridge.sitl.cli.yield_to_app`), as ``esaf2c-sitl``
   does, so its wake-ups do not preempt the app on a shared core.
 - ``app_max_rate_hz``: the highest wall-clock loop rate (:data:`RATES_HZ`: 100, 250, 500, 750 Hz, then
@@ -53,10 +56,11 @@ from typing import Any
 
 from esaf2c_offboard import eventloop
 from esaf2c_offboard.config import LoopConfig
+from sim_bridge.bench.swarm import echo_floor_us
 
 FIGURES = ("app_latency_p50_us", "app_latency_p99_us", "app_latency_p50_us_asyncio", "app_latency_p99_us_asyncio",
            "app_latency_p50_us_uvloop", "app_latency_p99_us_uvloop", "app_latency_p50_us_read",
-           "app_latency_p99_us_read", "app_max_rate_hz", "app_missed_pct_100hz",
+           "app_latency_p99_us_read", "app_echo_p50_us", "app_echo_p99_us", "app_max_rate_hz", "app_missed_pct_100hz",
            "app_baseline_max_rate_hz", "app_baseline_missed_pct_100hz", "app_step_cpu_us",
            "first_flight_missed_pct", "first_flight_loop_rate_hz", "first_flight_position_rate_hz",
            "first_flight_position_gap_p99_ms", "first_flight_position_burst_pct")
@@ -293,6 +297,8 @@ def _latency(quick: bool, tmp: str) -> dict[str, float]:
     s = fly_app(100.0, "vehicle", 3.0 if quick else 10.0, tmp, kernel_stamps=False)
     out["app_latency_p50_us_read"] = float(s["latency_us"]["p50"])
     out["app_latency_p99_us_read"] = float(s["latency_us"]["p99"])
+    floor = echo_floor_us(1, 3.0 if quick else 10.0, modes=("echo",))
+    out["app_echo_p50_us"], out["app_echo_p99_us"] = floor["echo_p50_us"], floor["echo_p99_us"]
     return out
 
 

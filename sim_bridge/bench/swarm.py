@@ -84,11 +84,12 @@ def swarm_sitl(n: int, hold_s: float, overrides: Sequence[str] = ()) -> Iterator
             child.wait()
 
 
-def echo_floor_us(n: int, hold_s: float) -> dict[str, float]:
+def echo_floor_us(n: int, hold_s: float, modes: Sequence[str] = ("echo", "burst")) -> dict[str, float]:
     """The floor under ``swarm_latency_p99_us``: the app's links to ``n`` vehicles of a swarm SITL child, each
     position answered with a zero setpoint and nothing computed, for ``hold_s`` wall s; p50 / p99 of position
     received to setpoint sent (us), answering each at once (``echo_*``) and answering a burst once every vehicle's
-    position of it has come (``burst_*``: what a batch step waits for before it computes anything)."""
+    position of it has come (``burst_*``: what a batch step waits for before it computes anything); ``modes``: which
+    of the two."""
     from esaf2c_offboard.cli import make_link
     from esaf2c_offboard.metrics import LogHistogram
     from esaf2c_offboard.swarm.run import swarm_urls
@@ -118,6 +119,8 @@ def echo_floor_us(n: int, hold_s: float) -> dict[str, float]:
 
     out: dict[str, float] = {}
     for name, batched in (("echo", False), ("burst", True)):
+        if name not in modes:
+            continue
         with swarm_sitl(n, hold_s) as cfg:
             hist = eventloop.run(measure(cfg, batched), eventloop.for_vehicles(cfg.loop.event_loop, n))
         for q in (50, 99):

@@ -158,3 +158,21 @@ def test_link_reads_udp_with_kernel_stamps_where_it_can() -> None:
             await link.close()
 
     assert asyncio.run(main())
+
+
+def test_a_datagram_of_many_frames_arrives_whole() -> None:
+    """An autopilot packs several MAVLink frames into one datagram (PX4 up to its network buffer): read whole."""
+    async def main() -> list[bytes]:
+        got: list[bytes] = []
+        ep = UdpEndpoint(lambda d, a, rx: got.append(d), local=("127.0.0.1", 0))
+        ep.start(asyncio.get_running_loop())
+        tx = _sender()
+        try:
+            tx.sendto(bytes(range(256)) * 24, ep.sockname)   # 6144 bytes: 22 frames of MAVLink 2's largest
+            await _passes(lambda: bool(got))
+        finally:
+            tx.close()
+            ep.close()
+        return got
+
+    assert asyncio.run(main()) == [bytes(range(256)) * 24]

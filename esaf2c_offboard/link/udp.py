@@ -50,8 +50,9 @@ MAX_PER_WAKE = 64
 WAITED_NS = 2_000_000
 #: a kernel stamp older than this when read (ns) is taken as a clock step, not as queueing
 MAX_STAMP_AGE_NS = 1_000_000_000
-#: the largest datagram read (MAVLink 2's largest frame is 280 bytes; more is never a single frame)
-BUFFER_BYTES = 2048
+#: the largest datagram read: UDP's largest payload (an autopilot packs several frames into one datagram, PX4 up
+#: to its network buffer; asyncio's transport read up to 256 KiB, uvloop's 64 KiB)
+BUFFER_BYTES = 65535
 
 Address = tuple[str, int]
 #: what a datagram is handed to: (its bytes, its source address, its arrival in ``perf_counter_ns``)

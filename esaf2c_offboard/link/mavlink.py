@@ -1,10 +1,9 @@
 """The default link: pymavlink's MAVLink 2 codec on the asyncio loop, no threads.
 
 UDP (``udpin``/``udpout``): a socket read from the loop's reader (:mod:`.udp`: each datagram stamped with its
-arrival by the kernel where it can, a burst read in one wake; asyncio's datagram transport where the loop has no
+arrival by the kernel where it can, a backlog read in one wake; asyncio's datagram transport where the loop has no
 readers); every datagram is parsed on its own with fresh parser state, so a garbage datagram never swallows the
-next valid one. TCP and serial are byte
-streams and keep one parser across reads. Only the locked vehicle (system and
+next valid one. TCP and serial are byte streams and keep one parser across reads. Only the locked vehicle (system and
 component of the first autopilot HEARTBEAT, or ``target_system``, and on UDP the address,
 host and port, that HEARTBEAT came from) is listened to; everything else is dropped and
 counted. Positions are LOCAL_POSITION_NED (NED, m, m/s).

@@ -51,7 +51,7 @@ class Flight:
     def __init__(self, cfg: AppConfig, link: VehicleLink, flight_log: FlightLog | None = None,
                  stepper: Stepper | None = None) -> None:
         self.cfg = cfg
-        if cfg.mission.flown_kind() not in ("hover", "waypoints", "identify", "sine"):
+        if cfg.mission.builds_spline():
             load_splines()   # now: the mission's spline is built after the take-off, with the loop running
         self.link = link
         self.vehicle = link.state

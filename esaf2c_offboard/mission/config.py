@@ -86,6 +86,11 @@ class MissionConfig:
         """True when ``points`` are flown (hover, waypoints, identify)."""
         return self.flown_kind() in ("hover", "waypoints", "identify")
 
+    def builds_spline(self) -> bool:
+        """True when the mission flies a spline (a trajectory kind, a plan, the vehicle's mission), not ``points``
+        or the analytic sine."""
+        return not self.uses_points() and self.flown_kind() != "sine"
+
     def identify_excursion_m(self) -> float:
         """identify: how far the reference goes from ``points[0]`` along an axis, m."""
         return self.identify_amplitude_mps * self.identify_step_s

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from esaf2c_offboard.config import ConfigError, load_config
+from esaf2c_offboard.control import shipped_defaults
 from esaf2c_offboard.mission import Mission
 from sim_bridge import cli as study_cli
 from sim_bridge.study import identify as ident
@@ -233,6 +234,10 @@ def test_tune_on_a_vehicle_id_writes_an_app_config_that_flies_as_it_is(tmp_path)
     result = json.loads((tmp_path / "t.json").read_text())
     assert result["plants"] == ["nominal", "id_slow_late", "id_slow_early", "id_fast_late", "id_fast_early"]
     assert result["steady_weight"] == 1.0                    # the hold is scored (vehicle_id.STEADY_WEIGHT)
+    shipped = shipped_defaults()["pid"]
+    for a in "xyz":   # the search started at the shipped defaults, flew them first and kept nothing costlier
+        assert result["start"][a] == {p: shipped[a][p] for p in result["start"][a]}
+        assert result["start_cost"][a] == result["curve"][a][0] >= result["cost"][a]
     assert result["vehicle_id"]["plant"]["x"]["tau_s"] == pytest.approx(0.5, rel=0.1)
     cfg = load_config(out)                                   # esaf2c-offboard -c tuned.toml reads exactly this
     assert cfg.controller.name == "pid" and cfg.loop.response_tau_s == (0.5, 0.5, 0.5)

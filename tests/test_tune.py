@@ -70,6 +70,22 @@ def test_log_range_midpoint_is_the_geometric_mean():
     assert values["k"] == pytest.approx(1.0)
 
 
+def test_a_search_that_flies_its_start_never_returns_a_point_costlier_than_the_start():
+    # a bowl whose start sits near its bottom: the Gaussian around it seldom lands nearer, the start flown first does
+    start = np.array([0.52, 0.47])
+
+    def cost(points):
+        return np.array([[float(np.sum((p["x"] - 0.5) ** 2))] for p in points])
+
+    plain = tune.cma_search({"x": start}, 8, 4, 0.3, 1, cost)
+    flown = tune.cma_search({"x": start}, 8, 4, 0.3, 1, cost, fly_start=True)
+    at_start = float(np.sum((start - 0.5) ** 2))
+    assert np.array_equal(flown["x"][0][0], start)
+    assert flown["x"][1][0] == pytest.approx(at_start)
+    assert flown["x"][1].min() <= at_start
+    assert plain["x"][1].min() > at_start   # without it the search lost its start: what fly_start is for
+
+
 def _tune_cli(tmp_path: Path, *extra: str) -> tuple[int, Path]:
     """``esaf2c-study tune`` on the tiny study config for esaf2c, at its ``tune.budget`` (4, no ``--budget``):
     (exit code, output TOML)."""

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from esaf2c_offboard.control import AXES
+from esaf2c_offboard.control import AXES, shipped_defaults
 from sim_bridge.study import identify as ident
 from sim_bridge.study.config import CONTROLLERS, StudyConfig, load_controller_params, load_study_config
 from sim_bridge.study.distribute import cluster
@@ -150,7 +150,8 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--case", default=None, help="case to tune on (default: the config's tune.case)")
     parser.add_argument("--config", default=None, help="study TOML (default configs/study.toml)")
     parser.add_argument("--params", default=None,
-                        help="starting parameters TOML: where the search starts (default: the built-in values)")
+                        help="starting parameters TOML: where the search starts (default: the built-in values; "
+                             "with --vehicle-id the shipped defaults)")
     parser.add_argument("--vehicle", default=None, help="vehicle parameters TOML (default: the plant's)")
     parser.add_argument("--environment", default=None, help="environment TOML (default: the plant's)")
     parser.add_argument("--vehicle-id", default=None, metavar="TOML",
@@ -164,7 +165,12 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def tune_main(args: argparse.Namespace) -> int:
-    """Run ``esaf2c-study tune``; exit code 2 on bad input."""
+    """Run ``esaf2c-study tune``; exit code 2 on bad input.
+
+    Decision: with ``--vehicle-id`` (and no ``--params``) the search starts at the shipped defaults and flies them
+    as its first set, since a vehicle's own tune must not hand back a set its own model scores worse than the
+    defaults it replaces; the robust tune starts at the built-in values, so its file's header command remakes it.
+    """
     names = list(CONTROLLERS) if args.controller == "all" else [c.strip() for c in args.controller.split(",")]
     try:
         cfg = load_study_config(args.config)
@@ -178,6 +184,8 @@ def tune_main(args: argparse.Namespace) -> int:
         case = args.case or cfg.tune.case
         budget = args.budget if args.budget is not None else cfg.tune.budget
         given = load_controller_params(args.params)
+        if identified is not None and args.params is None:
+            given = shipped_defaults()
         env = load_environment(args.environment)
         fixed = tuple(p.strip() for p in args.fix.split(",") if p.strip())
         plants = tuning_plants(cfg, params, [p.strip() for p in args.plants.split(",")] if args.plants else None)
@@ -185,7 +193,8 @@ def tune_main(args: argparse.Namespace) -> int:
         with cluster(args.scheduler, args.workers) as client:
             for name in names:
                 results.append(tune(cfg, name, budget, case, params, env, given.get(name, {}),
-                                    progress=not args.no_progress, fixed=fixed, client=client, plants=plants))
+                                    progress=not args.no_progress, fixed=fixed, client=client, plants=plants,
+                                    fly_start=identified is not None))
     except ValueError as exc:
         print(f"esaf2c-study tune: {exc}", file=sys.stderr)
         return 2
@@ -294,6 +303,13 @@ def identify_main(args: argparse.Namespace) -> int:
         print(f"{a}: gain {r['gain']:.3f} +- {r['gain_se']:.3f}, tau {r['tau_s']:.3f} +- {r['tau_s_se']:.3f} s, "
               f"delay {1e3 * r['delay_s']:.0f} +- {1e3 * r['delay_s_se']:.0f} ms, fit {r['fit_pct']:.1f} % held out "
               f"({r['duration_s']:.0f} s)")
+    poor = [f"{a} {r['fit_pct']:.0f} %" for a, r in result["axes"].items() if not r["fit_pct"] >= ident.GOOD_FIT_PCT]
+    if poor:
+        print(f"esaf2c-study identify: warning: held-out fit under {ident.GOOD_FIT_PCT:.0f} % on {', '.join(poor)}: "
+              "the first order plus dead time does not describe the response there (more wind than excitation, "
+              "a saturating or underdamped velocity loop). A tune on it may fly worse than the shipped defaults: "
+              "fly the identification again (calmer air, a larger mission.identify_amplitude_mps) or fly the "
+              "defaults.", file=sys.stderr)
     print(f"wrote {args.out}")
     return 0
 

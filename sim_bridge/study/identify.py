@@ -36,6 +36,10 @@ from esaf2c_offboard.control.response import fit_fopdt, fit_pct, simulate_fopdt
 PX4_NAV_OFFBOARD, PX4_TAKEOFF_FLIGHT, COPTER_GUIDED, GUIDED_VELACCEL = 14, 5, 4, 4
 
 
+#: a held-out fit under this (percent) does not describe the axis well enough to tune on (``identify`` says so)
+GOOD_FIT_PCT = 80.0
+
+
 class IdentifyError(ValueError):
     """The logs cannot identify the vehicle; the message says what is missing."""
 

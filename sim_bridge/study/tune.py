@@ -92,12 +92,15 @@ def from_unit(ranges: Mapping[str, TuneRange], point: np.ndarray) -> dict[str, f
 
 
 def cma_search(starts: Mapping[str, np.ndarray], budget: int, population: int, sigma0: float, seed: int,
-               cost: Callable[[list[dict[str, np.ndarray]]], np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+               cost: Callable[[list[dict[str, np.ndarray]]], np.ndarray], fly_start: bool = False
+               ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Minimise ``cost`` over the unit cube with one CMA-ES per key of ``starts``, ``budget`` points each.
 
     ``starts`` maps a key (an axis) to its start in [0, 1]^d; ``sigma0`` is the initial step (cube units).
     The budget is ``ceil(budget / population)`` generations of ``population`` points, the last one cut to
-    the budget's remainder and, nothing being asked after it, not told back.
+    the budget's remainder and, nothing being asked after it, not told back. ``fly_start``: the first
+    generation's first point is the start itself (told back like the sampled ones: CMA-ES takes injected
+    points), so the search never returns a point that costs more than where it started.
     ``cost`` is called once a generation with its points (each maps every key to its point) and returns
     their costs, shape (points, keys) in the keys' order; a NaN counts as infinity. Key i's optimizer is
     seeded ``seed + i``. Returns key -> (points (budget, d), costs (budget,)) in the order flown.
@@ -113,6 +116,9 @@ def cma_search(starts: Mapping[str, np.ndarray], budget: int, population: int, s
     for g in range(-(-budget // population)):
         n = min(population, budget - g * population)
         asked = {k: [opts[k].ask() for _ in range(n)] for k in keys}
+        if fly_start and g == 0:
+            for k in keys:
+                asked[k][0] = np.clip(np.asarray(starts[k], float), 0.0, 1.0)
         c = np.asarray(cost([{k: asked[k][j] for k in keys} for j in range(n)]), float).reshape(n, len(keys))
         c = np.where(np.isnan(c), np.inf, c)
         costs.append(c)
@@ -206,16 +212,20 @@ def _evaluate_all(cfg: StudyConfig, case_name: str, name: str, candidates: Seque
 
 def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, env: Any,
          start: Mapping[str, Mapping[str, Any]] | None = None, progress: bool = False,
-         fixed: tuple[str, ...] = (), client: Any = None, plants: Mapping[str, Any] | None = None) -> dict[str, Any]:
+         fixed: tuple[str, ...] = (), client: Any = None, plants: Mapping[str, Any] | None = None,
+         fly_start: bool = False) -> dict[str, Any]:
     """Tune controller ``name`` per axis with ``budget`` parameter sets per axis; the result dict.
 
     The search starts from the controller's built-in values with ``start`` (axis -> overrides) on top, not
     from the shipped file (which a tune rewrites: so the command in a file's header makes that file again).
     ``fixed``: parameters left out of the search, kept at those starting values.
     ``client``: a Dask client the evaluations run on (None: here). ``plants``: the plants scored on
-    (default :func:`tuning_plants` around ``params``).
+    (default :func:`tuning_plants` around ``params``). ``fly_start``: the starting values are the first set
+    flown on each axis (:func:`cma_search`), so the tuned set costs no more than the start.
 
-    Result keys: ``best`` (axis -> parameters), ``cost`` and ``rmse`` (axis -> training cost and RMSE, m), ``on_bound``
+    Result keys: ``best`` (axis -> parameters), ``cost`` and ``rmse`` (axis -> training cost and RMSE, m), ``start``
+    (axis -> the searched parameters' starting values) and ``start_cost`` (axis -> their cost, flown with
+    ``fly_start``, else None), ``on_bound``
     (axis -> parameters within ``bound_margin`` of a range end), ``params`` (axis -> every parameter flown),
     ``spread`` (axis -> percentiles of
     the RMSE over the random sets), ``curve`` (axis -> the best cost after each set, in search order),
@@ -252,6 +262,7 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
     rmse: dict[str, float] = {}
     first_rmse: dict[str, np.ndarray] = {}
     curve: dict[str, list[float]] = {}
+    start_cost: dict[str, float | None] = {}
     for stage, axes in enumerate((("z",), ("x", "y"))):
         base = {a: ({**start[a], **best[a]} if a in best else start[a]) for a in AXES}
         flown: list[dict[str, dict[str, Any]]] = []
@@ -259,7 +270,7 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
         fly = functools.partial(_fly, cfg, case_name, name, ranges, base, axes, seeds, plants, env, client, progress,
                                 flown, rmses)
         starts = {a: to_unit(ranges, {p: base[a][p] for p in ranges}) for a in axes}
-        found = cma_search(starts, budget, t.population, t.sigma0, t.search_seed + 100 * stage, fly)
+        found = cma_search(starts, budget, t.population, t.sigma0, t.search_seed + 100 * stage, fly, fly_start)
         all_rmse = np.concatenate(rmses)
         for a in axes:
             i = AXES.index(a)
@@ -268,6 +279,7 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
             best[a], cost[a], rmse[a] = flown[k][a], float(costs[k]), float(all_rmse[k, i])
             first_rmse[a] = rmses[0][:, i]
             curve[a] = costs.tolist()
+            start_cost[a] = float(costs[0]) if fly_start else None
     on_bound = {a: _on_bound(ranges, best[a], cfg.tune.bound_margin) for a in AXES}
     for a, names in on_bound.items():
         if names:
@@ -280,8 +292,8 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
             "steady_weight": cfg.tune.steady_weight, "calm_weight": cfg.tune.calm_weight,
             "calm_case": cfg.tune.calm_case,
             "best": {a: {p: best[a][p] for p in ranges} for a in AXES}, "params": {a: dict(best[a]) for a in AXES},
-            "cost": cost, "rmse": rmse,
-            "on_bound": on_bound, "spread": spread,
+            "cost": cost, "rmse": rmse, "start": {a: {p: start[a][p] for p in ranges} for a in AXES},
+            "start_cost": start_cost, "on_bound": on_bound, "spread": spread,
             "curve": {a: np.minimum.accumulate(np.asarray(curve[a])).tolist() for a in AXES}}
 
 

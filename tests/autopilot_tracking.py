@@ -28,7 +28,7 @@ LOCAL_POSITION_NED, the estimate each controller flies on, not SIH's truth, whic
 the own controller given the reference's position at 50 Hz from the moment NAV_TAKEOFF is within 0.15 m of the
 first point's altitude (the app's take-off ends there too); scored over the mission, and settled skipping
 ``log.settle_s`` after each change as the app's summary does, with the settled z error split at 1 Hz into its slow
-wander and its fast noise (RMS of each part).
+wander and its fast noise (RMS of each part), and how long the step rings per axis (:func:`ring_times`).
 Prints a Markdown table and writes ``OUT/tracking.json``.
 """
 
@@ -70,6 +70,12 @@ PX4_SETTLED_S = 12.0
 TAKEOFF_TOL_M = 0.15
 #: the settled z error is split here into its slow wander and its fast noise, Hz
 SPLIT_HZ = 1.0
+#: a step has settled once its error stays within this share of the step's size (the 5 % settling band), or
+#: within ``MIN_BAND_M`` where that is wider: the hover's own wander in the wind (settled RMS up to 1 cm) must not
+#: count as ringing
+SETTLE_BAND, MIN_BAND_M = 0.05, 0.02
+#: a change steps an axis when the error it opens there is at least this, m
+MIN_STEP_M = 0.1
 #: position, velocity and acceleration used (as acceleration, not force); yaw and yaw rate ignored
 TYPE_MASK = dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE | dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
@@ -121,7 +127,37 @@ def step_scores(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray, settle
     rms = [float(np.sqrt(np.mean(np.concatenate(part) ** 2))) if part else math.nan for part in (slow, fast)]
     return {"rmse_m": [float(v) for v in np.sqrt(np.mean(err ** 2, axis=0))],
             "settled_m": [float(v) for v in np.sqrt(np.mean(err[settled] ** 2, axis=0))],
-            "settled_z_slow_fast_m": rms, "samples": int(len(t))}
+            "settled_z_slow_fast_m": rms, "ring_s": ring_times(t, err, changes, bounds), "samples": int(len(t))}
+
+
+def ring_times(t_s: np.ndarray, err_m: np.ndarray, changes: np.ndarray, ends: list[float]) -> list[float | None]:
+    """Per NED axis, how long the first change that steps it rings (s): from the error's first entry into the
+    settling band (``SETTLE_BAND`` of the step, at least ``MIN_BAND_M``) to its last exit from it before the next
+    change (0 when it never leaves again; the window's length when it never settles). Decision: counted from the
+    first arrival, not from the change, so the approach at the velocity limit (a second or more for the step's
+    metre) is not counted as ringing; None where no change opens an error of ``MIN_STEP_M`` on the axis (a
+    flight that takes off at its first point)."""
+    out: list[float | None] = []
+    for axis in range(3):
+        ring: float | None = None
+        for c0, c1 in zip(changes, ends):
+            inside = (t_s >= c0) & (t_s < c1)
+            if not inside.any():
+                continue
+            e = np.abs(err_m[inside, axis])
+            if e[0] < MIN_STEP_M:
+                continue
+            t, band = t_s[inside], max(SETTLE_BAND * e[0], MIN_BAND_M)
+            arrived = np.flatnonzero(e <= band)
+            if arrived.size == 0:
+                ring = float(c1 - c0)
+            else:
+                left = np.flatnonzero(e[arrived[0]:] > band)
+                back = min(arrived[0] + left[-1] + 1, len(t) - 1) if left.size else arrived[0]
+                ring = float(t[back] - t[arrived[0]])
+            break
+        out.append(ring)
+    return out
 
 
 class OwnController:
@@ -364,14 +400,14 @@ def main(argv: list[str] | None = None) -> int:
                                            args.wind_mps, controllers, step, extra)
     (out / "tracking.json").write_text(json.dumps(table, indent=2))
     if step:
-        print("| autopilot | controller | RMSE x / y / z (m) | settled x / y / z (m) | settled z slow / fast (m) |\n"
-              "|---|---|---|---|---|")
+        print("| autopilot | controller | RMSE x / y / z (m) | settled x / y / z (m) | settled z slow / fast (m) "
+              "| rings x / y / z (s) |\n|---|---|---|---|---|---|")
     else:
         print("| autopilot | controller | RMSE x / y / z (m) |\n|---|---|---|")
     for name, flights in table.items():
         for controller, r in flights.items():
-            cells = [" / ".join(f"{v:.3f}" for v in r[k])
-                     for k in ("rmse_m", "settled_m", "settled_z_slow_fast_m") if k in r]
+            cells = [" / ".join("-" if v is None else f"{v:.3f}" for v in r[k])
+                     for k in ("rmse_m", "settled_m", "settled_z_slow_fast_m", "ring_s") if k in r]
             print(f"| {name} | {controller} | " + " | ".join(cells) + " |")
     print(f"(logs in {out})", file=sys.stderr)
     return 0 if all(math.isfinite(v) for f in table.values() for r in f.values() for v in r["rmse_m"]) else 1

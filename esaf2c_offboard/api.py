@@ -38,7 +38,7 @@ from esaf2c_offboard.flight import Flight
 from esaf2c_offboard.link import VehicleLink
 from esaf2c_offboard.log import FlightLog
 from esaf2c_offboard.mission.config import Waypoint
-from esaf2c_offboard.mission.trajectory import Trajectory, check_feasible
+from esaf2c_offboard.mission.trajectory import Trajectory, check_feasible, load_splines
 from esaf2c_offboard.report import FlightResult
 from esaf2c_offboard.step import Vec3
 
@@ -122,8 +122,15 @@ class Vehicle:
         """A vehicle at ``url`` (``udpin://HOST:PORT``, ``udpout://``, ``tcp://``, ``serial://``), to open with
         ``async with``. ``config``: an AppConfig, or a TOML path or None (the defaults) with ``overrides``
         (``"section.key=value"``, as ``--set``); ConfigError names a bad key. ``log_path``: the CSV, else one in
-        ``log.dir`` as the CLI names it. The config's mission is not flown: the calls are the mission."""
+        ``log.dir`` as the CLI names it. The config's mission is not flown: the calls are the mission.
+
+        Decision: scipy's splines are loaded here, before the loop flies (:func:`~.mission.trajectory.load_splines`):
+        a program builds its trajectories between the calls, with the vehicle in the air, and the import then held
+        the loop for a third of a second or more on a loaded machine (a PX4 SITL at 3x took the vehicle back on
+        offboard loss); 45 MB and half a second before the flight are its price."""
         from esaf2c_offboard.cli import flight_log_path, make_link
+
+        load_splines()
 
         if isinstance(config, AppConfig) and overrides:
             raise ValueError("connect: overrides go with a TOML path or None, not with an AppConfig")

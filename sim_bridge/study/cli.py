@@ -169,7 +169,7 @@ def tune_main(args: argparse.Namespace) -> int:
 
     Decision: with ``--vehicle-id`` (and no ``--params``) the search starts at the shipped defaults and flies them
     as its first set, since a vehicle's own tune must not hand back a set its own model scores worse than the
-    defaults it replaces; the robust tune starts at the built-in values, so its file's header command remakes it.
+    defaults it replaces; the robust tune starts at the built-in values, so it does not depend on the file it rewrites.
     """
     names = list(CONTROLLERS) if args.controller == "all" else [c.strip() for c in args.controller.split(",")]
     try:

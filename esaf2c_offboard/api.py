@@ -107,9 +107,16 @@ class _Hold:
 
 
 class Vehicle:
-    """One vehicle flown from the user's code (module docstring); make it with :meth:`connect`."""
+    """One vehicle flown from the user's code (module docstring); make it with :meth:`connect`.
+
+    Decision: scipy's splines are loaded when it is made, before the loop flies
+    (:func:`~.mission.trajectory.load_splines`): a program builds its trajectories between the calls, with the
+    vehicle in the air, and the import then held the loop for a third of a second or more on a loaded machine (a
+    PX4 SITL at 3x took the vehicle back on offboard loss); 45 MB and half a second before the flight are its price.
+    """
 
     def __init__(self, cfg: AppConfig, link: VehicleLink, flight_log: FlightLog) -> None:
+        load_splines()
         self.cfg = cfg
         self.link = link
         self.flight = Flight(cfg, link, flight_log)
@@ -122,15 +129,8 @@ class Vehicle:
         """A vehicle at ``url`` (``udpin://HOST:PORT``, ``udpout://``, ``tcp://``, ``serial://``), to open with
         ``async with``. ``config``: an AppConfig, or a TOML path or None (the defaults) with ``overrides``
         (``"section.key=value"``, as ``--set``); ConfigError names a bad key. ``log_path``: the CSV, else one in
-        ``log.dir`` as the CLI names it. The config's mission is not flown: the calls are the mission.
-
-        Decision: scipy's splines are loaded here, before the loop flies (:func:`~.mission.trajectory.load_splines`):
-        a program builds its trajectories between the calls, with the vehicle in the air, and the import then held
-        the loop for a third of a second or more on a loaded machine (a PX4 SITL at 3x took the vehicle back on
-        offboard loss); 45 MB and half a second before the flight are its price."""
+        ``log.dir`` as the CLI names it. The config's mission is not flown: the calls are the mission."""
         from esaf2c_offboard.cli import flight_log_path, make_link
-
-        load_splines()
 
         if isinstance(config, AppConfig) and overrides:
             raise ValueError("connect: overrides go with a TOML path or None, not with an AppConfig")

@@ -141,7 +141,7 @@ def test_a_single_vehicle_app_loads_neither_a_spline_nor_the_swarm_until_it_need
 
 def test_a_flight_that_will_build_a_spline_loads_scipy_before_it_flies_not_after_the_take_off(tmp_path):
     """A trajectory or plan mission builds its spline after the take-off; scipy imported then held the loop for
-    0.6 s or more (no setpoint: offboard loss). The flight, ``read_plan`` and the API's ``connect`` (a program builds
+    0.6 s or more (no setpoint: offboard loss). The flight, ``read_plan`` and the API's ``Vehicle`` (a program builds
     its trajectories between its calls) load it before; a hover does not."""
     code = ("import sys\nfrom esaf2c_offboard.config import load_config\nfrom esaf2c_offboard.flight import Flight\n"
             "from esaf2c_offboard.link.mavlink import MavlinkLink\n"
@@ -150,8 +150,8 @@ def test_a_flight_that_will_build_a_spline_loads_scipy_before_it_flies_not_after
             "print('scipy' in sys.modules)\n")
     plan = ("import sys\nfrom esaf2c_offboard.mission.plan import read_plan\nprint('scipy' in sys.modules)\n"
             f"read_plan({str(ROOT / 'configs' / 'square.plan')!r})\nprint('scipy' in sys.modules)\n")
-    api = ("import sys\nfrom esaf2c_offboard.api import Vehicle\nprint('scipy' in sys.modules)\n"   # a program's
-           f"Vehicle.connect('udpin://127.0.0.1:0', log_path={str(tmp_path / 'f.csv')!r})\n"      # trajectories
+    api = ("import sys\nfrom esaf2c_offboard.api import Vehicle\nprint('scipy' in sys.modules)\n"
+           f"Vehicle.connect('udpin://127.0.0.1:0', log_path={str(tmp_path / 'f.csv')!r})\n"
            "print('scipy' in sys.modules)\n")
     for source, expected in ((code, ["False", "True"]), (plan, ["False", "True"]), (api, ["False", "True"])):
         done = subprocess.run([sys.executable, "-c", source], check=False, capture_output=True, text=True, timeout=60)

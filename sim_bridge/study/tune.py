@@ -217,7 +217,7 @@ def tune(cfg: StudyConfig, name: str, budget: int, case_name: str, params: Any, 
     """Tune controller ``name`` per axis with ``budget`` parameter sets per axis; the result dict.
 
     The search starts from the controller's built-in values with ``start`` (axis -> overrides) on top, not
-    from the shipped file (which a tune rewrites: so the command in a file's header makes that file again).
+    from the shipped file (which a robust tune rewrites, so it does not start from what it replaces).
     ``fixed``: parameters left out of the search, kept at those starting values.
     ``client``: a Dask client the evaluations run on (None: here). ``plants``: the plants scored on
     (default :func:`tuning_plants` around ``params``). ``fly_start``: the starting values are the first set

@@ -181,12 +181,26 @@ class FailsafeConfig:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """Which controller flies and the per-axis parameter overrides (paper values by default)."""
+    """Which controller flies and the per-axis parameter overrides (the shipped defaults otherwise).
+
+    ``x``, ``y``, ``z`` override whichever controller flies; ``esaf2c.z`` (the table ``[controller.esaf2c.z]``)
+    and its kin only the one named, on top of those. Decision: a vehicle's config can then hold one
+    controller's setting that another controller does not have (ESAF2C's ``iota`` on ArduCopter's slow z loop)
+    and still fly ``--controller pid``; the named table is the more specific, so it wins.
+    """
 
     name: str = _opt("esaf2c", choices=NAMES, doc="controller")
     x: dict[str, Any] = _opt({}, doc="overrides of the x (north) controller")  # noqa: RUF009 - a field()
     y: dict[str, Any] = _opt({}, doc="overrides of the y (east) controller")  # noqa: RUF009 - a field()
     z: dict[str, Any] = _opt({}, doc="overrides of the z (down) controller")  # noqa: RUF009 - a field()
+    esaf2c: dict[str, dict[str, Any]] = _opt({}, doc="per axis: overrides when esaf2c flies")  # noqa: RUF009
+    it2fsmc: dict[str, dict[str, Any]] = _opt({}, doc="per axis: overrides when it2fsmc flies")  # noqa: RUF009
+    t1fsmc: dict[str, dict[str, Any]] = _opt({}, doc="per axis: overrides when t1fsmc flies")  # noqa: RUF009
+    pid: dict[str, dict[str, Any]] = _opt({}, doc="per axis: overrides when pid flies")  # noqa: RUF009
+
+    def overrides(self, axis: str) -> dict[str, Any]:
+        """The overrides of ``axis`` for the controller that flies: ``x|y|z``, then its own table's."""
+        return {**getattr(self, axis), **getattr(self, self.name).get(axis, {})}
 
 
 @dataclass(frozen=True)
@@ -308,6 +322,15 @@ def _check(cfg: AppConfig) -> None:
     if cfg.mission.kind == "identify":
         _check_identify(cfg)
     _check_trajectory(cfg)
+    for name in NAMES:
+        for axis, table in getattr(cfg.controller, name).items():
+            if axis not in AXES:
+                raise ConfigError(f"controller.{name}.{axis}: expected an axis table, one of {', '.join(AXES)}")
+            if name != cfg.controller.name:   # the flown one is checked below, with x|y|z under it
+                try:
+                    controller_config(name, axis, **table)
+                except (TypeError, ValueError) as exc:
+                    raise ConfigError(f"controller.{name}.{axis}: {exc}") from None
     for axis in AXES:
         controller_params(cfg, axis)
 
@@ -372,11 +395,16 @@ def _check_trajectory(cfg: AppConfig) -> None:
 
 def controller_params(cfg: AppConfig, axis: str) -> Any:
     """The controller's frozen config for ``axis`` (defaults + overrides); ConfigError names the key."""
-    overrides = getattr(cfg.controller, axis)
+    name = cfg.controller.name
     try:
-        return controller_config(cfg.controller.name, axis, **overrides)
+        return controller_config(name, axis, **cfg.controller.overrides(axis))
     except (TypeError, ValueError) as exc:
-        raise ConfigError(f"controller.{axis}: {exc}") from None
+        try:    # which table holds the bad key: x|y|z alone, or its own on top
+            controller_config(name, axis, **getattr(cfg.controller, axis))
+            where = f"controller.{name}.{axis}"
+        except (TypeError, ValueError):
+            where = f"controller.{axis}"
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 def config_from_dict(data: dict[str, Any]) -> AppConfig:

@@ -14,6 +14,7 @@ from esaf2c_offboard.config import (
     AppConfig,
     ConfigError,
     config_from_dict,
+    controller_params,
     dump_config,
     load_config,
     parse_override,
@@ -65,6 +66,19 @@ def test_set_overrides_parse_as_toml_and_merge_into_nested_tables():
     assert cfg.loop.rate_hz == 250.0 and cfg.controller.z == {"lam": 2.5} and cfg.failsafe.stale_action == "land"
     with pytest.raises(ConfigError, match="expected section.key=value"):
         parse_override("rate_hz")
+
+
+def test_a_controllers_own_table_applies_only_when_it_flies_and_wins_over_the_axis_table():
+    both = ["controller.z.delta=0.9", "controller.esaf2c.z.iota=0.5", "controller.esaf2c.z.delta=1.3"]
+    esaf2c = controller_params(load_config(None, both), "z")
+    assert (esaf2c.iota, esaf2c.delta) == (0.5, 1.3)
+    pid = controller_params(load_config(None, [*both[1:], 'controller.name="pid"']), "z")
+    assert pid == controller_config("pid", "z")   # PID has no iota: the table is not its own
+    shipped = CONFIGS / "ardupilot-sitl.toml"     # its ESAF2C z boundary layer, and every controller still flies
+    assert controller_params(load_config(shipped), "z").iota == 0.5
+    for name in ("pid", "t1fsmc", "it2fsmc"):
+        flown = load_config(shipped, [f'controller.name="{name}"'])
+        assert controller_params(flown, "z") == controller_config(name, "z")
 
 
 def test_printed_config_loads_back_to_the_same_config():

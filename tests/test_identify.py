@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from esaf2c_offboard.config import ConfigError, load_config
-from esaf2c_offboard.control import shipped_defaults
+from esaf2c_offboard.config import ConfigError, controller_params, load_config
+from esaf2c_offboard.control import controller_config, shipped_defaults
 from esaf2c_offboard.mission import Mission
 from sim_bridge import cli as study_cli
 from sim_bridge.study import identify as ident
@@ -242,8 +242,11 @@ def test_tune_on_a_vehicle_id_writes_an_app_config_that_flies_as_it_is(tmp_path)
     cfg = load_config(out)                                   # esaf2c-offboard -c tuned.toml reads exactly this
     assert cfg.controller.name == "pid" and cfg.loop.response_tau_s == (0.5, 0.5, 0.5)
     assert cfg.loop.response_delay_s == (0.18, 0.18, 0.18)
-    for a in "xyz":
-        assert getattr(cfg.controller, a)["kp"] == pytest.approx(result["best"][a]["kp"])
+    for a in "xyz":   # in PID's own tables: the file flies --controller esaf2c on its defaults too
+        assert cfg.controller.pid[a]["kp"] == pytest.approx(result["best"][a]["kp"])
+        assert controller_params(cfg, a).kp == pytest.approx(result["best"][a]["kp"])
+    other = load_config(out, ['controller.name="esaf2c"'])
+    assert [controller_params(other, a) for a in "xyz"] == [controller_config("esaf2c", a) for a in "xyz"]
     assert "--vehicle-id" in out.read_text().splitlines()[0]
     assert study_cli.main(["tune", "--controller", "pid,esaf2c", "--budget", "2", "--vehicle-id",
                            str(tmp_path / "id.toml"), "--workers", "0"]) == 2

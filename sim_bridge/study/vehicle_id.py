@@ -178,10 +178,12 @@ def response_settings(ident: Mapping[str, Mapping[str, float]]) -> dict[str, lis
 def identified_app_toml(result: Mapping[str, Any], identified: Mapping[str, Any], command: str) -> str:
     """An app config (``esaf2c-offboard -c``) flying the controller tuned on an identified vehicle.
 
-    We write an app config rather than ``[name.axis]`` tables: the app reads controller parameters from
-    ``[controller.x|y|z]`` only, and the identified response belongs in ``[loop]`` too. The tables hold
-    every parameter as the tuner flew it (``result["params"]``), not only the tuned ones, so the app
-    flies what was tuned whatever its shipped defaults are.
+    We write an app config rather than ``[name.axis]`` tables: the identified response belongs in ``[loop]`` too.
+    The tuned sets go in the controller's own tables (``[controller.NAME.x|y|z]``), which the app reads only when
+    that controller flies, so the file flies ``--controller`` another one on its defaults, and merged into a vehicle
+    config that already has a table of the same controller it is not valid TOML (a table defined twice) instead
+    of one silently winning. The tables hold every parameter as the tuner flew it (``result["params"]``), not only
+    the tuned ones, so the app flies what was tuned whatever its shipped defaults are.
     """
     import tomli_w
 
@@ -195,5 +197,5 @@ def identified_app_toml(result: Mapping[str, Any], identified: Mapping[str, Any]
             + ", ".join(f"{a} {result['rmse'][a]:.4f}" for a in AXES),
             "# Fly it: esaf2c-offboard -c THIS_FILE (other sections: the app's defaults, or add them here)."]
     body = {"loop": dict(identified["loop"]),
-            "controller": {"name": name, **{a: dict(result["params"][a]) for a in AXES}}}
+            "controller": {"name": name, name: {a: dict(result["params"][a]) for a in AXES}}}
     return "\n".join(head) + "\n\n" + tomli_w.dumps(body)

@@ -65,6 +65,9 @@ APP_KEYS = [
     ('link.signing_key="zz"', "link.signing_key", "64 hex digits"),
     ("controller.x.bogus=1", "controller.x", "unknown parameter 'bogus'"),
     ("controller.z.lam=-1", "controller.z", "lam must be > 0"),
+    ("controller.pid.z.iota=0.5", "controller.pid.z", "unknown parameter 'iota'"),   # not the one flown
+    ("controller.esaf2c.w.iota=0.5", "controller.esaf2c.w", "expected an axis table"),
+    ("controller.esaf2c.z.iota=-1", "controller.esaf2c.z", "iota must be > 0"),
 ]
 APP_FILES = [
     ("loop = 5\n", "loop", "expected a table"),

@@ -12,7 +12,8 @@ Every controller learns from zero in every run. The Monte-Carlo path (:func:`sim
 flies every case, plant, controller and seed in lockstep in one
 :class:`~sim_bridge.autopilot.plant.QuadrotorBatch` on one
 :class:`~esaf2c_offboard.control.path.BatchControlPath` (a fuzzy controller type one stacked batch over its
-vehicles' three axes, as a swarm flies it: one update instead of three, the same numbers; PID one per axis);
+vehicles' three axes and every parameter set it flies, as a swarm flies it: one update instead of three per set,
+the same numbers; PID one per axis and set);
 the scalar path (:func:`simulate_scalar`, the app's :class:`ControlPath`) agrees to 1e-9.
 """
 
@@ -149,15 +150,22 @@ def simulate(cfg: StudyConfig, segments: Sequence[VehicleBlock], env: Environmen
     owners: dict[Any, list[int]] = {}
     for i, s in enumerate(segments):
         owners.setdefault(tuple(s.group.key(a) for a in AXES), []).append(i)
+    stacks: dict[tuple[Any, ...], list[tuple[np.ndarray, list[FuzzyConfig]]]] = {}
     for keys, members in owners.items():
         idx = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in members])
         configs = [controller_config(name, a, **dict(ov)) for a, (name, ov) in zip(AXES, keys)]
         fuzzy = [c for c in configs if isinstance(c, FuzzyConfig)]
         if len(fuzzy) == len(AXES) and len({(type(c), c.t_norm) for c in fuzzy}) == 1:
-            joint.append((_index(idx), BatchFuzzySlidingModeController.stacked(fuzzy, idx.size)))
+            stacks.setdefault((type(fuzzy[0]), fuzzy[0].t_norm, idx.size), []).append((idx, fuzzy))
             continue
         for plan, config, axis in zip(plans, configs, AXES):
             plan.append((_index(idx), batch_controller_from_config(config, idx.size, axis)))
+    for (*_, size), groups in stacks.items():
+        # every parameter set of one fuzzy type as one batch, its values per row: the x of every group's
+        # vehicles, then their y, then their z (a joint plan's layout), one update for all of a tune's sets
+        idx = np.concatenate([i for i, _ in groups])
+        stacked = [axes[a] for a in range(len(AXES)) for _, axes in groups]
+        joint.append((_index(idx), BatchFuzzySlidingModeController.stacked(stacked, size)))
     dt = cfg.timing.dt_s
     path = BatchControlPath(cfg.loop.path_settings(dt), plans, n, joint=joint)
     steps = t.size

@@ -27,8 +27,9 @@ LOCAL_POSITION_NED, the estimate each controller flies on, not SIH's truth, whic
 ``--mission step``: the default mission of the autopilot's shipped config instead (its hover points, the step),
 the own controller given the reference's position at 50 Hz from the moment NAV_TAKEOFF is within 0.15 m of the
 first point's altitude (the app's take-off ends there too); scored over the mission, and settled skipping
-``log.settle_s`` after each change as the app's summary does, with the settled z error split at 1 Hz into its slow
-wander and its fast noise (RMS of each part), and how long the step rings per axis (:func:`ring_times`).
+``log.settle_s`` after each change and the reference's lead before the next as the app's summary does, with the
+settled z error split at 1 Hz into its slow wander and its fast noise (RMS of each part), and how long the step
+rings per axis (:func:`ring_times`).
 Prints a Markdown table and writes ``OUT/tracking.json``.
 """
 
@@ -95,6 +96,13 @@ def step_mission(ap: AutopilotProcess) -> Mission:
     return Mission(load_config(app_config(ap)).mission, (0.0, 0.0, 0.0))
 
 
+def settled_windows(ap: AutopilotProcess) -> tuple[float, float]:
+    """What the app's summary skips after and before each change on ``ap`` (s): ``log.settle_s`` and the
+    reference's lead, ``loop.reference_lead_s``, of the app's shipped config."""
+    cfg = load_config(app_config(ap))
+    return cfg.log.settle_s, cfg.loop.reference_lead_s
+
+
 def rmse_per_axis(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray) -> list[float]:
     """RMSE (m) per NED axis of the positions against the mission's reference at their mission times."""
     keep = (t_s >= 0.0) & (t_s <= mission.duration_s)
@@ -102,17 +110,25 @@ def rmse_per_axis(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray) -> l
     return [float(v) for v in np.sqrt(np.mean((pos_ned_m[keep] - ref) ** 2, axis=0))]
 
 
-def step_scores(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray, settle_s: float) -> dict[str, Any]:
+def step_scores(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray, settle_s: float,
+                lead_s: float = 0.0) -> dict[str, Any]:
     """The step's RMSE and settled RMSE per NED axis (m), and the settled z error's RMS below and above
     ``SPLIT_HZ`` (m; each settled window resampled at 50 Hz, its mean kept in the slow part, split by a zero-phase
-    4th-order Butterworth filter, the windows pooled)."""
+    4th-order Butterworth filter, the windows pooled), and how long each axis rings (:func:`ring_times`).
+
+    Settled skips ``settle_s`` after each change and ``lead_s`` before the next one, as the app's summary does
+    (``loop.reference_lead_s``: the app's control path flies its reference up to that far ahead, so it leaves for
+    the next point before the change). Decision: the same windows for every flight, the own controller's too, so
+    they are scored alike."""
     keep = (t_s >= 0.0) & (t_s <= mission.duration_s)
     t, pos = t_s[keep], pos_ned_m[keep]
     err = pos - np.array([mission.reference(float(x))[0] for x in t])
     changes = np.array(mission.change_times_s)
-    since = t - changes[np.searchsorted(changes, t, side="right") - 1]
-    settled = since >= settle_s
-    bounds = [*changes[1:], mission.duration_s]
+    k = np.searchsorted(changes, t, side="right") - 1
+    since = t - changes[k]
+    before_next = np.where(k + 1 < len(changes), changes[np.minimum(k + 1, len(changes) - 1)] - t, np.inf)
+    settled = (since >= settle_s) & (before_next > lead_s)
+    bounds = [*(c - lead_s for c in changes[1:]), mission.duration_s]
     slow: list[np.ndarray] = []
     fast: list[np.ndarray] = []
     sos = butter(4, SPLIT_HZ, fs=RATE_HZ, output="sos")
@@ -132,8 +148,9 @@ def step_scores(mission: Mission, t_s: np.ndarray, pos_ned_m: np.ndarray, settle
 
 def ring_times(t_s: np.ndarray, err_m: np.ndarray, changes: np.ndarray, ends: list[float]) -> list[float | None]:
     """Per NED axis, how long the first change that steps it rings (s): from the error's first entry into the
-    settling band (``SETTLE_BAND`` of the step, at least ``MIN_BAND_M``) to its last exit from it before the next
-    change (0 when it never leaves again; the window's length when it never settles). Decision: counted from the
+    settling band (``SETTLE_BAND`` of the step, at least ``MIN_BAND_M``) to its last exit from it before the
+    window's end (``ends``: the next change, less the reference's lead in :func:`step_scores`; 0 when it never
+    leaves again; the window's length when it never settles). Decision: counted from the
     first arrival, not from the change, so the approach at the velocity limit (a second or more for the step's
     metre) is not counted as ringing; None where no change opens an error of ``MIN_STEP_M`` on the axis (a
     flight that takes off at its first point)."""
@@ -281,7 +298,7 @@ class OwnController:
         self.until(lambda: self.vehicle_s - t0 >= mission.duration_s, mission.duration_s * 3.0 + 30.0,
                    "the mission's end", send=send)
         t, pos = self.land(t0, start)
-        return step_scores(mission, t, pos, load_config(app_config(self.ap)).log.settle_s)
+        return step_scores(mission, t, pos, *settled_windows(self.ap))
 
     def land(self, t0: float, start: int) -> tuple[np.ndarray, np.ndarray]:
         """LAND and wait for the disarm; the track since ``start`` (mission time s, NED m), saved as CSV."""
@@ -316,7 +333,7 @@ def app_flight(ap: AutopilotProcess, app_port: int, controller: str, work_dir: P
     t = np.array([float(r["t_s"]) for r in rows])
     pos = np.array([[float(r["x_m"]), float(r["y_m"]), float(r["z_m"])] for r in rows])
     if step:
-        scores = step_scores(step_mission(ap), t, pos, load_config(app_config(ap)).log.settle_s)
+        scores = step_scores(step_mission(ap), t, pos, *settled_windows(ap))
         return {**scores, "summary_settled_m": summary.get("rmse_settled_m"), "exit": summary.get("exit"),
                 "exit_code": run.exit_code}
     first_ref = (float(rows[0]["x_ref_m"]), float(rows[0]["y_ref_m"]), float(rows[0]["z_ref_m"]))

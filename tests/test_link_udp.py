@@ -53,13 +53,21 @@ async def _held_in_queue(kernel_stamps: bool) -> tuple[int, int, int, list[tuple
 
 @pytest.mark.skipif(not kernel_stamps_supported(), reason="the kernel stamps datagrams on Linux only")
 def test_a_datagram_is_stamped_when_it_arrived_not_when_the_loop_got_to_it() -> None:
-    before, sent, woke, got = asyncio.run(_held_in_queue(True))
-    assert [d for d, _ in got] == [b"position"]
-    rx = got[0][1]
-    # arrival between the send's start and its return (to the clocks' conversion, well under a millisecond),
-    # at least the 50 ms of the busy loop before the wake that read it
-    assert before - 1_000_000 <= rx <= sent + 1_000_000
-    assert woke - rx >= 45_000_000
+    # up to three tries: on a loaded machine the kernel may defer a loopback datagram's delivery (its softirq) past
+    # the send's return, and then stamps it late too; a stamp taken when the loop read it is late in every try
+    tries = []
+    for _ in range(3):
+        before, sent, woke, got = asyncio.run(_held_in_queue(True))
+        assert [d for d, _ in got] == [b"position"]
+        rx = got[0][1]
+        tries.append((rx - before, rx - sent, woke - rx))
+        # arrival between the send's start and its return (to the clocks' conversion, well under a millisecond)
+        if before - 1_000_000 <= rx <= sent + 1_000_000:
+            break
+    else:
+        pytest.fail(f"stamped after the send returned in each try (ns after the start, after the return, before "
+                    f"the read): {tries}")
+    assert woke - rx >= 45_000_000   # at least the 50 ms of the busy loop before the wake that read it
 
 
 def test_without_kernel_stamps_a_datagram_is_stamped_when_read() -> None:

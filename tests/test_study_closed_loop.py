@@ -122,7 +122,7 @@ def test_compute_replay_reproduces_the_batch_commands(world):
 
 def test_a_perturbation_beyond_the_vehicles_authority_is_flagged(world):
     params, env = world
-    cfg = short(3.0, 1.0)
+    cfg = short(8.0, 1.0)   # the hover check averages the last 5 s: after the take-off's climb
     # a rotor at half thrust: the four together could lift the vehicle, but not level
     broken = Perturbation("broken", set={"rotor_thrust_scale": (0.5, 1.0, 1.0, 1.0)}).apply(params)
     rep = run_case(cfg, "nominal", ["pid"], 1, broken, env, plant_name="broken", timing=False).report

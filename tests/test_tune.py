@@ -157,6 +157,7 @@ def test_a_calm_case_the_config_lacks_is_named_before_any_flight():
     (["--controller", "lqr", "--budget", "4"], "lqr"),
     (["--controller", "pid", "--budget", "1"], "budget"),
     (["--controller", "pid", "--budget", "4", "--case", "storm"], "storm"),
+    (["--controller", "pid", "--budget", "4", "--population", "3"], "--population 3: at least 4"),
 ])
 def test_tune_rejects_bad_input_with_exit_2(argv, needle, capsys):
     parser = argparse.ArgumentParser()
@@ -174,6 +175,15 @@ def test_fixed_parameters_stay_at_their_start_and_the_command_line_says_so(tmp_p
     assert all(loaded[a]["beta"] == ESAF2CConfig().beta for a in AXES)   # beta: its built-in start
     assert re.match(r"# Tuned by `esaf2c-study tune --controller esaf2c --budget 4 --case disturbance --config \S+ "
                     r"--fix beta`", out.read_text())
+
+
+def test_the_population_flag_sets_the_generation_size_and_the_header_says_so(tmp_path: Path):
+    rc, out = _tune_cli(tmp_path, "--population", "5", "--budget", "10")
+    assert rc == 0
+    result = json.loads((tmp_path / "t.json").read_text())
+    assert result["population"] == 5 and len(result["curve"]["x"]) == 10   # the config says 4
+    assert out.read_text().startswith("# Tuned by `esaf2c-study tune --controller esaf2c --budget 10 --population 5 "
+                                      "--case disturbance")
 
 
 @pytest.mark.parametrize("fix, message", [("delta", r"--fix delta: not searched for esaf2c"),

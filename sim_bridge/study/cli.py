@@ -147,6 +147,8 @@ def add_tune_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"one of {', '.join(CONTROLLERS)}, a comma list, or all (one file for all of them)")
     parser.add_argument("--budget", type=int, default=None,
                         help="parameter sets tried per axis (default: the config's tune.budget)")
+    parser.add_argument("--population", type=int, default=None,
+                        help="parameter sets per CMA-ES generation (default: the config's tune.population)")
     parser.add_argument("--case", default=None, help="case to tune on (default: the config's tune.case)")
     parser.add_argument("--config", default=None, help="study TOML (default configs/study.toml)")
     parser.add_argument("--params", default=None,
@@ -181,6 +183,10 @@ def tune_main(args: argparse.Namespace) -> int:
                 raise ValueError("--vehicle-id writes an app config: tune one controller (--controller NAME)")
             cfg, params, identified = _identified(cfg, params, args.vehicle_id)
         cfg = with_loop(cfg, args)
+        if args.population is not None:
+            if args.population < 4:
+                raise ValueError(f"--population {args.population}: at least 4 (CMA-ES recombines the best half)")
+            cfg = dataclasses.replace(cfg, tune=dataclasses.replace(cfg.tune, population=args.population))
         case = args.case or cfg.tune.case
         budget = args.budget if args.budget is not None else cfg.tune.budget
         given = load_controller_params(args.params)
@@ -198,7 +204,10 @@ def tune_main(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"esaf2c-study tune: {exc}", file=sys.stderr)
         return 2
-    command = f"esaf2c-study tune --controller {args.controller} --budget {budget} --case {case}"
+    command = f"esaf2c-study tune --controller {args.controller} --budget {budget}"
+    if args.population is not None:
+        command += f" --population {args.population}"
+    command += f" --case {case}"
     for flag, value in (("--config", args.config), ("--params", args.params), ("--vehicle", args.vehicle),
                         ("--vehicle-id", args.vehicle_id), ("--environment", args.environment),
                         ("--fix", ",".join(fixed)), ("--plants", args.plants), ("--app-config", args.app_config)):

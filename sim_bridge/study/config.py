@@ -305,9 +305,9 @@ class TuneSettings:
     """The tuner's settings (see ``configs/study.toml``)."""
 
     case: str = option("disturbance", doc="the case the tuner flies by default")
-    budget: int = option(32, 2, doc="parameter sets tried per axis and stage by default (tune --budget)")
+    budget: int = option(96, 2, doc="parameter sets tried per axis and stage by default (tune --budget)")
     search_seed: int = option(7, doc="seed of the CMA-ES search (stage z's; + 100 for stage xy, + the axis's index)")
-    population: int = option(8, 4, doc="parameter sets per CMA-ES generation (at least 4: it recombines the best half)")
+    population: int = option(16, 4, doc="sets per CMA-ES generation (at least 4: it recombines the best half)")
     sigma0: float = option(0.2, 0.0, 1.0, lo_open=True, doc="CMA-ES's initial step, in unit-cube units of the ranges")
     bound_margin: float = option(0.01, **_POS)
     tv_weight_s: float = option(0.01, 0.0, doc="cost weight of the steady command variation per second, s")

@@ -35,11 +35,7 @@ def test_step_with_each_controller_settles_on_the_nominal_plant(world, name):
     params, env = world
     cfg = short(20.0, 10.0)
     case = cfg.case("nominal")
-    # The shipped T1-FSMC's x dead zone (0.021 m/s at delta 1.2 /s) allows a steady offset of up to
-    # deadzone / delta = 17 mm, above the 2 % band of 14 mm: this test of the closed loop gives it a
-    # narrower dead zone; the study reports the offset as it is (docs/study.md).
-    overrides = {"x": {"deadzone": 0.005}} if name == "t1fsmc" else {}
-    tr, _ = simulate_scalar(cfg, case, ControllerGroup(name, 1, overrides), 0, params, env)
+    tr, _ = simulate_scalar(cfg, case, ControllerGroup(name, 1), 0, params, env)
     for i, axis in enumerate(AXES):
         m = axis_metrics(cfg, "step", i, tr.t_s, tr.ref_ned_m[:, i], tr.pos_ned_m[:, 0, i], tr.u_ned_mps[:, 0, i],
                          tr.u_raw_ned_mps[:, 0, i], 1.0)

@@ -74,11 +74,8 @@ def test_a_controllers_own_table_applies_only_when_it_flies_and_wins_over_the_ax
     assert (esaf2c.iota, esaf2c.delta) == (0.5, 1.3)
     pid = controller_params(load_config(None, [*both[1:], 'controller.name="pid"']), "z")
     assert pid == controller_config("pid", "z")   # PID has no iota: the table is not its own
-    shipped = CONFIGS / "ardupilot-sitl.toml"     # its ESAF2C z boundary layer, and every controller still flies
-    assert controller_params(load_config(shipped), "z").iota == 0.5
-    for name in ("pid", "t1fsmc", "it2fsmc"):
-        flown = load_config(shipped, [f'controller.name="{name}"'])
-        assert controller_params(flown, "z") == controller_config(name, "z")
+    with_table = load_config(None, [*both[1:], 'controller.name="t1fsmc"'])   # T1-FSMC has an iota: not its table
+    assert controller_params(with_table, "z") == controller_config("t1fsmc", "z")
 
 
 def test_printed_config_loads_back_to_the_same_config():

@@ -18,6 +18,7 @@ import numpy as np
 import tomli_w
 
 from esaf2c_offboard.control import AXES, NAMES, controller_config
+from esaf2c_offboard.control.bias import BiasSettings
 from esaf2c_offboard.control.estimator import EstimatorSettings
 from esaf2c_offboard.control.limits import VelocityLimits
 from esaf2c_offboard.control.path import PathSettings
@@ -106,6 +107,9 @@ class LoopConfig:
                               "output, 0 = off (a hover's reference velocity is 0)")
     feedforward_accel: float = _opt(1.0, 0.0, 5.0, doc="the acceleration term: that velocity read this many "
                                     "velocity-response time constants further ahead (v_ref + k tau a_ref), 0 = off")
+    velocity_bias_tau_s: float = _opt(0.0, 0.0, 600.0, doc="time constant of the reported velocity's bias "
+                                      "estimate against the position's motion, s; 0 = off (docs/flying.md)")
+    velocity_bias_max_mps: float = _opt(0.1, 0.0, 1.0, lo_open=True, doc="the largest bias estimated, m/s")
     event_loop: str = _opt("auto", choices=EVENT_LOOPS,
                            doc="auto: uvloop when installed, else asyncio's (a swarm: asyncio's); uvloop or "
                            "asyncio force one")
@@ -124,7 +128,8 @@ class LoopConfig:
             model=ResponseModel(self.response_gain, self.response_tau_s, self.response_delay_s),
             estimator=EstimatorSettings(window_s=self.estimate_window_s, min_fit_pct=self.estimate_min_fit_pct,
                                         max_delay_s=self.predict_max_s),
-            period_s=1.0 / self.rate_hz, feedforward=self.feedforward, feedforward_accel=self.feedforward_accel)
+            period_s=1.0 / self.rate_hz, feedforward=self.feedforward, feedforward_accel=self.feedforward_accel,
+            bias=BiasSettings(self.velocity_bias_tau_s, self.velocity_bias_max_mps))
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,7 @@ def test_defaults_are_the_papers_case1_at_100_hz_on_px4s_offboard_port():
     ({"loop": {"rate_hz": 0.5}}, r"^loop\.rate_hz: expected a value >= 1"),
     ({"loop": {"rate_hz": 5000}}, r"^loop\.rate_hz: expected a value <= 1000"),
     ({"loop": {"clock": "gps"}}, r"^loop\.clock: expected one of vehicle, wall"),
+    ({"loop": {"velocity_bias_tau_s": -5.0}}, r"^loop\.velocity_bias_tau_s: expected a value >= 0"),
     ({"link": {"source_system": True}}, r"^link\.source_system: expected an integer"),
     ({"link": {"url": "udp:14540"}}, r"^link\.url: connection string"),
     ({"link": {"signing_key": "abcd"}}, r"^link\.signing_key: expected 64 hex digits"),

@@ -11,6 +11,7 @@ One step, per NED axis:
    (``predict_s = "auto"``, :mod:`.estimator`), 0 turns it off;
 2. e = x_d - x and edot = v_d - v on the predicted state, with the reference taken one dead time
    ahead (the mission is known in advance, so the response does not lag it by the dead time);
+   the reported velocity first less its bias against the position's motion when ``bias`` is on (:mod:`.bias`);
    edot from the reported velocity or a low-pass filtered difference of e (``edot``);
 3. the axis controllers (ESAF2C, IT2-FSMC, T1-FSMC or PID): u_raw = controller.update(e, edot, dt);
    every controller alike then gets the feed-forward u_ff = feedforward * v_ref(t + d + feedforward_accel *
@@ -34,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .base import AxisController, BatchAxisController
+from .bias import BatchVelocityBias, BiasSettings, VelocityBias
 from .estimator import MAX_GAP_S, EstimatorSettings, ResponseEstimator, UniformSampler
 from .limits import VelocityLimits, slew, slew_batch
 from .predictor import BatchPredictor, Predictor
@@ -54,6 +56,7 @@ class PathSettings:
     the nominal control period (the batch form's step, the online estimator's grid). ``feedforward``:
     the gain of the reference's velocity added to the controllers' output, 0 = off; ``feedforward_accel``:
     how many of the response's time constants further ahead that velocity is read (the acceleration term).
+    ``bias``: the reported velocity's bias estimate (:mod:`.bias`), off by default.
     Decision: the model's gain is not divided out (an autopilot's velocity loop holds a unit gain, and an
     online gain estimate would scale the feed-forward with its noise).
     """
@@ -68,6 +71,7 @@ class PathSettings:
     period_s: float = 0.01
     feedforward: float = 1.0
     feedforward_accel: float = 1.0
+    bias: BiasSettings = field(default_factory=BiasSettings)
 
     def __post_init__(self) -> None:
         if self.edot not in EDOT_SOURCES:
@@ -129,6 +133,7 @@ class ControlPath:
         self.estimator = (ResponseEstimator(1, settings.period_s, settings.model, settings.estimator)
                           if settings.auto else None)
         self._sampler = UniformSampler(settings.period_s)
+        self.bias = VelocityBias(settings.bias) if settings.bias.on else None
         self.last: Vec3 = ZERO
         self._e_prev: Vec3 | None = None
         self._d: Vec3 = ZERO
@@ -151,6 +156,8 @@ class ControlPath:
         self._sampler.reset()
         if self.estimator is not None:
             self.estimator.reset()
+        if self.bias is not None:
+            self.bias.reset()
         self.last = ZERO
         self._e_prev = None
         self._d = ZERO
@@ -162,6 +169,8 @@ class ControlPath:
 
         ``estimate`` False leaves the online estimate's part of the step to :meth:`estimate`."""
         s = self.settings
+        if self.bias is not None:
+            vel_ned_mps = self.bias.correct(pos_ned_m, vel_ned_mps, dt_s)
         pos_hat, vel_hat = self.predictor.predict(t_s, pos_ned_m, vel_ned_mps)
         delay = self.predictor.delay_s
         refs = {d: reference(mission_t_s + d) for d in set(delay)}
@@ -281,6 +290,7 @@ class BatchControlPath:
                                         settings.estimator.max_delay_s)
         self.estimator = (ResponseEstimator(n, settings.period_s, settings.model, settings.estimator, fit_phase)
                           if settings.auto else None)
+        self.bias = BatchVelocityBias(n, settings.bias) if settings.bias.on else None
         self.last = np.zeros((n, 3))
         self._e_prev = np.zeros((n, 3))
         self._e_seen = np.zeros(n, dtype=bool)   # per vehicle: a first e is known (the difference edot)
@@ -298,6 +308,8 @@ class BatchControlPath:
         self.predictor.reset(which)
         if self.estimator is not None:
             self.estimator.reset(which)
+        if self.bias is not None:
+            self.bias.reset(which)
         self.last[rows] = 0.0
         self._e_seen[rows] = False
         self._sampled[rows] = False
@@ -315,6 +327,8 @@ class BatchControlPath:
         """
         s = self.settings
         pred = self.predictor
+        if self.bias is not None:
+            vel_ned_mps = self.bias.correct(pos_ned_m, vel_ned_mps, s.period_s if dt_s is None else dt_s, which)
         held = self._held_periods(dt_s, which)
         gaps = None   # for the estimate: the periods held, the setpoints held over them, each vehicle's dt
         if held is not None:

@@ -43,8 +43,11 @@ class BiasSettings:
         return self.tau_s > 0.0
 
 
-def _clip(v: float, m: float) -> float:
-    return m if v > m else -m if v < -m else v
+def _update(b: float, inno: float, a: float, m: float) -> float:
+    """One axis's step of the estimate: ``b`` moved by ``a`` towards ``inno``, within +-``m``; a jump or NaN dropped."""
+    if not abs(inno) <= JUMP_MPS:
+        return b
+    return min(m, max(-m, b + a * (inno - b)))
 
 
 class VelocityBias:
@@ -64,12 +67,10 @@ class VelocityBias:
         s = self.settings
         prev, self._prev = self._prev, (pos_ned_m, vel_ned_mps)
         if prev is not None and 0.0 < dt_s <= MAX_GAP_S:
-            (p0, v0), a, m = prev, dt_s / (s.tau_s + dt_s), s.max_mps
-            inno = [0.5 * (v0[i] + vel_ned_mps[i]) - (pos_ned_m[i] - p0[i]) / dt_s for i in range(3)]
-            b = self.bias
-            self.bias = (_clip(b[0] + a * (inno[0] - b[0]), m) if abs(inno[0]) <= JUMP_MPS else b[0],
-                         _clip(b[1] + a * (inno[1] - b[1]), m) if abs(inno[1]) <= JUMP_MPS else b[1],
-                         _clip(b[2] + a * (inno[2] - b[2]), m) if abs(inno[2]) <= JUMP_MPS else b[2])
+            (p0, v0), a = prev, dt_s / (s.tau_s + dt_s)
+            new = [_update(b, 0.5 * (v0[i] + vel_ned_mps[i]) - (pos_ned_m[i] - p0[i]) / dt_s, a, s.max_mps)
+                   for i, b in enumerate(self.bias)]
+            self.bias = (new[0], new[1], new[2])
         b = self.bias
         return (vel_ned_mps[0] - b[0], vel_ned_mps[1] - b[1], vel_ned_mps[2] - b[2])
 

@@ -8,8 +8,8 @@ first new one (:meth:`Swarm.position_arrived`). A step runs each vehicle's pipel
 path (``StepPipeline.before``), then one :class:`BatchControlPath` step over the vehicles that passed (a fuzzy
 controller's three axes as one stacked batch, PID one batch per axis; each vehicle with its own dt and
 mission time, the others untouched), then the avoidance hook (:meth:`Swarm.avoid`), then each vehicle's checks
-after it, the separation guard and the send (``StepPipeline.after``); the online estimate and the logs follow once
-every setpoint is out. Between positions a swarm clock ticks the vehicles whose
+after it, the separation guard and the send (``StepPipeline.after``); the slot tracker, the online estimate and the
+logs follow once every setpoint is out. Between positions a swarm clock ticks the vehicles whose
 positions stopped, so their stale failsafe runs as in a single flight.
 What the swarm adds: every vehicle waits for all homes before it flies (the frame is fixed
 once); the separation guard; a vehicle's failsafe lands the others when
@@ -581,13 +581,14 @@ class Swarm:
                      braked: np.ndarray) -> None:
         """Feed the slot tracker the vehicles of this batch step that fly their mission. Decision: a vehicle's slot
         is where its mission's reference ends (common frame), fixed when its mission starts, so "reached" means
-        the mission flown to its last point, whatever the mission."""
+        the mission flown to its last point, whatever the mission. Called after the sends (bookkeeping, not in
+        their latency), so it goes by each step's phase at its tick, not one a check after the path tripped."""
         flying = np.zeros(self.n, dtype=bool)
         t_m = np.zeros(self.n)
         assert self.offsets is not None
         for f, st in steps:
             pipeline, mission = f.flight.pipeline, f.flight.mission
-            if f.flight.phase != Phase.CONTROL or pipeline is None or mission is None or pipeline.track is not mission:
+            if st.phase != Phase.CONTROL or pipeline is None or mission is None or pipeline.track is not mission:
                 continue
             i = f.index
             if np.isnan(self.slot_ned_m[i, 0]):
@@ -604,7 +605,8 @@ class Swarm:
 
     def _step_batch(self, steps: list[tuple[SwarmVehicle, StepRecord]]) -> None:
         """One batch step of the control path for the vehicles of ``steps`` (their checks before it passed), the
-        avoidance hook (:meth:`avoid`), then each vehicle's checks after it, the separation guard and the send."""
+        avoidance hook (:meth:`avoid`), then each vehicle's checks after it, the separation guard and the send; then
+        the slot tracker."""
         n = self.n
         idx = [f.index for f, _ in steps]
         which = np.zeros(n, dtype=bool)
@@ -656,7 +658,6 @@ class Swarm:
         self.min_separation_m = min(self.min_separation_m, float(self._least[idx].min()))
         guarded_now = self._conflict & which
         self.guard_steps += int(guarded_now.sum())
-        self._track_slots(steps, which, guarded_now)
         fs_cfg = self.cfg.failsafe   # the vehicles whose runaway check can trip, in one pass (the rest pass it)
         with np.errstate(invalid="ignore"):
             self._suspect = ~((np.abs(out.u_raw) <= fs_cfg.runaway_u_mps).all(axis=1)
@@ -669,6 +670,7 @@ class Swarm:
             pipeline = f.flight.pipeline
             assert pipeline is not None
             pipeline.after(st, f.check_separation if grd else None, check_runaway=sus)
+        self._track_slots(steps, which, guarded_now)
 
 
 class SwarmVehicle:

@@ -582,7 +582,8 @@ class Swarm:
         """Feed the slot tracker the vehicles of this batch step that fly their mission. Decision: a vehicle's slot
         is where its mission's reference ends (common frame), fixed when its mission starts, so "reached" means
         the mission flown to its last point, whatever the mission. Called after the sends (bookkeeping, not in
-        their latency), so it goes by each step's phase at its tick, not one a check after the path tripped."""
+        their latency), it goes by each step's phase at its tick, so a runaway check tripped in this step does not
+        drop that vehicle from it."""
         flying = np.zeros(self.n, dtype=bool)
         t_m = np.zeros(self.n)
         assert self.offsets is not None

@@ -139,7 +139,8 @@ class UdpEndpoint:
             for level, kind, payload in ancillary:
                 if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
                     sec, nsec = _TIMESPEC.unpack_from(payload)
-                    stamped = sec * 1_000_000_000 + nsec + now - time.time_ns()   # CLOCK_REALTIME -> perf_counter
+                    offset, now = _realtime_to_perf_ns()
+                    stamped = sec * 1_000_000_000 + nsec + offset
                     if now - MAX_STAMP_AGE_NS <= stamped <= now:
                         rx = stamped
             self._on_datagram(data, (addr[0], addr[1]), rx)
@@ -152,3 +153,18 @@ class UdpEndpoint:
             self._loop.remove_reader(self.sock.fileno())
         self._loop = None
         self.sock.close()
+
+
+def _realtime_to_perf_ns() -> tuple[int, int]:
+    """What turns CLOCK_REALTIME into ``perf_counter_ns()``'s clock now (ns, to add), and ``perf_counter_ns()`` after.
+    Decision: the realtime read is bracketed by two perf_counter reads and the narrowest of up to three brackets is
+    kept, so a preemption between the two clocks' reads does not move the offset (it moved a stamp by its length,
+    out of order with its burst)."""
+    width = offset = after = 0
+    for attempt in range(3):
+        before, real, end = time.perf_counter_ns(), time.time_ns(), time.perf_counter_ns()
+        if attempt == 0 or end - before < width:
+            width, offset, after = end - before, (before + end) // 2 - real, end
+        if width < 20_000:
+            break
+    return offset, after
